@@ -1,22 +1,36 @@
-//! Turns the figures every role produced into one [`Report`]. Both the in-memory bus and the
-//! Zenoh launcher feed it, so the two can only differ in what they measured.
+//! Turns the figures every role produced into one run: the [`Report`] and the traces a run
+//! folder is written from. The in-memory bus, the Zenoh launcher and `mergebed collect` all come
+//! through here, so they can only differ in what they measured.
 
+use crate::figures::{ProcessFigures, RoleFigures};
 use crate::output::{RunData, SampleRow};
+use crate::truth::TruthMerger;
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::metrics::percentile;
-use mergebed_common::queue::VehicleId;
-use mergebed_common::report::{
-    averages, Clock, EventCounts, MessageCounts, Mode, Report, SafetyFigures, Timing,
-    VehicleFigures,
-};
+use mergebed_common::model::Model;
+use mergebed_common::report::{averages, EventCounts, PerVehicle, Report, SafetyFigures, Timing};
 use mergebed_common::safety::SafetySummary;
 use mergebed_common::scenario::Scenario;
 use mergebed_coordinator::CoordinatorCounters;
 use mergebed_plant::BodyFigures;
-use mergebed_vehicle::{QpTraceLine, VehicleCounters};
+use mergebed_protocol::counts::MessageCounts;
+use mergebed_protocol::{Clock, Mode, VehicleId};
+use mergebed_vehicle::VehicleCounters;
 use std::collections::BTreeMap;
 
-/// Everything a run measured.
+/// What a run was, apart from what its processes measured.
+pub struct RunInfo {
+    pub scenario: Scenario,
+    pub mode: Mode,
+    pub clock: Clock,
+    pub schedule: Vec<Arrival>,
+    pub wall_s: f64,
+    pub interrupted: bool,
+    /// Keep per-sample rows and the QP trace (off for sweeps that write no run folder).
+    pub keep_traces: bool,
+}
+
+/// Everything a run measured, merged over its processes.
 pub struct RunParts {
     pub scenario: Scenario,
     pub mode: Mode,
@@ -35,11 +49,93 @@ pub struct RunParts {
     pub interrupted: bool,
 }
 
-/// The report plus the traces: what a run folder is written from. The QP trace is put in
-/// (instant, vehicle) order, whatever order the roles' figures came in.
-pub fn run_data(
+/// One run from the figures of its processes (each counted its own messages).
+pub fn from_processes(info: &RunInfo, processes: Vec<ProcessFigures>) -> RunData {
+    let messages = MessageCounts::sum(processes.iter().map(|p| &p.counts));
+    let mut lateness_ms = Vec::new();
+    let mut roles = Vec::with_capacity(processes.len());
+    for p in processes {
+        lateness_ms.extend(p.lateness_ms);
+        roles.push(p.role);
+    }
+    from_roles(info, roles, messages, lateness_ms)
+}
+
+/// One run from its roles' figures and the message counts of the whole run.
+pub fn from_roles(
+    info: &RunInfo,
+    roles: Vec<RoleFigures>,
+    messages: MessageCounts,
+    lateness_ms: Vec<f64>,
+) -> RunData {
+    let model = Model::from_scenario(&info.scenario);
+    let mut merger = TruthMerger::new(info.keep_traces, model.timebase.sense_every);
+    let mut bodies = Vec::new();
+    let mut latency_ms = Vec::new();
+    let mut last_tick = 0;
+    let mut vehicles = BTreeMap::new();
+    let mut qp_us = Vec::new();
+    let mut qp_trace = Vec::new();
+    let mut coordinator = CoordinatorCounters::default();
+    let mut reports = Vec::new();
+    for role in roles {
+        match role {
+            RoleFigures::Plant(p) => {
+                bodies.extend(p.bodies);
+                merger.add(p.truth);
+                latency_ms.extend(p.latency_ms);
+                last_tick = last_tick.max(p.last_tick);
+            }
+            RoleFigures::Coordinator(c) => {
+                coordinator = c.counters;
+                reports = c.reports;
+            }
+            RoleFigures::Vehicle(v) => {
+                qp_us.extend(v.solve_us);
+                if info.keep_traces {
+                    qp_trace.extend(v.trace);
+                }
+                vehicles.insert(v.id, v.counters);
+            }
+        }
+    }
+    merger.observe_all(&model);
+    // A vehicle process that left no figures was lost too, even if liveliness missed it.
+    for a in &info.schedule {
+        if !vehicles.contains_key(&a.vehicle) && !coordinator.lost_vehicles.contains(&a.vehicle) {
+            coordinator.lost_vehicles.push(a.vehicle);
+        }
+    }
+    coordinator.lost_vehicles.sort_unstable();
+    let parts = RunParts {
+        scenario: info.scenario.clone(),
+        mode: info.mode,
+        clock: info.clock,
+        schedule: info.schedule.clone(),
+        bodies,
+        vehicles,
+        coordinator,
+        messages,
+        safety: merger.monitor().summary(),
+        qp_us,
+        latency_ms,
+        lateness_ms,
+        sim_time: model.timebase.time(last_tick),
+        wall_s: info.wall_s,
+        interrupted: info.interrupted,
+    };
+    let reports = reports
+        .into_iter()
+        .map(|(tick, v)| (model.timebase.time(tick), v))
+        .collect();
+    run_data(&parts, qp_trace, std::mem::take(&mut merger.rows), reports)
+}
+
+/// The report plus the traces. The QP trace is put in (instant, vehicle) order, whatever order
+/// the roles' figures came in.
+fn run_data(
     parts: &RunParts,
-    mut qp_trace: Vec<QpTraceLine>,
+    mut qp_trace: Vec<mergebed_vehicle::QpTraceLine>,
     samples: Vec<SampleRow>,
     reports: Vec<(f64, VehicleId)>,
 ) -> RunData {
@@ -56,7 +152,7 @@ pub fn report(p: &RunParts) -> Report {
     let bodies: BTreeMap<VehicleId, &BodyFigures> =
         p.bodies.iter().map(|b| (b.vehicle, b)).collect();
     let default_counters = VehicleCounters::default();
-    let per_vehicle: Vec<VehicleFigures> = p
+    let per_vehicle: Vec<PerVehicle> = p
         .schedule
         .iter()
         .map(|a| {
@@ -69,7 +165,7 @@ pub fn report(p: &RunParts) -> Report {
                 .copied()
                 .unwrap_or((None, None));
             let t_cross = body.and_then(|b| b.t_cross);
-            VehicleFigures {
+            PerVehicle {
                 vehicle: a.vehicle,
                 road: a.road,
                 t0: body.map_or(a.t, |b| b.t0),

@@ -1,28 +1,34 @@
-//! The in-memory bus: every role of a run in one process, driven by a FIFO queue of real wire
+//! The in-memory bus: every role of a run in one process, driven by a queue of real wire
 //! messages. This is `mergebed sim`, the reference simulator.
 //!
-//! Each message is encoded and decoded with the same bincode module the Zenoh driver uses, and
-//! counted per channel exactly as Zenoh subscribers would see it: one `sent` per publication,
-//! one `received` per subscriber that gets it (a measurement reaches its vehicle and the
-//! coordinator; a vehicle process that has finished receives nothing). The roles' lockstep
-//! protocol makes their decisions independent of delivery order, so a lockstep Zenoh run of the
-//! same scenario, seed and mode produces the same report.
+//! It routes the way Zenoh does: each role subscribes to the same key expressions its process
+//! would (`Keys::*_inputs`), every message is published on `Keys::of` its content, encoded and
+//! decoded with the one wire module, and counted per channel as Zenoh subscribers would see it:
+//! one `sent` per publication, one `received` per subscriber that gets it. A role that is done
+//! has left the network (its process would have exited) and receives nothing more.
+//!
+//! Delivery is FIFO by default. With [`SimOptions::shuffle`] the bus instead picks, at every
+//! step, a random sender and delivers that sender's oldest message: order is kept per sender (as
+//! on a Zenoh link) and scrambled between senders. The lockstep protocol claims that this never
+//! changes a decision; the tests check it.
 
-use crate::assemble::{self, RunParts};
-use crate::output::{RunData, SampleRow};
-use mergebed_common::arrivals::{self, Arrival};
-use mergebed_common::keys::{destination, Channel, Destination};
+use crate::assemble::{self, RunInfo};
+use crate::figures::RoleFigures;
+use crate::output::{CrossingProgress, RunData};
+use mergebed_common::arrivals::{self, owned_by};
 use mergebed_common::model::Model;
-use mergebed_common::queue::VehicleId;
-use mergebed_common::report::{Clock, MessageCounts, Mode};
-use mergebed_common::safety::{SafetyMonitor, TruthSample};
+use mergebed_common::role::Role;
 use mergebed_common::scenario::Scenario;
-use mergebed_common::timebase::Tick;
-use mergebed_common::wire::{self, Message};
 use mergebed_coordinator::Coordinator;
-use mergebed_plant::{Plant, TruthFrame};
+use mergebed_plant::Plant;
+use mergebed_protocol::counts::MessageCounts;
+use mergebed_protocol::keys::{Channel, Keys};
+use mergebed_protocol::wire::{self, Message};
+use mergebed_protocol::{Clock, Mode, Rejection};
 use mergebed_vehicle::Vehicle;
-use std::collections::{BTreeMap, VecDeque};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::{HashMap, VecDeque};
 use std::time::Instant;
 
 #[derive(Debug, Clone)]
@@ -33,6 +39,8 @@ pub struct SimOptions {
     /// Keep the QP trace and per-sample rows (off for sweeps that do not write them).
     pub keep_traces: bool,
     pub progress: bool,
+    /// Scramble delivery order between senders with this seed (see the module documentation).
+    pub shuffle: Option<u64>,
 }
 
 impl SimOptions {
@@ -42,98 +50,127 @@ impl SimOptions {
             plants: 1,
             keep_traces: true,
             progress: false,
+            shuffle: None,
         }
     }
 }
 
-/// Which plant owns a vehicle when the vehicles are split over `plants` plants.
-pub fn owner(vehicle: VehicleId, plants: u32) -> u32 {
-    (vehicle - 1) % plants.max(1)
+/// One role on the bus.
+enum Node {
+    Plant(Plant),
+    Coordinator(Coordinator),
+    Vehicle(Box<Vehicle>),
 }
 
-/// Merges truth frames of several plants tick by tick and feeds the safety monitor.
-pub struct TruthMerger {
-    frames: BTreeMap<Tick, (f64, Vec<(TruthSample, f64)>)>,
-    monitor: SafetyMonitor,
-    keep_rows: bool,
-    sense_every: u64,
-    pub rows: Vec<SampleRow>,
-}
-
-impl TruthMerger {
-    pub fn new(keep_rows: bool, sense_every: u64) -> TruthMerger {
-        TruthMerger {
-            frames: BTreeMap::new(),
-            monitor: SafetyMonitor::new(),
-            keep_rows,
-            sense_every,
-            rows: Vec::new(),
+impl Node {
+    fn role(&mut self) -> &mut dyn RoleCalls {
+        match self {
+            Node::Plant(p) => p,
+            Node::Coordinator(c) => c,
+            Node::Vehicle(v) => v.as_mut(),
         }
     }
 
-    pub fn add(&mut self, frames: Vec<TruthFrame>) {
-        for f in frames {
-            let slot = self.frames.entry(f.tick).or_insert((f.t, Vec::new()));
-            slot.1.extend(f.bodies);
+    fn figures(&mut self) -> RoleFigures {
+        match self {
+            Node::Plant(p) => p.figures().into(),
+            Node::Coordinator(c) => c.figures().into(),
+            Node::Vehicle(v) => v.figures().into(),
         }
     }
+}
 
-    /// Observes every tick up to and including `through` (all plants have reported those).
-    pub fn flush(&mut self, through: Tick, m: &Model) {
-        let later = self.frames.split_off(&(through + 1));
-        let ready = std::mem::replace(&mut self.frames, later);
-        for (tick, (t, bodies)) in ready {
-            let samples: Vec<TruthSample> = bodies.iter().map(|b| b.0).collect();
-            let margins = self.monitor.observe(&samples, m);
-            if self.keep_rows && tick.is_multiple_of(self.sense_every) {
-                for (s, u) in &bodies {
-                    let mg = margins.iter().find(|g| g.vehicle == s.vehicle);
-                    self.rows.push(SampleRow {
-                        tick,
-                        t,
-                        vehicle: s.vehicle,
-                        road: s.road,
-                        x: s.state.x,
-                        v: s.state.v,
-                        u: *u,
-                        b_rear: mg.and_then(|g| g.rear),
-                        b_merge: mg.and_then(|g| g.merge),
-                    });
-                }
+/// The calls of [`Role`] the bus makes, without the role's figures type (so the three roles can
+/// sit behind one `dyn`).
+trait RoleCalls {
+    fn start(&mut self) -> Vec<Message>;
+    fn handle(&mut self, message: &Message) -> Result<Vec<Message>, Rejection>;
+    fn is_done(&self) -> bool;
+}
+
+impl<R: Role> RoleCalls for R {
+    fn start(&mut self) -> Vec<Message> {
+        Role::start(self, None)
+    }
+    fn handle(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
+        Role::handle(self, message, None)
+    }
+    fn is_done(&self) -> bool {
+        Role::is_done(self)
+    }
+}
+
+/// Who receives what: the key expressions each node subscribed to. The roles use two forms,
+/// exact keys and `prefix/**`, and that is all this matcher understands.
+#[derive(Default)]
+struct Subscriptions {
+    exact: HashMap<String, Vec<usize>>,
+    prefixes: Vec<(String, usize)>,
+}
+
+impl Subscriptions {
+    fn add(&mut self, node: usize, keys: Vec<String>) {
+        for key in keys {
+            match key.strip_suffix("/**") {
+                Some(prefix) => self.prefixes.push((format!("{prefix}/"), node)),
+                None => self.exact.entry(key).or_default().push(node),
             }
         }
     }
 
-    pub fn monitor(&self) -> &SafetyMonitor {
-        &self.monitor
+    /// The subscribers of `key`, in node order, each once.
+    fn of(&self, key: &str) -> Vec<usize> {
+        let mut out: Vec<usize> = self.exact.get(key).cloned().unwrap_or_default();
+        out.extend(
+            self.prefixes
+                .iter()
+                .filter(|(p, _)| key.starts_with(p.as_str()))
+                .map(|(_, n)| *n),
+        );
+        out.sort_unstable();
+        out.dedup();
+        out
     }
 }
 
-/// Counts one delivery and queues what the receiving role answered (or counts the rejection).
-fn delivered<E>(
-    answer: Result<Vec<Message>, E>,
-    channel: Channel,
-    queue: &mut VecDeque<Message>,
-    counts: &mut MessageCounts,
-) {
-    let count = counts.get_mut(channel);
-    count.received += 1;
-    match answer {
-        Ok(out) => queue.extend(out),
-        Err(_) => count.rejected += 1,
-    }
+/// Messages waiting for delivery, oldest first per sender.
+struct Queue {
+    per_sender: Vec<VecDeque<Message>>,
+    /// FIFO order over all senders (when not shuffling): (sender) per message.
+    order: VecDeque<usize>,
+    shuffle: Option<ChaCha8Rng>,
 }
 
-/// Delivers to a vehicle unless its process has finished (then nobody is subscribed).
-fn deliver_to_vehicle(
-    vehicles: &mut BTreeMap<VehicleId, Vehicle>,
-    id: VehicleId,
-    message: &Message,
-    queue: &mut VecDeque<Message>,
-    counts: &mut MessageCounts,
-) {
-    if let Some(v) = vehicles.get_mut(&id).filter(|v| !v.is_finished()) {
-        delivered(v.handle(message), Channel::of(message), queue, counts);
+impl Queue {
+    fn new(senders: usize, shuffle: Option<u64>) -> Queue {
+        Queue {
+            per_sender: (0..senders).map(|_| VecDeque::new()).collect(),
+            order: VecDeque::new(),
+            shuffle: shuffle.map(ChaCha8Rng::seed_from_u64),
+        }
+    }
+
+    fn push(&mut self, sender: usize, messages: Vec<Message>) {
+        for m in messages {
+            self.per_sender[sender].push_back(m);
+            self.order.push_back(sender);
+        }
+    }
+
+    fn pop(&mut self) -> Option<Message> {
+        let sender = match &mut self.shuffle {
+            None => self.order.pop_front()?,
+            Some(rng) => {
+                let waiting: Vec<usize> = (0..self.per_sender.len())
+                    .filter(|s| !self.per_sender[*s].is_empty())
+                    .collect();
+                if waiting.is_empty() {
+                    return None;
+                }
+                waiting[rng.random_range(0..waiting.len())]
+            }
+        };
+        self.per_sender[sender].pop_front()
     }
 }
 
@@ -142,128 +179,75 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
     let wall = Instant::now();
     let model = Model::from_scenario(scenario);
     let schedule = arrivals::schedule(scenario);
-    let n_plants = opts.plants.max(1);
-    let mut plants: Vec<Plant> = (0..n_plants)
-        .map(|p| {
-            let mine: Vec<Arrival> = schedule
-                .iter()
-                .filter(|a| owner(a.vehicle, n_plants) == p)
-                .copied()
-                .collect();
-            Plant::new(p, model.clone(), opts.mode, true, scenario.seed, mine)
-        })
-        .collect();
-    let roads = schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-    let mut coordinator = Coordinator::new(roads, n_plants, true, model.s);
-    let mut vehicles: BTreeMap<VehicleId, Vehicle> = schedule
-        .iter()
-        .map(|a| {
-            let mut v = Vehicle::new(a.vehicle, opts.mode, true, model.clone());
-            v.keep_trace(opts.keep_traces);
-            (a.vehicle, v)
-        })
-        .collect();
-    let mut counts = MessageCounts::default();
-    let mut merger = TruthMerger::new(opts.keep_traces, model.timebase.sense_every);
-    let mut reports: Vec<(f64, VehicleId)> = Vec::new();
-    let progress = opts
-        .progress
-        .then(|| crate::output::progress_bar(schedule.len() as u64));
+    let keys = Keys::new("sim");
+    let plants = opts.plants.max(1);
+    let clock = Clock::Sim;
 
-    let mut queue: VecDeque<Message> = VecDeque::new();
-    for p in plants.iter_mut() {
-        queue.extend(p.start());
+    let mut nodes: Vec<Node> = Vec::new();
+    let mut subscriptions = Subscriptions::default();
+    for p in 0..plants {
+        let owned = owned_by(&schedule, p, plants);
+        let ids: Vec<_> = owned.iter().map(|a| a.vehicle).collect();
+        subscriptions.add(nodes.len(), keys.plant_inputs(&ids));
+        let plant = Plant::new(p, model.clone(), opts.mode, clock, scenario.seed, owned);
+        nodes.push(Node::Plant(plant));
     }
-    while let Some(message) = queue.pop_front() {
+    let roads = schedule.iter().map(|a| (a.vehicle, a.road)).collect();
+    subscriptions.add(nodes.len(), keys.coordinator_inputs());
+    nodes.push(Node::Coordinator(Coordinator::new(
+        roads, plants, clock, model.s,
+    )));
+    for a in &schedule {
+        let mut v = Vehicle::new(a.vehicle, opts.mode, clock, model.clone());
+        v.keep_trace(opts.keep_traces);
+        subscriptions.add(nodes.len(), keys.vehicle_inputs(a.vehicle));
+        nodes.push(Node::Vehicle(Box::new(v)));
+    }
+
+    let mut counts = MessageCounts::default();
+    let mut progress = CrossingProgress::new(opts.progress, schedule.len());
+    let mut queue = Queue::new(nodes.len(), opts.shuffle);
+    for (n, node) in nodes.iter_mut().enumerate() {
+        let first = node.role().start();
+        queue.push(n, first);
+    }
+    while let Some(message) = queue.pop() {
         let channel = Channel::of(&message);
         let bytes = wire::encode(&message);
-        let count = counts.get_mut(channel);
-        count.sent += 1;
-        count.bytes += bytes.len() as u64;
+        counts.get_mut(channel).count_sent(bytes.len());
         let message = wire::decode(&bytes).expect("the bus only carries what it encoded");
-        if let Message::StateReport(r) = &message {
-            reports.push((model.timebase.time(r.tick), r.vehicle));
-        }
-        let to = destination(&message);
-        match to {
-            Destination::Vehicle(id) => {
-                deliver_to_vehicle(&mut vehicles, id, &message, &mut queue, &mut counts);
-                if channel == Channel::Measurement {
-                    let answer = coordinator.handle(&message);
-                    delivered(answer, channel, &mut queue, &mut counts);
-                }
+        progress.observe(&message);
+        for n in subscriptions.of(&keys.of(&message)) {
+            let role = nodes[n].role();
+            if role.is_done() {
+                continue;
             }
-            Destination::Coordinator => {
-                let answer = coordinator.handle(&message);
-                delivered(answer, channel, &mut queue, &mut counts);
-            }
-            Destination::Plants | Destination::All => {
-                let targets: Vec<usize> = match &message {
-                    Message::Command(c) => vec![owner(c.vehicle, n_plants) as usize],
-                    _ => (0..plants.len()).collect(),
-                };
-                for p in targets {
-                    let answer = plants[p].handle(&message);
-                    delivered(answer, channel, &mut queue, &mut counts);
-                }
-                if to == Destination::All {
-                    let ids: Vec<VehicleId> = vehicles.keys().copied().collect();
-                    for id in ids {
-                        deliver_to_vehicle(&mut vehicles, id, &message, &mut queue, &mut counts);
-                    }
-                }
-                for p in plants.iter_mut() {
-                    merger.add(p.drain_truth());
-                }
-                let through = plants.iter().map(|p| p.tick()).min().unwrap_or(0);
-                merger.flush(through, &model);
-                if let Some(pb) = &progress {
-                    pb.set_position(plants.iter().map(|p| p.crossed()).sum::<usize>() as u64);
-                }
+            let count = counts.get_mut(channel);
+            count.received += 1;
+            match role.handle(&message) {
+                Ok(out) => queue.push(n, out),
+                Err(why) => count.count_rejected(&why),
             }
         }
     }
+    progress.finish();
     // The lockstep protocol always ends with `End`; an empty queue before it is a protocol bug
     // (a barrier waiting for a message nobody will send), never a result to report.
+    let coordinator = plants as usize;
     assert!(
-        coordinator.is_ended(),
+        nodes[coordinator].role().is_done(),
         "the in-memory bus ran dry before the run ended (lockstep protocol stalled)"
     );
-    for p in plants.iter_mut() {
-        merger.add(p.drain_truth());
-    }
-    merger.flush(Tick::MAX - 1, &model);
-    if let Some(pb) = progress {
-        pb.finish_and_clear();
-    }
 
-    let sim_time = model
-        .timebase
-        .time(plants.iter().map(|p| p.tick()).max().unwrap_or(0));
-    let mut qp_us = Vec::new();
-    let mut qp_trace = Vec::new();
-    let mut counters = BTreeMap::new();
-    for (id, v) in vehicles.iter_mut() {
-        qp_us.extend_from_slice(v.solve_times_us());
-        qp_trace.extend(v.take_trace());
-        counters.insert(*id, v.counters().clone());
-    }
-    let parts = RunParts {
+    let roles = nodes.iter_mut().map(Node::figures).collect();
+    let info = RunInfo {
         scenario: scenario.clone(),
         mode: opts.mode,
-        clock: Clock::Sim,
+        clock,
         schedule,
-        bodies: plants.iter().flat_map(|p| p.figures()).collect(),
-        vehicles: counters,
-        coordinator: coordinator.counters().clone(),
-        messages: counts,
-        safety: merger.monitor().summary(),
-        qp_us,
-        latency_ms: Vec::new(),
-        lateness_ms: Vec::new(),
-        sim_time,
         wall_s: wall.elapsed().as_secs_f64(),
         interrupted: false,
+        keep_traces: opts.keep_traces,
     };
-    assemble::run_data(&parts, qp_trace, std::mem::take(&mut merger.rows), reports)
+    assemble::from_roles(&info, roles, counts, Vec::new())
 }

@@ -3,8 +3,9 @@
 
 use crate::bus::{self, SimOptions};
 use crate::output::RunData;
-use mergebed_common::report::{Mode, Report};
+use mergebed_common::report::Report;
 use mergebed_common::scenario::{Scenario, ScenarioError};
+use mergebed_protocol::Mode;
 use serde_json::json;
 use std::fmt::Write as _;
 

@@ -1,9 +1,19 @@
-//! The `mergebed` command's library: the in-memory bus (`mergebed sim`), report assembly, run
-//! folders and plots, and the Zenoh driver of the role processes.
+//! The `mergebed` command's library: the drivers of the role state machines (the in-memory bus
+//! of `mergebed sim`, the Zenoh processes and their launcher), and what turns a run's figures
+//! into a run folder.
+//!
+//! - [`args`]: command-line values, checked where they are parsed.
+//! - [`bus`]: the in-memory bus; [`compare`]: event-triggered against time-driven, Table I style.
+//! - [`net`]: the Zenoh driver (`net::roles`) and the launcher (`net::launcher`).
+//! - [`figures`]: what one process measured; [`truth`]: the ground truth merged over plants;
+//!   [`assemble`]: figures to report; [`output`]: the run folder; [`svg`]: its plots.
 
+pub mod args;
 pub mod assemble;
 pub mod bus;
 pub mod compare;
+pub mod figures;
 pub mod net;
 pub mod output;
 pub mod svg;
+pub mod truth;

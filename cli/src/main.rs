@@ -1,16 +1,18 @@
 //! `mergebed`: the in-process simulator (`sim`, `compare`), the launcher (`run`) and the role
 //! processes (`plant`, `coordinator`, `vehicle`).
 
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand};
+use mergebed::args::{self, Modes};
 use mergebed::bus::{self, SimOptions};
 use mergebed::net::launcher::{self, Launch};
-use mergebed::net::roles::{self, ClockArg, RoleArgs};
+use mergebed::net::roles::{self, RoleArgs};
 use mergebed::net::NetArgs;
 use mergebed::{compare, output};
-use mergebed_common::report::{Clock, Mode};
 use mergebed_common::scenario::Scenario;
+use mergebed_protocol::Clock;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::str::FromStr;
 
 /// The embedded default scenario: the paper's 5-robot lab experiment.
 pub const DEFAULT_SCENARIO: &str = include_str!("../../scenarios/lab-5-robots.toml");
@@ -24,23 +26,6 @@ pub const DEFAULT_SCENARIO: &str = include_str!("../../scenarios/lab-5-robots.to
 struct Cli {
     #[command(subcommand)]
     command: Command,
-}
-
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum ModeArg {
-    Event,
-    Time,
-    Both,
-}
-
-impl ModeArg {
-    fn modes(self) -> Vec<Mode> {
-        match self {
-            ModeArg::Event => vec![Mode::Event],
-            ModeArg::Time => vec![Mode::Time],
-            ModeArg::Both => vec![Mode::Event, Mode::Time],
-        }
-    }
 }
 
 #[derive(Args, Clone)]
@@ -62,10 +47,11 @@ enum Command {
     Sim {
         /// Scenario file (TOML).
         scenario: PathBuf,
-        #[arg(long, value_enum, default_value = "event")]
-        mode: ModeArg,
+        /// event, time or both.
+        #[arg(long, default_value = "event", value_parser = Modes::from_str)]
+        mode: Modes,
         /// Split the vehicles over this many plants (round robin); the report must not change.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value = "1", value_parser = args::plants)]
         plants: u32,
         #[command(flatten)]
         common: ScenarioArgs,
@@ -75,18 +61,20 @@ enum Command {
     Run {
         /// Scenario file (TOML); the embedded default when absent.
         scenario: Option<PathBuf>,
-        #[arg(long, value_enum, default_value = "event")]
-        mode: ModeArg,
-        #[arg(long, value_enum, default_value = "lockstep")]
-        clock: ClockArg,
+        /// event, time or both.
+        #[arg(long, default_value = "event", value_parser = Modes::from_str)]
+        mode: Modes,
+        /// lockstep or realtime.
+        #[arg(long, default_value = "lockstep", value_parser = args::process_clock)]
+        clock: Clock,
         /// Realtime pacing: simulated seconds per wall second.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value = "1", value_parser = args::speed)]
         speed: f64,
         /// Number of plant processes (vehicles split round robin).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value = "1", value_parser = args::plants)]
         plants: u32,
         /// Stop (and write what was measured) after this many wall seconds.
-        #[arg(long, default_value_t = 1800.0)]
+        #[arg(long, default_value = "1800", value_parser = args::seconds)]
         timeout: f64,
         #[command(flatten)]
         common: ScenarioArgs,
@@ -163,21 +151,18 @@ fn default_out(s: &Scenario, what: &str) -> PathBuf {
     PathBuf::from("runs").join(format!("{}-{what}-seed{}", s.name, s.seed))
 }
 
-fn sim(path: &Path, mode: ModeArg, plants: u32, args: &ScenarioArgs) -> Result<(), Fail> {
+fn sim(path: &Path, mode: Modes, plants: u32, args: &ScenarioArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
-    if plants == 0 {
-        return Err(Fail("--plants must be at least 1".into()));
-    }
     let base = args
         .out
         .clone()
         .unwrap_or_else(|| default_out(&scenario, "sim"));
-    for m in mode.modes() {
+    for m in mode.list() {
         let mut opts = SimOptions::new(m);
         opts.plants = plants;
         opts.progress = true;
         let data = bus::run(&scenario, &opts);
-        let dir = if mode == ModeArg::Both {
+        let dir = if mode == Modes::Both {
             base.join(m.name())
         } else {
             base.clone()
@@ -232,8 +217,8 @@ fn runtime() -> Result<tokio::runtime::Runtime, Fail> {
 #[allow(clippy::too_many_arguments)]
 fn run_cmd(
     path: Option<&Path>,
-    mode: ModeArg,
-    clock: ClockArg,
+    mode: Modes,
+    clock: Clock,
     speed: f64,
     plants: u32,
     timeout: f64,
@@ -241,22 +226,13 @@ fn run_cmd(
     net: &NetArgs,
 ) -> Result<(), Fail> {
     let scenario = load_scenario(path, args)?;
-    if plants == 0 {
-        return Err(Fail("--plants must be at least 1".into()));
-    }
-    if !(speed > 0.0 && speed.is_finite()) {
-        return Err(Fail(format!(
-            "--speed must be a positive number, got {speed}"
-        )));
-    }
-    let clock_name = Clock::from(clock).name();
     let base = args
         .out
         .clone()
-        .unwrap_or_else(|| default_out(&scenario, &format!("run-{clock_name}")));
+        .unwrap_or_else(|| default_out(&scenario, &format!("run-{clock}")));
     let rt = runtime()?;
-    for m in mode.modes() {
-        let out = if mode == ModeArg::Both {
+    for m in mode.list() {
+        let out = if mode == Modes::Both {
             base.join(m.name())
         } else {
             base.clone()

@@ -1,13 +1,14 @@
 //! Run folders: `report.json`, `summary.md`, CSV traces, the QP trace and SVG plots.
 
 use crate::svg::{stacked, Chart, RefLine, Series, Style};
-use mergebed_common::queue::VehicleId;
 use mergebed_common::report::Report;
-use mergebed_common::scenario::Road;
-use mergebed_common::timebase::Tick;
+use mergebed_protocol::timebase::Tick;
+use mergebed_protocol::wire::Message;
+use mergebed_protocol::Road;
+use mergebed_protocol::VehicleId;
 use mergebed_vehicle::QpTraceLine;
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::fs;
 use std::io::{self, BufWriter, Write};
@@ -36,14 +37,46 @@ pub struct RunData {
     pub reports: Vec<(f64, VehicleId)>,
 }
 
-pub fn progress_bar(len: u64) -> indicatif::ProgressBar {
-    let pb = indicatif::ProgressBar::new(len);
-    pb.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} vehicles crossed")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    pb
+/// A progress bar of vehicles crossed, fed with the messages of a run: a vehicle has crossed
+/// when the coordinator gives it index 0. Both the bus and the launcher (which listens to the
+/// run's index channel) show it; hidden when off or when stderr is not a terminal.
+pub struct CrossingProgress {
+    bar: Option<indicatif::ProgressBar>,
+    crossed: BTreeSet<VehicleId>,
+}
+
+impl CrossingProgress {
+    pub fn new(show: bool, vehicles: usize) -> CrossingProgress {
+        let bar = show.then(|| {
+            let pb = indicatif::ProgressBar::new(vehicles as u64);
+            pb.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{msg} [{bar:40}] {pos}/{len} vehicles crossed",
+                )
+                .expect("valid template")
+                .progress_chars("=> "),
+            );
+            pb
+        });
+        CrossingProgress {
+            bar,
+            crossed: BTreeSet::new(),
+        }
+    }
+
+    pub fn observe(&mut self, message: &Message) {
+        if let (Some(bar), Message::Index(i)) = (&self.bar, message) {
+            if i.index == 0 && self.crossed.insert(i.vehicle) {
+                bar.set_position(self.crossed.len() as u64);
+            }
+        }
+    }
+
+    pub fn finish(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
 }
 
 fn opt(v: Option<f64>) -> String {
@@ -353,11 +386,21 @@ pub fn run_summary(r: &Report) -> String {
         s,
         "\n| channel | sent | received | bytes | rejected |\n|---|---|---|---|---|"
     );
-    for (name, c) in mergebed_common::report::counts_by_name(&r.messages) {
+    for (name, c) in r.messages.by_name() {
+        let reasons: Vec<String> = c
+            .rejected_by_reason
+            .iter()
+            .map(|(why, n)| format!("{n} {why}"))
+            .collect();
+        let rejected = if reasons.is_empty() {
+            c.rejected.to_string()
+        } else {
+            format!("{} ({})", c.rejected, reasons.join(", "))
+        };
         let _ = writeln!(
             s,
-            "| {name} | {} | {} | {} | {} |",
-            c.sent, c.received, c.bytes, c.rejected
+            "| {name} | {} | {} | {} | {rejected} |",
+            c.sent, c.received, c.bytes
         );
     }
     if r.interrupted {

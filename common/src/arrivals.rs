@@ -4,9 +4,9 @@
 //! process that reads the same scenario derives the same ids. Arrival times are rounded up onto
 //! the instant grid.
 
-use crate::queue::VehicleId;
-use crate::scenario::{PoissonSpec, Road, Scenario};
-use crate::timebase::{Tick, Timebase};
+use crate::scenario::{PoissonSpec, Scenario};
+use mergebed_protocol::timebase::{Tick, Timebase};
+use mergebed_protocol::{PlantId, Road, VehicleId};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -20,6 +20,21 @@ pub struct Arrival {
     /// The instant the vehicle appears at its origin.
     pub tick: Tick,
     pub v0: f64,
+}
+
+/// Which plant owns a vehicle when the vehicles are split over `plants` plants (round robin by
+/// id). Every driver and every plant process uses this one rule.
+pub fn owner(vehicle: VehicleId, plants: u32) -> PlantId {
+    (vehicle - 1) % plants.max(1)
+}
+
+/// The arrivals plant `plant` of `plants` owns under [`owner`].
+pub fn owned_by(schedule: &[Arrival], plant: PlantId, plants: u32) -> Vec<Arrival> {
+    schedule
+        .iter()
+        .filter(|a| owner(a.vehicle, plants) == plant)
+        .copied()
+        .collect()
 }
 
 /// Seed of one random stream of a run, derived from the run seed and a stream label.

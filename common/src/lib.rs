@@ -1,23 +1,25 @@
-//! mergebed's model and math: everything the roles compute, with no I/O and no clock.
+//! mergebed's model and math: everything the roles compute, with no I/O and no clock. The wire
+//! protocol (ids, ticks, messages, keys) is the `mergebed-protocol` crate.
 //!
 //! - [`scenario`]: the TOML schema and its validation; [`model`]: the numbers the math uses.
-//! - [`timebase`]: the integer instant grid every clock shares.
 //! - [`dynamics`]: exact zero-order-hold integration of the double integrator.
 //! - [`reference`]: the unconstrained optimal reference in closed form.
 //! - [`cbf`], [`qp`]: the CBF/CLF rows and the clarabel QP; [`event`]: event-triggered worst cases
 //!   and event detection; [`controller`]: one time-driven or event-triggered decision.
 //! - [`queue`]: the FIFO queue table; [`safety`]: the ground-truth safety monitor;
 //!   [`metrics`]: effort, fuel, percentiles.
-//! - [`wire`], [`keys`]: the messages, their encoding and their key expressions.
-//! - [`arrivals`]: the seeded arrival schedule; [`noise`]: seeded measurement noise.
+//! - [`arrivals`]: the seeded arrival schedule and which plant owns which vehicle;
+//!   [`noise`]: seeded measurement noise.
+//! - [`role`]: the one interface every role state machine offers its drivers.
 //! - [`report`]: the report of a run.
+//!
+//! The formulas are those of docs/model.md, which says where they depart from the paper.
 
 pub mod arrivals;
 pub mod cbf;
 pub mod controller;
 pub mod dynamics;
 pub mod event;
-pub mod keys;
 pub mod metrics;
 pub mod model;
 pub mod noise;
@@ -25,7 +27,6 @@ pub mod qp;
 pub mod queue;
 pub mod reference;
 pub mod report;
+pub mod role;
 pub mod safety;
 pub mod scenario;
-pub mod timebase;
-pub mod wire;

@@ -1,7 +1,7 @@
 //! The numbers the control math uses, derived once from a validated [`Scenario`].
 
 use crate::scenario::{Minima, Scenario, XV};
-use crate::timebase::Timebase;
+use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

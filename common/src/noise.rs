@@ -5,8 +5,8 @@
 
 use crate::arrivals::stream_seed;
 use crate::dynamics::State;
-use crate::queue::VehicleId;
 use crate::scenario::XV;
+use mergebed_protocol::VehicleId;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -10,28 +10,17 @@
 //! A crossing out of FIFO order (possible only if a constraint was already broken) is handled
 //! the same way: the crossing CAV becomes index 0 and the ones behind it move up.
 
-use crate::scenario::Road;
+use mergebed_protocol::{Neighbour, Road, VehicleId};
 use serde::{Deserialize, Serialize};
-
-/// Stable identity of a vehicle for the whole run (its arrival number, from 1).
-pub type VehicleId = u32;
-
-/// How a follower depends on the vehicle a state update is about.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Relation {
-    /// The follower's i_p (same road, physically ahead).
-    Rear,
-    /// The follower's i_c (the CAV i - 1 on the other road).
-    Merge,
-}
 
 /// What a vehicle needs to know about its place in the queue.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Place {
     pub index: usize,
-    pub ip: Option<VehicleId>,
-    pub ic: Option<VehicleId>,
+    /// i_p: the vehicle ahead on the same road.
+    pub leader: Option<VehicleId>,
+    /// i_c: the vehicle just ahead in the queue, when it is on the other road.
+    pub merge: Option<VehicleId>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -95,31 +84,35 @@ impl QueueTable {
     pub fn place(&self, id: VehicleId) -> Option<Place> {
         let index = self.index_of(id)?;
         let me = self.entry_at(index)?;
-        let ip = (0..index)
+        let leader = (0..index)
             .rev()
             .filter_map(|j| self.entry_at(j))
             .find(|e| e.road == me.road)
             .map(|e| e.id);
-        let ic = index
+        let merge = index
             .checked_sub(1)
             .and_then(|j| self.entry_at(j))
             .filter(|e| e.road != me.road)
             .map(|e| e.id);
-        Some(Place { index, ip, ic })
+        Some(Place {
+            index,
+            leader,
+            merge,
+        })
     }
 
     /// The followers a state update from `id` affects: the next CAV behind it on its road (its
-    /// i_p is `id`), and the CAV right behind it in the queue if that one is on the other road
-    /// (its i_c is `id`). At most two.
-    pub fn affected_by(&self, id: VehicleId) -> Vec<(VehicleId, Relation)> {
+    /// leader is `id`), and the CAV right behind it in the queue if that one is on the other
+    /// road (its merge neighbour is `id`). At most two.
+    pub fn affected_by(&self, id: VehicleId) -> Vec<(VehicleId, Neighbour)> {
         let mut out = Vec::with_capacity(2);
         for other in self.ids() {
             if let Some(place) = self.place(other) {
-                if place.ip == Some(id) {
-                    out.push((other, Relation::Rear));
+                if place.leader == Some(id) {
+                    out.push((other, Neighbour::Leader));
                 }
-                if place.ic == Some(id) {
-                    out.push((other, Relation::Merge));
+                if place.merge == Some(id) {
+                    out.push((other, Neighbour::Merge));
                 }
             }
         }
@@ -190,7 +183,7 @@ mod tests {
 
     fn place(t: &QueueTable, id: VehicleId) -> (usize, Option<VehicleId>, Option<VehicleId>) {
         let p = t.place(id).unwrap();
-        (p.index, p.ip, p.ic)
+        (p.index, p.leader, p.merge)
     }
 
     #[test]
@@ -203,9 +196,9 @@ mod tests {
         assert_eq!(place(&t, 5), (5, Some(2), Some(4)));
         assert_eq!(
             t.affected_by(2),
-            vec![(3, Relation::Merge), (5, Relation::Rear)]
+            vec![(3, Neighbour::Merge), (5, Neighbour::Leader)]
         );
-        assert_eq!(t.affected_by(4), vec![(5, Relation::Merge)]);
+        assert_eq!(t.affected_by(4), vec![(5, Neighbour::Merge)]);
         assert_eq!(t.affected_by(5), vec![]);
     }
 
@@ -218,7 +211,7 @@ mod tests {
         assert_eq!(place(&t, 5), (5, Some(3), Some(4)));
         assert_eq!(
             t.affected_by(3),
-            vec![(4, Relation::Merge), (5, Relation::Rear)]
+            vec![(4, Neighbour::Merge), (5, Neighbour::Leader)]
         );
     }
 
@@ -226,7 +219,7 @@ mod tests {
     fn departure_cascade_keeps_index_zero_and_drops_minus_one() {
         let mut t = table(&[(1, Main), (2, Merge), (3, Main)]);
         let changes = t.depart(1);
-        // 1 -> 0, 2 -> 1, 3 -> 2 (keeps i_p = 1 at index 0, i_c = 2).
+        // 1 -> 0, 2 -> 1, 3 -> 2 (keeps leader 1 at index 0, merge neighbour 2).
         assert_eq!(place(&t, 1), (0, None, None));
         assert_eq!(place(&t, 2), (1, None, Some(1)));
         assert_eq!(place(&t, 3), (2, Some(1), Some(2)));
@@ -235,7 +228,7 @@ mod tests {
         assert!(changes.contains(&PlaceChange::Dropped(1)));
         assert!(!t.contains(1));
         assert_eq!(place(&t, 2), (0, None, None));
-        // 3's i_p (1) was dropped; its i_c is 2 at index 0, past the merging point.
+        // 3's leader (1) was dropped; its merge neighbour is 2 at index 0, past the merging point.
         assert_eq!(place(&t, 3), (1, None, Some(2)));
         let changes = t.depart(3);
         assert!(changes.contains(&PlaceChange::Dropped(2)));

@@ -1,111 +1,10 @@
-//! The report of one run (`report.json`). The contract keys of design.md are fields here and are
-//! never renamed; figures that may differ between two equal runs live only under `timing`.
+//! The report of one run (`report.json`). The contract keys (docs/architecture.md) are fields
+//! here and are never renamed; figures that may differ between two equal runs live only under `timing`.
 
-use crate::keys::Channel;
-use crate::queue::VehicleId;
-use crate::scenario::{Road, Scenario};
+use crate::scenario::Scenario;
+use mergebed_protocol::counts::MessageCounts;
+use mergebed_protocol::{Clock, Mode, Road, VehicleId};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Mode {
-    Event,
-    Time,
-}
-
-impl Mode {
-    pub fn name(self) -> &'static str {
-        match self {
-            Mode::Event => "event",
-            Mode::Time => "time",
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Clock {
-    Sim,
-    Lockstep,
-    Realtime,
-}
-
-impl Clock {
-    pub fn name(self) -> &'static str {
-        match self {
-            Clock::Sim => "sim",
-            Clock::Lockstep => "lockstep",
-            Clock::Realtime => "realtime",
-        }
-    }
-}
-
-/// Messages on one channel as one process (or the whole run, summed) saw them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-pub struct ChannelCount {
-    pub sent: u64,
-    pub received: u64,
-    /// Payload bytes sent.
-    pub bytes: u64,
-    /// Received but dropped: undecodable, unknown version/kind/vehicle, or stale.
-    pub rejected: u64,
-}
-
-impl ChannelCount {
-    pub fn add(&mut self, other: &ChannelCount) {
-        self.sent += other.sent;
-        self.received += other.received;
-        self.bytes += other.bytes;
-        self.rejected += other.rejected;
-    }
-}
-
-/// Per-channel counts, keyed by the contract channel names.
-#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
-pub struct MessageCounts {
-    pub measurement: ChannelCount,
-    pub command: ChannelCount,
-    pub state: ChannelCount,
-    pub neighbour: ChannelCount,
-    pub index: ChannelCount,
-    pub sync: ChannelCount,
-}
-
-impl MessageCounts {
-    pub fn get_mut(&mut self, c: Channel) -> &mut ChannelCount {
-        match c {
-            Channel::Measurement => &mut self.measurement,
-            Channel::Command => &mut self.command,
-            Channel::State => &mut self.state,
-            Channel::Neighbour => &mut self.neighbour,
-            Channel::Index => &mut self.index,
-            Channel::Sync => &mut self.sync,
-        }
-    }
-
-    pub fn get(&self, c: Channel) -> &ChannelCount {
-        match c {
-            Channel::Measurement => &self.measurement,
-            Channel::Command => &self.command,
-            Channel::State => &self.state,
-            Channel::Neighbour => &self.neighbour,
-            Channel::Index => &self.index,
-            Channel::Sync => &self.sync,
-        }
-    }
-
-    pub fn add(&mut self, other: &MessageCounts) {
-        for c in Channel::ALL {
-            self.get_mut(c).add(other.get(c));
-        }
-    }
-
-    /// V2I traffic a controller causes (everything but measurements and sync).
-    pub fn v2i_sent(&self) -> u64 {
-        self.command.sent + self.state.sent + self.neighbour.sent + self.index.sent
-    }
-}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct EventCounts {
@@ -141,7 +40,7 @@ pub struct SafetyFigures {
 
 /// One vehicle's figures.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct VehicleFigures {
+pub struct PerVehicle {
     pub vehicle: VehicleId,
     pub road: Road,
     pub t0: f64,
@@ -209,7 +108,7 @@ pub struct Report {
     pub sim_time: f64,
     /// The run was interrupted (Ctrl-C or timeout): the figures are what was measured so far.
     pub interrupted: bool,
-    pub per_vehicle: Vec<VehicleFigures>,
+    pub per_vehicle: Vec<PerVehicle>,
     pub timing: Timing,
 }
 
@@ -225,8 +124,8 @@ impl Report {
 }
 
 /// Averages over the vehicles that completed.
-pub fn averages(per_vehicle: &[VehicleFigures]) -> (Option<f64>, Option<f64>, Option<f64>) {
-    let done: Vec<&VehicleFigures> = per_vehicle
+pub fn averages(per_vehicle: &[PerVehicle]) -> (Option<f64>, Option<f64>, Option<f64>) {
+    let done: Vec<&PerVehicle> = per_vehicle
         .iter()
         .filter(|v| v.travel_time.is_some())
         .collect();
@@ -234,27 +133,10 @@ pub fn averages(per_vehicle: &[VehicleFigures]) -> (Option<f64>, Option<f64>, Op
         return (None, None, None);
     }
     let n = done.len() as f64;
-    let mean = |f: &dyn Fn(&VehicleFigures) -> f64| done.iter().map(|v| f(v)).sum::<f64>() / n;
+    let mean = |f: &dyn Fn(&PerVehicle) -> f64| done.iter().map(|v| f(v)).sum::<f64>() / n;
     (
         Some(mean(&|v| v.travel_time.unwrap())),
         Some(mean(&|v| v.energy)),
         Some(mean(&|v| v.fuel)),
     )
-}
-
-/// Summed per-channel counts of several processes.
-pub fn sum_counts<'a>(parts: impl IntoIterator<Item = &'a MessageCounts>) -> MessageCounts {
-    let mut total = MessageCounts::default();
-    for p in parts {
-        total.add(p);
-    }
-    total
-}
-
-/// Keyed by channel name, for tables.
-pub fn counts_by_name(c: &MessageCounts) -> BTreeMap<&'static str, ChannelCount> {
-    Channel::ALL
-        .iter()
-        .map(|ch| (ch.name(), *c.get(*ch)))
-        .collect()
 }

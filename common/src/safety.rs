@@ -9,8 +9,9 @@
 use crate::cbf::{b_merge, b_rear};
 use crate::dynamics::State;
 use crate::model::Model;
-use crate::queue::{QueueTable, VehicleId};
-use crate::scenario::Road;
+use crate::queue::QueueTable;
+use mergebed_protocol::Road;
+use mergebed_protocol::VehicleId;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -93,11 +94,11 @@ impl SafetyMonitor {
                 continue;
             };
             let rear = place
-                .ip
+                .leader
                 .and_then(state_of)
                 .map(|lead| b_rear(s.state, lead, m));
             let merge = place
-                .ic
+                .merge
                 .and_then(state_of)
                 .map(|other| b_merge(s.state, other, m));
             if let Some(b) = rear {

@@ -2,37 +2,18 @@
 //!
 //! A scenario fixes everything a run depends on: the road, the safety and vehicle limits, the
 //! controller gains, sensing, noise, event bounds and the arrivals. Unknown fields are refused so
-//! that a typo never silently falls back to a default. [`Scenario::validate`] names the field and the
-//! fix for every impossible value; nothing starts until it passes.
+//! that a typo never silently falls back to a default.
+//!
+//! Two types keep "validated" a fact the compiler checks: [`ScenarioSpec`] is the file as
+//! written, and [`ScenarioSpec::validate`] (which names the field and the fix for every
+//! impossible value) is the only way to a [`Scenario`], the type the model, the roles and the
+//! drivers accept. A `Scenario` cannot be changed in place: [`Scenario::with_overrides`] makes a
+//! new one and validates it again.
 
+use mergebed_protocol::Road;
 use serde::{Deserialize, Serialize};
 use std::fmt;
-
-/// Which of the two single-lane roads a vehicle arrives on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Road {
-    Main,
-    Merge,
-}
-
-impl Road {
-    pub fn other(self) -> Road {
-        match self {
-            Road::Main => Road::Merge,
-            Road::Merge => Road::Main,
-        }
-    }
-}
-
-impl fmt::Display for Road {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Road::Main => "main",
-            Road::Merge => "merge",
-        })
-    }
-}
+use std::ops::Deref;
 
 /// How the event-triggered QP takes its worst cases over the box (reference.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -177,10 +158,10 @@ pub struct ArrivalsSpec {
     pub explicit: Option<Vec<ArrivalSpec>>,
 }
 
-/// The whole scenario file.
+/// The whole scenario file, as written (not yet validated: see [`Scenario`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Scenario {
+pub struct ScenarioSpec {
     pub name: String,
     #[serde(default)]
     pub description: String,
@@ -250,21 +231,52 @@ fn non_negative(field: &str, value: f64) -> Result<(), ScenarioError> {
     }
 }
 
+/// A scenario that passed [`ScenarioSpec::validate`]: read it through `Deref`, change it only
+/// through [`Scenario::with_overrides`]. It serializes as the spec, and deserializing one
+/// validates it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "ScenarioSpec", into = "ScenarioSpec")]
+pub struct Scenario(ScenarioSpec);
+
+impl Deref for Scenario {
+    type Target = ScenarioSpec;
+    fn deref(&self) -> &ScenarioSpec {
+        &self.0
+    }
+}
+
+impl From<Scenario> for ScenarioSpec {
+    fn from(s: Scenario) -> ScenarioSpec {
+        s.0
+    }
+}
+
+impl TryFrom<ScenarioSpec> for Scenario {
+    type Error = ScenarioError;
+    fn try_from(spec: ScenarioSpec) -> Result<Scenario, ScenarioError> {
+        spec.validate()
+    }
+}
+
 impl Scenario {
     /// Parses TOML text; refuses unknown fields and wrong types, then validates.
     pub fn from_toml(text: &str) -> Result<Scenario, ScenarioError> {
-        let scenario: Scenario = toml::from_str(text).map_err(|e| {
+        let spec: ScenarioSpec = toml::from_str(text).map_err(|e| {
             let message = e.message().to_string();
             let field = toml_error_field(text, &e);
             ScenarioError { field, message }
         })?;
-        scenario.validate()?;
-        Ok(scenario)
+        spec.validate()
     }
 
     /// Serializes the (effective) scenario back to TOML.
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("a scenario always serializes")
+        toml::to_string(&self.0).expect("a scenario always serializes")
+    }
+
+    /// The spec, to build a variant from (it must be validated again to be used).
+    pub fn spec(&self) -> &ScenarioSpec {
+        &self.0
     }
 
     /// Applies `KEY=VALUE` overrides (`control.alpha=0.4`, `seed=3`, ...). The value is parsed as a
@@ -292,7 +304,16 @@ impl Scenario {
         Scenario::from_toml(&text)
     }
 
-    /// The travel-time weight beta, from `beta` or from `alpha` (reference.md).
+    /// A stable hash of the effective scenario (hex SHA-256 of its canonical TOML).
+    pub fn hash(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let digest = Sha256::digest(self.to_toml().as_bytes());
+        digest.iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+impl ScenarioSpec {
+    /// The travel-time weight beta, from `beta` or from `alpha` (docs/model.md).
     pub fn beta(&self) -> f64 {
         match (self.control.beta, self.control.alpha) {
             (Some(beta), _) => beta,
@@ -317,7 +338,12 @@ impl Scenario {
     }
 
     /// Checks every value against what the model can run; names the field and the fix.
-    pub fn validate(&self) -> Result<(), ScenarioError> {
+    pub fn validate(self) -> Result<Scenario, ScenarioError> {
+        self.check()?;
+        Ok(Scenario(self))
+    }
+
+    fn check(&self) -> Result<(), ScenarioError> {
         if self.name.trim().is_empty() {
             return Err(err("name", "must not be empty"));
         }
@@ -411,7 +437,7 @@ impl Scenario {
             ));
         }
         // The instant grid (see `Timebase`) must hold Delta as a whole number of ticks.
-        let tb = crate::timebase::Timebase::new(self.sensing.rate_hz, c.delta_t)
+        let tb = mergebed_protocol::timebase::Timebase::new(self.sensing.rate_hz, c.delta_t)
             .map_err(|m| err("control.delta_t", m))?;
         if let Some(lag) = self.plant.tracking_lag {
             positive("plant.tracking_lag", lag)?;
@@ -516,13 +542,6 @@ impl Scenario {
                 Ok(())
             }
         }
-    }
-
-    /// A stable hash of the effective scenario (hex SHA-256 of its canonical TOML).
-    pub fn hash(&self) -> String {
-        use sha2::{Digest, Sha256};
-        let digest = Sha256::digest(self.to_toml().as_bytes());
-        digest.iter().map(|b| format!("{b:02x}")).collect()
     }
 }
 

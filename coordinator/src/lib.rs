@@ -2,36 +2,29 @@
 //!
 //! It listens to the localization stream (measurements), indexes CAVs on arrival, re-indexes on
 //! each crossing of the merging point, and forwards each state report to the followers it affects
-//! (at most two), and to no one else. When a CAV's i_p or i_c changes it sends the new neighbour's
-//! last known state along with the new index, so that a follower never guards a vehicle it knows
-//! nothing about.
+//! (at most two), and to no one else. When a CAV's leader or merge neighbour changes it sends the
+//! new neighbour's last known state along with the new index, so that a follower never guards a
+//! vehicle it knows nothing about.
 //!
 //! Lockstep: the coordinator also sequences each instant. When every plant has announced the
 //! instant and its measurements are in, it applies arrivals and crossings (in vehicle-id order,
 //! so that delivery order never matters), then releases vehicles in dependency order: a vehicle
-//! gets `Go` once its i_p and i_c have decided and their reports have been forwarded. When all
-//! have decided, the plants get `Done` with the number of commands to wait for.
+//! gets `Go` once its leader and merge neighbour have decided and their reports have been
+//! forwarded. When all have decided, the plants get `Done` with the number of commands to wait
+//! for.
 
+use mergebed_common::dynamics::State;
 use mergebed_common::event::left_box;
-use mergebed_common::queue::{Place, PlaceChange, QueueTable, VehicleId};
-use mergebed_common::scenario::{Road, XV};
-use mergebed_common::timebase::Tick;
-use mergebed_common::wire::{
+use mergebed_common::queue::{Place, PlaceChange, QueueTable};
+use mergebed_common::role::{Now, Role};
+use mergebed_common::scenario::XV;
+use mergebed_protocol::timebase::Tick;
+use mergebed_protocol::wire::{
     IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
 };
+use mergebed_protocol::{Clock, Neighbour, PlantId, Rejection, Road, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
-
-#[derive(Debug, Clone, PartialEq)]
-pub enum Rejection {
-    /// A vehicle id that is not in this run.
-    UnknownVehicle(VehicleId),
-    /// A state report from a vehicle that is not in the queue table.
-    NotInQueue(VehicleId),
-    /// A barrier message for another instant, or a plant that is not part of the run.
-    Stale,
-    Unexpected,
-}
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct CoordinatorCounters {
@@ -42,11 +35,19 @@ pub struct CoordinatorCounters {
     pub lost_vehicles: Vec<VehicleId>,
 }
 
+/// What the coordinator measured, handed over at the end of the run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CoordinatorFigures {
+    pub counters: CoordinatorCounters,
+    /// (decision tick, vehicle) of every state report routed, in arrival order.
+    pub reports: Vec<(Tick, VehicleId)>,
+}
+
 /// Book-keeping of the lockstep instant in progress.
 #[derive(Debug, Default)]
 struct InstantState {
     tick: Tick,
-    plants: BTreeSet<u32>,
+    plants: BTreeSet<PlantId>,
     expected: BTreeSet<VehicleId>,
     started: bool,
     participants: Vec<VehicleId>,
@@ -78,6 +79,7 @@ pub struct Coordinator {
     lockstep: bool,
     plants: u32,
     queue: QueueTable,
+    reports: Vec<(Tick, VehicleId)>,
     seen: BTreeSet<VehicleId>,
     crossed: BTreeSet<VehicleId>,
     last_report: BTreeMap<VehicleId, StateReport>,
@@ -85,7 +87,7 @@ pub struct Coordinator {
     pending: BTreeMap<Tick, BTreeMap<VehicleId, Measurement>>,
     /// The lockstep instant in progress; `None` between `Done` and the next `Instant`.
     instant: Option<InstantState>,
-    finished_plants: BTreeSet<u32>,
+    finished_plants: BTreeSet<PlantId>,
     lost: BTreeSet<VehicleId>,
     ended: bool,
     counters: CoordinatorCounters,
@@ -97,17 +99,13 @@ impl Coordinator {
     /// `roads`: every vehicle of the run and its road (from the schedule); `plants`: how many
     /// plant processes announce instants in lockstep.
     /// `s`: the event box half-widths (see [`Coordinator::vehicle_lost`]).
-    pub fn new(
-        roads: BTreeMap<VehicleId, Road>,
-        plants: u32,
-        lockstep: bool,
-        s: XV,
-    ) -> Coordinator {
+    pub fn new(roads: BTreeMap<VehicleId, Road>, plants: u32, clock: Clock, s: XV) -> Coordinator {
         Coordinator {
             roads,
-            lockstep,
+            lockstep: clock.is_lockstep(),
             plants,
             queue: QueueTable::new(),
+            reports: Vec::new(),
             seen: BTreeSet::new(),
             crossed: BTreeSet::new(),
             last_report: BTreeMap::new(),
@@ -121,16 +119,7 @@ impl Coordinator {
         }
     }
 
-    pub fn counters(&self) -> &CoordinatorCounters {
-        &self.counters
-    }
-
-    /// The run is over (every plant finished).
-    pub fn is_ended(&self) -> bool {
-        self.ended
-    }
-
-    pub fn handle(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
+    fn on_message(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
         let mut out = Vec::new();
         match message {
             Message::Measurement(m) => {
@@ -153,6 +142,7 @@ impl Coordinator {
                 if !self.queue.contains(r.vehicle) {
                     return Err(Rejection::NotInQueue(r.vehicle));
                 }
+                self.reports.push((r.tick, r.vehicle));
                 let routed = self.route(r);
                 if let Some(i) = self.instant.as_mut() {
                     i.count_sent(&routed);
@@ -167,7 +157,12 @@ impl Coordinator {
                 finished,
             }) => {
                 if *plant >= self.plants {
-                    return Err(Rejection::Stale);
+                    return Err(Rejection::UnknownPlant(*plant));
+                }
+                // An instant that names a vehicle outside the run would hold the barrier until
+                // the run's timeout: refuse it whole.
+                if let Some(v) = measured.iter().find(|v| !self.roads.contains_key(v)) {
+                    return Err(Rejection::UnknownVehicle(*v));
                 }
                 if !self.lockstep {
                     // Realtime: plants only announce that they finished.
@@ -178,14 +173,14 @@ impl Coordinator {
                         }
                         return Ok(out);
                     }
-                    return Err(Rejection::Stale);
+                    return Err(Rejection::WrongInstant);
                 }
                 let instant = self.instant.get_or_insert_with(|| InstantState {
                     tick: *tick,
                     ..InstantState::default()
                 });
                 if instant.tick != *tick || instant.started {
-                    return Err(Rejection::Stale);
+                    return Err(Rejection::WrongInstant);
                 }
                 instant.plants.insert(*plant);
                 instant.expected.extend(measured.iter().copied());
@@ -202,7 +197,7 @@ impl Coordinator {
                 Some(i) if i.started && i.tick == *tick => {
                     i.waiting.insert(*vehicle, (*reports, *commands));
                 }
-                _ => return Err(Rejection::Stale),
+                _ => return Err(Rejection::WrongInstant),
             },
             _ => return Err(Rejection::Unexpected),
         }
@@ -218,7 +213,7 @@ impl Coordinator {
     /// localization stream, on the vehicle's own event rule (a new report whenever the measured
     /// state leaves the box around the last one), so that its followers never guard a ghost
     /// frozen at its last report.
-    pub fn vehicle_lost(&mut self, vehicle: VehicleId) -> Vec<Message> {
+    fn vehicle_lost(&mut self, vehicle: VehicleId) -> Vec<Message> {
         let mut out = Vec::new();
         let finished =
             self.ended || (self.seen.contains(&vehicle) && !self.queue.contains(vehicle));
@@ -308,7 +303,7 @@ impl Coordinator {
         }
     }
 
-    /// Sends `Go` to every participant whose i_p and i_c have decided.
+    /// Sends `Go` to every participant whose leader and merge neighbour have decided.
     fn release(&self, st: &mut InstantState, out: &mut Vec<Message>) {
         let candidates: Vec<VehicleId> = st
             .participants
@@ -320,7 +315,7 @@ impl Coordinator {
             let Some(place) = self.queue.place(v) else {
                 continue;
             };
-            let leaders_done = [place.ip, place.ic]
+            let leaders_done = [place.leader, place.merge]
                 .iter()
                 .flatten()
                 .all(|l| st.decided.contains(l) || self.lost.contains(l));
@@ -387,8 +382,8 @@ impl Coordinator {
             if self.lost.contains(&v) {
                 continue;
             }
-            let (index, ip, ic) = match place {
-                Some(p) => (p.index as i32, p.ip, p.ic),
+            let (index, leader, merge) = match place {
+                Some(p) => (p.index as i32, p.leader, p.merge),
                 None => (-1, None, None),
             };
             // A vehicle dropped and re-added in one batch cannot happen: ids arrive once.
@@ -396,19 +391,16 @@ impl Coordinator {
                 vehicle: v,
                 tick,
                 index,
-                ip,
-                ic,
+                leader,
+                merge,
             }));
-            for (about, relation) in [
-                (ip, mergebed_common::queue::Relation::Rear),
-                (ic, mergebed_common::queue::Relation::Merge),
-            ] {
+            for (about, neighbour) in [(leader, Neighbour::Leader), (merge, Neighbour::Merge)] {
                 let Some(about) = about else { continue };
                 if let Some(r) = self.last_report.get(&about) {
                     out.push(Message::NeighbourUpdate(NeighbourUpdate {
                         to: v,
                         about,
-                        relation,
+                        neighbour,
                         tick,
                         t: r.t,
                         x: r.x,
@@ -424,11 +416,11 @@ impl Coordinator {
         if !self.lost.contains(&m.vehicle) || !self.queue.contains(m.vehicle) {
             return Vec::new();
         }
-        let now = mergebed_common::dynamics::State::new(m.x, m.v);
+        let now = State::new(m.x, m.v);
         let due = self
             .last_report
             .get(&m.vehicle)
-            .is_none_or(|r| left_box(mergebed_common::dynamics::State::new(r.x, r.v), now, self.s));
+            .is_none_or(|r| left_box(State::new(r.x, r.v), now, self.s));
         if !due {
             return Vec::new();
         }
@@ -446,14 +438,14 @@ impl Coordinator {
         self.last_report.insert(r.vehicle, *r);
         self.counters.reports_routed += 1;
         let mut out = Vec::new();
-        for (to, relation) in self.queue.affected_by(r.vehicle) {
+        for (to, neighbour) in self.queue.affected_by(r.vehicle) {
             if self.lost.contains(&to) {
                 continue;
             }
             out.push(Message::NeighbourUpdate(NeighbourUpdate {
                 to,
                 about: r.vehicle,
-                relation,
+                neighbour,
                 tick: r.tick,
                 t: r.t,
                 x: r.x,
@@ -464,10 +456,38 @@ impl Coordinator {
     }
 }
 
+impl Role for Coordinator {
+    type Figures = CoordinatorFigures;
+
+    /// The coordinator speaks only in answer to the plants' measurements and instants.
+    fn start(&mut self, _now: Now) -> Vec<Message> {
+        Vec::new()
+    }
+
+    fn handle(&mut self, message: &Message, _now: Now) -> Result<Vec<Message>, Rejection> {
+        self.on_message(message)
+    }
+
+    fn peer_lost(&mut self, vehicle: VehicleId) -> Vec<Message> {
+        self.vehicle_lost(vehicle)
+    }
+
+    /// The run is over (every plant finished).
+    fn is_done(&self) -> bool {
+        self.ended
+    }
+
+    fn figures(&mut self) -> CoordinatorFigures {
+        CoordinatorFigures {
+            counters: self.counters.clone(),
+            reports: self.reports.clone(),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mergebed_common::queue::Relation;
 
     fn meas(vehicle: VehicleId, road: Road, tick: Tick, departed: bool) -> Message {
         Message::Measurement(Measurement {
@@ -497,17 +517,17 @@ mod tests {
         use Road::*;
         let roads = [(1, Main), (2, Main), (3, Merge), (4, Merge), (5, Main)];
         let s = XV { x: 0.25, v: 0.05 };
-        let mut c = Coordinator::new(roads.into_iter().collect(), 1, false, s);
+        let mut c = Coordinator::new(roads.into_iter().collect(), 1, Clock::Realtime, s);
         for (id, road) in roads {
-            c.handle(&meas(id, road, id as Tick, false)).unwrap();
+            c.handle(&meas(id, road, id as Tick, false), None).unwrap();
         }
         c
     }
 
-    fn neighbour_updates(out: &[Message]) -> Vec<(VehicleId, VehicleId, Relation)> {
+    fn neighbour_updates(out: &[Message]) -> Vec<(VehicleId, VehicleId, Neighbour)> {
         out.iter()
             .filter_map(|m| match m {
-                Message::NeighbourUpdate(n) => Some((n.to, n.about, n.relation)),
+                Message::NeighbourUpdate(n) => Some((n.to, n.about, n.neighbour)),
                 _ => None,
             })
             .collect()
@@ -516,23 +536,23 @@ mod tests {
     #[test]
     fn a_report_reaches_exactly_the_followers_it_affects() {
         let mut c = lab();
-        let out = c.handle(&report(2, 10)).unwrap();
+        let out = c.handle(&report(2, 10), None).unwrap();
         assert_eq!(
             neighbour_updates(&out),
-            vec![(3, 2, Relation::Merge), (5, 2, Relation::Rear)]
+            vec![(3, 2, Neighbour::Merge), (5, 2, Neighbour::Leader)]
         );
-        let out = c.handle(&report(4, 10)).unwrap();
-        assert_eq!(neighbour_updates(&out), vec![(5, 4, Relation::Merge)]);
-        assert!(neighbour_updates(&c.handle(&report(5, 10)).unwrap()).is_empty());
+        let out = c.handle(&report(4, 10), None).unwrap();
+        assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
+        assert!(neighbour_updates(&c.handle(&report(5, 10), None).unwrap()).is_empty());
     }
 
     #[test]
     fn arrivals_and_crossings_send_places_and_the_new_neighbours_state() {
         let mut c = lab();
-        c.handle(&report(1, 10)).unwrap();
-        c.handle(&report(2, 10)).unwrap();
-        // 1 crosses: everyone moves up; 3's i_c stays 2, 2 keeps i_p 1 (now index 0).
-        let out = c.handle(&meas(1, Road::Main, 20, true)).unwrap();
+        c.handle(&report(1, 10), None).unwrap();
+        c.handle(&report(2, 10), None).unwrap();
+        // 1 crosses: everyone moves up; 3's merge neighbour stays 2, 2 keeps its leader 1 (now index 0).
+        let out = c.handle(&meas(1, Road::Main, 20, true), None).unwrap();
         let places: Vec<(VehicleId, i32)> = out
             .iter()
             .filter_map(|m| match m {
@@ -542,19 +562,19 @@ mod tests {
             .collect();
         assert_eq!(places, vec![(1, 0), (2, 1), (3, 2), (4, 3), (5, 4)]);
         // Index updates re-send the current neighbours' last reports.
-        assert!(neighbour_updates(&out).contains(&(2, 1, Relation::Rear)));
-        assert!(neighbour_updates(&out).contains(&(3, 2, Relation::Merge)));
+        assert!(neighbour_updates(&out).contains(&(2, 1, Neighbour::Leader)));
+        assert!(neighbour_updates(&out).contains(&(3, 2, Neighbour::Merge)));
         // 2 crosses: 1 is dropped (index -1).
-        let out = c.handle(&meas(2, Road::Main, 30, true)).unwrap();
+        let out = c.handle(&meas(2, Road::Main, 30, true), None).unwrap();
         assert!(out
             .iter()
             .any(|m| matches!(m, Message::Index(i) if i.vehicle == 1 && i.index == -1)));
         assert!(matches!(
-            c.handle(&report(1, 31)),
+            c.handle(&report(1, 31), None),
             Err(Rejection::NotInQueue(1))
         ));
         assert!(matches!(
-            c.handle(&meas(99, Road::Main, 31, false)),
+            c.handle(&meas(99, Road::Main, 31, false), None),
             Err(Rejection::UnknownVehicle(99))
         ));
     }
@@ -562,8 +582,8 @@ mod tests {
     #[test]
     fn the_coordinator_reports_for_a_lost_vehicle_from_localization() {
         let mut c = lab();
-        c.handle(&report(4, 10)).unwrap();
-        c.vehicle_lost(4);
+        c.handle(&report(4, 10), None).unwrap();
+        c.peer_lost(4);
         // Within the box of its last report (x = 1.0): nothing; beyond it: 5 hears about 4.
         let at = |x: f64| {
             Message::Measurement(Measurement {
@@ -577,8 +597,8 @@ mod tests {
                 stamp_us: 0,
             })
         };
-        assert!(neighbour_updates(&c.handle(&at(1.1)).unwrap()).is_empty());
-        let out = c.handle(&at(1.3)).unwrap();
-        assert_eq!(neighbour_updates(&out), vec![(5, 4, Relation::Merge)]);
+        assert!(neighbour_updates(&c.handle(&at(1.1), None).unwrap()).is_empty());
+        let out = c.handle(&at(1.3), None).unwrap();
+        assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
     }
 }

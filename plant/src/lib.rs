@@ -14,33 +14,21 @@
 //!   merging point, when it is retired.
 //! - Lockstep: at each instant (a sensing tick, or a Delta tick in time-driven runs) the plant
 //!   publishes its measurements and `Instant`; it advances only after the coordinator's `Done`
-//!   and once it holds the commands `Done` announces. Realtime: the driver calls [`Plant::step`]
-//!   on the wall clock and commands apply on arrival.
+//!   and once it holds the commands `Done` announces. Realtime: the driver calls
+//!   [`Role::on_tick`] on the wall clock and commands apply on arrival.
 
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::dynamics::{self, State};
 use mergebed_common::metrics::Accumulator;
 use mergebed_common::model::Model;
 use mergebed_common::noise::NoiseSource;
-use mergebed_common::queue::VehicleId;
-use mergebed_common::report::Mode;
+use mergebed_common::role::{Now, Role};
 use mergebed_common::safety::TruthSample;
-use mergebed_common::scenario::Road;
-use mergebed_common::timebase::Tick;
-use mergebed_common::wire::{Measurement, Message, Sync};
+use mergebed_protocol::timebase::Tick;
+use mergebed_protocol::wire::{Measurement, Message, Sync};
+use mergebed_protocol::{Clock, Mode, PlantId, Rejection, Road, VehicleId};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
-
-#[derive(Debug, Clone, PartialEq)]
-pub enum Rejection {
-    /// A command for a vehicle this plant does not own.
-    NotMine(VehicleId),
-    /// A command older than the one already applied.
-    Stale,
-    /// A barrier for another instant.
-    WrongInstant,
-    Unexpected,
-}
+use std::collections::{BTreeMap, BTreeSet};
 
 /// One body's truth-side figures.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,6 +64,18 @@ struct Body {
     orphaned: bool,
 }
 
+/// What a plant measured, handed over at the end of the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlantFigures {
+    pub id: PlantId,
+    pub bodies: Vec<BodyFigures>,
+    /// The true state of every body at every tick (the safety monitor merges all plants').
+    pub truth: Vec<TruthFrame>,
+    /// Realtime: measurement sent -> command applied, ms, per command applied.
+    pub latency_ms: Vec<f64>,
+    pub last_tick: Tick,
+}
+
 /// Truth of all bodies of this plant at one tick.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TruthFrame {
@@ -85,7 +85,7 @@ pub struct TruthFrame {
 }
 
 pub struct Plant {
-    id: u32,
+    id: PlantId,
     model: Model,
     mode: Mode,
     lockstep: bool,
@@ -101,19 +101,19 @@ pub struct Plant {
     done: Option<(Tick, BTreeMap<VehicleId, u32>)>,
     truth: Vec<TruthFrame>,
     finished: bool,
-    /// Realtime latency samples: (stamp of the measurement answered, tick applied).
-    applied_stamps: Vec<u64>,
+    /// Realtime: measurement sent -> command applied, ms.
+    latency_ms: Vec<f64>,
     /// Owned vehicles whose process was lost.
-    lost: std::collections::BTreeSet<VehicleId>,
+    lost: BTreeSet<VehicleId>,
 }
 
 impl Plant {
     /// `schedule`: the arrivals this plant owns (a subset of the run's schedule).
     pub fn new(
-        id: u32,
+        id: PlantId,
         model: Model,
         mode: Mode,
-        lockstep: bool,
+        clock: Clock,
         seed: u64,
         schedule: Vec<Arrival>,
     ) -> Plant {
@@ -121,7 +121,7 @@ impl Plant {
             id,
             model,
             mode,
-            lockstep,
+            lockstep: clock.is_lockstep(),
             seed,
             schedule,
             next_arrival: 0,
@@ -131,8 +131,8 @@ impl Plant {
             done: None,
             truth: Vec::new(),
             finished: false,
-            applied_stamps: Vec::new(),
-            lost: Default::default(),
+            latency_ms: Vec::new(),
+            lost: BTreeSet::new(),
         }
     }
 
@@ -140,30 +140,8 @@ impl Plant {
         self.tick
     }
 
-    pub fn is_finished(&self) -> bool {
-        self.finished
-    }
-
     pub fn owns(&self, vehicle: VehicleId) -> bool {
         self.bodies.contains_key(&vehicle) || self.schedule.iter().any(|a| a.vehicle == vehicle)
-    }
-
-    /// The first instant: spawn what arrives at tick 0, measure, and (lockstep) announce it.
-    pub fn start(&mut self) -> Vec<Message> {
-        let mut out = Vec::new();
-        self.spawn_due();
-        self.record_truth();
-        if self.lockstep {
-            self.emit_instant(&mut out);
-        } else {
-            self.measurements(&mut out);
-        }
-        out
-    }
-
-    /// How many bodies have crossed the merging point so far.
-    pub fn crossed(&self) -> usize {
-        self.bodies.values().filter(|b| b.t_cross.is_some()).count()
     }
 
     fn is_instant(&self, tick: Tick) -> bool {
@@ -206,7 +184,7 @@ impl Plant {
     }
 
     /// The process of an owned vehicle went away (liveliness).
-    pub fn vehicle_lost(&mut self, vehicle: VehicleId) {
+    fn vehicle_lost(&mut self, vehicle: VehicleId) {
         if !self.owns(vehicle) {
             return;
         }
@@ -283,12 +261,8 @@ impl Plant {
         });
     }
 
-    /// Truth frames recorded since the last call.
-    pub fn drain_truth(&mut self) -> Vec<TruthFrame> {
-        std::mem::take(&mut self.truth)
-    }
-
-    fn measurements(&mut self, out: &mut Vec<Message>) -> Vec<VehicleId> {
+    /// Measures every body (on sensing ticks); `now` stamps them for latency figures.
+    fn measurements(&mut self, now: Now, out: &mut Vec<Message>) -> Vec<VehicleId> {
         let tick = self.tick;
         let t = self.model.timebase.time(tick);
         let mut measured = Vec::new();
@@ -305,7 +279,7 @@ impl Plant {
                 x: m.x,
                 v: m.v,
                 departed: body.t_cross.is_some(),
-                stamp_us: 0,
+                stamp_us: now.unwrap_or(0),
             }));
             measured.push(*id);
         }
@@ -313,7 +287,7 @@ impl Plant {
     }
 
     fn emit_instant(&mut self, out: &mut Vec<Message>) {
-        let measured = self.measurements(out);
+        let measured = self.measurements(None, out);
         self.finished = self.all_done();
         out.push(Message::Sync(Sync::Instant {
             plant: self.id,
@@ -326,13 +300,13 @@ impl Plant {
     /// Realtime: advance one tick on the driver's clock; returns the measurements of the new
     /// tick, if it is a sensing tick, and a final `Instant` saying `finished` once every body is
     /// retired and none is to come (the coordinator ends the run when every plant has said so).
-    pub fn step(&mut self) -> Vec<Message> {
+    fn step(&mut self, now: Now) -> Vec<Message> {
         let mut out = Vec::new();
-        if self.finished {
+        if self.finished || self.lockstep {
             return out;
         }
         self.integrate();
-        self.measurements(&mut out);
+        self.measurements(now, &mut out);
         if self.all_done() {
             self.finished = true;
             out.push(Message::Sync(Sync::Instant {
@@ -345,7 +319,7 @@ impl Plant {
         out
     }
 
-    pub fn handle(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
+    fn on_message(&mut self, message: &Message, now: Now) -> Result<Vec<Message>, Rejection> {
         let mut out = Vec::new();
         match message {
             Message::Command(c) => {
@@ -353,6 +327,8 @@ impl Plant {
                     .bodies
                     .get_mut(&c.vehicle)
                     .ok_or(Rejection::NotMine(c.vehicle))?;
+                // Two commands of one instant are fine (the later wins); an older one is not. A
+                // command can never answer a measurement this plant has not taken yet.
                 if body.command_tick.is_some_and(|t| t > c.tick) || c.tick > self.tick {
                     return Err(Rejection::Stale);
                 }
@@ -364,7 +340,10 @@ impl Plant {
                 } else {
                     body.command_tick = Some(c.tick);
                     body.commanded = c.u.clamp(self.model.u_min, self.model.u_max);
-                    self.applied_stamps.push(c.stamp_us);
+                    if let Some(now) = now {
+                        self.latency_ms
+                            .push(now.saturating_sub(c.stamp_us) as f64 / 1000.0);
+                    }
                 }
             }
             Message::Sync(Sync::Done { tick, commands }) => {
@@ -429,7 +408,7 @@ impl Plant {
     }
 
     /// Truth-side figures of every body spawned so far.
-    pub fn figures(&self) -> Vec<BodyFigures> {
+    fn body_figures(&self) -> Vec<BodyFigures> {
         self.bodies
             .iter()
             .map(|(id, b)| BodyFigures {
@@ -443,10 +422,49 @@ impl Plant {
             })
             .collect()
     }
+}
 
-    /// Stamps of the measurements answered by the commands applied so far (realtime).
-    pub fn take_applied_stamps(&mut self) -> Vec<u64> {
-        std::mem::take(&mut self.applied_stamps)
+impl Role for Plant {
+    type Figures = PlantFigures;
+
+    /// The first instant: spawn what arrives at tick 0, measure, and (lockstep) announce it.
+    fn start(&mut self, now: Now) -> Vec<Message> {
+        let mut out = Vec::new();
+        self.spawn_due();
+        self.record_truth();
+        if self.lockstep {
+            self.emit_instant(&mut out);
+        } else {
+            self.measurements(now, &mut out);
+        }
+        out
+    }
+
+    fn handle(&mut self, message: &Message, now: Now) -> Result<Vec<Message>, Rejection> {
+        self.on_message(message, now)
+    }
+
+    fn on_tick(&mut self, now: Now) -> Vec<Message> {
+        self.step(now)
+    }
+
+    fn peer_lost(&mut self, vehicle: VehicleId) -> Vec<Message> {
+        self.vehicle_lost(vehicle);
+        Vec::new()
+    }
+
+    fn is_done(&self) -> bool {
+        self.finished
+    }
+
+    fn figures(&mut self) -> PlantFigures {
+        PlantFigures {
+            id: self.id,
+            bodies: self.body_figures(),
+            truth: std::mem::take(&mut self.truth),
+            latency_ms: self.latency_ms.clone(),
+            last_tick: self.tick,
+        }
     }
 }
 
@@ -454,7 +472,7 @@ impl Plant {
 mod tests {
     use super::*;
     use mergebed_common::scenario::Scenario;
-    use mergebed_common::wire::Command;
+    use mergebed_protocol::wire::Command;
 
     fn scenario(overrides: &[&str]) -> Scenario {
         let s = Scenario::from_toml(include_str!("../../scenarios/lab-2-robots.toml")).unwrap();
@@ -465,7 +483,7 @@ mod tests {
     fn realtime_plant(s: &Scenario) -> Plant {
         let model = Model::from_scenario(s);
         let schedule = mergebed_common::arrivals::schedule(s);
-        Plant::new(0, model, Mode::Event, false, s.seed, schedule)
+        Plant::new(0, model, Mode::Event, Clock::Realtime, s.seed, schedule)
     }
 
     fn command(vehicle: VehicleId, tick: Tick, u: f64) -> Message {
@@ -482,11 +500,11 @@ mod tests {
         for (overrides, expect_exact) in [(vec![], true), (vec!["plant.tracking_lag=0.2"], false)] {
             let s = scenario(&overrides);
             let mut p = realtime_plant(&s);
-            p.start();
+            p.start(None);
             let v0 = p.bodies[&1].state.v;
-            p.handle(&command(1, 0, 0.6)).unwrap();
+            p.handle(&command(1, 0, 0.6), None).unwrap();
             for _ in 0..6 {
-                p.step();
+                p.on_tick(None);
             }
             let dt = s.sensing.rate_hz.recip() / 2.0;
             let v = p.bodies[&1].state.v;
@@ -504,12 +522,15 @@ mod tests {
     fn commands_for_other_plants_and_stale_commands_are_rejected() {
         let s = scenario(&[]);
         let mut p = realtime_plant(&s);
-        p.start();
-        assert_eq!(p.handle(&command(9, 0, 1.0)), Err(Rejection::NotMine(9)));
+        p.start(None);
+        assert_eq!(
+            p.handle(&command(9, 0, 1.0), None),
+            Err(Rejection::NotMine(9))
+        );
         for _ in 0..4 {
-            p.step();
+            p.on_tick(None);
         }
-        p.handle(&command(1, 4, 1.0)).unwrap();
-        assert_eq!(p.handle(&command(1, 2, -1.0)), Err(Rejection::Stale));
+        p.handle(&command(1, 4, 1.0), None).unwrap();
+        assert_eq!(p.handle(&command(1, 2, -1.0), None), Err(Rejection::Stale));
     }
 }

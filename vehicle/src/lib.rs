@@ -1,52 +1,45 @@
 //! The vehicle role: one CAV's controller, as a deterministic state machine with no I/O and no
 //! clock.
 //!
-//! Inputs are wire messages: its measurements, its i_p/i_c states from the coordinator, its place
+//! Inputs are wire messages: its measurements, its neighbours' states from the coordinator, its place
 //! in the queue, lockstep barriers.
 //! Outputs are wire messages (commands to the plant, state reports to the coordinator, lockstep
 //! acknowledgements). Drivers only move bytes.
 //!
-//! - Event-triggered mode: the QP is solved at entry, when i_p or i_c changes, when the own
-//!   measured state leaves its box (event 1), and when a new state of i_p (event 2) or i_c
-//!   (event 3) arrives. A new report from a neighbour always means that neighbour re-centred its
-//!   box (it reports exactly when it re-solves), so the box this vehicle guarded for it is no
-//!   longer the one the neighbour keeps itself in: every update is an event. u is held between
-//!   events. Each solve publishes the measured state it used (V2I up) and the new command.
+//! - Event-triggered mode: the QP is solved at entry, when its leader or merge neighbour
+//!   changes, when the own measured state leaves its box (event 1), and when a new state of the
+//!   leader (event 2) or of the merge neighbour (event 3) arrives. A new report from a neighbour
+//!   always means that neighbour re-centred its box (it reports exactly when it re-solves), so
+//!   the box this vehicle guarded for it is no longer the one the neighbour keeps itself in:
+//!   every update is an event. u is held between events. Each solve publishes the measured state
+//!   it used (V2I up) and the new command.
 //! - Time-driven mode: the QP is solved at entry and at every Delta instant of the shared grid,
 //!   with the latest measurement and the latest neighbour reports; each solve publishes as above.
 //! - After crossing the merging point the vehicle no longer controls anything (the plant cruises
 //!   it), but it keeps reporting its state on the same rule, because it can still be a follower's
-//!   i_p or i_c. It is finished once the queue drops it (index -1) or the run ends.
+//!   leader or merge neighbour. It is finished once the queue drops it (index -1) or the run ends.
 //!
 //! Lockstep: decisions wait for the coordinator's `Go`, which says how many inputs of this instant
-//! to expect, so delivery order never changes a decision.
+//! to expect, so delivery order never changes a decision. Realtime: the vehicle takes every
+//! input the driver has queued, then decides once in [`Role::on_idle`], so that the updates of
+//! both neighbours caused by one upstream event lead to one QP, not one per update (which would
+//! double at every step down a chain of followers).
 
 use mergebed_common::controller::{decide_event, decide_time_driven, Neighbours, QpRecord};
 use mergebed_common::dynamics::State;
 use mergebed_common::event::left_box;
 use mergebed_common::model::Model;
 use mergebed_common::qp::{QpSolver, QpStatus};
-use mergebed_common::queue::{Place, Relation, VehicleId};
+use mergebed_common::queue::Place;
 use mergebed_common::reference::Reference;
-use mergebed_common::report::{EventCounts, Mode};
-use mergebed_common::timebase::Tick;
-use mergebed_common::wire::{
+use mergebed_common::report::EventCounts;
+use mergebed_common::role::{Now, Role};
+use mergebed_protocol::timebase::Tick;
+use mergebed_protocol::wire::{
     Command, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
 };
+use mergebed_protocol::{Clock, Mode, Neighbour, Rejection, VehicleId};
 use serde::{Deserialize, Serialize};
-
-/// Why an input was dropped (counted as `rejected` on its channel by the driver).
-#[derive(Debug, Clone, PartialEq)]
-pub enum Rejection {
-    /// Addressed to another vehicle.
-    NotMine,
-    /// Older than what this vehicle already holds.
-    Stale,
-    /// About a vehicle that is neither this vehicle's i_p nor its i_c.
-    NotANeighbour(VehicleId),
-    /// A message kind a vehicle never receives.
-    Unexpected,
-}
 
 /// Per-vehicle counters.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -58,6 +51,16 @@ pub struct VehicleCounters {
     pub events: EventCounts,
     pub reports: u64,
     pub commands: u64,
+}
+
+/// What a vehicle measured, handed over at the end of the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VehicleFigures {
+    pub id: VehicleId,
+    pub counters: VehicleCounters,
+    /// Every solve's time as clarabel measured it, microseconds (timing figures only).
+    pub solve_us: Vec<f64>,
+    pub trace: Vec<QpTraceLine>,
 }
 
 /// One line of the QP trace.
@@ -137,11 +140,11 @@ pub struct Vehicle {
 }
 
 impl Vehicle {
-    pub fn new(id: VehicleId, mode: Mode, lockstep: bool, model: Model) -> Vehicle {
+    pub fn new(id: VehicleId, mode: Mode, clock: Clock, model: Model) -> Vehicle {
         Vehicle {
             id,
             mode,
-            lockstep,
+            lockstep: clock.is_lockstep(),
             model,
             solver: QpSolver::new(),
             reference: None,
@@ -176,36 +179,9 @@ impl Vehicle {
         self.id
     }
 
-    /// Dropped from the queue or told the run ended: the process may exit.
-    pub fn is_finished(&self) -> bool {
-        self.finished
-    }
-
-    pub fn counters(&self) -> &VehicleCounters {
-        &self.counters
-    }
-
-    pub fn solve_times_us(&self) -> &[f64] {
-        &self.solve_us
-    }
-
-    pub fn take_trace(&mut self) -> Vec<QpTraceLine> {
-        std::mem::take(&mut self.trace)
-    }
-
-    /// Handles one input and decides on it; returns what to send.
-    pub fn handle(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
-        let mut out = self.ingest(message)?;
-        out.extend(self.decide_pending());
-        Ok(out)
-    }
-
     /// Takes one input. In lockstep, the decision comes with the barrier that releases it (and is
-    /// returned here). In realtime the decision waits for [`Vehicle::decide_pending`]: a driver
-    /// with several inputs queued takes them all, then decides once, so that updates of i_p and
-    /// i_c caused by one upstream event lead to one QP, not one per update (which would double
-    /// at every step down a chain of followers).
-    pub fn ingest(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
+    /// returned here); in realtime it waits for [`Role::on_idle`].
+    fn ingest(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
         let mut out = Vec::new();
         match message {
             Message::Measurement(m) => {
@@ -214,8 +190,12 @@ impl Vehicle {
             }
             Message::NeighbourUpdate(n) => {
                 self.on_neighbour(n)?;
-                let tick = self.own.map_or(n.tick, |o| o.tick.max(n.tick));
-                self.note_pending(tick);
+                // A decision is stamped with the instant of the own measurement it uses: the
+                // neighbour's report may come from another plant whose clock runs ahead, and a
+                // command stamped with that plant's tick would be refused by this one's.
+                if let Some(own) = self.own {
+                    self.note_pending(own.tick);
+                }
             }
             Message::Index(i) => self.on_index(i)?,
             Message::Sync(Sync::Go {
@@ -226,7 +206,7 @@ impl Vehicle {
                 index_updates,
             }) => {
                 if *vehicle != self.id {
-                    return Err(Rejection::NotMine);
+                    return Err(Rejection::NotMine(*vehicle));
                 }
                 if self.barrier.is_some_and(|b| b.tick >= *tick) {
                     return Err(Rejection::Stale);
@@ -250,7 +230,7 @@ impl Vehicle {
     }
 
     /// Realtime: decides on everything taken since the last decision (nothing in lockstep).
-    pub fn decide_pending(&mut self) -> Vec<Message> {
+    fn decide_pending(&mut self) -> Vec<Message> {
         let mut out = Vec::new();
         if let Some(tick) = self.pending_tick.take() {
             self.decide(tick, &mut out);
@@ -276,7 +256,7 @@ impl Vehicle {
 
     fn on_measurement(&mut self, m: &Measurement) -> Result<(), Rejection> {
         if m.vehicle != self.id {
-            return Err(Rejection::NotMine);
+            return Err(Rejection::NotMine(m.vehicle));
         }
         if self.own.is_some_and(|o| o.tick >= m.tick) {
             return Err(Rejection::Stale);
@@ -301,16 +281,16 @@ impl Vehicle {
 
     fn on_neighbour(&mut self, n: &NeighbourUpdate) -> Result<(), Rejection> {
         if n.to != self.id {
-            return Err(Rejection::NotMine);
+            return Err(Rejection::NotMine(n.to));
         }
         let place = self.place.ok_or(Rejection::NotANeighbour(n.about))?;
         let state = State::new(n.x, n.v);
-        match n.relation {
-            Relation::Rear if place.ip == Some(n.about) => {
+        match n.neighbour {
+            Neighbour::Leader if place.leader == Some(n.about) => {
                 self.leader = Some((n.about, state));
                 self.triggers.leader = true;
             }
-            Relation::Merge if place.ic == Some(n.about) => {
+            Neighbour::Merge if place.merge == Some(n.about) => {
                 self.merge = Some((n.about, state));
                 self.triggers.merge = true;
             }
@@ -322,7 +302,7 @@ impl Vehicle {
 
     fn on_index(&mut self, i: &IndexUpdate) -> Result<(), Rejection> {
         if i.vehicle != self.id {
-            return Err(Rejection::NotMine);
+            return Err(Rejection::NotMine(i.vehicle));
         }
         if self.last_index_tick.is_some_and(|t| t > i.tick) {
             return Err(Rejection::Stale);
@@ -336,18 +316,18 @@ impl Vehicle {
         }
         let new = Place {
             index: i.index as usize,
-            ip: i.ip,
-            ic: i.ic,
+            leader: i.leader,
+            merge: i.merge,
         };
         if let Some(old) = self.place {
-            if old.ip != new.ip || old.ic != new.ic {
+            if old.leader != new.leader || old.merge != new.merge {
                 self.triggers.relation = true;
             }
         }
-        if self.leader.is_some_and(|(id, _)| Some(id) != new.ip) {
+        if self.leader.is_some_and(|(id, _)| Some(id) != new.leader) {
             self.leader = None;
         }
-        if self.merge.is_some_and(|(id, _)| Some(id) != new.ic) {
+        if self.merge.is_some_and(|(id, _)| Some(id) != new.merge) {
             self.merge = None;
         }
         self.place = Some(new);
@@ -510,5 +490,36 @@ impl Vehicle {
             x: m.x,
             v: m.v,
         }));
+    }
+}
+
+impl Role for Vehicle {
+    type Figures = VehicleFigures;
+
+    /// A vehicle publishes nothing until its first measurement.
+    fn start(&mut self, _now: Now) -> Vec<Message> {
+        Vec::new()
+    }
+
+    fn handle(&mut self, message: &Message, _now: Now) -> Result<Vec<Message>, Rejection> {
+        self.ingest(message)
+    }
+
+    fn on_idle(&mut self) -> Vec<Message> {
+        self.decide_pending()
+    }
+
+    /// Dropped from the queue or told the run ended: the process may exit.
+    fn is_done(&self) -> bool {
+        self.finished
+    }
+
+    fn figures(&mut self) -> VehicleFigures {
+        VehicleFigures {
+            id: self.id,
+            counters: self.counters.clone(),
+            solve_us: self.solve_us.clone(),
+            trace: std::mem::take(&mut self.trace),
+        }
     }
 }

@@ -8,18 +8,17 @@
 //! (or, with `--connect`, a client of an outside router, like its children), so an outside
 //! process (a monitor, a robot bridge) can join with `--connect` to the same endpoint.
 
-use super::roles::ClockArg;
-use super::{open_session, Figures, NetArgs};
-use crate::assemble::{self, RunParts};
-use crate::bus::TruthMerger;
-use crate::output::{self, RunData};
+use super::{open_session, NetArgs};
+use crate::assemble::{self, RunInfo};
+use crate::figures::ProcessFigures;
+use crate::output::{self, CrossingProgress, RunData};
 use mergebed_common::arrivals;
-use mergebed_common::model::Model;
-use mergebed_common::report::{sum_counts, Clock, Mode};
 use mergebed_common::scenario::Scenario;
-use std::collections::BTreeMap;
+use mergebed_protocol::keys::{Channel, Keys};
+use mergebed_protocol::{Clock, Mode};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::process::{Child, Command};
 
@@ -27,7 +26,7 @@ use tokio::process::{Child, Command};
 pub struct Launch {
     pub scenario: Scenario,
     pub mode: Mode,
-    pub clock: ClockArg,
+    pub clock: Clock,
     pub speed: f64,
     pub plants: u32,
     pub out: PathBuf,
@@ -110,29 +109,21 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         child_endpoints(&net.listen)
     };
     let session = open_session(&net).await?;
-    // Progress: a vehicle has crossed when the coordinator gives it index 0.
-    let progress = (!l.quiet).then(|| output::progress_bar(schedule.len() as u64));
-    let _progress_sub = match &progress {
-        Some(pb) => {
-            let pb = pb.clone();
-            let crossed = std::sync::Mutex::new(std::collections::BTreeSet::new());
-            session
-                .declare_subscriber(format!("mergebed/{id}/index/**"))
-                .callback(move |sample| {
-                    let bytes = sample.payload().to_bytes();
-                    if let Ok(mergebed_common::wire::Message::Index(i)) =
-                        mergebed_common::wire::decode(&bytes)
-                    {
-                        let mut set = crossed.lock().expect("progress lock");
-                        if i.index == 0 && set.insert(i.vehicle) {
-                            pb.set_position(set.len() as u64);
-                        }
-                    }
-                })
-                .await
-                .ok()
-        }
-        None => None,
+    // Progress: the launcher listens to the run's index channel.
+    let progress = Arc::new(Mutex::new(CrossingProgress::new(!l.quiet, schedule.len())));
+    let _progress_sub = if l.quiet {
+        None
+    } else {
+        let progress = progress.clone();
+        session
+            .declare_subscriber(Keys::new(&id).channel(Channel::Index))
+            .callback(move |sample| {
+                if let Ok(m) = mergebed_protocol::wire::decode(&sample.payload().to_bytes()) {
+                    progress.lock().expect("progress lock").observe(&m);
+                }
+            })
+            .await
+            .ok()
     };
 
     let exe =
@@ -145,7 +136,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         "--mode".into(),
         l.mode.name().into(),
         "--clock".into(),
-        Clock::from(l.clock).name().into(),
+        l.clock.name().into(),
         "--speed".into(),
         l.speed.to_string(),
         "--plants".into(),
@@ -192,8 +183,8 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             "run {id}: {} processes ({} vehicles), {} clock, {} mode",
             children.len(),
             schedule.len(),
-            Clock::from(l.clock).name(),
-            l.mode.name()
+            l.clock,
+            l.mode
         );
     }
 
@@ -247,22 +238,22 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             }
         }
     }
-    if let Some(pb) = progress {
-        pb.finish_and_clear();
-    }
+    progress.lock().expect("progress lock").finish();
     super::close(&session).await;
     if !l.quiet && !failed.is_empty() {
         eprintln!("processes that did not exit cleanly: {}", failed.join(", "));
     }
 
-    let figures = read_figures(&figures_dir);
-    let data = collect(
-        l,
-        figures,
+    let info = RunInfo {
+        scenario: l.scenario.clone(),
+        mode: l.mode,
+        clock: l.clock,
         schedule,
-        started.elapsed().as_secs_f64(),
+        wall_s: started.elapsed().as_secs_f64(),
         interrupted,
-    );
+        keep_traces: true,
+    };
+    let data = assemble::from_processes(&info, read_figures(&figures_dir));
     output::write_run(&l.out, &data).map_err(|e| format!("{}: {e}", l.out.display()))?;
     Ok(Launched {
         data,
@@ -271,7 +262,8 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     })
 }
 
-fn read_figures(dir: &Path) -> Vec<Figures> {
+/// Every process's figures file in `dir` (a file that does not parse is named and skipped).
+pub fn read_figures(dir: &Path) -> Vec<ProcessFigures> {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return Vec::new();
     };
@@ -292,89 +284,4 @@ fn read_figures(dir: &Path) -> Vec<Figures> {
                 .ok()
         })
         .collect()
-}
-
-/// Merges every process's figures into one run, exactly as the bus does for its roles.
-fn collect(
-    l: &Launch,
-    figures: Vec<Figures>,
-    schedule: Vec<arrivals::Arrival>,
-    wall_s: f64,
-    interrupted: bool,
-) -> RunData {
-    let model = Model::from_scenario(&l.scenario);
-    let counts = sum_counts(figures.iter().map(|f| f.counts()));
-    let mut merger = TruthMerger::new(true, model.timebase.sense_every);
-    let mut bodies = Vec::new();
-    let mut latency_ms = Vec::new();
-    let mut lateness_ms = Vec::new();
-    let mut last_tick = 0;
-    let mut vehicles = BTreeMap::new();
-    let mut qp_us = Vec::new();
-    let mut qp_trace = Vec::new();
-    let mut coordinator = mergebed_coordinator::CoordinatorCounters::default();
-    let mut reports = Vec::new();
-    for f in figures {
-        match f {
-            Figures::Plant {
-                bodies: b,
-                truth,
-                latency_ms: lat,
-                lateness_ms: late,
-                last_tick: t,
-                ..
-            } => {
-                bodies.extend(b);
-                merger.add(truth);
-                latency_ms.extend(lat);
-                lateness_ms.extend(late);
-                last_tick = last_tick.max(t);
-            }
-            Figures::Coordinator {
-                counters,
-                reports: r,
-                ..
-            } => {
-                coordinator = counters;
-                reports = r;
-            }
-            Figures::Vehicle {
-                id,
-                counters,
-                solve_us,
-                trace,
-                ..
-            } => {
-                vehicles.insert(id, counters);
-                qp_us.extend(solve_us);
-                qp_trace.extend(trace);
-            }
-        }
-    }
-    merger.flush(u64::MAX - 1, &model);
-    // A vehicle process that left no figures was lost too, even if liveliness missed it.
-    for a in &schedule {
-        if !vehicles.contains_key(&a.vehicle) && !coordinator.lost_vehicles.contains(&a.vehicle) {
-            coordinator.lost_vehicles.push(a.vehicle);
-        }
-    }
-    coordinator.lost_vehicles.sort_unstable();
-    let parts = RunParts {
-        scenario: l.scenario.clone(),
-        mode: l.mode,
-        clock: l.clock.into(),
-        schedule,
-        bodies,
-        vehicles,
-        coordinator,
-        messages: counts,
-        safety: merger.monitor().summary(),
-        qp_us,
-        latency_ms,
-        lateness_ms,
-        sim_time: model.timebase.time(last_tick),
-        wall_s,
-        interrupted,
-    };
-    assemble::run_data(&parts, qp_trace, std::mem::take(&mut merger.rows), reports)
 }

@@ -1,7 +1,7 @@
 //! The Zenoh driver: one OS process per role instance, real sessions, real sockets.
 //!
 //! The driver is thin. It opens a session, subscribes to the keys its role reads, decodes every
-//! payload with [`mergebed_common::wire`], hands it to the role's state machine and publishes what
+//! payload with [`mergebed_protocol::wire`], hands it to the role's state machine and publishes what
 //! comes back. It counts, per channel, what it sends and receives (and rejects), and at the end
 //! writes its figures (a JSON file for a local launcher, and a publication on `figures/` for a
 //! remote one).
@@ -9,11 +9,12 @@
 pub mod launcher;
 pub mod roles;
 
-use mergebed_common::keys::{Channel, Keys};
-use mergebed_common::report::MessageCounts;
-use mergebed_common::wire::{self, Message};
-use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
+use crate::figures::ProcessFigures;
+use mergebed_protocol::counts::MessageCounts;
+use mergebed_protocol::keys::{Channel, Keys, Member};
+use mergebed_protocol::wire::{self, Message};
+use mergebed_protocol::Rejection;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use tokio::sync::mpsc;
 use zenoh::qos::CongestionControl;
@@ -117,12 +118,6 @@ pub struct Link {
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
-fn channel_of_key(root: &str, key: &str) -> Option<Channel> {
-    let rest = key.strip_prefix(root)?.strip_prefix('/')?;
-    let first = rest.split('/').next()?;
-    Channel::ALL.iter().copied().find(|c| c.name() == first)
-}
-
 impl Link {
     pub fn new(session: Session, keys: Keys) -> Link {
         Link {
@@ -141,7 +136,7 @@ impl Link {
     ) -> Result<(), String> {
         for key in keys {
             let tx = tx.clone();
-            let root = self.keys.root.clone();
+            let run = self.keys.clone();
             let sub = self
                 .session
                 .declare_subscriber(key.clone())
@@ -149,7 +144,7 @@ impl Link {
                     if sample.kind() != SampleKind::Put {
                         return;
                     }
-                    if let Some(channel) = channel_of_key(&root, sample.key_expr().as_str()) {
+                    if let Some(channel) = run.channel_of(sample.key_expr().as_str()) {
                         let bytes = sample.payload().to_bytes().into_owned();
                         let _ = tx.send(Incoming::Payload(channel, bytes));
                     }
@@ -187,12 +182,11 @@ impl Link {
     pub async fn publish(&self, message: &Message) -> Result<(), String> {
         let bytes = wire::encode(message);
         let key = self.keys.of(message);
-        {
-            let mut c = self.counts.lock().expect("counts lock");
-            let ch = c.get_mut(Channel::of(message));
-            ch.sent += 1;
-            ch.bytes += bytes.len() as u64;
-        }
+        self.counts
+            .lock()
+            .expect("counts lock")
+            .get_mut(Channel::of(message))
+            .count_sent(bytes.len());
         self.session
             .put(key.clone(), bytes)
             .congestion_control(CongestionControl::Block)
@@ -207,27 +201,37 @@ impl Link {
         Ok(())
     }
 
-    /// Decodes a payload and counts it; `None` (counted as rejected) when it does not decode.
+    /// Decodes a payload and counts it as received; a payload that does not decode, or decodes
+    /// to a message of another channel, is counted as rejected (with its reason) and refused.
     pub fn receive(&self, channel: Channel, bytes: &[u8]) -> Option<Message> {
-        let mut c = self.counts.lock().expect("counts lock");
-        let ch = c.get_mut(channel);
-        ch.received += 1;
-        match wire::decode(bytes) {
-            Ok(m) if Channel::of(&m) == channel => Some(m),
-            _ => {
-                ch.rejected += 1;
+        self.counts
+            .lock()
+            .expect("counts lock")
+            .get_mut(channel)
+            .received += 1;
+        let decoded = wire::decode(bytes).map_err(Rejection::from).and_then(|m| {
+            if Channel::of(&m) == channel {
+                Ok(m)
+            } else {
+                Err(Rejection::WrongChannel)
+            }
+        });
+        match decoded {
+            Ok(m) => Some(m),
+            Err(why) => {
+                self.reject(channel, &why);
                 None
             }
         }
     }
 
-    /// Counts a decoded message the role refused.
-    pub fn reject(&self, channel: Channel) {
+    /// Counts a message refused, by reason.
+    pub fn reject(&self, channel: Channel, why: &Rejection) {
         self.counts
             .lock()
             .expect("counts lock")
             .get_mut(channel)
-            .rejected += 1;
+            .count_rejected(why);
     }
 
     pub fn counts(&self) -> MessageCounts {
@@ -236,85 +240,32 @@ impl Link {
 
     pub async fn declare_alive(
         &self,
-        role: &str,
-        id: &str,
+        member: Member,
     ) -> Result<zenoh::liveliness::LivelinessToken, String> {
         self.session
             .liveliness()
-            .declare_token(self.keys.liveliness(role, id))
+            .declare_token(self.keys.liveliness(member))
             .await
             .map_err(|e| format!("cannot declare liveliness: {e}"))
     }
 
-    /// Writes the figures to `dir` (if given) and publishes them on `figures/<role>/<id>`.
-    pub async fn finish(&self, figures: &Figures, dir: Option<&PathBuf>) -> Result<(), String> {
+    /// Writes the figures to `dir` (if given) and publishes them on the run's figures key.
+    pub async fn finish(&self, figures: &ProcessFigures, dir: Option<&Path>) -> Result<(), String> {
         let json = serde_json::to_vec(figures).expect("figures serialize");
         if let Some(dir) = dir {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-            let file = dir.join(format!("{}-{}.json", figures.role(), figures.id()));
+            let file = dir.join(figures.file_name());
             let tmp = file.with_extension("tmp");
             std::fs::write(&tmp, &json)
                 .and_then(|_| std::fs::rename(&tmp, &file))
                 .map_err(|e| format!("{}: {e}", file.display()))?;
         }
-        let key = self.keys.figures(figures.role(), &figures.id());
+        let key = self.keys.figures(figures.member);
         let _ = self
             .session
             .put(key, json)
             .congestion_control(CongestionControl::Block)
             .await;
         Ok(())
-    }
-}
-
-/// What one process measured, sent to the launcher at its end.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub enum Figures {
-    Plant {
-        id: u32,
-        bodies: Vec<mergebed_plant::BodyFigures>,
-        truth: Vec<mergebed_plant::TruthFrame>,
-        counts: MessageCounts,
-        latency_ms: Vec<f64>,
-        lateness_ms: Vec<f64>,
-        last_tick: u64,
-    },
-    Coordinator {
-        counters: mergebed_coordinator::CoordinatorCounters,
-        counts: MessageCounts,
-        /// (decision time, vehicle) of every state report routed.
-        reports: Vec<(f64, u32)>,
-    },
-    Vehicle {
-        id: u32,
-        counters: mergebed_vehicle::VehicleCounters,
-        counts: MessageCounts,
-        solve_us: Vec<f64>,
-        trace: Vec<mergebed_vehicle::QpTraceLine>,
-    },
-}
-
-impl Figures {
-    pub fn role(&self) -> &'static str {
-        match self {
-            Figures::Plant { .. } => "plant",
-            Figures::Coordinator { .. } => "coordinator",
-            Figures::Vehicle { .. } => "vehicle",
-        }
-    }
-
-    pub fn id(&self) -> String {
-        match self {
-            Figures::Plant { id, .. } | Figures::Vehicle { id, .. } => id.to_string(),
-            Figures::Coordinator { .. } => "0".into(),
-        }
-    }
-
-    pub fn counts(&self) -> &MessageCounts {
-        match self {
-            Figures::Plant { counts, .. }
-            | Figures::Coordinator { counts, .. }
-            | Figures::Vehicle { counts, .. } => counts,
-        }
     }
 }

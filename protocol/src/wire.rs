@@ -6,8 +6,7 @@
 //! kind before the body, so a peer that speaks another version or a newer kind is rejected with a
 //! reason instead of misread.
 
-use crate::queue::{Relation, VehicleId};
-use crate::scenario::Road;
+use crate::ids::{Neighbour, PlantId, Road, VehicleId};
 use crate::timebase::Tick;
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -52,14 +51,15 @@ pub struct StateReport {
     pub v: f64,
 }
 
-/// I2V down: the state of a follower's i_p or i_c.
+/// I2V down: the state of a follower's leader or merge neighbour (as that vehicle reported it).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct NeighbourUpdate {
     /// The follower it is addressed to.
     pub to: VehicleId,
     /// The vehicle the state is about.
     pub about: VehicleId,
-    pub relation: Relation,
+    /// Which of the follower's neighbours `about` is.
+    pub neighbour: Neighbour,
     pub tick: Tick,
     pub t: f64,
     pub x: f64,
@@ -72,8 +72,10 @@ pub struct IndexUpdate {
     pub vehicle: VehicleId,
     pub tick: Tick,
     pub index: i32,
-    pub ip: Option<VehicleId>,
-    pub ic: Option<VehicleId>,
+    /// i_p: the vehicle ahead on the same road.
+    pub leader: Option<VehicleId>,
+    /// i_c: the vehicle just ahead in the queue, when it is on the other road.
+    pub merge: Option<VehicleId>,
 }
 
 /// Lockstep barrier messages (reported apart from the V2I figures). Each barrier says how many
@@ -83,7 +85,7 @@ pub struct IndexUpdate {
 pub enum Sync {
     /// Plant -> coordinator: instant `tick` is ready; these vehicles were measured at it.
     Instant {
-        plant: u32,
+        plant: PlantId,
         tick: Tick,
         measured: Vec<VehicleId>,
         /// The plant has no body left and no arrival to come.
@@ -147,6 +149,19 @@ pub enum DecodeError {
     UnknownKind(u32),
     Malformed(String),
     TrailingBytes(usize),
+}
+
+impl DecodeError {
+    /// A short stable name, for the report's `rejected_by_reason`.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            DecodeError::TooShort(_) => "too_short",
+            DecodeError::UnknownVersion(_) => "unknown_version",
+            DecodeError::UnknownKind(_) => "unknown_kind",
+            DecodeError::Malformed(_) => "malformed",
+            DecodeError::TrailingBytes(_) => "trailing_bytes",
+        }
+    }
 }
 
 impl fmt::Display for DecodeError {
@@ -247,7 +262,7 @@ mod tests {
             Message::NeighbourUpdate(NeighbourUpdate {
                 to: 4,
                 about: 3,
-                relation: Relation::Merge,
+                neighbour: Neighbour::Merge,
                 tick: 120,
                 t: 2.0,
                 x: 1.25,
@@ -257,8 +272,8 @@ mod tests {
                 vehicle: 4,
                 tick: 3,
                 index: 2,
-                ip: None,
-                ic: Some(3),
+                leader: None,
+                merge: Some(3),
             }),
             Message::Sync(Sync::Instant {
                 plant: 0,

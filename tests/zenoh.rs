@@ -2,15 +2,16 @@
 //! loopback, each test on its own ports.
 
 use mergebed::bus::{self, SimOptions};
-use mergebed_common::report::Mode;
 use mergebed_common::scenario::Scenario;
-use mergebed_tests::{mergebed_bin, scenario_path, temp_dir};
+use mergebed_protocol::Mode;
+mod support;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use support::{mergebed_bin, scenario_path, temp_dir};
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -328,7 +329,7 @@ fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
 /// Junk on a run's keys is dropped and counted, never a crash.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_payloads_are_rejected_and_counted() {
-    use mergebed_common::wire::{encode, Command as Cmd, Measurement, Message};
+    use mergebed_protocol::wire::{encode, Command as Cmd, Measurement, Message};
     let port = free_port();
     let session = test_router(port).await;
     let root: Arc<Mutex<Option<String>>> = Arc::default();
@@ -375,7 +376,7 @@ async fn malformed_payloads_are_rejected_and_counted() {
     }));
     let stale = encode(&Message::Measurement(Measurement {
         vehicle: 1,
-        road: mergebed_common::scenario::Road::Main,
+        road: mergebed_protocol::Road::Main,
         tick: 0,
         t: 0.0,
         x: 0.0,

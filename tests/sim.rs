@@ -2,10 +2,11 @@
 //! accounting, and bad scenario files.
 
 use mergebed::bus::{self, SimOptions};
-use mergebed_common::report::Mode;
 use mergebed_common::scenario::Scenario;
-use mergebed_tests::{mergebed_bin, scenario_path, temp_dir};
+use mergebed_protocol::Mode;
+mod support;
 use std::process::Command;
+use support::{mergebed_bin, scenario_path, temp_dir};
 
 fn load(name: &str) -> Scenario {
     let text = std::fs::read_to_string(scenario_path(name)).unwrap();

@@ -1,0 +1,92 @@
+//! Command-line values checked once, where they are parsed, for every command that takes them
+//! (so `run`, `sim` and the role processes can never disagree on what is valid).
+
+use mergebed_protocol::{Clock, Mode};
+use std::str::FromStr;
+
+/// `--mode event|time|both`: which modes a launcher or the simulator runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Modes {
+    One(Mode),
+    Both,
+}
+
+impl Modes {
+    pub fn list(self) -> Vec<Mode> {
+        match self {
+            Modes::One(m) => vec![m],
+            Modes::Both => Mode::ALL.to_vec(),
+        }
+    }
+}
+
+impl FromStr for Modes {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Modes, String> {
+        match s {
+            "both" => Ok(Modes::Both),
+            other => other
+                .parse::<Mode>()
+                .map(Modes::One)
+                .map_err(|_| format!("unknown mode `{s}`: use event, time or both")),
+        }
+    }
+}
+
+/// `--mode event|time` of one role process.
+pub fn mode(s: &str) -> Result<Mode, String> {
+    s.parse()
+}
+
+/// `--clock lockstep|realtime` (the simulator's clock is not a process clock).
+pub fn process_clock(s: &str) -> Result<Clock, String> {
+    match s.parse::<Clock>() {
+        Ok(Clock::Sim) | Err(_) => Err(format!(
+            "unknown clock `{s}`: use lockstep or realtime (`mergebed sim` is the in-process clock)"
+        )),
+        Ok(c) => Ok(c),
+    }
+}
+
+/// `--speed X`: simulated seconds per wall second, a positive finite number.
+pub fn speed(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if v > 0.0 && v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("must be a positive number, got {s}"))
+    }
+}
+
+/// `--plants N`: at least one plant.
+pub fn plants(s: &str) -> Result<u32, String> {
+    match s.parse::<u32>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!("must be a whole number >= 1, got {s}")),
+    }
+}
+
+/// `--timeout S` and the like: a positive number of seconds.
+pub fn seconds(s: &str) -> Result<f64, String> {
+    speed(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn values_are_checked_where_they_are_parsed() {
+        assert_eq!("both".parse::<Modes>(), Ok(Modes::Both));
+        assert_eq!("time".parse::<Modes>(), Ok(Modes::One(Mode::Time)));
+        assert!("fast".parse::<Modes>().is_err());
+        assert_eq!(process_clock("realtime"), Ok(Clock::Realtime));
+        assert!(process_clock("sim").is_err());
+        assert_eq!(speed("2.5"), Ok(2.5));
+        for bad in ["0", "-1", "inf", "NaN", "x"] {
+            assert!(speed(bad).is_err(), "{bad}");
+        }
+        assert_eq!(plants("3"), Ok(3));
+        assert!(plants("0").is_err());
+    }
+}

@@ -1,0 +1,56 @@
+//! What one process of a run measured: its role's figures plus what its driver counted. A role
+//! process writes this (as JSON) at its end; the launcher, `mergebed collect` and the in-memory
+//! bus all turn a set of them into one report with [`crate::assemble`].
+
+use mergebed_coordinator::CoordinatorFigures;
+use mergebed_plant::PlantFigures;
+use mergebed_protocol::counts::MessageCounts;
+use mergebed_protocol::keys::Member;
+use mergebed_vehicle::VehicleFigures;
+use serde::{Deserialize, Serialize};
+
+/// The role's own figures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RoleFigures {
+    Plant(PlantFigures),
+    Coordinator(CoordinatorFigures),
+    Vehicle(VehicleFigures),
+}
+
+/// One process's figures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ProcessFigures {
+    pub member: Member,
+    /// What this process sent, received and refused, per channel.
+    pub counts: MessageCounts,
+    /// Realtime: how late each wall-clock tick fired, ms (plants only).
+    #[serde(default)]
+    pub lateness_ms: Vec<f64>,
+    pub role: RoleFigures,
+}
+
+impl ProcessFigures {
+    /// The file name a process's figures are written under in a figures folder.
+    pub fn file_name(&self) -> String {
+        format!("{}-{}.json", self.member.role(), self.member.number())
+    }
+}
+
+impl From<PlantFigures> for RoleFigures {
+    fn from(f: PlantFigures) -> RoleFigures {
+        RoleFigures::Plant(f)
+    }
+}
+
+impl From<CoordinatorFigures> for RoleFigures {
+    fn from(f: CoordinatorFigures) -> RoleFigures {
+        RoleFigures::Coordinator(f)
+    }
+}
+
+impl From<VehicleFigures> for RoleFigures {
+    fn from(f: VehicleFigures) -> RoleFigures {
+        RoleFigures::Vehicle(f)
+    }
+}

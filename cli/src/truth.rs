@@ -1,0 +1,67 @@
+//! The ground truth of a run, merged from every plant: tick by tick, all bodies together, fed to
+//! the safety monitor (which needs every plant's bodies to know each vehicle's true neighbours),
+//! and kept as per-sample rows for `samples.csv` and the plots.
+
+use crate::output::SampleRow;
+use mergebed_common::model::Model;
+use mergebed_common::safety::{SafetyMonitor, TruthSample};
+use mergebed_plant::TruthFrame;
+use mergebed_protocol::timebase::Tick;
+use std::collections::BTreeMap;
+
+pub struct TruthMerger {
+    frames: BTreeMap<Tick, (f64, Vec<(TruthSample, f64)>)>,
+    monitor: SafetyMonitor,
+    keep_rows: bool,
+    sense_every: u64,
+    pub rows: Vec<SampleRow>,
+}
+
+impl TruthMerger {
+    /// `keep_rows`: keep a row per body and sensing tick (sweeps that write no folder skip them).
+    pub fn new(keep_rows: bool, sense_every: u64) -> TruthMerger {
+        TruthMerger {
+            frames: BTreeMap::new(),
+            monitor: SafetyMonitor::new(),
+            keep_rows,
+            sense_every,
+            rows: Vec::new(),
+        }
+    }
+
+    /// Adds one plant's frames (plants may come in any order).
+    pub fn add(&mut self, frames: Vec<TruthFrame>) {
+        for f in frames {
+            let slot = self.frames.entry(f.tick).or_insert((f.t, Vec::new()));
+            slot.1.extend(f.bodies);
+        }
+    }
+
+    /// Observes every tick added so far, in tick order (every plant's frames must be in).
+    pub fn observe_all(&mut self, m: &Model) {
+        for (tick, (t, bodies)) in std::mem::take(&mut self.frames) {
+            let samples: Vec<TruthSample> = bodies.iter().map(|b| b.0).collect();
+            let margins = self.monitor.observe(&samples, m);
+            if self.keep_rows && tick.is_multiple_of(self.sense_every) {
+                for (s, u) in &bodies {
+                    let mg = margins.iter().find(|g| g.vehicle == s.vehicle);
+                    self.rows.push(SampleRow {
+                        tick,
+                        t,
+                        vehicle: s.vehicle,
+                        road: s.road,
+                        x: s.state.x,
+                        v: s.state.v,
+                        u: *u,
+                        b_rear: mg.and_then(|g| g.rear),
+                        b_merge: mg.and_then(|g| g.merge),
+                    });
+                }
+            }
+        }
+    }
+
+    pub fn monitor(&self) -> &SafetyMonitor {
+        &self.monitor
+    }
+}

@@ -1,0 +1,60 @@
+//! The one interface every role state machine offers its drivers.
+//!
+//! A role (plant, coordinator, vehicle) has no sockets, no clock and no runtime. A driver feeds it
+//! inputs and publishes what it answers, nothing more; so the in-memory bus, the Zenoh processes
+//! and a replay of a recording are each one small loop over these calls (the shape of
+//! quinn-proto's `Connection`, driven by `quinn`).
+//!
+//! Calls, in the order a driver makes them:
+//! - [`Role::start`] once, when the run begins (every process is up);
+//! - [`Role::handle`] for each input message, in arrival order;
+//! - [`Role::on_idle`] when the driver has handed over every input that was waiting (realtime: a
+//!   vehicle decides once on everything it took, rather than once per input);
+//! - [`Role::on_tick`] at each tick of the driver's wall clock (realtime plants integrate);
+//! - [`Role::peer_lost`] when a vehicle's process goes away;
+//! - [`Role::is_done`] to know when to stop, then [`Role::figures`] for what it measured.
+//!
+//! `now` is the driver's wall clock, microseconds since the process started, in realtime runs
+//! only (`None` in lockstep and in the simulator). It feeds latency figures and nothing else: no
+//! decision may depend on it, which is what keeps lockstep runs bit-exact.
+
+use mergebed_protocol::wire::Message;
+use mergebed_protocol::{Rejection, VehicleId};
+
+/// Wall-clock microseconds (realtime only); see the module documentation.
+pub type Now = Option<u64>;
+
+pub trait Role {
+    /// What the role measured, handed over at the end of the run.
+    type Figures;
+
+    /// The run begins: what the role publishes first.
+    fn start(&mut self, now: Now) -> Vec<Message>;
+
+    /// One input message: what to publish in answer, or why it was refused (the driver counts
+    /// the refusal by reason and goes on).
+    fn handle(&mut self, message: &Message, now: Now) -> Result<Vec<Message>, Rejection>;
+
+    /// Every waiting input has been handed over.
+    fn on_idle(&mut self) -> Vec<Message> {
+        Vec::new()
+    }
+
+    /// One tick of the driver's wall clock went by (realtime).
+    fn on_tick(&mut self, now: Now) -> Vec<Message> {
+        let _ = now;
+        Vec::new()
+    }
+
+    /// The process of `vehicle` went away (its liveliness token was withdrawn).
+    fn peer_lost(&mut self, vehicle: VehicleId) -> Vec<Message> {
+        let _ = vehicle;
+        Vec::new()
+    }
+
+    /// Nothing more to do: the driver may stop and collect the figures.
+    fn is_done(&self) -> bool;
+
+    /// What the role measured so far (also after an interrupted run).
+    fn figures(&mut self) -> Self::Figures;
+}

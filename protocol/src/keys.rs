@@ -1,0 +1,288 @@
+//! Key expressions of a run and the channel each message travels on.
+//!
+//! Every key lives under `mergebed/<run-id>/`, so that several runs can share one network.
+
+use crate::ids::{PlantId, VehicleId};
+use crate::wire::{Message, Sync};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// The channels of a run (docs/architecture.md); the report counts messages per channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Channel {
+    Measurement,
+    Command,
+    State,
+    Neighbour,
+    Index,
+    Sync,
+}
+
+impl Channel {
+    pub const ALL: [Channel; 6] = [
+        Channel::Measurement,
+        Channel::Command,
+        Channel::State,
+        Channel::Neighbour,
+        Channel::Index,
+        Channel::Sync,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Channel::Measurement => "measurement",
+            Channel::Command => "command",
+            Channel::State => "state",
+            Channel::Neighbour => "neighbour",
+            Channel::Index => "index",
+            Channel::Sync => "sync",
+        }
+    }
+
+    pub fn of(message: &Message) -> Channel {
+        match message {
+            Message::Measurement(_) => Channel::Measurement,
+            Message::Command(_) => Channel::Command,
+            Message::StateReport(_) => Channel::State,
+            Message::NeighbourUpdate(_) => Channel::Neighbour,
+            Message::Index(_) => Channel::Index,
+            Message::Sync(_) => Channel::Sync,
+        }
+    }
+}
+
+impl fmt::Display for Channel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Who a message is for: one vehicle, the coordinator, the plants, or everyone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum Destination {
+    Vehicle(VehicleId),
+    Coordinator,
+    Plants,
+    All,
+}
+
+/// Where a message goes, from its content alone.
+pub fn destination(message: &Message) -> Destination {
+    match message {
+        // A measurement is for its vehicle; the coordinator listens to the same key.
+        Message::Measurement(m) => Destination::Vehicle(m.vehicle),
+        Message::Command(_) => Destination::Plants,
+        Message::StateReport(_) => Destination::Coordinator,
+        Message::NeighbourUpdate(n) => Destination::Vehicle(n.to),
+        Message::Index(i) => Destination::Vehicle(i.vehicle),
+        Message::Sync(Sync::Instant { .. } | Sync::Decided { .. }) => Destination::Coordinator,
+        Message::Sync(Sync::Go { vehicle, .. }) => Destination::Vehicle(*vehicle),
+        Message::Sync(Sync::Done { .. }) => Destination::Plants,
+        Message::Sync(Sync::End { .. }) => Destination::All,
+    }
+}
+
+/// A process of a run, as its liveliness token and figures key name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum Member {
+    Coordinator,
+    Plant(PlantId),
+    Vehicle(VehicleId),
+}
+
+impl Member {
+    /// The role's name in keys: `coordinator`, `plant`, `vehicle`.
+    pub fn role(self) -> &'static str {
+        match self {
+            Member::Coordinator => "coordinator",
+            Member::Plant(_) => "plant",
+            Member::Vehicle(_) => "vehicle",
+        }
+    }
+
+    /// The instance number in keys (the coordinator is `0`).
+    pub fn number(self) -> u32 {
+        match self {
+            Member::Coordinator => 0,
+            Member::Plant(p) => p,
+            Member::Vehicle(v) => v,
+        }
+    }
+}
+
+impl fmt::Display for Member {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Member::Coordinator => f.write_str("coordinator"),
+            other => write!(f, "{} {}", other.role(), other.number()),
+        }
+    }
+}
+
+/// The key expressions of one run: the only place keys are built or parsed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    root: String,
+}
+
+impl Keys {
+    pub fn new(run_id: &str) -> Keys {
+        Keys {
+            root: format!("mergebed/{run_id}"),
+        }
+    }
+
+    /// `mergebed/<run-id>`.
+    pub fn root(&self) -> &str {
+        &self.root
+    }
+
+    /// The key a message is published on.
+    pub fn of(&self, message: &Message) -> String {
+        let r = &self.root;
+        match message {
+            Message::Measurement(m) => format!("{r}/measurement/{}", m.vehicle),
+            Message::Command(c) => format!("{r}/command/{}", c.vehicle),
+            Message::StateReport(s) => format!("{r}/state/{}", s.vehicle),
+            Message::NeighbourUpdate(n) => format!("{r}/neighbour/{}", n.to),
+            Message::Index(i) => format!("{r}/index/{}", i.vehicle),
+            Message::Sync(Sync::Instant { plant, .. }) => format!("{r}/sync/instant/{plant}"),
+            Message::Sync(Sync::Decided { vehicle, .. }) => format!("{r}/sync/decided/{vehicle}"),
+            Message::Sync(Sync::Go { vehicle, .. }) => format!("{r}/sync/go/{vehicle}"),
+            Message::Sync(Sync::Done { .. }) => format!("{r}/sync/done"),
+            Message::Sync(Sync::End { .. }) => format!("{r}/sync/end"),
+        }
+    }
+
+    /// The channel a key of this run belongs to (`None`: not a message key of this run).
+    pub fn channel_of(&self, key: &str) -> Option<Channel> {
+        let rest = key.strip_prefix(&self.root)?.strip_prefix('/')?;
+        let first = rest.split('/').next()?;
+        Channel::ALL.iter().copied().find(|c| c.name() == first)
+    }
+
+    /// Everything a channel carries in this run (for subscribers and monitors).
+    pub fn channel(&self, channel: Channel) -> String {
+        format!("{}/{}/**", self.root, channel.name())
+    }
+
+    /// Every message key of this run.
+    pub fn all_channels(&self) -> Vec<String> {
+        Channel::ALL.iter().map(|c| self.channel(*c)).collect()
+    }
+
+    /// What a vehicle process subscribes to.
+    pub fn vehicle_inputs(&self, vehicle: VehicleId) -> Vec<String> {
+        let r = &self.root;
+        vec![
+            format!("{r}/measurement/{vehicle}"),
+            format!("{r}/neighbour/{vehicle}"),
+            format!("{r}/index/{vehicle}"),
+            format!("{r}/sync/go/{vehicle}"),
+            format!("{r}/sync/end"),
+        ]
+    }
+
+    /// What a plant process subscribes to: the commands of the vehicles it owns, and the
+    /// coordinator's barriers.
+    pub fn plant_inputs(&self, owned: &[VehicleId]) -> Vec<String> {
+        let r = &self.root;
+        let mut keys: Vec<String> = owned.iter().map(|v| format!("{r}/command/{v}")).collect();
+        keys.push(format!("{r}/sync/done"));
+        keys.push(format!("{r}/sync/end"));
+        keys
+    }
+
+    /// What the coordinator subscribes to: the localization stream, the state reports, and the
+    /// plants' and vehicles' barrier messages.
+    pub fn coordinator_inputs(&self) -> Vec<String> {
+        let r = &self.root;
+        vec![
+            self.channel(Channel::Measurement),
+            self.channel(Channel::State),
+            format!("{r}/sync/instant/**"),
+            format!("{r}/sync/decided/**"),
+        ]
+    }
+
+    /// The liveliness token of a process.
+    pub fn liveliness(&self, member: Member) -> String {
+        format!("{}/alive/{}/{}", self.root, member.role(), member.number())
+    }
+
+    /// Every liveliness token of this run.
+    pub fn liveliness_all(&self) -> String {
+        format!("{}/alive/**", self.root)
+    }
+
+    /// The process a liveliness key of this run belongs to.
+    pub fn member_of_token(&self, key: &str) -> Option<Member> {
+        let rest = key.strip_prefix(&self.root)?.strip_prefix("/alive/")?;
+        let (role, number) = rest.split_once('/')?;
+        let n: u32 = number.parse().ok()?;
+        match role {
+            "coordinator" if n == 0 => Some(Member::Coordinator),
+            "plant" => Some(Member::Plant(n)),
+            "vehicle" => Some(Member::Vehicle(n)),
+            _ => None,
+        }
+    }
+
+    /// The vehicle a liveliness key of this run belongs to, if it is a vehicle's.
+    pub fn vehicle_of_token(&self, key: &str) -> Option<VehicleId> {
+        match self.member_of_token(key)? {
+            Member::Vehicle(v) => Some(v),
+            _ => None,
+        }
+    }
+
+    /// Where a process publishes its figures at the end of a run.
+    pub fn figures(&self, member: Member) -> String {
+        format!(
+            "{}/figures/{}/{}",
+            self.root,
+            member.role(),
+            member.number()
+        )
+    }
+
+    /// Every figures key of this run.
+    pub fn figures_all(&self) -> String {
+        format!("{}/figures/**", self.root)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::Command;
+
+    #[test]
+    fn keys_are_namespaced_by_run() {
+        let k = Keys::new("r1");
+        let c = Message::Command(Command {
+            vehicle: 4,
+            tick: 0,
+            u: 0.0,
+            stamp_us: 0,
+        });
+        assert_eq!(k.of(&c), "mergebed/r1/command/4");
+        assert_eq!(k.channel(Channel::Command), "mergebed/r1/command/**");
+        assert_ne!(Keys::new("r2").of(&c), k.of(&c));
+        assert_eq!(
+            k.channel_of("mergebed/r1/command/4"),
+            Some(Channel::Command)
+        );
+        assert_eq!(k.channel_of("mergebed/r2/command/4"), None);
+        assert_eq!(k.channel_of("mergebed/r1/figures/plant/0"), None);
+        let v7 = k.liveliness(Member::Vehicle(7));
+        assert_eq!(k.vehicle_of_token(&v7), Some(7));
+        assert_eq!(k.vehicle_of_token(&k.liveliness(Member::Plant(0))), None);
+        for m in [Member::Coordinator, Member::Plant(2), Member::Vehicle(9)] {
+            assert_eq!(k.member_of_token(&k.liveliness(m)), Some(m));
+        }
+        assert_eq!(Keys::new("r2").vehicle_of_token(&v7), None);
+        assert_eq!(k.member_of_token("mergebed/r1/alive/robot/1"), None);
+    }
+}

@@ -1,0 +1,19 @@
+//! The wire protocol of a mergebed run, apart from the control math, so that a robot bridge or a
+//! monitor can depend on it alone (PROTOCOL.md documents the same thing byte by byte).
+//!
+//! - [`ids`]: vehicle and plant ids, roads, the two neighbours, modes and clocks.
+//! - [`timebase`]: the integer instant grid every clock shares.
+//! - [`wire`]: the messages and their one encoding (bincode 2, fixed-width little endian).
+//! - [`keys`]: the key expressions of a run and the channel of each message.
+//! - [`rejection`]: why a process refuses an input; [`counts`]: per-channel message accounting.
+
+pub mod counts;
+pub mod ids;
+pub mod keys;
+pub mod rejection;
+pub mod timebase;
+pub mod wire;
+
+pub use ids::{Clock, Mode, Neighbour, PlantId, Road, VehicleId};
+pub use rejection::Rejection;
+pub use timebase::Tick;
