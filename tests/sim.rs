@@ -5,6 +5,7 @@ use mergebed::bus::{self, SimOptions};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
 mod support;
+use std::collections::BTreeMap;
 use std::process::Command;
 use support::{mergebed_bin, scenario_path, temp_dir};
 
@@ -174,6 +175,27 @@ fn splitting_the_plant_changes_nothing() {
     }
 }
 
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(12))]
+    /// The bus's central claim: the lockstep protocol makes every decision independent of the
+    /// order in which messages from different senders arrive. Scramble that order (per-sender
+    /// order kept, as on a Zenoh link) and the report must not change by a bit.
+    #[test]
+    fn delivery_order_between_senders_never_changes_the_report(
+        seed in proptest::prelude::any::<u64>(),
+        time_driven in proptest::prelude::any::<bool>(),
+        two_plants in proptest::prelude::any::<bool>(),
+    ) {
+        let s = load("lab-5-robots-order2.toml");
+        let mut o = quick(if time_driven { Mode::Time } else { Mode::Event });
+        o.plants = if two_plants { 2 } else { 1 };
+        let fifo = bus::run(&s, &o).report.deterministic_json();
+        o.shuffle = Some(seed);
+        let shuffled = bus::run(&s, &o).report.deterministic_json();
+        proptest::prop_assert_eq!(fifo, shuffled);
+    }
+}
+
 #[test]
 fn bad_scenario_files_are_refused_naming_the_field() {
     let dir = temp_dir("bad-scenario");
@@ -223,6 +245,26 @@ fn bad_scenario_files_are_refused_naming_the_field() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/scenario.toml"));
 }
 
+/// The rows of a Markdown table, keyed by their first cell, each a map header -> cell.
+fn table_rows(table: &str) -> BTreeMap<String, BTreeMap<String, String>> {
+    let cells = |line: &str| -> Vec<String> {
+        line.trim()
+            .trim_matches('|')
+            .split('|')
+            .map(|c| c.trim().to_string())
+            .collect()
+    };
+    let mut lines = table.lines().filter(|l| l.trim_start().starts_with('|'));
+    let header = cells(lines.next().expect("a table header"));
+    lines
+        .skip(1) // the |---| line
+        .map(|l| {
+            let row: BTreeMap<String, String> = header.iter().cloned().zip(cells(l)).collect();
+            (row[&header[0]].clone(), row)
+        })
+        .collect()
+}
+
 #[test]
 fn compare_writes_the_table_and_every_run_folder() {
     let dir = temp_dir("compare");
@@ -241,11 +283,8 @@ fn compare_writes_the_table_and_every_run_folder() {
         String::from_utf8_lossy(&out.stderr)
     );
     let table = std::fs::read_to_string(dir.join("summary.md")).unwrap();
-    assert_eq!(
-        table.lines().filter(|l| l.starts_with("| 0.")).count(),
-        2,
-        "{table}"
-    );
+    let rows = table_rows(&table);
+    assert_eq!(rows.len(), 2, "{table}");
     for alpha in ["0.05", "0.1"] {
         for mode in ["event", "time"] {
             let run = dir.join(format!("alpha-{alpha}")).join(mode);
@@ -260,8 +299,16 @@ fn compare_writes_the_table_and_every_run_folder() {
                     .to_string(),
                 alpha
             );
-            // The table's QP counts come from these reports.
-            assert!(table.contains(&report["qp_solved"].to_string()));
+            // The table's QP counts come from these reports: "ET (pct) / TD" in its column.
+            let row = &rows[alpha];
+            let qps = &row["QPs solved"];
+            let (et, td) = qps.split_once(" / ").unwrap();
+            let cell = if mode == "event" {
+                et.split_whitespace().next().unwrap()
+            } else {
+                td
+            };
+            assert_eq!(cell, report["qp_solved"].to_string(), "{row:?}");
             for f in [
                 "summary.md",
                 "vehicles.csv",

@@ -7,10 +7,12 @@
 //! one `sent` per publication, one `received` per subscriber that gets it. A role that is done
 //! has left the network (its process would have exited) and receives nothing more.
 //!
-//! Delivery is FIFO by default. With [`SimOptions::shuffle`] the bus instead picks, at every
-//! step, a random sender and delivers that sender's oldest message: order is kept per sender (as
-//! on a Zenoh link) and scrambled between senders. The lockstep protocol claims that this never
-//! changes a decision; the tests check it.
+//! Every delivery travels on a link (sender, receiver). Delivery is FIFO over all links by
+//! default. With [`SimOptions::shuffle`] the bus instead picks, at every step, a random link and
+//! delivers its oldest message: order is kept per link (as Zenoh keeps it between two sessions)
+//! and scrambled between links, so that, e.g., a plant's measurement may reach a vehicle after
+//! the coordinator's `Go` that it caused. The lockstep protocol claims that this never changes
+//! a decision; the tests check it.
 
 use crate::assemble::{self, RunInfo};
 use crate::figures::RoleFigures;
@@ -133,44 +135,73 @@ impl Subscriptions {
     }
 }
 
-/// Messages waiting for delivery, oldest first per sender.
+/// Deliveries waiting, one FIFO per link (sender, receiver), as on Zenoh.
 struct Queue {
-    per_sender: Vec<VecDeque<Message>>,
-    /// FIFO order over all senders (when not shuffling): (sender) per message.
-    order: VecDeque<usize>,
+    links: HashMap<(usize, usize), VecDeque<Message>>,
+    /// Links in the order their messages were published (FIFO delivery).
+    order: VecDeque<(usize, usize)>,
     shuffle: Option<ChaCha8Rng>,
 }
 
 impl Queue {
-    fn new(senders: usize, shuffle: Option<u64>) -> Queue {
+    fn new(shuffle: Option<u64>) -> Queue {
         Queue {
-            per_sender: (0..senders).map(|_| VecDeque::new()).collect(),
+            links: HashMap::new(),
             order: VecDeque::new(),
             shuffle: shuffle.map(ChaCha8Rng::seed_from_u64),
         }
     }
 
-    fn push(&mut self, sender: usize, messages: Vec<Message>) {
-        for m in messages {
-            self.per_sender[sender].push_back(m);
-            self.order.push_back(sender);
-        }
+    fn push(&mut self, link: (usize, usize), message: Message) {
+        self.links.entry(link).or_default().push_back(message);
+        self.order.push_back(link);
     }
 
-    fn pop(&mut self) -> Option<Message> {
-        let sender = match &mut self.shuffle {
+    /// The next delivery: (receiver, message).
+    fn pop(&mut self) -> Option<(usize, Message)> {
+        let link = match &mut self.shuffle {
             None => self.order.pop_front()?,
             Some(rng) => {
-                let waiting: Vec<usize> = (0..self.per_sender.len())
-                    .filter(|s| !self.per_sender[*s].is_empty())
+                let mut waiting: Vec<(usize, usize)> = self
+                    .links
+                    .iter()
+                    .filter(|(_, q)| !q.is_empty())
+                    .map(|(l, _)| *l)
                     .collect();
                 if waiting.is_empty() {
                     return None;
                 }
+                // HashMap order is not seeded: sort, so that the seed alone decides.
+                waiting.sort_unstable();
                 waiting[rng.random_range(0..waiting.len())]
             }
         };
-        self.per_sender[sender].pop_front()
+        let message = self.links.get_mut(&link)?.pop_front()?;
+        Some((link.1, message))
+    }
+}
+
+/// Publishes what `sender` said: counts it, encodes and decodes it with the wire module, and
+/// queues one delivery per subscriber.
+struct Network {
+    keys: Keys,
+    subscriptions: Subscriptions,
+    queue: Queue,
+    counts: MessageCounts,
+}
+
+impl Network {
+    fn publish(&mut self, sender: usize, messages: Vec<Message>) {
+        for message in messages {
+            let bytes = wire::encode(&message);
+            self.counts
+                .get_mut(Channel::of(&message))
+                .count_sent(bytes.len());
+            let message = wire::decode(&bytes).expect("the bus only carries what it encoded");
+            for receiver in self.subscriptions.of(&self.keys.of(&message)) {
+                self.queue.push((sender, receiver), message.clone());
+            }
+        }
     }
 }
 
@@ -204,30 +235,29 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
         nodes.push(Node::Vehicle(Box::new(v)));
     }
 
-    let mut counts = MessageCounts::default();
+    let mut net = Network {
+        keys,
+        subscriptions,
+        queue: Queue::new(opts.shuffle),
+        counts: MessageCounts::default(),
+    };
     let mut progress = CrossingProgress::new(opts.progress, schedule.len());
-    let mut queue = Queue::new(nodes.len(), opts.shuffle);
     for (n, node) in nodes.iter_mut().enumerate() {
         let first = node.role().start();
-        queue.push(n, first);
+        net.publish(n, first);
     }
-    while let Some(message) = queue.pop() {
-        let channel = Channel::of(&message);
-        let bytes = wire::encode(&message);
-        counts.get_mut(channel).count_sent(bytes.len());
-        let message = wire::decode(&bytes).expect("the bus only carries what it encoded");
+    while let Some((receiver, message)) = net.queue.pop() {
+        let role = nodes[receiver].role();
+        if role.is_done() {
+            // Its process has exited: nobody is subscribed any more.
+            continue;
+        }
         progress.observe(&message);
-        for n in subscriptions.of(&keys.of(&message)) {
-            let role = nodes[n].role();
-            if role.is_done() {
-                continue;
-            }
-            let count = counts.get_mut(channel);
-            count.received += 1;
-            match role.handle(&message) {
-                Ok(out) => queue.push(n, out),
-                Err(why) => count.count_rejected(&why),
-            }
+        let channel = Channel::of(&message);
+        net.counts.get_mut(channel).received += 1;
+        match role.handle(&message) {
+            Ok(out) => net.publish(receiver, out),
+            Err(why) => net.counts.get_mut(channel).count_rejected(&why),
         }
     }
     progress.finish();
@@ -249,5 +279,5 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
         interrupted: false,
         keep_traces: opts.keep_traces,
     };
-    assemble::from_roles(&info, roles, counts, Vec::new())
+    assemble::from_roles(&info, roles, net.counts, Vec::new())
 }

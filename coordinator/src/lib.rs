@@ -257,13 +257,20 @@ impl Coordinator {
             st.started = true;
             let sent = self.take_measurements(&measurements, tick);
             st.count_sent(&sent);
-            out.extend(sent);
-            st.participants = self
-                .queue
-                .ids()
+            // A vehicle dropped from the queue at this instant still takes part in it (it
+            // decides nothing, then leaves): its process must not leave while messages of the
+            // instant are on their way to it, or what it receives would depend on timing.
+            let dropped = sent.iter().filter_map(|m| match m {
+                Message::Index(i) if i.index < 0 => Some(i.vehicle),
+                _ => None,
+            });
+            let mut participants: BTreeSet<VehicleId> = self.queue.ids().into_iter().collect();
+            participants.extend(dropped);
+            st.participants = participants
                 .into_iter()
                 .filter(|v| !self.lost.contains(v))
                 .collect();
+            out.extend(sent);
         }
         // Decided vehicles whose reports are all in.
         let ready: Vec<VehicleId> = st
@@ -312,13 +319,13 @@ impl Coordinator {
             .copied()
             .collect();
         for v in candidates {
-            let Some(place) = self.queue.place(v) else {
-                continue;
-            };
-            let leaders_done = [place.leader, place.merge]
-                .iter()
-                .flatten()
-                .all(|l| st.decided.contains(l) || self.lost.contains(l));
+            // A vehicle no longer in the queue (dropped at this instant) depends on nobody.
+            let leaders_done = self.queue.place(v).is_none_or(|place| {
+                [place.leader, place.merge]
+                    .iter()
+                    .flatten()
+                    .all(|l| st.decided.contains(l) || self.lost.contains(l))
+            });
             if !leaders_done {
                 continue;
             }
@@ -600,5 +607,190 @@ mod tests {
         assert!(neighbour_updates(&c.handle(&at(1.1), None).unwrap()).is_empty());
         let out = c.handle(&at(1.3), None).unwrap();
         assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
+    }
+
+    // --- Lockstep: the barrier protocol, fed message by message. ---
+
+    fn lockstep(roads: &[(VehicleId, Road)]) -> Coordinator {
+        let s = XV { x: 0.25, v: 0.05 };
+        Coordinator::new(roads.iter().copied().collect(), 1, Clock::Lockstep, s)
+    }
+
+    fn instant(tick: Tick, measured: &[VehicleId], finished: bool) -> Message {
+        Message::Sync(Sync::Instant {
+            plant: 0,
+            tick,
+            measured: measured.to_vec(),
+            finished,
+        })
+    }
+
+    fn decided(vehicle: VehicleId, tick: Tick, reports: u32, commands: u32) -> Message {
+        Message::Sync(Sync::Decided {
+            vehicle,
+            tick,
+            reports,
+            commands,
+        })
+    }
+
+    /// What came out, compactly: I(vehicle, index), N(to, about), G(vehicle: neighbour updates,
+    /// index updates), Done(commands), End.
+    fn said(out: &[Message]) -> Vec<String> {
+        out.iter()
+            .map(|m| match m {
+                Message::Index(i) => format!("I{}:{}", i.vehicle, i.index),
+                Message::NeighbourUpdate(n) => format!("N{}<{}", n.to, n.about),
+                Message::Sync(Sync::Go {
+                    vehicle,
+                    neighbour_updates,
+                    index_updates,
+                    ..
+                }) => format!("G{vehicle}:{neighbour_updates}/{index_updates}"),
+                Message::Sync(Sync::Done { commands, .. }) => format!("Done{commands:?}"),
+                Message::Sync(Sync::End { tick }) => format!("End{tick}"),
+                other => format!("{other:?}"),
+            })
+            .collect()
+    }
+
+    fn feed(c: &mut Coordinator, inputs: &[Message]) -> Vec<String> {
+        let mut out = Vec::new();
+        for m in inputs {
+            out.extend(c.handle(m, None).unwrap());
+        }
+        said(&out)
+    }
+
+    #[test]
+    fn an_instant_starts_once_every_measurement_is_in_and_releases_leaders_first() {
+        let mut c = lockstep(&[(1, Road::Main), (2, Main)]);
+        use Road::Main;
+        assert!(feed(&mut c, &[instant(0, &[1, 2], false)]).is_empty());
+        assert!(feed(&mut c, &[meas(1, Main, 0, false)]).is_empty());
+        // Both measured: arrivals get their places; 1 has no leader and may decide; 2 waits.
+        assert_eq!(
+            feed(&mut c, &[meas(2, Main, 0, false)]),
+            ["I1:1", "I2:2", "G1:0/1"]
+        );
+        // 1 reports (forwarded to its follower 2) and decides: now 2 may go, expecting that
+        // neighbour update and its index update.
+        assert_eq!(feed(&mut c, &[report(1, 0)]), ["N2<1"]);
+        assert_eq!(feed(&mut c, &[decided(1, 0, 1, 1)]), ["G2:1/1"]);
+        assert_eq!(
+            feed(&mut c, &[report(2, 0), decided(2, 0, 1, 1)]),
+            ["Done[(1, 1), (2, 1)]"]
+        );
+    }
+
+    #[test]
+    fn a_decision_counts_only_once_its_reports_are_in() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main), (2, Main)]);
+        feed(
+            &mut c,
+            &[
+                instant(0, &[1, 2], false),
+                meas(1, Main, 0, false),
+                meas(2, Main, 0, false),
+            ],
+        );
+        // Decided arrives before the report it announces: 2 must not be released yet.
+        assert!(feed(&mut c, &[decided(1, 0, 1, 1)]).is_empty());
+        assert_eq!(feed(&mut c, &[report(1, 0)]), ["N2<1", "G2:1/1"]);
+    }
+
+    #[test]
+    fn the_last_instant_of_the_last_plant_ends_the_run() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main)]);
+        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
+        assert_eq!(feed(&mut c, &[decided(1, 0, 0, 0)]), ["Done[]"]);
+        feed(&mut c, &[instant(2, &[1], true), meas(1, Main, 2, false)]);
+        assert_eq!(feed(&mut c, &[decided(1, 2, 0, 0)]), ["End2"]);
+        assert!(c.is_done());
+    }
+
+    #[test]
+    fn a_lost_vehicle_never_holds_the_instant() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main), (2, Main)]);
+        feed(
+            &mut c,
+            &[
+                instant(0, &[1, 2], false),
+                meas(1, Main, 0, false),
+                meas(2, Main, 0, false),
+            ],
+        );
+        // 1's process dies before deciding: it counts as decided, so its follower goes.
+        assert_eq!(said(&c.peer_lost(1)), ["G2:0/1"]);
+        assert_eq!(feed(&mut c, &[decided(2, 0, 0, 0)]), ["Done[]"]);
+        assert_eq!(c.figures().counters.lost_vehicles, vec![1]);
+    }
+
+    #[test]
+    fn a_vehicle_dropped_at_an_instant_still_acknowledges_it() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main), (2, Main)]);
+        feed(
+            &mut c,
+            &[
+                instant(0, &[1, 2], false),
+                meas(1, Main, 0, false),
+                meas(2, Main, 0, false),
+            ],
+        );
+        feed(&mut c, &[decided(1, 0, 0, 0), decided(2, 0, 0, 0)]);
+        // 1 crosses at tick 2, 2 at tick 4: 1 (then at index 0) is dropped at tick 4.
+        feed(
+            &mut c,
+            &[instant(2, &[1, 2], false), meas(1, Main, 2, true)],
+        );
+        feed(&mut c, &[meas(2, Main, 2, false)]);
+        feed(&mut c, &[decided(1, 2, 0, 0), decided(2, 2, 0, 0)]);
+        feed(
+            &mut c,
+            &[instant(4, &[1, 2], false), meas(1, Main, 4, true)],
+        );
+        let out = feed(&mut c, &[meas(2, Main, 4, true)]);
+        assert_eq!(out, ["I1:-1", "I2:0", "G1:0/1", "G2:0/1"]);
+        // The instant waits for the dropped vehicle too.
+        assert!(feed(&mut c, &[decided(2, 4, 0, 0)]).is_empty());
+        assert_eq!(feed(&mut c, &[decided(1, 4, 0, 0)]), ["Done[]"]);
+    }
+
+    #[test]
+    fn barrier_messages_that_cannot_be_right_are_refused_with_the_reason() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main)]);
+        let refuse = |c: &mut Coordinator, m: Message| c.handle(&m, None).unwrap_err();
+        let from_plant_5 = Message::Sync(Sync::Instant {
+            plant: 5,
+            tick: 0,
+            measured: vec![1],
+            finished: false,
+        });
+        assert_eq!(refuse(&mut c, from_plant_5), Rejection::UnknownPlant(5));
+        // An instant naming a vehicle outside the run would stall the barrier: refused whole.
+        assert_eq!(
+            refuse(&mut c, instant(0, &[1, 9], false)),
+            Rejection::UnknownVehicle(9)
+        );
+        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
+        assert_eq!(
+            refuse(&mut c, instant(0, &[1], false)),
+            Rejection::WrongInstant
+        );
+        assert_eq!(refuse(&mut c, decided(1, 7, 0, 0)), Rejection::WrongInstant);
+        let command = Message::Command(mergebed_protocol::wire::Command {
+            vehicle: 1,
+            tick: 0,
+            u: 0.0,
+            stamp_us: 0,
+        });
+        assert_eq!(refuse(&mut c, command), Rejection::Unexpected);
+        // None of this disturbed the instant.
+        assert_eq!(feed(&mut c, &[decided(1, 0, 0, 0)]), ["Done[]"]);
     }
 }

@@ -533,4 +533,155 @@ mod tests {
         p.handle(&command(1, 4, 1.0), None).unwrap();
         assert_eq!(p.handle(&command(1, 2, -1.0), None), Err(Rejection::Stale));
     }
+
+    // --- Lockstep: instants, Done and the commands it announces. ---
+
+    fn lockstep_plant(s: &Scenario, mode: Mode) -> Plant {
+        let model = Model::from_scenario(s);
+        let schedule = mergebed_common::arrivals::schedule(s);
+        Plant::new(0, model, mode, Clock::Lockstep, s.seed, schedule)
+    }
+
+    fn done(tick: Tick, commands: &[(VehicleId, u32)]) -> Message {
+        Message::Sync(Sync::Done {
+            tick,
+            commands: commands.to_vec(),
+        })
+    }
+
+    /// What came out, compactly: M(vehicle@tick), Instant(tick: measured, finished).
+    fn said(out: &[Message]) -> Vec<String> {
+        out.iter()
+            .map(|m| match m {
+                Message::Measurement(m) => format!("M{}@{}", m.vehicle, m.tick),
+                Message::Sync(Sync::Instant {
+                    tick,
+                    measured,
+                    finished,
+                    ..
+                }) => format!(
+                    "Instant{tick}:{measured:?}{}",
+                    if *finished { "!" } else { "" }
+                ),
+                other => format!("{other:?}"),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn lockstep_announces_an_instant_and_advances_only_on_done() {
+        let s = scenario(&[]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        // Robot 1 arrives at t = 0: measured, announced.
+        assert_eq!(said(&p.start(None)), ["M1@0", "Instant0:[1]"]);
+        // Done for tick 0 with no command to wait for: run to the next sensing tick (2).
+        assert_eq!(
+            said(&p.handle(&done(0, &[]), None).unwrap()),
+            ["M1@2", "Instant2:[1]"]
+        );
+        assert_eq!(p.tick(), 2);
+    }
+
+    #[test]
+    fn done_waits_for_the_commands_it_announces() {
+        let s = scenario(&[]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        p.start(None);
+        // Done says vehicle 1 sent one command at tick 0: nothing moves until it is in.
+        assert!(p.handle(&done(0, &[(1, 1)]), None).unwrap().is_empty());
+        assert_eq!(p.tick(), 0);
+        let out = p.handle(&command(1, 0, 0.5), None).unwrap();
+        assert_eq!(said(&out), ["M1@2", "Instant2:[1]"]);
+        // The command was applied over the two ticks: exact ZOH integration.
+        let dt = 1.0 / 60.0;
+        let v = p.bodies[&1].state.v;
+        assert!((v - (0.6 + 0.5 * 2.0 * dt)).abs() < 1e-12, "{v}");
+    }
+
+    #[test]
+    fn time_driven_instants_include_the_delta_grid() {
+        let s = scenario(&[]);
+        let mut p = lockstep_plant(&s, Mode::Time);
+        p.start(None);
+        // Sensing every 2 ticks, Delta every 3: instants 2, 3, 4, 6, ...; tick 3 measures nothing.
+        let ticks: Vec<String> = (0..4)
+            .map(|_| {
+                let t = p.tick();
+                said(&p.handle(&done(t, &[]), None).unwrap()).join(" ")
+            })
+            .collect();
+        assert_eq!(
+            ticks,
+            [
+                "M1@2 Instant2:[1]",
+                "Instant3:[]",
+                "M1@4 Instant4:[1]",
+                "M1@6 Instant6:[1]"
+            ]
+        );
+    }
+
+    #[test]
+    fn lockstep_refuses_a_done_of_another_instant_and_a_second_done() {
+        let s = scenario(&[]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        p.start(None);
+        assert_eq!(
+            p.handle(&done(4, &[]), None).unwrap_err(),
+            Rejection::WrongInstant
+        );
+        assert!(p.handle(&done(0, &[(1, 1)]), None).unwrap().is_empty());
+        assert_eq!(
+            p.handle(&done(0, &[]), None).unwrap_err(),
+            Rejection::WrongInstant
+        );
+        // A command from the future (tick 8 > the plant's 0) is refused, not held.
+        assert_eq!(
+            p.handle(&command(1, 8, 0.1), None).unwrap_err(),
+            Rejection::Stale
+        );
+    }
+
+    #[test]
+    fn the_last_instant_says_finished() {
+        // Short road, one robot: it is retired L + exit_length past its origin.
+        let s = scenario(&["road.length=0.2", "road.exit_length=0.0"]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        let mut out = p.start(None);
+        for _ in 0..1000 {
+            if p.is_done() {
+                break;
+            }
+            let t = p.tick();
+            out = p.handle(&done(t, &[]), None).unwrap();
+        }
+        assert!(p.is_done(), "the plant never finished");
+        let last = said(&out);
+        assert!(last.last().unwrap().ends_with('!'), "{last:?}");
+        let f = p.figures();
+        assert_eq!(f.bodies.len(), 2);
+        assert!(f.bodies.iter().all(|b| b.t_cross.is_some()));
+    }
+
+    #[test]
+    fn realtime_measures_on_sensing_ticks_with_the_wall_clock_stamp() {
+        let s = scenario(&[]);
+        let mut p = realtime_plant(&s);
+        assert_eq!(said(&p.start(Some(7))), ["M1@0"]);
+        assert!(p.on_tick(Some(20)).is_empty(), "tick 1 is no sensing tick");
+        let out = p.on_tick(Some(40));
+        let Message::Measurement(m) = &out[0] else {
+            panic!("{out:?}")
+        };
+        assert_eq!((m.tick, m.stamp_us), (2, 40));
+        // A command answering it 1.5 ms later is applied and timed.
+        let answer = Message::Command(Command {
+            vehicle: 1,
+            tick: 2,
+            u: 0.1,
+            stamp_us: 40,
+        });
+        p.handle(&answer, Some(1540)).unwrap();
+        assert_eq!(p.figures().latency_ms, vec![1.5]);
+    }
 }

@@ -127,6 +127,9 @@ pub struct Vehicle {
     pending_tick: Option<Tick>,
     u: f64,
     departed: bool,
+    /// Lockstep: dropped from the queue; it acknowledges the instant that dropped it, then is
+    /// finished (so that what it receives never depends on when its process exits).
+    leaving: bool,
     finished: bool,
     triggers: Triggers,
     barrier: Option<Barrier>,
@@ -158,6 +161,7 @@ impl Vehicle {
             pending_tick: None,
             u: 0.0,
             departed: false,
+            leaving: false,
             finished: false,
             triggers: Triggers::default(),
             barrier: None,
@@ -310,8 +314,12 @@ impl Vehicle {
         self.last_index_tick = Some(i.tick);
         self.count_input(i.tick, |r| r.index_updates += 1);
         if i.index < 0 {
-            self.finished = true;
             self.place = None;
+            if self.lockstep {
+                self.leaving = true;
+            } else {
+                self.finished = true;
+            }
             return Ok(());
         }
         let new = Place {
@@ -350,6 +358,16 @@ impl Vehicle {
             return;
         }
         self.barrier = None;
+        if self.leaving {
+            self.finished = true;
+            out.push(Message::Sync(Sync::Decided {
+                vehicle: self.id,
+                tick: b.tick,
+                reports: 0,
+                commands: 0,
+            }));
+            return;
+        }
         let before = (self.counters.reports, self.counters.commands);
         self.decide(b.tick, out);
         out.push(Message::Sync(Sync::Decided {
@@ -521,5 +539,282 @@ impl Role for Vehicle {
             solve_us: self.solve_us.clone(),
             trace: std::mem::take(&mut self.trace),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Feed messages, assert exactly what comes out (smoltcp style).
+
+    use super::*;
+    use mergebed_common::scenario::Scenario;
+    use mergebed_protocol::Road;
+
+    fn model() -> Model {
+        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        Model::from_scenario(&s)
+    }
+
+    fn vehicle(mode: Mode, clock: Clock) -> Vehicle {
+        Vehicle::new(2, mode, clock, model())
+    }
+
+    fn meas(vehicle: VehicleId, tick: Tick, x: f64, v: f64) -> Message {
+        Message::Measurement(Measurement {
+            vehicle,
+            road: Road::Main,
+            tick,
+            t: tick as f64 / 60.0,
+            x,
+            v,
+            departed: false,
+            stamp_us: 0,
+        })
+    }
+
+    fn index(tick: Tick, index: i32, leader: Option<VehicleId>) -> Message {
+        Message::Index(IndexUpdate {
+            vehicle: 2,
+            tick,
+            index,
+            leader,
+            merge: None,
+        })
+    }
+
+    fn leader_state(tick: Tick, x: f64, v: f64) -> Message {
+        Message::NeighbourUpdate(NeighbourUpdate {
+            to: 2,
+            about: 1,
+            neighbour: Neighbour::Leader,
+            tick,
+            t: tick as f64 / 60.0,
+            x,
+            v,
+        })
+    }
+
+    fn go(tick: Tick, measured: bool, neighbour_updates: u32, index_updates: u32) -> Message {
+        Message::Sync(Sync::Go {
+            vehicle: 2,
+            tick,
+            measured,
+            neighbour_updates,
+            index_updates,
+        })
+    }
+
+    /// The kinds of what came out, in order: C(ommand), R(eport), D(ecided r/c).
+    fn kinds(out: &[Message]) -> Vec<String> {
+        out.iter()
+            .map(|m| match m {
+                Message::Command(_) => "C".to_string(),
+                Message::StateReport(_) => "R".to_string(),
+                Message::Sync(Sync::Decided {
+                    reports, commands, ..
+                }) => format!("D{reports}/{commands}"),
+                other => format!("{other:?}"),
+            })
+            .collect()
+    }
+
+    fn feed(v: &mut Vehicle, inputs: &[Message]) -> Vec<Message> {
+        let mut out = Vec::new();
+        for m in inputs {
+            out.extend(v.handle(m, None).unwrap());
+        }
+        out
+    }
+
+    #[test]
+    fn lockstep_decides_when_the_barrier_is_complete_whatever_the_order() {
+        let inputs = [index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)];
+        for order in [[0, 1, 2], [2, 0, 1], [1, 2, 0], [2, 1, 0]] {
+            let mut v = vehicle(Mode::Event, Clock::Lockstep);
+            let mut out = Vec::new();
+            for (n, &i) in order.iter().enumerate() {
+                let got = v.handle(&inputs[i], None).unwrap();
+                if n < 2 {
+                    assert!(
+                        got.is_empty(),
+                        "{order:?}: decided before the barrier filled"
+                    );
+                }
+                out.extend(got);
+            }
+            // Entry: one QP, its command, the report of the state it used, the acknowledgement.
+            assert_eq!(kinds(&out), ["C", "R", "D1/1"], "{order:?}");
+            let Message::Command(c) = &out[0] else {
+                unreachable!()
+            };
+            assert_eq!((c.vehicle, c.tick), (2, 0));
+        }
+    }
+
+    #[test]
+    fn a_go_without_expected_inputs_releases_at_once() {
+        let mut v = vehicle(Mode::Event, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+        );
+        // Instant 2: measured, still inside its box: no event, nothing but the acknowledgement.
+        let out = feed(&mut v, &[meas(2, 2, 0.02, 0.5), go(2, true, 0, 0)]);
+        assert_eq!(kinds(&out), ["D0/0"]);
+        // A Go that expects nothing decides on what the vehicle holds.
+        let out = feed(&mut v, &[go(4, false, 0, 0)]);
+        assert_eq!(kinds(&out), ["D0/0"]);
+    }
+
+    #[test]
+    fn event_mode_solves_only_on_events() {
+        let mut v = vehicle(Mode::Event, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+        );
+        let s = model().s;
+        // Just inside the box around the last report (x = 0, v = 0.5): no event.
+        let out = feed(&mut v, &[meas(2, 2, 0.9 * s.x, 0.5), go(2, true, 0, 0)]);
+        assert_eq!(kinds(&out), ["D0/0"]);
+        // On its edge: event 1 (own state), one QP, re-centred box.
+        let out = feed(&mut v, &[meas(2, 4, s.x, 0.5), go(4, true, 0, 0)]);
+        assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
+        assert_eq!(v.counters.events.own, 1);
+        // A new state of its leader is event 2.
+        let out = feed(
+            &mut v,
+            &[
+                index(6, 2, Some(1)),
+                leader_state(6, 2.0, 0.5),
+                meas(2, 6, s.x, 0.5),
+                go(6, true, 1, 1),
+            ],
+        );
+        assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
+        assert_eq!(v.counters.events.leader, 1);
+        assert_eq!(v.counters.events.relation, 1, "the leader changed");
+        assert_eq!(v.counters.qp_solved, 3);
+    }
+
+    #[test]
+    fn time_driven_solves_at_every_delta_instant_and_only_there() {
+        let mut v = vehicle(Mode::Time, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+        );
+        let qp_every = model().timebase.qp_every;
+        assert_eq!(qp_every, 3);
+        // Sensing every 2 ticks, QPs every 3: tick 2 is not a QP instant, tick 3 is.
+        let out = feed(&mut v, &[meas(2, 2, 0.01, 0.5), go(2, true, 0, 0)]);
+        assert_eq!(kinds(&out), ["D0/0"]);
+        let out = feed(&mut v, &[go(3, false, 0, 0)]);
+        assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
+    }
+
+    #[test]
+    fn realtime_takes_every_queued_input_then_decides_once() {
+        let mut v = vehicle(Mode::Event, Clock::Realtime);
+        for m in [
+            index(0, 2, Some(1)),
+            meas(2, 0, 0.0, 0.5),
+            leader_state(0, 2.0, 0.5),
+        ] {
+            assert!(
+                v.handle(&m, Some(5)).unwrap().is_empty(),
+                "realtime waits for idle"
+            );
+        }
+        assert_eq!(kinds(&v.on_idle()), ["C", "R"]);
+        assert_eq!(v.counters.qp_solved, 1);
+        // Nothing new: idle again decides nothing.
+        assert!(v.on_idle().is_empty());
+        // Two updates of the leader in one batch: one QP.
+        v.handle(&leader_state(2, 2.1, 0.5), None).unwrap();
+        v.handle(&leader_state(4, 2.2, 0.5), None).unwrap();
+        assert_eq!(kinds(&v.on_idle()), ["C", "R"]);
+        assert_eq!(v.counters.qp_solved, 2);
+    }
+
+    #[test]
+    fn a_command_carries_the_tick_of_the_own_measurement_it_answers() {
+        let mut v = vehicle(Mode::Event, Clock::Realtime);
+        v.handle(&index(0, 2, Some(1)), None).unwrap();
+        v.handle(&meas(2, 10, 0.0, 0.5), None).unwrap();
+        // The leader's report comes from a plant whose clock runs ahead (tick 40).
+        v.handle(&leader_state(40, 2.0, 0.5), None).unwrap();
+        let out = v.on_idle();
+        let Message::Command(c) = &out[0] else {
+            panic!("{out:?}")
+        };
+        assert_eq!(c.tick, 10);
+    }
+
+    #[test]
+    fn inputs_it_cannot_use_are_refused_with_the_reason() {
+        let mut v = vehicle(Mode::Event, Clock::Lockstep);
+        feed(&mut v, &[index(4, 1, None), meas(2, 4, 0.0, 0.5)]);
+        let r = |v: &mut Vehicle, m: Message| v.handle(&m, None).unwrap_err();
+        assert_eq!(r(&mut v, meas(3, 6, 0.0, 0.5)), Rejection::NotMine(3));
+        assert_eq!(r(&mut v, meas(2, 2, 0.0, 0.5)), Rejection::Stale);
+        assert_eq!(r(&mut v, meas(2, 4, 0.0, 0.5)), Rejection::Stale);
+        // Vehicle 1 is not its leader (it has none yet).
+        assert_eq!(
+            r(&mut v, leader_state(4, 2.0, 0.5)),
+            Rejection::NotANeighbour(1)
+        );
+        // Strictly older only: a second index update of the same instant is taken.
+        assert_eq!(r(&mut v, index(2, 1, None)), Rejection::Stale);
+        assert!(v.handle(&index(4, 1, None), None).is_ok());
+        let command = Message::Command(Command {
+            vehicle: 2,
+            tick: 4,
+            u: 0.0,
+            stamp_us: 0,
+        });
+        assert_eq!(r(&mut v, command).reason(), "unexpected_kind");
+    }
+
+    #[test]
+    fn dropped_from_the_queue_it_is_done() {
+        let mut v = vehicle(Mode::Event, Clock::Realtime);
+        v.handle(&index(0, 1, None), None).unwrap();
+        assert!(!v.is_done());
+        v.handle(&index(30, -1, None), None).unwrap();
+        assert!(v.is_done());
+        let f = v.figures();
+        assert_eq!(f.id, 2);
+    }
+
+    #[test]
+    fn lockstep_dropped_it_acknowledges_that_instant_then_is_done() {
+        let mut v = vehicle(Mode::Event, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+        );
+        // Dropped at instant 30, whose measurement is still on its way: not done yet.
+        assert!(feed(&mut v, &[index(30, -1, None)]).is_empty());
+        assert!(!v.is_done());
+        let out = feed(&mut v, &[go(30, true, 0, 1), meas(2, 30, 4.0, 0.5)]);
+        assert_eq!(kinds(&out), ["D0/0"], "it decides nothing");
+        assert!(v.is_done());
+    }
+
+    #[test]
+    fn past_the_merging_point_it_reports_but_never_commands() {
+        let mut v = vehicle(Mode::Event, Clock::Realtime);
+        v.handle(&index(0, 1, None), None).unwrap();
+        v.handle(&meas(2, 0, 0.0, 0.5), None).unwrap();
+        assert_eq!(kinds(&v.on_idle()), ["C", "R"]);
+        let mut crossed = meas(2, 2, 3.5, 0.5);
+        if let Message::Measurement(m) = &mut crossed {
+            m.departed = true;
+        }
+        v.handle(&crossed, None).unwrap();
+        // Left its box (x moved 3.5 m): it reports, so followers see it, but solves nothing.
+        assert_eq!(kinds(&v.on_idle()), ["R"]);
+        assert_eq!(v.counters.qp_solved, 1);
     }
 }
