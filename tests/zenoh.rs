@@ -205,16 +205,16 @@ async fn an_independent_subscriber_counts_what_the_runs_report_and_runs_do_not_m
     .await
     .unwrap();
     assert!(sa.success() && sb.success());
-    tokio::time::sleep(Duration::from_millis(500)).await;
-
-    let seen = seen.lock().unwrap().clone();
-    let runs: Vec<String> = seen
-        .keys()
-        .map(|(r, _)| r.clone())
-        .collect::<std::collections::BTreeSet<_>>()
-        .into_iter()
-        .collect();
-    assert_eq!(runs.len(), 2, "two namespaces expected: {runs:?}");
+    const CHANNELS: [&str; 6] = [
+        "measurement",
+        "command",
+        "state",
+        "neighbour",
+        "index",
+        "sync",
+    ];
+    // (run id, channel) -> what the run's own report says it sent.
+    let mut expected: BTreeMap<(String, String), u64> = BTreeMap::new();
     for (dir, name) in [(&a, "lab-5-robots.toml"), (&b, "lab-5-robots-order2.toml")] {
         let r = report(dir);
         // Each run's report is exactly the simulator's: the other run never leaked in.
@@ -223,29 +223,42 @@ async fn an_independent_subscriber_counts_what_the_runs_report_and_runs_do_not_m
             comparable(sim_report(name, Mode::Event))
         );
         let prefix = format!("{}-event-", r["scenario"].as_str().unwrap());
-        let id = runs
-            .iter()
-            .find(|id| id.starts_with(&prefix))
+        let id = seen
+            .lock()
             .unwrap()
-            .clone();
-        for channel in [
-            "measurement",
-            "command",
-            "state",
-            "neighbour",
-            "index",
-            "sync",
-        ] {
-            let counted = seen
-                .get(&(id.clone(), channel.to_string()))
-                .copied()
-                .unwrap_or(0);
+            .keys()
+            .map(|(run, _)| run.clone())
+            .find(|run| run.starts_with(&prefix))
+            .unwrap_or_else(|| panic!("the subscriber never saw run {prefix}*"));
+        for channel in CHANNELS {
             let sent = r["messages"][channel]["sent"].as_u64().unwrap();
-            assert_eq!(
-                counted, sent,
-                "{name} {channel}: subscriber saw {counted}, report says {sent}"
-            );
+            expected.insert((id.clone(), channel.to_string()), sent);
         }
+    }
+    // The subscriber's callback may still be working through the last samples: wait (bounded)
+    // until it has seen at least what the reports say, then require exact equality.
+    let t0 = Instant::now();
+    let counted = loop {
+        let now = seen.lock().unwrap().clone();
+        let behind = expected
+            .iter()
+            .any(|(k, sent)| now.get(k).copied().unwrap_or(0) < *sent);
+        if !behind || t0.elapsed() > Duration::from_secs(10) {
+            break now;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let runs: std::collections::BTreeSet<&String> = counted.keys().map(|(r, _)| r).collect();
+    assert_eq!(runs.len(), 2, "two namespaces expected: {runs:?}");
+    for ((run, channel), sent) in &expected {
+        let got = counted
+            .get(&(run.clone(), channel.clone()))
+            .copied()
+            .unwrap_or(0);
+        assert_eq!(
+            got, *sent,
+            "{run} {channel}: subscriber saw {got}, report says {sent}"
+        );
     }
     session.close().await.unwrap();
 }
@@ -272,13 +285,57 @@ fn pids_of(needle: &str, role_and_id: &str) -> Vec<String> {
         .collect()
 }
 
-#[test]
-fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
+/// Subscribes to `key` on `session`; the returned flag is set by the first sample whose key
+/// and payload pass `want`.
+async fn first_sample(
+    session: &zenoh::Session,
+    key: &str,
+    want: impl Fn(&str, &[u8]) -> bool + Send + Sync + 'static,
+) -> (Arc<Mutex<Option<String>>>, zenoh::pubsub::Subscriber<()>) {
+    let seen: Arc<Mutex<Option<String>>> = Arc::default();
+    let sink = seen.clone();
+    let sub = session
+        .declare_subscriber(key)
+        .callback(move |sample| {
+            let k = sample.key_expr().as_str();
+            let mut slot = sink.lock().unwrap();
+            if slot.is_none() && want(k, &sample.payload().to_bytes()) {
+                *slot = Some(k.to_string());
+            }
+        })
+        .await
+        .unwrap();
+    (seen, sub)
+}
+
+/// Waits (at most `limit`) until `flag` holds a value; returns it.
+async fn wait_until(flag: &Mutex<Option<String>>, limit: Duration, what: &str) -> String {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = flag.lock().unwrap().clone() {
+            return v;
+        }
+        assert!(t0.elapsed() < limit, "{what}: not seen within {limit:?}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
+    use mergebed_protocol::wire::Message;
+    let port = free_port();
+    let session = test_router(port).await;
+    // Kill vehicle 3 two seconds after its entry (t = 3 s), cruising: killed at entry, its body
+    // would hold the braking command of its entry merge forever and stop in the zone, and the
+    // vehicles behind it with it (what a dead robot does; detecting that is the fault work).
+    let (entered, _sub) = first_sample(&session, "mergebed/*/measurement/3", |_, bytes| {
+        matches!(mergebed_protocol::wire::decode(bytes), Ok(Message::Measurement(m)) if m.t >= 5.0)
+    })
+    .await;
     let dir = temp_dir("kill");
     let needle = dir.display().to_string();
-    let child = start_realtime(&dir, 2, "--listen", &endpoint(free_port()));
-    // Vehicle 3 arrives at t = 3 s, i.e. 1.5 s of wall time at speed 2; kill it just after.
-    std::thread::sleep(Duration::from_millis(2500));
+    let child = start_realtime(&dir, 2, "--connect", &endpoint(port));
+    wait_until(&entered, Duration::from_secs(60), "vehicle 3 at t = 5 s").await;
     let pids = pids_of(&needle, "--id 3");
     assert_eq!(pids.len(), 1, "vehicle 3's process: {pids:?}");
     assert!(Command::new("kill")
@@ -286,7 +343,9 @@ fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
         .status()
         .unwrap()
         .success());
-    let status = wait(child, Duration::from_secs(120));
+    let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(120)))
+        .await
+        .unwrap();
     assert!(status.success());
     let r = report(&dir);
     assert_eq!(r["lost_vehicles"], serde_json::json!([3]));
@@ -297,23 +356,28 @@ fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
         .unwrap()
         .contains("Lost vehicle processes: [3]"));
     assert_nothing_left(&needle);
+    session.close().await.unwrap();
 }
 
-#[test]
-fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
+    let port = free_port();
+    let session = test_router(port).await;
+    // Interrupt once a vehicle has decided something (so there is something to keep).
+    let (decided, _sub) = first_sample(&session, "mergebed/*/command/**", |_, _| true).await;
     let dir = temp_dir("ctrlc");
     let needle = dir.display().to_string();
-    let child = start_realtime(&dir, 1, "--listen", &endpoint(free_port()));
-    // Long enough for the run to assemble and start even on a busy machine; the run itself
-    // lasts 13 s of wall time, so it is still far from done.
-    std::thread::sleep(Duration::from_millis(5000));
+    let child = start_realtime(&dir, 1, "--connect", &endpoint(port));
+    wait_until(&decided, Duration::from_secs(60), "a first command").await;
     let pid = child.id().to_string();
     assert!(Command::new("kill")
         .args(["-INT", &pid])
         .status()
         .unwrap()
         .success());
-    let status = wait(child, Duration::from_secs(60));
+    let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(60)))
+        .await
+        .unwrap();
     assert!(!status.success(), "an interrupted run exits non-zero");
     let r = report(&dir);
     assert_eq!(r["interrupted"], true);
@@ -321,9 +385,11 @@ fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
         r["qp_solved"].as_u64().unwrap() > 0,
         "what was measured is kept"
     );
+    // The run lasts 13 s of wall time at speed 1: it was far from done.
     assert!(r["completed"].as_u64().unwrap() < 5);
-    std::thread::sleep(Duration::from_millis(300));
+    // The launcher waited for its children: none is left once it has exited.
     assert_nothing_left(&needle);
+    session.close().await.unwrap();
 }
 
 /// Junk on a run's keys is dropped and counted, never a crash.
@@ -332,32 +398,17 @@ async fn malformed_payloads_are_rejected_and_counted() {
     use mergebed_protocol::wire::{encode, Command as Cmd, Measurement, Message};
     let port = free_port();
     let session = test_router(port).await;
-    let root: Arc<Mutex<Option<String>>> = Arc::default();
-    let found = root.clone();
-    let _sub = session
-        .declare_subscriber("mergebed/*/measurement/**")
-        .callback(move |s| {
-            let mut r = found.lock().unwrap();
-            if r.is_none() {
-                let parts: Vec<&str> = s.key_expr().as_str().split('/').collect();
-                *r = Some(format!("{}/{}", parts[0], parts[1]));
-            }
-        })
-        .await
-        .unwrap();
+    // The run has started, and vehicle 1 holds a measurement of its own, once a measurement of
+    // vehicle 1 at tick 2 or later is on the network.
+    let (seen, _sub) = first_sample(&session, "mergebed/*/measurement/1", |_, bytes| {
+        matches!(mergebed_protocol::wire::decode(bytes), Ok(Message::Measurement(m)) if m.tick >= 2)
+    })
+    .await;
     let dir = temp_dir("junk");
     let child = start_realtime(&dir, 2, "--connect", &endpoint(port));
-    let t0 = Instant::now();
-    let root = loop {
-        if let Some(r) = root.lock().unwrap().clone() {
-            break r;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "the run never started"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    };
+    let key = wait_until(&seen, Duration::from_secs(60), "the run's start").await;
+    let parts: Vec<&str> = key.split('/').collect();
+    let root = format!("{}/{}", parts[0], parts[1]);
     let mut wrong_version = encode(&Message::Command(Cmd {
         vehicle: 1,
         tick: 0,
@@ -394,7 +445,6 @@ async fn malformed_payloads_are_rejected_and_counted() {
         (format!("{root}/neighbour/3"), vec![0xff; 64]),
         (format!("{root}/index/4"), vec![]),
     ];
-    tokio::time::sleep(Duration::from_millis(700)).await;
     for (key, bytes) in &junk {
         session.put(key.clone(), bytes.clone()).await.unwrap();
     }
@@ -443,4 +493,29 @@ fn a_run_over_a_unix_socket_equals_sim_too() {
         comparable(report(&dir.join("out"))),
         comparable(sim_report("lab-2-robots.toml", Mode::Event))
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_launcher_killed_by_sigkill_leaves_no_process_behind() {
+    let port = free_port();
+    let session = test_router(port).await;
+    let (started, _sub) = first_sample(&session, "mergebed/*/measurement/**", |_, _| true).await;
+    let dir = temp_dir("sigkill");
+    let needle = dir.display().to_string();
+    let mut child = start_realtime(&dir, 1, "--connect", &endpoint(port));
+    wait_until(&started, Duration::from_secs(60), "the run's start").await;
+    assert_eq!(
+        leftovers(&needle).len(),
+        8,
+        "the launcher and its 7 children"
+    );
+    child.kill().unwrap(); // SIGKILL: the launcher cannot forward anything.
+    child.wait().unwrap();
+    // Each child is told by the kernel that its parent died, and stops.
+    let t0 = Instant::now();
+    while !leftovers(&needle).is_empty() && t0.elapsed() < Duration::from_secs(20) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_nothing_left(&needle);
+    session.close().await.unwrap();
 }

@@ -1,4 +1,4 @@
-//! The CBF rows b1..b4 and the soft CLF row of the OCBF QP (reference.md).
+//! The CBF rows b1..b4 and the soft CLF row of the OCBF QP (docs/model.md, "CBF and CLF rows").
 //!
 //! Every CBF condition has the shape L_f b + L_g b u + gamma(b) >= 0 with a linear class-K
 //! gamma(b) = k b. [`CbfRow`] keeps the three terms apart because the event-triggered QP replaces

@@ -71,7 +71,7 @@ impl Model {
     /// So between two events the *true* state can be off the box centre by s (the event
     /// threshold), plus the noise bound (the centre itself was measured), plus what the state can
     /// move in one sensing period before the sample that shows the event (the sampling caveat of
-    /// reference.md: at 30 Hz and |u| = 2 the speed moves 0.067 m/s per sample). Guarding this
+    /// docs/model.md: at 30 Hz and |u| = 2 the speed moves 0.067 m/s per sample). Guarding this
     /// wider box keeps the theorem's guarantee on the true state, at the price of some
     /// conservativeness.
     pub fn guard_box(&self) -> XV {

@@ -1,4 +1,4 @@
-//! The unconstrained optimal reference (reference.md, "Objective and the reference u_ref").
+//! The unconstrained optimal reference (docs/model.md, "The reference u_ref").
 //!
 //! For min beta (t_m - t_0) + integral u^2/2 with x(t_0) = 0, v(t_0) = v_0, x(t_m) = L and free
 //! terminal speed and time, the extremal is u*(t) = a t + b with, for tau = t_m - t_0,

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::ops::Deref;
 
-/// How the event-triggered QP takes its worst cases over the box (reference.md).
+/// How the event-triggered QP takes its worst cases over the box (docs/model.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Minima {
     /// The paper's form: min of L_f b and min of gamma(b) taken separately.

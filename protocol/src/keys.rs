@@ -58,31 +58,6 @@ impl fmt::Display for Channel {
     }
 }
 
-/// Who a message is for: one vehicle, the coordinator, the plants, or everyone.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub enum Destination {
-    Vehicle(VehicleId),
-    Coordinator,
-    Plants,
-    All,
-}
-
-/// Where a message goes, from its content alone.
-pub fn destination(message: &Message) -> Destination {
-    match message {
-        // A measurement is for its vehicle; the coordinator listens to the same key.
-        Message::Measurement(m) => Destination::Vehicle(m.vehicle),
-        Message::Command(_) => Destination::Plants,
-        Message::StateReport(_) => Destination::Coordinator,
-        Message::NeighbourUpdate(n) => Destination::Vehicle(n.to),
-        Message::Index(i) => Destination::Vehicle(i.vehicle),
-        Message::Sync(Sync::Instant { .. } | Sync::Decided { .. }) => Destination::Coordinator,
-        Message::Sync(Sync::Go { vehicle, .. }) => Destination::Vehicle(*vehicle),
-        Message::Sync(Sync::Done { .. }) => Destination::Plants,
-        Message::Sync(Sync::End { .. }) => Destination::All,
-    }
-}
-
 /// A process of a run, as its liveliness token and figures key name it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub enum Member {

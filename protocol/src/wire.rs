@@ -333,10 +333,184 @@ mod tests {
         let mut b = encode(&samples()[1]);
         b[18..26].copy_from_slice(&f64::NAN.to_le_bytes());
         assert!(matches!(decode(&b), Err(DecodeError::Malformed(_))));
-        // Garbage never panics.
-        for n in 0..200u8 {
-            let junk: Vec<u8> = (0..n).map(|i| i.wrapping_mul(37).wrapping_add(n)).collect();
-            let _ = decode(&junk);
+    }
+
+    use proptest::prelude::*;
+
+    fn finite() -> impl Strategy<Value = f64> {
+        -1e6f64..1e6
+    }
+
+    fn any_message() -> impl Strategy<Value = Message> {
+        let road = prop_oneof![Just(Road::Main), Just(Road::Merge)];
+        let neighbour = prop_oneof![Just(Neighbour::Leader), Just(Neighbour::Merge)];
+        prop_oneof![
+            (
+                any::<u32>(),
+                road,
+                any::<u64>(),
+                finite(),
+                finite(),
+                finite(),
+                any::<bool>(),
+                any::<u64>()
+            )
+                .prop_map(|(vehicle, road, tick, t, x, v, departed, stamp_us)| {
+                    Message::Measurement(Measurement {
+                        vehicle,
+                        road,
+                        tick,
+                        t,
+                        x,
+                        v,
+                        departed,
+                        stamp_us,
+                    })
+                }),
+            (any::<u32>(), any::<u64>(), finite(), any::<u64>()).prop_map(
+                |(vehicle, tick, u, stamp_us)| {
+                    Message::Command(Command {
+                        vehicle,
+                        tick,
+                        u,
+                        stamp_us,
+                    })
+                }
+            ),
+            (any::<u32>(), any::<u64>(), finite(), finite(), finite()).prop_map(
+                |(vehicle, tick, t, x, v)| {
+                    Message::StateReport(StateReport {
+                        vehicle,
+                        tick,
+                        t,
+                        x,
+                        v,
+                    })
+                }
+            ),
+            (
+                any::<u32>(),
+                any::<u32>(),
+                neighbour,
+                any::<u64>(),
+                finite(),
+                finite(),
+                finite()
+            )
+                .prop_map(|(to, about, neighbour, tick, t, x, v)| {
+                    Message::NeighbourUpdate(NeighbourUpdate {
+                        to,
+                        about,
+                        neighbour,
+                        tick,
+                        t,
+                        x,
+                        v,
+                    })
+                }),
+            (
+                any::<u32>(),
+                any::<u64>(),
+                any::<i32>(),
+                any::<Option<u32>>(),
+                any::<Option<u32>>()
+            )
+                .prop_map(|(vehicle, tick, index, leader, merge)| {
+                    Message::Index(IndexUpdate {
+                        vehicle,
+                        tick,
+                        index,
+                        leader,
+                        merge,
+                    })
+                }),
+            (
+                any::<u32>(),
+                any::<u64>(),
+                proptest::collection::vec(any::<u32>(), 0..8),
+                any::<bool>()
+            )
+                .prop_map(|(plant, tick, measured, finished)| {
+                    Message::Sync(Sync::Instant {
+                        plant,
+                        tick,
+                        measured,
+                        finished,
+                    })
+                }),
+            (
+                any::<u64>(),
+                proptest::collection::vec((any::<u32>(), any::<u32>()), 0..8)
+            )
+                .prop_map(|(tick, commands)| Message::Sync(Sync::Done { tick, commands })),
+            any::<u64>().prop_map(|tick| Message::Sync(Sync::End { tick })),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(2000))]
+
+        /// Any bytes: decoding never panics, and a refusal always names the right reason, checked
+        /// against the header independently of the decoder.
+        #[test]
+        fn junk_is_refused_with_the_reason_its_header_gives(
+            bytes in proptest::collection::vec(any::<u8>(), 0..80),
+            version_ok in any::<bool>(),
+            kind in 0u32..9,
+        ) {
+            let mut bytes = bytes;
+            if version_ok && bytes.len() >= 6 {
+                bytes[0..2].copy_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+                bytes[2..6].copy_from_slice(&kind.to_le_bytes());
+            }
+            match decode(&bytes) {
+                Err(DecodeError::TooShort(n)) => prop_assert!(n < 6 && n == bytes.len()),
+                Err(DecodeError::UnknownVersion(v)) => {
+                    prop_assert!(bytes.len() >= 6);
+                    prop_assert_eq!(v, u16::from_le_bytes([bytes[0], bytes[1]]));
+                    prop_assert_ne!(v, PROTOCOL_VERSION);
+                }
+                Err(DecodeError::UnknownKind(k)) => {
+                    prop_assert_eq!(u16::from_le_bytes([bytes[0], bytes[1]]), PROTOCOL_VERSION);
+                    prop_assert_eq!(k, u32::from_le_bytes([bytes[2], bytes[3], bytes[4], bytes[5]]));
+                    prop_assert!(k >= KINDS);
+                }
+                Err(DecodeError::Malformed(_)) | Err(DecodeError::TrailingBytes(_)) => {
+                    prop_assert!(bytes.len() >= 6);
+                    prop_assert_eq!(u16::from_le_bytes([bytes[0], bytes[1]]), PROTOCOL_VERSION);
+                    prop_assert!(u32::from_le_bytes([bytes[2], bytes[3], bytes[4], bytes[5]]) < KINDS);
+                }
+                // What decodes is canonical: it encodes back to the same bytes.
+                Ok(m) => prop_assert_eq!(encode(&m), bytes),
+            }
+        }
+
+        /// Every message round-trips, and each way of damaging it is refused for that reason.
+        #[test]
+        fn damaged_messages_are_refused_for_the_damage_done(
+            m in any_message(),
+            cut in 1usize..40,
+            extra in 1usize..5,
+            version in 2u16..,
+            kind in KINDS..,
+        ) {
+            let bytes = encode(&m);
+            prop_assert_eq!(&decode(&bytes).unwrap(), &m);
+            let short = &bytes[..bytes.len().saturating_sub(cut)];
+            match decode(short) {
+                Err(DecodeError::TooShort(n)) => prop_assert!(n < 6),
+                Err(DecodeError::Malformed(_)) => prop_assert!(short.len() >= 6),
+                other => prop_assert!(false, "a cut message decoded: {:?}", other),
+            }
+            let mut long = bytes.clone();
+            long.extend(std::iter::repeat_n(0u8, extra));
+            prop_assert_eq!(decode(&long), Err(DecodeError::TrailingBytes(extra)));
+            let mut other_version = bytes.clone();
+            other_version[0..2].copy_from_slice(&version.to_le_bytes());
+            prop_assert_eq!(decode(&other_version), Err(DecodeError::UnknownVersion(version)));
+            let mut other_kind = bytes.clone();
+            other_kind[2..6].copy_from_slice(&kind.to_le_bytes());
+            prop_assert_eq!(decode(&other_kind), Err(DecodeError::UnknownKind(kind)));
         }
     }
 }

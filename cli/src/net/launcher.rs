@@ -161,6 +161,18 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 Stdio::inherit()
             })
             .kill_on_drop(true);
+        // If the launcher itself dies (even by SIGKILL), its children are told to stop (SIGTERM:
+        // they write what they measured and exit) instead of running on as orphans.
+        // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
+        // lock is touched between fork and exec.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
         cmd.spawn()
             .map_err(|e| format!("cannot start the {role} process: {e}"))
     };
