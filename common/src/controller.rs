@@ -89,14 +89,11 @@ pub fn event_input(
     m: &Model,
     merge_rows: MergeRows,
 ) -> QpInput {
-    let half = m.guard_box();
-    let own = StateBox::own(me, half, m);
+    let own = StateBox::own(me, m.guard_box(), m);
     let mut rows = [None; 5];
-    rows[ROW_REAR] = nb
-        .leader
-        .map(|p| rear_bound(&own, &StateBox::around(p, half, m), m));
+    rows[ROW_REAR] = nb.leader.map(|p| rear_bound(&own, &m.guarded_box(p), m));
     if let Some(c) = nb.merge {
-        let bound = merge_bound(&own, &StateBox::around(c, half, m), m);
+        let bound = merge_bound(&own, &m.guarded_box(c), m);
         match merge_rows {
             MergeRows::Sign(nonnegative) => rows[ROW_MERGE] = Some(bound.row_for_sign(nonnegative)),
             MergeRows::Both => {
@@ -193,12 +190,19 @@ mod tests {
         m
     }
 
+    fn paper_cascade(mut m: Model) -> Model {
+        m.cascade = crate::scenario::Cascade::Paper;
+        m.guard_margin = crate::scenario::XV { x: 0.0, v: 0.0 };
+        m
+    }
+
     fn in_box(c: State, f: (f64, f64), m: &Model, own: bool) -> State {
         let h = m.guard_box();
+        // A neighbour anywhere in the region the follower guards for it.
         let b = if own {
             StateBox::own(c, h, m)
         } else {
-            StateBox::around(c, h, m)
+            m.guarded_box(c)
         };
         State::new(
             b.x.lo + f.0 * (b.x.hi - b.x.lo),
@@ -210,6 +214,8 @@ mod tests {
         #![proptest_config(ProptestConfig::with_cases(1500))]
         /// The paper's theorem: for any states in the boxes around x_i(t_k), x_ip(t_k),
         /// x_ic(t_k) that lie in the safe set, the event QP's u satisfies the original CBF rows.
+        /// The neighbours' boxes are those the follower guards (announced, or extended below
+        /// by the guard margin under cascade-free triggering).
         #[test]
         fn event_qp_control_satisfies_original_rows_anywhere_in_the_boxes(
             xi in 0.0f64..3.0, vi in 0.0f64..1.0,
@@ -218,8 +224,10 @@ mod tests {
             u_ref in -2.0f64..2.0, v_ref in 0.0f64..1.0,
             fr in proptest::array::uniform6(0.0f64..=1.0),
             joint in proptest::bool::ANY,
+            paper in proptest::bool::ANY,
         ) {
             let m = model(if joint { Minima::Joint } else { Minima::ComponentWise });
+            let m = if paper { paper_cascade(m) } else { m };
             let me = State::new(xi, vi);
             let nb = Neighbours {
                 leader: Some(State::new(xi + dp, vp)),

@@ -1,6 +1,8 @@
 //! The numbers the control math uses, derived once from a validated [`Scenario`].
 
-use crate::scenario::{Minima, Scenario, XV};
+use crate::dynamics::State;
+use crate::event::StateBox;
+use crate::scenario::{Cascade, Minima, Scenario, XV};
 use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
 
@@ -23,6 +25,10 @@ pub struct Model {
     pub minima: Minima,
     /// Event box half-widths.
     pub s: XV,
+    /// When neighbour reports trigger a re-solve.
+    pub cascade: Cascade,
+    /// How far below a neighbour's announced box a follower guards (`guarded` only).
+    pub guard_margin: XV,
     /// Noise bounds.
     pub noise: XV,
     pub timebase: Timebase,
@@ -51,6 +57,14 @@ impl Model {
             beta: s.beta(),
             minima: s.control.minima,
             s: s.event.s,
+            cascade: s.event.cascade,
+            guard_margin: match s.event.cascade {
+                Cascade::Paper => XV { x: 0.0, v: 0.0 },
+                Cascade::Guarded => s.event.guard_margin.unwrap_or(XV {
+                    x: s.sensing.noise.x,
+                    v: s.event.s.v,
+                }),
+            },
             noise: s.sensing.noise,
             timebase,
             actuation_every: s
@@ -80,5 +94,127 @@ impl Model {
             x: self.s.x + self.noise.x + self.v_max * period,
             v: self.s.v + self.noise.v + self.u_max.max(-self.u_min) * period,
         }
+    }
+
+    /// The box a neighbour announces by reporting `report`: its true state stays inside until
+    /// its next report (its own event rule, with the margins of [`Model::guard_box`]).
+    pub fn announced_box(&self, report: State) -> StateBox {
+        StateBox::around(report, self.guard_box(), self)
+    }
+
+    /// The box a follower's event QP guards for a neighbour whose latest report is `report`:
+    /// the announced box, extended below by the guard margin (docs/model.md, "Cascade-free
+    /// triggering"). Only the lower corner of a neighbour's box enters the worst cases, as the
+    /// rear-end and merging rows grow with the neighbour's position and speed.
+    pub fn guarded_box(&self, report: State) -> StateBox {
+        let mut b = self.announced_box(report);
+        b.x.lo = (b.x.lo - self.guard_margin.x).max(0.0);
+        b.v.lo = (b.v.lo - self.guard_margin.v).max(0.0);
+        b
+    }
+
+    /// Does a neighbour's new report need a re-solve of a follower that guards `guarded`? Under
+    /// the paper's rule always; `guarded`: only when the announced box reaches below the
+    /// guarded lower corner, the only part of it the follower's constraint relies on.
+    pub fn needs_resolve(&self, guarded: &StateBox, report: State) -> bool {
+        match self.cascade {
+            Cascade::Paper => true,
+            Cascade::Guarded => {
+                let announced = self.announced_box(report);
+                announced.x.lo < guarded.x.lo || announced.v.lo < guarded.v.lo
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics;
+    use crate::event::left_box;
+    use crate::noise::NoiseSource;
+    use proptest::prelude::*;
+
+    fn model(name: &str) -> Model {
+        let text = match name {
+            "lab" => include_str!("../../scenarios/lab-5-robots.toml"),
+            _ => include_str!("../../scenarios/table1.toml"),
+        };
+        Model::from_scenario(&Scenario::from_toml(text).unwrap())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(400))]
+        /// The invariant of cascade-free triggering: a neighbour's true state never leaves the
+        /// region its follower guards. The neighbour drives with random piecewise-constant
+        /// controls and reports on its event rule (and at random other instants, as when its
+        /// own neighbours make it re-solve); the follower re-solves only when a report needs
+        /// it, and at random instants of its own. At every tick the neighbour's true position
+        /// and speed are above the guarded lower corner: the only part the follower's rear-end
+        /// and merging rows depend on.
+        #[test]
+        fn a_neighbour_stays_inside_what_its_follower_guards(
+            lab in any::<bool>(),
+            seed in any::<u64>(),
+            v0 in 0.0f64..1.0,
+            controls in proptest::collection::vec((-1.0f64..=1.0, 1usize..40), 1..30),
+            extra_reports in proptest::collection::vec(any::<bool>(), 64),
+            follower_solves in proptest::collection::vec(any::<bool>(), 64),
+        ) {
+            let m = model(if lab { "lab" } else { "table1" });
+            prop_assert_eq!(m.cascade, Cascade::Guarded);
+            let v0 = v0 * m.v_max;
+            let mut noise = NoiseSource::new(seed, 7, m.noise);
+            let mut truth = State::new(0.0, v0);
+            let mut reported = noise.measure(truth);
+            let mut guard = m.guarded_box(reported);
+            let mut tick = 0u64;
+            let mut k = 0usize;
+            for (u_frac, ticks) in controls {
+                let u = if u_frac >= 0.0 { u_frac * m.u_max } else { -u_frac * m.u_min };
+                for _ in 0..ticks {
+                    truth = dynamics::step(truth, u, m.timebase.dt, 0.0, m.v_max).state;
+                    tick += 1;
+                    if m.timebase.is_sensing(tick) {
+                        let measured = noise.measure(truth);
+                        k += 1;
+                        // The neighbour's event rule, or a re-solve for reasons of its own.
+                        if left_box(reported, measured, m.s) || extra_reports[k % 64] {
+                            reported = measured;
+                            if m.needs_resolve(&guard, reported) || follower_solves[k % 64] {
+                                guard = m.guarded_box(reported);
+                            }
+                        } else if follower_solves[(k * 7) % 64] {
+                            // The follower re-solves (an own event) with the latest report.
+                            guard = m.guarded_box(reported);
+                        }
+                    }
+                    prop_assert!(
+                        truth.x >= guard.x.lo - 1e-12 && truth.v >= guard.v.lo - 1e-12,
+                        "tick {}: true {:?} below the guarded corner ({}, {})",
+                        tick, truth, guard.x.lo, guard.v.lo
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_neighbour_that_speeds_up_or_moves_on_needs_no_resolve_one_that_slows_does() {
+        let m = model("lab");
+        let guard = m.guarded_box(State::new(1.0, 0.6));
+        assert!(!m.needs_resolve(&guard, State::new(1.3, 0.6)), "moved on");
+        assert!(!m.needs_resolve(&guard, State::new(1.0, 0.7)), "faster");
+        assert!(
+            !m.needs_resolve(&guard, State::new(1.0, 0.6 - 0.9 * m.s.v)),
+            "within the margin"
+        );
+        assert!(
+            m.needs_resolve(&guard, State::new(1.0, 0.6 - 1.1 * m.s.v)),
+            "slowed"
+        );
+        let mut paper = m.clone();
+        paper.cascade = Cascade::Paper;
+        assert!(paper.needs_resolve(&guard, State::new(1.3, 0.6)));
     }
 }

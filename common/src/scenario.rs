@@ -114,6 +114,26 @@ pub struct PlantSpec {
 pub struct EventSpec {
     /// Event box half-widths s = (s_x, s_v).
     pub s: XV,
+    /// When a neighbour's new report makes a follower re-solve (docs/model.md, "Cascade-free
+    /// triggering"). Default `guarded`.
+    #[serde(default)]
+    pub cascade: Cascade,
+    /// `guarded` only: how far below a neighbour's announced box a follower guards, so that a
+    /// neighbour's small drifts need no re-solve. Default x = the noise bound, v = s.v.
+    #[serde(default)]
+    pub guard_margin: Option<XV>,
+}
+
+/// Which neighbour reports trigger a follower's re-solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Cascade {
+    /// The paper's rule: every new report of the leader or the merge neighbour is an event.
+    Paper,
+    /// A report is an event only when the box the neighbour announces is not inside the region
+    /// the follower's current QP already guards.
+    #[default]
+    Guarded,
 }
 
 /// One explicitly listed arrival.
@@ -426,6 +446,16 @@ impl ScenarioSpec {
                     self.sensing.noise.x, self.event.s.x
                 ),
             ));
+        }
+        if let Some(g) = self.event.guard_margin {
+            non_negative("event.guard_margin.x", g.x)?;
+            non_negative("event.guard_margin.v", g.v)?;
+            if self.event.cascade == Cascade::Paper {
+                return Err(err(
+                    "event.guard_margin",
+                    "only applies with event.cascade = \"guarded\"",
+                ));
+            }
         }
         if self.event.s.v < self.sensing.noise.v {
             return Err(err(

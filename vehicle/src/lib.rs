@@ -8,11 +8,15 @@
 //!
 //! - Event-triggered mode: the QP is solved at entry, when its leader or merge neighbour
 //!   changes, when the own measured state leaves its box (event 1), and when a new state of the
-//!   leader (event 2) or of the merge neighbour (event 3) arrives. A new report from a neighbour
-//!   always means that neighbour re-centred its box (it reports exactly when it re-solves), so
-//!   the box this vehicle guarded for it is no longer the one the neighbour keeps itself in:
-//!   every update is an event. u is held between events. Each solve publishes the measured state
-//!   it used (V2I up) and the new command.
+//!   leader (event 2) or of the merge neighbour (event 3) needs it. A new report from a neighbour
+//!   means that neighbour re-centred its box (it reports exactly when it re-solves). Under the
+//!   paper's rule (`event.cascade = "paper"`) every such update is an event. Cascade-free
+//!   (`guarded`, the default): the QP guards each neighbour with its announced box extended
+//!   below by a margin, and an update is an event only when the newly announced box reaches
+//!   below what the current QP guards; otherwise the current u still keeps the constraint, and
+//!   re-solving would only start a chain of re-solves and reports down the followers.
+//!   u is held between events. Each solve publishes the measured state it used (V2I up) and the
+//!   new command.
 //! - Time-driven mode: the QP is solved at entry and at every Delta instant of the shared grid,
 //!   with the latest measurement and the latest neighbour reports; each solve publishes as above.
 //! - After crossing the merging point the vehicle no longer controls anything (the plant cruises
@@ -27,13 +31,14 @@
 
 use mergebed_common::controller::{decide_event, decide_time_driven, Neighbours, QpRecord};
 use mergebed_common::dynamics::State;
-use mergebed_common::event::left_box;
+use mergebed_common::event::{left_box, StateBox};
 use mergebed_common::model::Model;
 use mergebed_common::qp::{QpSolver, QpStatus};
 use mergebed_common::queue::Place;
 use mergebed_common::reference::Reference;
 use mergebed_common::report::EventCounts;
 use mergebed_common::role::{Now, Role};
+use mergebed_common::scenario::Cascade;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{
     Command, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
@@ -117,6 +122,10 @@ pub struct Vehicle {
     own: Option<Measurement>,
     leader: Option<(VehicleId, State)>,
     merge: Option<(VehicleId, State)>,
+    /// The boxes the current QP guards for the leader and the merge neighbour (`None`: that
+    /// neighbour was not guarded at the last solve).
+    leader_guard: Option<StateBox>,
+    merge_guard: Option<StateBox>,
     /// Own measured state at the last report (the event box centre).
     anchor: Option<State>,
     /// Tick of the measurement last reported.
@@ -155,6 +164,8 @@ impl Vehicle {
             own: None,
             leader: None,
             merge: None,
+            leader_guard: None,
+            merge_guard: None,
             anchor: None,
             reported_tick: None,
             last_qp_slot: None,
@@ -289,14 +300,20 @@ impl Vehicle {
         }
         let place = self.place.ok_or(Rejection::NotANeighbour(n.about))?;
         let state = State::new(n.x, n.v);
+        // Past the merging point nothing is controlled: a neighbour's news changes nothing
+        // under cascade-free triggering (the paper's rule still re-reports).
+        let needed = |guard: &Option<StateBox>, m: &Model, departed: bool| match m.cascade {
+            Cascade::Paper => true,
+            Cascade::Guarded => !departed && guard.is_none_or(|g| m.needs_resolve(&g, state)),
+        };
         match n.neighbour {
             Neighbour::Leader if place.leader == Some(n.about) => {
                 self.leader = Some((n.about, state));
-                self.triggers.leader = true;
+                self.triggers.leader |= needed(&self.leader_guard, &self.model, self.departed);
             }
             Neighbour::Merge if place.merge == Some(n.about) => {
                 self.merge = Some((n.about, state));
-                self.triggers.merge = true;
+                self.triggers.merge |= needed(&self.merge_guard, &self.model, self.departed);
             }
             _ => return Err(Rejection::NotANeighbour(n.about)),
         }
@@ -334,9 +351,11 @@ impl Vehicle {
         }
         if self.leader.is_some_and(|(id, _)| Some(id) != new.leader) {
             self.leader = None;
+            self.leader_guard = None;
         }
         if self.merge.is_some_and(|(id, _)| Some(id) != new.merge) {
             self.merge = None;
+            self.merge_guard = None;
         }
         self.place = Some(new);
         Ok(())
@@ -461,6 +480,9 @@ impl Vehicle {
     fn solve(&mut self, tick: Tick, m: Measurement, me: State, out: &mut Vec<Message>) {
         let reference = self.reference.expect("a measured vehicle has a reference");
         let model = &self.model;
+        // What this QP guards for each neighbour, until the next solve.
+        self.leader_guard = self.leader.map(|(_, s)| model.guarded_box(s));
+        self.merge_guard = self.merge.map(|(_, s)| model.guarded_box(s));
         let target = reference.target(m.t, (model.u_min, model.u_max), (model.v_min, model.v_max));
         let nb = self.neighbours();
         let decision = match self.mode {
@@ -730,11 +752,50 @@ mod tests {
         assert_eq!(v.counters.qp_solved, 1);
         // Nothing new: idle again decides nothing.
         assert!(v.on_idle().is_empty());
-        // Two updates of the leader in one batch: one QP.
-        v.handle(&leader_state(2, 2.1, 0.5), None).unwrap();
-        v.handle(&leader_state(4, 2.2, 0.5), None).unwrap();
+        // Two updates of a slowing leader in one batch: one QP.
+        v.handle(&leader_state(2, 2.1, 0.4), None).unwrap();
+        v.handle(&leader_state(4, 2.2, 0.3), None).unwrap();
         assert_eq!(kinds(&v.on_idle()), ["C", "R"]);
         assert_eq!(v.counters.qp_solved, 2);
+    }
+
+    #[test]
+    fn cascade_free_a_leader_moving_on_needs_no_resolve_under_the_papers_rule_it_does() {
+        for (cascade, solves) in [(Cascade::Guarded, 1), (Cascade::Paper, 2)] {
+            let mut m = model();
+            m.cascade = cascade;
+            m.guard_margin = match cascade {
+                Cascade::Paper => mergebed_common::scenario::XV { x: 0.0, v: 0.0 },
+                Cascade::Guarded => m.guard_margin,
+            };
+            let mut v = Vehicle::new(2, Mode::Event, Clock::Lockstep, m);
+            feed(
+                &mut v,
+                &[
+                    index(0, 2, Some(1)),
+                    leader_state(0, 2.0, 0.5),
+                    meas(2, 0, 0.0, 0.5),
+                    go(0, true, 1, 1),
+                ],
+            );
+            // The leader re-centred its box further on, at the same speed.
+            let out = feed(
+                &mut v,
+                &[
+                    leader_state(2, 2.3, 0.5),
+                    meas(2, 2, 0.01, 0.5),
+                    go(2, true, 1, 0),
+                ],
+            );
+            assert_eq!(
+                v.counters.qp_solved,
+                solves,
+                "{cascade:?}: {:?}",
+                kinds(&out)
+            );
+            // The first report of a neighbour always counts (nothing was guarded yet).
+            assert_eq!(v.counters.events.leader, solves, "{cascade:?}");
+        }
     }
 
     #[test]
