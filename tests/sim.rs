@@ -22,7 +22,7 @@ fn quick(mode: Mode) -> SimOptions {
 
 /// A CI-sized slice of the Table I scenario: 30 vehicles instead of 100.
 fn table1_small() -> Scenario {
-    load("table1.toml")
+    load("table1-sparse.toml")
         .with_overrides(&["arrivals.poisson.count=30".into()])
         .unwrap()
 }
@@ -245,7 +245,8 @@ fn bad_scenario_files_are_refused_naming_the_field() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/scenario.toml"));
 }
 
-/// The rows of a Markdown table, keyed by their first cell, each a map header -> cell.
+/// The rows of the first Markdown table in `table`, keyed by their first cell, each a map
+/// header -> cell.
 fn table_rows(table: &str) -> BTreeMap<String, BTreeMap<String, String>> {
     let cells = |line: &str| -> Vec<String> {
         line.trim()
@@ -254,7 +255,10 @@ fn table_rows(table: &str) -> BTreeMap<String, BTreeMap<String, String>> {
             .map(|c| c.trim().to_string())
             .collect()
     };
-    let mut lines = table.lines().filter(|l| l.trim_start().starts_with('|'));
+    let mut lines = table
+        .lines()
+        .skip_while(|l| !l.trim_start().starts_with('|'))
+        .take_while(|l| l.trim_start().starts_with('|'));
     let header = cells(lines.next().expect("a table header"));
     lines
         .skip(1) // the |---| line

@@ -8,8 +8,10 @@ use crate::truth::TruthMerger;
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::metrics::percentile;
 use mergebed_common::model::Model;
-use mergebed_common::report::{averages, EventCounts, PerVehicle, Report, SafetyFigures, Timing};
-use mergebed_common::safety::SafetySummary;
+use mergebed_common::report::{
+    averages, EventCounts, InsertionFigures, PerVehicle, Report, SafetyFigures, Timing,
+};
+use mergebed_common::safety::{SafetySummary, ViolationClass};
 use mergebed_common::scenario::Scenario;
 use mergebed_coordinator::CoordinatorCounters;
 use mergebed_plant::BodyFigures;
@@ -148,7 +150,19 @@ fn run_data(
     }
 }
 
+/// Sums counts keyed by name.
+fn merged<'a>(maps: impl Iterator<Item = &'a BTreeMap<String, u64>>) -> BTreeMap<String, u64> {
+    let mut out = BTreeMap::new();
+    for m in maps {
+        for (k, n) in m {
+            *out.entry(k.clone()).or_default() += n;
+        }
+    }
+    out
+}
+
 pub fn report(p: &RunParts) -> Report {
+    let timebase = Model::from_scenario(&p.scenario).timebase;
     let bodies: BTreeMap<VehicleId, &BodyFigures> =
         p.bodies.iter().map(|b| (b.vehicle, b)).collect();
     let default_counters = VehicleCounters::default();
@@ -169,6 +183,7 @@ pub fn report(p: &RunParts) -> Report {
                 vehicle: a.vehicle,
                 road: a.road,
                 t0: body.map_or(a.t, |b| b.t0),
+                insertion_delay_s: body.map_or(0.0, |b| (b.t0 - timebase.time(a.tick)).max(0.0)),
                 v0: a.v0,
                 t_cross,
                 travel_time: body.and_then(|b| b.t_cross.map(|tc| tc - b.t0)),
@@ -210,15 +225,32 @@ pub fn report(p: &RunParts) -> Report {
         fuel_avg,
         qp_solved: sum(|c| c.qp_solved),
         qp_infeasible: sum(|c| c.qp_infeasible),
+        qp_infeasible_by_constraint: merged(
+            p.vehicles.values().map(|c| &c.infeasible_by_constraint),
+        ),
+        qp_infeasible_by_phase: merged(p.vehicles.values().map(|c| &c.infeasible_by_phase)),
         qp_failed: sum(|c| c.qp_failed),
         qp_aux: sum(|c| c.qp_aux),
         events,
         messages: p.messages.clone(),
+        insertion: InsertionFigures {
+            delayed: per_vehicle
+                .iter()
+                .filter(|v| v.insertion_delay_s > 1e-9)
+                .count() as u64,
+            max_delay_s: per_vehicle
+                .iter()
+                .map(|v| v.insertion_delay_s)
+                .fold(0.0, f64::max),
+        },
         safety: SafetyFigures {
             min_b_rear: p.safety.min_b_rear,
             min_b_merge: p.safety.min_b_merge,
-            violations: p.safety.violations,
+            violations: p.safety.episodes.len() as u64,
+            violations_controller: p.safety.count(ViolationClass::Controller),
+            violations_unavoidable: p.safety.count(ViolationClass::Unavoidable),
             violation_samples: p.safety.violation_samples,
+            violating: p.safety.episodes.clone(),
         },
         lost_vehicles: p.coordinator.lost_vehicles.clone(),
         out_of_order_crossings: p.coordinator.out_of_order_crossings,

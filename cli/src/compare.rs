@@ -1,5 +1,7 @@
 //! `mergebed compare`: event-triggered against time-driven on the same arrivals and noise, for
-//! one or several alphas, tabulated like the paper's Table I.
+//! one scenario or a sweep of one of its fields (`--alpha LIST` is the sweep of
+//! `control.alpha`), tabulated like the paper's Table I, with where the infeasible QPs come from
+//! and how the violations divide between the controller and the traffic.
 
 use crate::bus::{self, SimOptions};
 use crate::output::RunData;
@@ -9,26 +11,64 @@ use mergebed_protocol::Mode;
 use serde_json::json;
 use std::fmt::Write as _;
 
-/// One alpha's pair of runs.
+/// One point of a sweep: the field's value and its pair of runs.
 pub struct Pair {
-    pub alpha: f64,
+    /// The swept value as given (`-` when nothing is swept).
+    pub value: String,
     pub event: RunData,
     pub time: RunData,
 }
 
-/// The scenario at each alpha (`--set control.alpha=..`), validated before anything runs.
-pub fn scenarios_for(base: &Scenario, alphas: &[f64]) -> Result<Vec<Scenario>, ScenarioError> {
-    if alphas.is_empty() {
-        return Ok(vec![base.clone()]);
-    }
-    alphas
-        .iter()
-        .map(|a| base.with_overrides(&[format!("control.alpha={a}")]))
-        .collect()
+/// A sweep of one scenario field: `KEY=V1,V2,...`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sweep {
+    pub key: String,
+    pub values: Vec<String>,
 }
 
-/// Runs every (alpha, mode) pair, two at a time (one per core).
-pub fn run(scenarios: &[Scenario], keep_traces: bool) -> Vec<Pair> {
+impl std::str::FromStr for Sweep {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Sweep, String> {
+        let (key, values) = s.split_once('=').ok_or_else(|| {
+            format!("a sweep is KEY=V1,V2,..., e.g. event.s.v=0.25,0.5; got `{s}`")
+        })?;
+        let values: Vec<String> = values
+            .split(',')
+            .map(|v| v.trim().to_string())
+            .filter(|v| !v.is_empty())
+            .collect();
+        if key.trim().is_empty() || values.is_empty() {
+            return Err(format!(
+                "a sweep needs a key and at least one value; got `{s}`"
+            ));
+        }
+        Ok(Sweep {
+            key: key.trim().to_string(),
+            values,
+        })
+    }
+}
+
+/// The scenario at each value of the sweep, validated before anything runs.
+pub fn scenarios_for(
+    base: &Scenario,
+    sweep: Option<&Sweep>,
+) -> Result<Vec<(String, Scenario)>, ScenarioError> {
+    match sweep {
+        None => Ok(vec![("-".to_string(), base.clone())]),
+        Some(sw) => sw
+            .values
+            .iter()
+            .map(|v| {
+                base.with_overrides(&[format!("{}={v}", sw.key)])
+                    .map(|s| (v.clone(), s))
+            })
+            .collect(),
+    }
+}
+
+/// Runs every (value, mode) pair, two at a time (one per core).
+pub fn run(scenarios: &[(String, Scenario)], keep_traces: bool) -> Vec<Pair> {
     let jobs: Vec<(usize, Mode)> = (0..scenarios.len())
         .flat_map(|i| [(i, Mode::Event), (i, Mode::Time)])
         .collect();
@@ -45,7 +85,7 @@ pub fn run(scenarios: &[Scenario], keep_traces: bool) -> Vec<Pair> {
                 let Some(&(i, mode)) = jobs.get(j) else { break };
                 let mut opts = SimOptions::new(mode);
                 opts.keep_traces = keep_traces;
-                let data = bus::run(&scenarios[i], &opts);
+                let data = bus::run(&scenarios[i].1, &opts);
                 slots.lock().expect("no panics while holding")[j] = Some(data);
             });
         }
@@ -53,8 +93,8 @@ pub fn run(scenarios: &[Scenario], keep_traces: bool) -> Vec<Pair> {
     let mut it = results.into_iter().map(|r| r.expect("every job ran"));
     scenarios
         .iter()
-        .map(|s| Pair {
-            alpha: s.alpha(),
+        .map(|(value, _)| Pair {
+            value: value.clone(),
             event: it.next().expect("event run"),
             time: it.next().expect("time run"),
         })
@@ -73,8 +113,36 @@ fn pct(a: u64, b: u64) -> String {
     }
 }
 
-/// The Table-I-shaped comparison (event-triggered / time-driven in every cell).
-pub fn table(pairs: &[Pair]) -> String {
+fn share(a: u64, b: u64) -> String {
+    if b == 0 {
+        "-".into()
+    } else {
+        format!("{:.2}%", 100.0 * a as f64 / b as f64)
+    }
+}
+
+/// `3 (1 + 2)`: all violations (controller + unavoidable).
+fn violations(r: &Report) -> String {
+    format!(
+        "{} ({} + {})",
+        r.safety.violations, r.safety.violations_controller, r.safety.violations_unavoidable
+    )
+}
+
+/// `merge 9, rear+speed 1`.
+fn breakdown(map: &std::collections::BTreeMap<String, u64>) -> String {
+    if map.is_empty() {
+        return "-".into();
+    }
+    map.iter()
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The Table-I-shaped comparison (event-triggered / time-driven in every cell), then where the
+/// infeasible QPs come from, then what event-triggered control did on this traffic.
+pub fn table(key: &str, pairs: &[Pair]) -> String {
     let mut s = String::new();
     if let Some(p) = pairs.first() {
         let r = &p.event.report;
@@ -84,14 +152,14 @@ pub fn table(pairs: &[Pair]) -> String {
             r.scenario, r.seed, r.vehicles
         );
     }
-    let _ = writeln!(s, "| alpha | completed | travel time (s) | avg u^2/2 | fuel (mL) | QPs solved | infeasible QPs | true violations | min b1 / min b2 (m) | V2I messages sent |");
+    let _ = writeln!(s, "| {key} | completed | travel time (s) | avg u^2/2 | fuel (mL) | QPs solved | infeasible QPs (share) | true violations (controller + unavoidable) | min b1 / min b2 (m) | V2I messages sent |");
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
     for p in pairs {
         let (e, t): (&Report, &Report) = (&p.event.report, &p.time.report);
         let _ = writeln!(
             s,
-            "| {} | {} / {} | {} / {} | {} / {} | {} / {} | {} ({}) / {} | {} / {} | {} / {} | {} , {} / {} , {} | {} ({}) / {} |",
-            p.alpha,
+            "| {} | {} / {} | {} / {} | {} / {} | {} / {} | {} ({}) / {} | {} ({}) / {} ({}) | {} / {} | {} , {} / {} , {} | {} ({}) / {} |",
+            p.value,
             e.completed,
             t.completed,
             f(e.travel_time_avg, 2),
@@ -104,9 +172,11 @@ pub fn table(pairs: &[Pair]) -> String {
             pct(e.qp_solved, t.qp_solved),
             t.qp_solved,
             e.qp_infeasible,
+            share(e.qp_infeasible, e.qp_solved),
             t.qp_infeasible,
-            e.safety.violations,
-            t.safety.violations,
+            share(t.qp_infeasible, t.qp_solved),
+            violations(e),
+            violations(t),
             f(e.safety.min_b_rear, 3),
             f(e.safety.min_b_merge, 3),
             f(t.safety.min_b_rear, 3),
@@ -118,25 +188,82 @@ pub fn table(pairs: &[Pair]) -> String {
     }
     let _ = writeln!(
         s,
-        "\nV2I messages: commands + state reports + neighbour updates + index updates (measurements and lockstep sync not counted).\nAuxiliary sign-of-u QPs (event-triggered only, not in \"QPs solved\"): {}.",
+        "\n## Where the infeasible QPs come from\n\n| {key} | mode | by constraint | first second after entry / later |\n|---|---|---|---|"
+    );
+    for p in pairs {
+        for (name, r) in [("event", &p.event.report), ("time", &p.time.report)] {
+            let phase = |k: &str| r.qp_infeasible_by_phase.get(k).copied().unwrap_or(0);
+            let _ = writeln!(
+                s,
+                "| {} | {name} | {} | {} / {} |",
+                p.value,
+                breakdown(&r.qp_infeasible_by_constraint),
+                phase("first_second"),
+                phase("later")
+            );
+        }
+    }
+    let _ = writeln!(s, "\n## What event-triggered control did on this traffic\n");
+    for p in pairs {
+        let _ = writeln!(s, "- {}", verdict(key, p));
+    }
+    let _ = writeln!(
+        s,
+        "\nV2I messages: commands + state reports + neighbour updates + index updates (measurements and lockstep sync not counted). A violation is `unavoidable` when even braking at u_min from entry breaks it, given what the neighbour actually did; otherwise it is the controller's.\nAuxiliary sign-of-u QPs (event-triggered only, not in \"QPs solved\"): {}.",
         pairs
             .iter()
-            .map(|p| format!("alpha {}: {}", p.alpha, p.event.report.qp_aux))
+            .map(|p| format!("{key} {}: {}", p.value, p.event.report.qp_aux))
             .collect::<Vec<_>>()
             .join(", ")
     );
     s
 }
 
+/// One sentence per point, from the numbers: QPs and infeasible QPs against time-driven.
+fn verdict(key: &str, p: &Pair) -> String {
+    let (e, t) = (&p.event.report, &p.time.report);
+    let infeasible = if t.qp_infeasible == 0 && e.qp_infeasible == 0 {
+        "neither mode had an infeasible QP".to_string()
+    } else if e.qp_infeasible <= t.qp_infeasible {
+        format!(
+            "{} infeasible QPs against {} ({:.0}% fewer)",
+            e.qp_infeasible,
+            t.qp_infeasible,
+            100.0 * (t.qp_infeasible - e.qp_infeasible) as f64 / t.qp_infeasible.max(1) as f64
+        )
+    } else {
+        format!(
+            "{} infeasible QPs against {} (more, not fewer: {} of them in the first second after entry)",
+            e.qp_infeasible,
+            t.qp_infeasible,
+            e.qp_infeasible_by_phase
+                .get("first_second")
+                .copied()
+                .unwrap_or(0)
+        )
+    };
+    format!(
+        "{key} {}: event-triggered solved {} of time-driven's QPs, sent {} of its V2I messages; {infeasible}; violations {} against {} (controller + unavoidable); travel time {:+.2} s.",
+        p.value,
+        pct(e.qp_solved, t.qp_solved),
+        pct(e.messages.v2i_sent(), t.messages.v2i_sent()),
+        violations(e),
+        violations(t),
+        e.travel_time_avg.unwrap_or(0.0) - t.travel_time_avg.unwrap_or(0.0),
+    )
+}
+
 /// The ratios file of `compare`.
-pub fn ratios(pairs: &[Pair]) -> serde_json::Value {
+pub fn ratios(key: &str, pairs: &[Pair]) -> serde_json::Value {
     let ratio = |a: f64, b: f64| if b == 0.0 { None } else { Some(a / b) };
     let rows: Vec<serde_json::Value> = pairs
         .iter()
         .map(|p| {
             let (e, t) = (&p.event.report, &p.time.report);
             json!({
-                "alpha": p.alpha,
+                "key": key,
+                "value": p.value,
+                "alpha": e.alpha,
                 "qp_solved": ratio(e.qp_solved as f64, t.qp_solved as f64),
                 "qp_infeasible": ratio(e.qp_infeasible as f64, t.qp_infeasible as f64),
                 "infeasible_reduction": ratio(t.qp_infeasible as f64 - e.qp_infeasible as f64, t.qp_infeasible as f64),
@@ -145,7 +272,10 @@ pub fn ratios(pairs: &[Pair]) -> serde_json::Value {
                 "travel_time_delta_s": match (e.travel_time_avg, t.travel_time_avg) { (Some(a), Some(b)) => Some(a - b), _ => None },
                 "energy": match (e.energy_avg, t.energy_avg) { (Some(a), Some(b)) => ratio(a, b), _ => None },
                 "fuel": match (e.fuel_avg, t.fuel_avg) { (Some(a), Some(b)) => ratio(a, b), _ => None },
-                "violations": { "event": e.safety.violations, "time": t.safety.violations },
+                "violations": {
+                    "event": { "controller": e.safety.violations_controller, "unavoidable": e.safety.violations_unavoidable },
+                    "time": { "controller": t.safety.violations_controller, "unavoidable": t.safety.violations_unavoidable },
+                },
             })
         })
         .collect();

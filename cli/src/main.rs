@@ -109,9 +109,13 @@ enum Command {
     Compare {
         /// Scenario file (TOML).
         scenario: PathBuf,
-        /// Sweep alpha over these values, e.g. --alpha 0.1,0.25,0.4,0.5.
-        #[arg(long, value_delimiter = ',')]
+        /// Sweep alpha over these values, e.g. --alpha 0.1,0.25,0.4,0.5 (the sweep of
+        /// control.alpha).
+        #[arg(long, value_delimiter = ',', conflicts_with = "sweep")]
         alpha: Vec<f64>,
+        /// Sweep any scenario field, e.g. --sweep event.s.v=0.25,0.5,1.0.
+        #[arg(long, value_name = "KEY=V1,V2,...", value_parser = compare::Sweep::from_str)]
+        sweep: Option<compare::Sweep>,
         #[command(flatten)]
         common: ScenarioArgs,
     },
@@ -153,6 +157,9 @@ fn default_out(s: &Scenario, what: &str) -> PathBuf {
 
 fn sim(path: &Path, mode: Modes, plants: u32, args: &ScenarioArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
+    scenario
+        .check_plants(plants)
+        .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
     let base = args
         .out
         .clone()
@@ -174,31 +181,61 @@ fn sim(path: &Path, mode: Modes, plants: u32, args: &ScenarioArgs) -> Result<(),
     Ok(())
 }
 
-fn compare_cmd(path: &Path, alphas: &[f64], args: &ScenarioArgs) -> Result<(), Fail> {
+fn compare_cmd(
+    path: &Path,
+    alphas: &[f64],
+    sweep: Option<compare::Sweep>,
+    args: &ScenarioArgs,
+) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
-    let scenarios = compare::scenarios_for(&scenario, alphas)
-        .map_err(|e| Fail(format!("{}: --alpha: {e}", path.display())))?;
+    let sweep = sweep.or_else(|| {
+        (!alphas.is_empty()).then(|| compare::Sweep {
+            key: "control.alpha".into(),
+            values: alphas.iter().map(|a| a.to_string()).collect(),
+        })
+    });
+    let scenarios = compare::scenarios_for(&scenario, sweep.as_ref()).map_err(|e| {
+        let flag = if alphas.is_empty() {
+            "--sweep"
+        } else {
+            "--alpha"
+        };
+        Fail(format!("{}: {flag}: {e}", path.display()))
+    })?;
+    let key = sweep.as_ref().map_or("run", |s| s.key.as_str());
     let base = args
         .out
         .clone()
         .unwrap_or_else(|| default_out(&scenario, "compare"));
     let started = std::time::Instant::now();
     eprintln!(
-        "running {} simulations ({} alpha value(s) x 2 modes)...",
+        "running {} simulations ({} point(s) x 2 modes)...",
         scenarios.len() * 2,
         scenarios.len()
     );
     let pairs = compare::run(&scenarios, true);
     let wall = started.elapsed().as_secs_f64();
     for p in &pairs {
-        let dir = base.join(format!("alpha-{}", p.alpha));
+        // alpha-0.1, event.s.v-0.5, or the base folder when nothing is swept.
+        let dir = match &sweep {
+            None => base.clone(),
+            Some(sw) => {
+                let name = sw.key.rsplit('.').next().unwrap_or(&sw.key);
+                let name = if sw.key == "control.alpha" {
+                    "alpha"
+                } else {
+                    name
+                };
+                base.join(format!("{name}-{}", p.value))
+            }
+        };
         output::write_run(&dir.join("event"), &p.event)?;
         output::write_run(&dir.join("time"), &p.time)?;
     }
-    let table = compare::table(&pairs);
+    let table = compare::table(key, &pairs);
     std::fs::create_dir_all(&base)?;
     std::fs::write(base.join("summary.md"), &table)?;
-    let ratios = serde_json::to_string_pretty(&compare::ratios(&pairs))?;
+    let ratios = serde_json::to_string_pretty(&compare::ratios(key, &pairs))?;
     std::fs::write(base.join("ratios.json"), ratios + "\n")?;
     println!("{table}");
     println!("run folder: {} ({wall:.1} s wall)", base.display());
@@ -226,6 +263,10 @@ fn run_cmd(
     net: &NetArgs,
 ) -> Result<(), Fail> {
     let scenario = load_scenario(path, args)?;
+    scenario.check_plants(plants).map_err(|e| {
+        let origin = path.map_or("embedded default".into(), |p| p.display().to_string());
+        Fail(format!("{origin}: {e}"))
+    })?;
     let base = args
         .out
         .clone()
@@ -302,8 +343,9 @@ fn main() -> ExitCode {
         Command::Compare {
             scenario,
             alpha,
+            sweep,
             common,
-        } => compare_cmd(&scenario, &alpha, &common),
+        } => compare_cmd(&scenario, &alpha, sweep, &common),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

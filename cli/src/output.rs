@@ -354,7 +354,15 @@ pub fn run_summary(r: &Report) -> String {
         ),
         ("min true b1 (m)", fmt(r.safety.min_b_rear, 4)),
         ("min true b2 (m)", fmt(r.safety.min_b_merge, 4)),
-        ("true safety violations", r.safety.violations.to_string()),
+        (
+            "true safety violations (controller + unavoidable)",
+            format!(
+                "{} ({} + {})",
+                r.safety.violations,
+                r.safety.violations_controller,
+                r.safety.violations_unavoidable
+            ),
+        ),
         (
             "QP solve p50 / p99 (us)",
             format!(
@@ -402,6 +410,19 @@ pub fn run_summary(r: &Report) -> String {
             "| {name} | {} | {} | {} | {rejected} |",
             c.sent, c.received, c.bytes
         );
+    }
+    if !r.safety.violating.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n| violating vehicle | constraint | with | from (s) | to (s) | min b (m) | class |\n|---|---|---|---|---|---|---|"
+        );
+        for v in &r.safety.violating {
+            let _ = writeln!(
+                s,
+                "| {} | {:?} | {} | {:.2} | {:.2} | {:.3} | {:?} |",
+                v.vehicle, v.constraint, v.neighbour, v.t_start, v.t_end, v.min_b, v.class
+            );
+        }
     }
     if r.interrupted {
         let _ = writeln!(

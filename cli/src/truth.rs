@@ -41,7 +41,7 @@ impl TruthMerger {
     pub fn observe_all(&mut self, m: &Model) {
         for (tick, (t, bodies)) in std::mem::take(&mut self.frames) {
             let samples: Vec<TruthSample> = bodies.iter().map(|b| b.0).collect();
-            let margins = self.monitor.observe(&samples, m);
+            let margins = self.monitor.observe(t, &samples, m);
             if self.keep_rows && tick.is_multiple_of(self.sense_every) {
                 for (s, u) in &bodies {
                     let mg = margins.iter().find(|g| g.vehicle == s.vehicle);

@@ -147,7 +147,7 @@ mod tests {
 
     #[test]
     fn poisson_schedule_is_seeded_and_respects_headway() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/table1.toml")).unwrap();
+        let s = Scenario::from_toml(include_str!("../../scenarios/table1-sparse.toml")).unwrap();
         let a = schedule(&s);
         let b = schedule(&s);
         assert_eq!(a, b);

@@ -9,6 +9,7 @@
 //! - [`queue`]: the FIFO queue table; [`safety`]: the ground-truth safety monitor;
 //!   [`metrics`]: effort, fuel, percentiles.
 //! - [`arrivals`]: the seeded arrival schedule and which plant owns which vehicle;
+//!   [`insertion`]: when a held-back entry is viable;
 //!   [`noise`]: seeded measurement noise.
 //! - [`role`]: the one interface every role state machine offers its drivers.
 //! - [`report`]: the report of a run.
@@ -20,6 +21,7 @@ pub mod cbf;
 pub mod controller;
 pub mod dynamics;
 pub mod event;
+pub mod insertion;
 pub mod metrics;
 pub mod model;
 pub mod noise;

@@ -2,7 +2,7 @@
 
 use crate::dynamics::State;
 use crate::event::StateBox;
-use crate::scenario::{Cascade, Minima, Scenario, XV};
+use crate::scenario::{Cascade, Insertion, Minima, Scenario, XV};
 use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +32,8 @@ pub struct Model {
     /// Noise bounds.
     pub noise: XV,
     pub timebase: Timebase,
+    /// How scheduled arrivals enter.
+    pub insertion: Insertion,
     /// Ticks between two updates of the applied command (1: commands apply at once).
     pub actuation_every: u64,
     /// Per-tick retention factor of the drive lag, exp(-dt / tau) (0: no lag).
@@ -67,6 +69,7 @@ impl Model {
             },
             noise: s.sensing.noise,
             timebase,
+            insertion: s.arrivals.insertion,
             actuation_every: s
                 .plant
                 .actuation_period
@@ -138,7 +141,7 @@ mod tests {
     fn model(name: &str) -> Model {
         let text = match name {
             "lab" => include_str!("../../scenarios/lab-5-robots.toml"),
-            _ => include_str!("../../scenarios/table1.toml"),
+            _ => include_str!("../../scenarios/table1-sparse.toml"),
         };
         Model::from_scenario(&Scenario::from_toml(text).unwrap())
     }

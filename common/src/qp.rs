@@ -103,6 +103,51 @@ impl QpInput {
         ])
     }
 
+    /// Which constraints make this QP infeasible, as a label for the report: `rear`, `merge`,
+    /// `speed` (b3/b4), or several joined by `+`. With one decision variable that matters (u;
+    /// the CLF is soft), each CBF row is a half-line for u. A row whose half-line misses
+    /// [u_min, u_max] is infeasible on its own; when none is but together they are, the rows
+    /// that set the tightest upper and lower limits conflict with each other. `None` when the
+    /// rows are feasible together (a QP reported infeasible then failed for numerical reasons).
+    pub fn blocking(&self) -> Option<String> {
+        let group = |row: usize| match row {
+            ROW_REAR => "rear",
+            ROW_MERGE | ROW_MERGE_ALT => "merge",
+            _ => "speed",
+        };
+        let tol = 1e-9;
+        let (mut lo, mut hi) = (self.u_min, self.u_max);
+        let (mut lo_row, mut hi_row) = (None, None);
+        let mut alone = std::collections::BTreeSet::new();
+        for (row, bound) in self.cbf.iter().enumerate() {
+            let Some(b) = bound else { continue };
+            // a u <= r.
+            let (row_lo, row_hi) = if b.a > 0.0 {
+                (f64::NEG_INFINITY, b.r / b.a)
+            } else if b.a < 0.0 {
+                (b.r / b.a, f64::INFINITY)
+            } else if b.r >= -tol {
+                (f64::NEG_INFINITY, f64::INFINITY)
+            } else {
+                (f64::INFINITY, f64::NEG_INFINITY)
+            };
+            if row_lo > self.u_max + tol || row_hi < self.u_min - tol || row_lo > row_hi {
+                alone.insert(group(row));
+            }
+            if row_lo > lo {
+                (lo, lo_row) = (row_lo, Some(row));
+            }
+            if row_hi < hi {
+                (hi, hi_row) = (row_hi, Some(row));
+            }
+        }
+        if alone.is_empty() && lo > hi + tol {
+            alone.extend(lo_row.map(group));
+            alone.extend(hi_row.map(group));
+        }
+        (!alone.is_empty()).then(|| alone.into_iter().collect::<Vec<_>>().join("+"))
+    }
+
     /// Upper triangle of P: [p11, p12, p22].
     fn p(&self) -> [f64; 3] {
         [1.0, 0.0, 2.0 * self.lambda]
@@ -460,5 +505,41 @@ mod tests {
         let s = solver.solve(&input);
         assert_eq!(s.status, QpStatus::Solved);
         assert!((s.u - 0.7).abs() < 1e-6);
+    }
+
+    #[test]
+    fn an_infeasible_qp_names_the_constraints_that_make_it_so() {
+        let mut solver = QpSolver::new();
+        let base = QpInput {
+            u_ref: 0.0,
+            lambda: 10.0,
+            cbf: [None; CBF_ROWS],
+            clf: ClfRow {
+                coef_u: 0.0,
+                rhs: 0.0,
+            },
+            u_min: -2.0,
+            u_max: 2.0,
+        };
+        // a u <= r: the rear row asks u <= -3, beyond braking: infeasible on its own.
+        let mut rear = base;
+        rear.cbf[ROW_REAR] = Some(UBound { a: 1.0, r: -3.0 });
+        assert_eq!(solver.solve(&rear).status, QpStatus::Infeasible);
+        assert_eq!(rear.blocking().as_deref(), Some("rear"));
+        // Merge asks u <= -1, v_min asks u >= -0.5: each fine alone, not together.
+        let mut pair = base;
+        pair.cbf[ROW_MERGE] = Some(UBound { a: 1.0, r: -1.0 });
+        pair.cbf[ROW_VMIN] = Some(UBound { a: -1.0, r: 0.5 });
+        assert_eq!(solver.solve(&pair).status, QpStatus::Infeasible);
+        assert_eq!(pair.blocking().as_deref(), Some("merge+speed"));
+        // No authority (a = 0) and a negative margin: infeasible whatever u.
+        let mut stuck = base;
+        stuck.cbf[ROW_MERGE_ALT] = Some(UBound { a: 0.0, r: -0.1 });
+        assert_eq!(stuck.blocking().as_deref(), Some("merge"));
+        // Feasible rows: nothing blocks.
+        let mut fine = base;
+        fine.cbf[ROW_REAR] = Some(UBound { a: 1.0, r: 1.0 });
+        assert_eq!(solver.solve(&fine).status, QpStatus::Solved);
+        assert_eq!(fine.blocking(), None);
     }
 }

@@ -1,10 +1,12 @@
 //! The report of one run (`report.json`). The contract keys (docs/architecture.md) are fields
 //! here and are never renamed; figures that may differ between two equal runs live only under `timing`.
 
+use crate::safety::Violation;
 use crate::scenario::Scenario;
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::{Clock, Mode, Road, VehicleId};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct EventCounts {
@@ -30,12 +32,27 @@ impl EventCounts {
     }
 }
 
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct InsertionFigures {
+    /// Vehicles whose entry was held back.
+    pub delayed: u64,
+    /// The longest hold, s (0 when none).
+    pub max_delay_s: f64,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SafetyFigures {
     pub min_b_rear: Option<f64>,
     pub min_b_merge: Option<f64>,
+    /// Violation episodes of the true state: `violations_controller + violations_unavoidable`.
     pub violations: u64,
+    /// Episodes that braking at u_min from entry would have avoided (the controller's).
+    pub violations_controller: u64,
+    /// Episodes no admissible control could have avoided (an unsafe entry).
+    pub violations_unavoidable: u64,
     pub violation_samples: u64,
+    /// Every episode: which vehicle, which constraint, when, how deep, which class.
+    pub violating: Vec<Violation>,
 }
 
 /// One vehicle's figures.
@@ -43,7 +60,10 @@ pub struct SafetyFigures {
 pub struct PerVehicle {
     pub vehicle: VehicleId,
     pub road: Road,
+    /// When it entered, s.
     pub t0: f64,
+    /// How long `when-safe` insertion held it back after its scheduled entry, s.
+    pub insertion_delay_s: f64,
     pub v0: f64,
     /// Exact time it crossed the merging point, if it did.
     pub t_cross: Option<f64>,
@@ -94,12 +114,19 @@ pub struct Report {
     /// QP instances that decided a control (what the paper counts).
     pub qp_solved: u64,
     pub qp_infeasible: u64,
+    /// Infeasible QPs by the constraints that made them so: `rear`, `merge`, `speed`, or
+    /// several joined by `+`.
+    pub qp_infeasible_by_constraint: BTreeMap<String, u64>,
+    /// Infeasible QPs in the first second after a vehicle's entry (`first_second`), and later.
+    pub qp_infeasible_by_phase: BTreeMap<String, u64>,
     pub qp_failed: u64,
     /// Auxiliary solves: the sign-of-u QPs, and event QPs discarded for a contradicted sign.
     pub qp_aux: u64,
     pub events: EventCounts,
     pub messages: MessageCounts,
     pub safety: SafetyFigures,
+    /// Entries held back by `when-safe` insertion.
+    pub insertion: InsertionFigures,
     /// Vehicles whose process was lost during the run.
     pub lost_vehicles: Vec<VehicleId>,
     /// CAVs that crossed out of FIFO order.

@@ -176,6 +176,22 @@ pub struct ArrivalsSpec {
     pub poisson: Option<PoissonSpec>,
     #[serde(default)]
     pub explicit: Option<Vec<ArrivalSpec>>,
+    /// What the plant does with a scheduled entry that is not viable (see `insertion`).
+    #[serde(default)]
+    pub insertion: Insertion,
+}
+
+/// How scheduled arrivals enter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Insertion {
+    /// Every vehicle enters at its scheduled time, safe or not (the paper's setting).
+    #[default]
+    #[serde(rename = "as-scheduled")]
+    AsScheduled,
+    /// A vehicle whose entry is not viable waits at the origin (its road's later arrivals wait
+    /// behind it) until it is; one plant must own every vehicle.
+    #[serde(rename = "when-safe")]
+    WhenSafe,
 }
 
 /// The whole scenario file, as written (not yet validated: see [`Scenario`]).
@@ -322,6 +338,19 @@ impl Scenario {
         }
         let text = toml::to_string(&doc).expect("a table serializes");
         Scenario::from_toml(&text)
+    }
+
+    /// Checks that the scenario can run with `plants` plant processes.
+    pub fn check_plants(&self, plants: u32) -> Result<(), ScenarioError> {
+        if plants > 1 && self.arrivals.insertion == Insertion::WhenSafe {
+            return Err(err(
+                "arrivals.insertion",
+                format!(
+                    "\"when-safe\" needs one plant that sees every body (the run has {plants}): use \"as-scheduled\" or one plant"
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// A stable hash of the effective scenario (hex SHA-256 of its canonical TOML).
@@ -688,7 +717,7 @@ mod tests {
 
     #[test]
     fn poisson_rates_must_not_be_negative() {
-        let text = include_str!("../../scenarios/table1.toml");
+        let text = include_str!("../../scenarios/table1-sparse.toml");
         let s = Scenario::from_toml(text).unwrap();
         let e = s
             .with_overrides(&["arrivals.poisson.rate_main=-1".into()])

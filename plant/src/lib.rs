@@ -19,11 +19,14 @@
 
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::dynamics::{self, State};
+use mergebed_common::insertion;
 use mergebed_common::metrics::Accumulator;
 use mergebed_common::model::Model;
 use mergebed_common::noise::NoiseSource;
+use mergebed_common::queue::QueueTable;
 use mergebed_common::role::{Now, Role};
 use mergebed_common::safety::TruthSample;
+use mergebed_common::scenario::Insertion;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{Measurement, Message, Sync};
 use mergebed_protocol::{Clock, Mode, PlantId, Rejection, Road, VehicleId};
@@ -90,9 +93,12 @@ pub struct Plant {
     mode: Mode,
     lockstep: bool,
     seed: u64,
-    /// Owned arrivals not yet spawned, in order.
-    schedule: Vec<Arrival>,
-    next_arrival: usize,
+    /// Owned arrivals not yet spawned, in id (arrival) order.
+    pending: Vec<Arrival>,
+    /// Every owned vehicle.
+    owned: BTreeSet<VehicleId>,
+    /// The queue table of this plant's bodies (FIFO by entry), for `when-safe` insertion.
+    queue: QueueTable,
     bodies: BTreeMap<VehicleId, Body>,
     tick: Tick,
     /// Commands received for the instant in progress (lockstep), by vehicle.
@@ -123,8 +129,9 @@ impl Plant {
             mode,
             lockstep: clock.is_lockstep(),
             seed,
-            schedule,
-            next_arrival: 0,
+            owned: schedule.iter().map(|a| a.vehicle).collect(),
+            pending: schedule,
+            queue: QueueTable::new(),
             bodies: BTreeMap::new(),
             tick: 0,
             held: BTreeMap::new(),
@@ -141,7 +148,7 @@ impl Plant {
     }
 
     pub fn owns(&self, vehicle: VehicleId) -> bool {
-        self.bodies.contains_key(&vehicle) || self.schedule.iter().any(|a| a.vehicle == vehicle)
+        self.owned.contains(&vehicle)
     }
 
     fn is_instant(&self, tick: Tick) -> bool {
@@ -149,38 +156,66 @@ impl Plant {
         tb.is_sensing(tick) || (self.mode == Mode::Time && tb.is_qp(tick))
     }
 
+    /// Spawns the arrivals that are due. As scheduled: every one whose instant has come. When
+    /// safe: in arrival order, each once its entry is viable against the bodies it would follow
+    /// (`insertion::viable`); one that is not holds back the later arrivals on its road.
     fn spawn_due(&mut self) {
-        while let Some(a) = self.schedule.get(self.next_arrival) {
-            if a.tick > self.tick {
-                break;
+        let when_safe = self.model.insertion == Insertion::WhenSafe;
+        let mut blocked: BTreeSet<Road> = BTreeSet::new();
+        let mut waiting = Vec::new();
+        for a in std::mem::take(&mut self.pending) {
+            if a.tick > self.tick || blocked.contains(&a.road) {
+                waiting.push(a);
+                continue;
             }
-            let a = *a;
-            self.next_arrival += 1;
-            let t = self.model.timebase.time(self.tick);
-            self.bodies.insert(
-                a.vehicle,
-                Body {
-                    road: a.road,
-                    state: State::new(0.0, a.v0),
-                    u: 0.0,
-                    commanded: 0.0,
-                    target: 0.0,
-                    command_tick: None,
-                    t0: t,
-                    v0: a.v0,
-                    t_cross: None,
-                    acc: Accumulator::default(),
-                    noise: NoiseSource::new(self.seed, a.vehicle, self.model.noise),
-                    retired: false,
-                    orphaned: self.lost.contains(&a.vehicle),
-                },
-            );
+            if when_safe && !self.entry_viable(&a) {
+                blocked.insert(a.road);
+                waiting.push(a);
+                continue;
+            }
+            self.spawn(a);
         }
+        self.pending = waiting;
+    }
+
+    fn entry_viable(&self, a: &Arrival) -> bool {
+        let mut queue = self.queue.clone();
+        queue.arrive(a.vehicle, a.road);
+        let place = queue.place(a.vehicle).expect("just arrived");
+        let state = |v: Option<VehicleId>| v.and_then(|v| self.bodies.get(&v)).map(|b| b.state);
+        insertion::viable(
+            State::new(0.0, a.v0),
+            state(place.leader),
+            state(place.merge),
+            &self.model,
+        )
+    }
+
+    fn spawn(&mut self, a: Arrival) {
+        let t = self.model.timebase.time(self.tick);
+        self.queue.arrive(a.vehicle, a.road);
+        self.bodies.insert(
+            a.vehicle,
+            Body {
+                road: a.road,
+                state: State::new(0.0, a.v0),
+                u: 0.0,
+                commanded: 0.0,
+                target: 0.0,
+                command_tick: None,
+                t0: t,
+                v0: a.v0,
+                t_cross: None,
+                acc: Accumulator::default(),
+                noise: NoiseSource::new(self.seed, a.vehicle, self.model.noise),
+                retired: false,
+                orphaned: self.lost.contains(&a.vehicle),
+            },
+        );
     }
 
     fn all_done(&self) -> bool {
-        self.next_arrival >= self.schedule.len()
-            && self.bodies.values().all(|b| b.retired || b.orphaned)
+        self.pending.is_empty() && self.bodies.values().all(|b| b.retired || b.orphaned)
     }
 
     /// The process of an owned vehicle went away (liveliness).
@@ -204,7 +239,8 @@ impl Plant {
         let retire_at = length + self.model.exit_length;
         let actuate = self.tick.is_multiple_of(self.model.actuation_every);
         let keep = self.model.lag_retention;
-        for body in self.bodies.values_mut().filter(|b| !b.retired) {
+        let mut crossed = Vec::new();
+        for (id, body) in self.bodies.iter_mut().filter(|(_, b)| !b.retired) {
             if actuate {
                 body.target = body.commanded;
             }
@@ -225,12 +261,17 @@ impl Plant {
                 }
                 if step.state.x >= length {
                     body.t_cross = Some(t_start + until);
+                    crossed.push(*id);
                 }
             }
             body.state = step.state;
             if body.state.x >= retire_at {
                 body.retired = true;
             }
+        }
+        // Crossings in id order, as the coordinator and the safety monitor apply them.
+        for id in crossed {
+            self.queue.depart(id);
         }
         self.tick += 1;
         self.spawn_due();

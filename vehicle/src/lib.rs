@@ -45,12 +45,17 @@ use mergebed_protocol::wire::{
 };
 use mergebed_protocol::{Clock, Mode, Neighbour, Rejection, VehicleId};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Per-vehicle counters.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct VehicleCounters {
     pub qp_solved: u64,
     pub qp_infeasible: u64,
+    /// Infeasible QPs by the constraints that made them so (`QpInput::blocking`).
+    pub infeasible_by_constraint: BTreeMap<String, u64>,
+    /// Infeasible QPs in the first second after entry, and later.
+    pub infeasible_by_phase: BTreeMap<String, u64>,
     pub qp_failed: u64,
     pub qp_aux: u64,
     pub events: EventCounts,
@@ -493,7 +498,21 @@ impl Vehicle {
         self.counters.qp_aux += decision.records.iter().filter(|r| !r.decides).count() as u64;
         match decision.status {
             QpStatus::Solved => {}
-            QpStatus::Infeasible => self.counters.qp_infeasible += 1,
+            QpStatus::Infeasible => {
+                let c = &mut self.counters;
+                c.qp_infeasible += 1;
+                let deciding = decision.records.iter().find(|r| r.decides);
+                let by = deciding
+                    .and_then(|r| r.input.blocking())
+                    .unwrap_or_else(|| "numerical".to_string());
+                *c.infeasible_by_constraint.entry(by).or_default() += 1;
+                let phase = if m.t - reference.t0 < 1.0 {
+                    "first_second"
+                } else {
+                    "later"
+                };
+                *c.infeasible_by_phase.entry(phase.into()).or_default() += 1;
+            }
             QpStatus::Failed => self.counters.qp_failed += 1,
         }
         self.solve_us

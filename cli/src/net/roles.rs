@@ -230,6 +230,9 @@ pub async fn plant(
         return Err(format!("--id {id} must be below --plants {}", args.plants));
     }
     let ctx = connect(&args).await?;
+    ctx.scenario
+        .check_plants(args.plants)
+        .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
     let owned: Vec<Arrival> = match &vehicles {
         Some(list) => {
             for v in list {
