@@ -6,7 +6,7 @@
 //! - [`bus`]: the in-memory bus; [`compare`]: event-triggered against time-driven, Table I style.
 //! - [`net`]: the Zenoh driver (`net::roles`) and the launcher (`net::launcher`).
 //! - [`figures`]: what one process measured; [`truth`]: the ground truth merged over plants;
-//!   [`assemble`]: figures to report; [`output`]: the run folder; [`svg`]: its plots.
+//!   [`assemble`]: figures to report; [`output`]: the run folder; [`plots`]: its plots.
 
 pub mod args;
 pub mod assemble;
@@ -15,5 +15,5 @@ pub mod compare;
 pub mod figures;
 pub mod net;
 pub mod output;
-pub mod svg;
+pub mod plots;
 pub mod truth;

@@ -1,6 +1,5 @@
 //! Run folders: `report.json`, `summary.md`, CSV traces, the QP trace and SVG plots.
 
-use crate::svg::{stacked, Chart, RefLine, Series, Style};
 use mergebed_common::report::Report;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::Message;
@@ -8,7 +7,7 @@ use mergebed_protocol::Road;
 use mergebed_protocol::VehicleId;
 use mergebed_vehicle::QpTraceLine;
 use serde::Serialize;
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 use std::fmt::Write as _;
 use std::fs;
 use std::io::{self, BufWriter, Write};
@@ -96,7 +95,7 @@ pub fn write_run(dir: &Path, data: &RunData) -> io::Result<()> {
     write_samples_csv(dir, &data.samples)?;
     write_events_csv(dir, &data.reports)?;
     write_qp_trace(dir, &data.qp_trace)?;
-    write_plots(&dir.join("plots"), data)?;
+    crate::plots::write_plots(&dir.join("plots"), data)?;
     Ok(())
 }
 
@@ -203,122 +202,6 @@ fn write_qp_trace(dir: &Path, trace: &[QpTraceLine]) -> io::Result<()> {
         writeln!(w)?;
     }
     w.flush()
-}
-
-fn by_vehicle(rows: &[SampleRow], f: impl Fn(&SampleRow) -> Option<(f64, f64)>) -> Vec<Series> {
-    let mut map: BTreeMap<VehicleId, Vec<(f64, f64)>> = BTreeMap::new();
-    for r in rows {
-        if let Some(p) = f(r) {
-            map.entry(r.vehicle).or_default().push(p);
-        }
-    }
-    map.into_iter()
-        .map(|(v, points)| Series {
-            name: format!("CAV {v}"),
-            points,
-        })
-        .collect()
-}
-
-fn chart(title: &str, y: &str, series: Vec<Series>, hlines: Vec<RefLine>) -> Chart {
-    Chart {
-        title: title.into(),
-        x_label: "time (s)".into(),
-        y_label: y.into(),
-        series,
-        hlines,
-        vlines: Vec::new(),
-        style: Style::Lines,
-    }
-}
-
-fn line(value: f64, label: &str) -> RefLine {
-    RefLine {
-        value,
-        label: label.into(),
-    }
-}
-
-fn write_plots(dir: &Path, data: &RunData) -> io::Result<()> {
-    fs::create_dir_all(dir)?;
-    let r = &data.report;
-    let p = &r.params;
-    let rows = &data.samples;
-    let title = |what: &str| {
-        format!(
-            "{what} ({}, {}, {})",
-            r.scenario,
-            r.mode.name(),
-            r.clock.name()
-        )
-    };
-    let rear = by_vehicle(rows, |s| s.b_rear.map(|b| (s.t, b)));
-    fs::write(
-        dir.join("b_rear.svg"),
-        chart(
-            &title("rear-end margin b1, true"),
-            "b1 (m)",
-            rear,
-            vec![line(0.0, "0")],
-        )
-        .to_svg(),
-    )?;
-    let merge = by_vehicle(rows, |s| s.b_merge.map(|b| (s.t, b)));
-    fs::write(
-        dir.join("b_merge.svg"),
-        chart(
-            &title("merging margin b2, true"),
-            "b2 (m)",
-            merge,
-            vec![line(0.0, "0")],
-        )
-        .to_svg(),
-    )?;
-    let position = by_vehicle(rows, |s| Some((s.t, s.x)));
-    fs::write(
-        dir.join("position.svg"),
-        chart(
-            &title("position"),
-            "x (m)",
-            position,
-            vec![line(p.road.length, "merging point")],
-        )
-        .to_svg(),
-    )?;
-    let speed = chart(
-        &title("speed"),
-        "v (m/s)",
-        by_vehicle(rows, |s| Some((s.t, s.v))),
-        vec![line(p.limits.v_max, "v_max"), line(p.limits.v_min, "v_min")],
-    );
-    let control = chart(
-        &title("control"),
-        "u (m/s^2)",
-        by_vehicle(rows, |s| Some((s.t, s.u))),
-        vec![line(p.limits.u_max, "u_max"), line(p.limits.u_min, "u_min")],
-    );
-    fs::write(dir.join("speed_control.svg"), stacked(&[speed, control]))?;
-    let mut events: BTreeMap<VehicleId, Vec<(f64, f64)>> = BTreeMap::new();
-    for (t, v) in &data.reports {
-        events.entry(*v).or_default().push((*t, *v as f64));
-    }
-    let events = Chart {
-        title: title("QP solves (events) over time"),
-        x_label: "time (s)".into(),
-        y_label: "vehicle".into(),
-        series: events
-            .into_iter()
-            .map(|(v, points)| Series {
-                name: format!("CAV {v}"),
-                points,
-            })
-            .collect(),
-        hlines: Vec::new(),
-        vlines: Vec::new(),
-        style: Style::Dots,
-    };
-    fs::write(dir.join("events.svg"), events.to_svg())?;
-    Ok(())
 }
 
 /// A short Markdown summary of one run; every number comes from the report.
