@@ -15,6 +15,11 @@
 use crate::assemble::{self, RunInfo};
 use crate::figures::RoleFigures;
 use crate::output::{CrossingProgress, RunData};
+use crate::record::feed::{Call, Outcome};
+use crate::record::file::{RunHeader, Writer};
+use crate::record::merge::assembled_views;
+use crate::record::tap::WriterSink;
+use crate::record::views::Views;
 use mergebed_common::arrivals::{self, owned_by};
 use mergebed_common::model::Model;
 use mergebed_common::role::Role;
@@ -22,6 +27,7 @@ use mergebed_common::scenario::Scenario;
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::counts::MessageCounts;
+use mergebed_protocol::keys::Member;
 use mergebed_protocol::keys::{Channel, Keys};
 use mergebed_protocol::wire::{self, Message};
 use mergebed_protocol::{Clock, Mode, Rejection};
@@ -29,6 +35,7 @@ use mergebed_vehicle::Vehicle;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::{HashMap, VecDeque};
+use std::path::Path;
 use std::time::Instant;
 
 #[derive(Debug, Clone)]
@@ -41,6 +48,47 @@ pub struct SimOptions {
     pub progress: bool,
     /// Scramble delivery order between senders with this seed (see the module documentation).
     pub shuffle: Option<u64>,
+}
+
+/// What the bus records when asked to (see [`run_recorded`]).
+struct Recorder {
+    writer: Writer,
+    views: Views,
+    members: Vec<Member>,
+    error: Option<String>,
+}
+
+impl Recorder {
+    fn call(
+        &mut self,
+        node: usize,
+        call: Call,
+        input: Option<&Message>,
+        result: Result<&[Message], &Rejection>,
+    ) {
+        if self.error.is_some() {
+            return;
+        }
+        let (outcome, outputs) = match result {
+            Ok(out) => (Outcome::Published(out.len() as u32), out),
+            Err(why) => (Outcome::Refused(why.reason().to_string()), &[][..]),
+        };
+        let member = self.members[node];
+        if let Err(e) = self
+            .writer
+            .call(member, call, None, input, outcome, outputs)
+        {
+            self.error = Some(e);
+            return;
+        }
+        let mut sink = WriterSink {
+            writer: &mut self.writer,
+            error: &mut self.error,
+        };
+        for m in outputs {
+            self.views.wire(m, &mut sink);
+        }
+    }
 }
 
 impl SimOptions {
@@ -176,6 +224,19 @@ impl Queue {
 
 /// Runs one scenario in one mode to the end.
 pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
+    drive(scenario, opts, None).expect("a run without a recording cannot fail")
+}
+
+/// [`run`], recording every role's feed and messages (and the decoded views) into `path`.
+pub fn run_recorded(
+    scenario: &Scenario,
+    opts: &SimOptions,
+    path: &Path,
+) -> Result<RunData, String> {
+    drive(scenario, opts, Some(path))
+}
+
+fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Result<RunData, String> {
     let wall = Instant::now();
     let model = Model::from_scenario(scenario);
     let schedule = arrivals::schedule(scenario);
@@ -184,6 +245,7 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
     let clock = Clock::Sim;
 
     let mut nodes: Vec<Node> = Vec::new();
+    let mut members: Vec<(Member, Option<Vec<mergebed_protocol::VehicleId>>)> = Vec::new();
     let mut subscriptions = Subscriptions::default();
     for p in 0..plants {
         let owned = owned_by(&schedule, p, plants);
@@ -191,24 +253,46 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
         subscriptions.add(nodes.len(), keys.plant_inputs(&ids));
         let plant = Plant::new(p, model.clone(), opts.mode, clock, scenario.seed, owned);
         nodes.push(Node::Plant(plant));
+        members.push((Member::Plant(p), Some(ids)));
     }
     let roads = schedule.iter().map(|a| (a.vehicle, a.road)).collect();
     subscriptions.add(nodes.len(), keys.coordinator_inputs());
     nodes.push(Node::Coordinator(Coordinator::new(
         roads, plants, clock, model.s,
     )));
+    members.push((Member::Coordinator, None));
     for a in &schedule {
         let mut v = Vehicle::new(a.vehicle, opts.mode, clock, model.clone());
         v.keep_trace(opts.keep_traces);
         subscriptions.add(nodes.len(), keys.vehicle_inputs(a.vehicle));
         nodes.push(Node::Vehicle(Box::new(v)));
+        members.push((Member::Vehicle(a.vehicle), None));
     }
+    let mut recorder = match record {
+        Some(path) => {
+            let header = RunHeader::new("sim", scenario, opts.mode, clock, plants, 1.0);
+            let mut writer = Writer::create(path, &header, model.timebase.dt)?;
+            for (m, vehicles) in &members {
+                writer.member(*m, vehicles.as_deref())?;
+            }
+            Some(Recorder {
+                writer,
+                views: Views::new(&model),
+                members: members.iter().map(|m| m.0).collect(),
+                error: None,
+            })
+        }
+        None => None,
+    };
 
     let mut counts = MessageCounts::default();
     let mut progress = CrossingProgress::new(opts.progress, schedule.len());
     let mut queue = Queue::new(nodes.len(), opts.shuffle);
     for (n, node) in nodes.iter_mut().enumerate() {
         let first = node.role().start();
+        if let Some(r) = recorder.as_mut() {
+            r.call(n, Call::Start, None, Ok(&first));
+        }
         queue.push(n, first);
     }
     while let Some(message) = queue.pop() {
@@ -224,7 +308,15 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
             }
             let count = counts.get_mut(channel);
             count.received += 1;
-            match role.handle(&message) {
+            let result = role.handle(&message);
+            if let Some(r) = recorder.as_mut() {
+                let call = Call::Input {
+                    channel,
+                    payload: bytes.clone(),
+                };
+                r.call(n, call, Some(&message), result.as_deref());
+            }
+            match result {
                 Ok(out) => queue.push(n, out),
                 Err(why) => count.count_rejected(&why),
             }
@@ -238,6 +330,12 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
         nodes[coordinator].role().is_done(),
         "the in-memory bus ran dry before the run ended (lockstep protocol stalled)"
     );
+    if let Some(r) = recorder.as_mut() {
+        for (n, node) in nodes.iter_mut().enumerate() {
+            let done = node.role().is_done();
+            r.call(n, Call::Stop { done }, None, Ok(&[]));
+        }
+    }
 
     let roles = nodes.iter_mut().map(Node::figures).collect();
     let info = RunInfo {
@@ -249,5 +347,13 @@ pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
         interrupted: false,
         keep_traces: opts.keep_traces,
     };
-    assemble::from_roles(&info, roles, counts, Vec::new())
+    let data = assemble::from_roles(&info, roles, counts, Vec::new());
+    if let Some(mut r) = recorder {
+        if let Some(e) = r.error {
+            return Err(e);
+        }
+        assembled_views(&mut r.writer, &mut r.views, &model, &data)?;
+        r.writer.finish()?;
+    }
+    Ok(data)
 }

@@ -7,6 +7,7 @@
 //! - [`net`]: the Zenoh driver (`net::roles`) and the launcher (`net::launcher`).
 //! - [`figures`]: what one process measured; [`truth`]: the ground truth merged over plants;
 //!   [`assemble`]: figures to report; [`output`]: the run folder; [`plots`]: its plots.
+//! - [`record`]: MCAP recordings, `mergebed replay`, the live Foxglove view.
 
 pub mod args;
 pub mod assemble;
@@ -16,4 +17,5 @@ pub mod figures;
 pub mod net;
 pub mod output;
 pub mod plots;
+pub mod record;
 pub mod truth;

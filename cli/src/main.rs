@@ -41,6 +41,37 @@ struct ScenarioArgs {
     out: Option<PathBuf>,
 }
 
+#[derive(Args, Clone)]
+struct RecordArgs {
+    /// Record the run into this MCAP file: every message as sent, every role's inputs call by
+    /// call (for `mergebed replay`) and decoded channels for Foxglove. Default: run.mcap in the
+    /// run folder (with --mode both, the mode is added to the file name).
+    #[arg(long, value_name = "FILE.mcap")]
+    record: Option<PathBuf>,
+    /// Do not record the run.
+    #[arg(long, conflicts_with = "record")]
+    no_record: bool,
+}
+
+impl RecordArgs {
+    /// Where the run of `mode` is recorded, given its run folder.
+    fn path(&self, dir: &Path, modes: Modes, mode: mergebed_protocol::Mode) -> Option<PathBuf> {
+        if self.no_record {
+            return None;
+        }
+        match (&self.record, modes) {
+            (None, _) => Some(dir.join("run.mcap")),
+            (Some(p), Modes::Both) => {
+                let stem = p
+                    .file_stem()
+                    .map_or("run".into(), |s| s.to_string_lossy().into_owned());
+                Some(p.with_file_name(format!("{stem}-{}.mcap", mode.name())))
+            }
+            (Some(p), Modes::One(_)) => Some(p.clone()),
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run a scenario in-process on the in-memory bus (the reference simulator).
@@ -55,6 +86,8 @@ enum Command {
         plants: u32,
         #[command(flatten)]
         common: ScenarioArgs,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Run a scenario as real processes over Zenoh (coordinator, plant(s), one process per
     /// vehicle) and collect their figures. No SCENARIO: the embedded 5-robot lab scenario.
@@ -76,10 +109,25 @@ enum Command {
         /// Stop (and write what was measured) after this many wall seconds.
         #[arg(long, default_value = "1800", value_parser = args::seconds)]
         timeout: f64,
+        /// Serve a live Foxglove view (WebSocket) on ADDR while the run goes (default
+        /// 127.0.0.1:8765; see README).
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+        foxglove: Option<std::net::SocketAddr>,
         #[command(flatten)]
         common: ScenarioArgs,
         #[command(flatten)]
+        record: RecordArgs,
+        #[command(flatten)]
         net: NetArgs,
+    },
+    /// Replay a recording: feed each role's recorded inputs to a fresh state machine and check
+    /// that it decides the same (prints the first difference; exit code 1 if there is one).
+    Replay {
+        /// The recording (run.mcap of a run folder, or a role process's --record file).
+        recording: PathBuf,
+        /// Only this vehicle's controller (default: every member of the run).
+        #[arg(long)]
+        vehicle: Option<u32>,
     },
     /// Run one plant process of a run (it owns --vehicles, or its round-robin share).
     Plant {
@@ -151,7 +199,13 @@ fn default_out(s: &Scenario, what: &str) -> PathBuf {
     PathBuf::from("runs").join(format!("{}-{what}-seed{}", s.name, s.seed))
 }
 
-fn sim(path: &Path, mode: Modes, plants: u32, args: &ScenarioArgs) -> Result<(), Fail> {
+fn sim(
+    path: &Path,
+    mode: Modes,
+    plants: u32,
+    args: &ScenarioArgs,
+    record: &RecordArgs,
+) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
     let base = args
         .out
@@ -161,11 +215,18 @@ fn sim(path: &Path, mode: Modes, plants: u32, args: &ScenarioArgs) -> Result<(),
         let mut opts = SimOptions::new(m);
         opts.plants = plants;
         opts.progress = true;
-        let data = bus::run(&scenario, &opts);
         let dir = if mode == Modes::Both {
             base.join(m.name())
         } else {
             base.clone()
+        };
+        let data = match record.path(&dir, mode, m) {
+            Some(file) => {
+                let data = bus::run_recorded(&scenario, &opts, &file).map_err(Fail)?;
+                println!("recording: {}", file.display());
+                data
+            }
+            None => bus::run(&scenario, &opts),
         };
         output::write_run(&dir, &data)?;
         println!("{}", output::run_summary(&data.report));
@@ -222,7 +283,9 @@ fn run_cmd(
     speed: f64,
     plants: u32,
     timeout: f64,
+    foxglove: Option<std::net::SocketAddr>,
     args: &ScenarioArgs,
+    record: &RecordArgs,
     net: &NetArgs,
 ) -> Result<(), Fail> {
     let scenario = load_scenario(path, args)?;
@@ -243,14 +306,19 @@ fn run_cmd(
             clock,
             speed,
             plants,
+            record: record.path(&out, mode, m),
             out,
             net: net.clone(),
             timeout,
             quiet: false,
+            foxglove,
         };
         let done = rt.block_on(launcher::launch(&launch)).map_err(Fail)?;
         println!("{}", output::run_summary(&done.data.report));
         println!("run folder: {}", done.dir.display());
+        if let Some(file) = &launch.record {
+            println!("recording: {}", file.display());
+        }
         if done.interrupted {
             return Err(Fail(
                 "the run was interrupted; partial figures were written".into(),
@@ -258,6 +326,16 @@ fn run_cmd(
         }
     }
     Ok(())
+}
+
+fn replay(path: &Path, vehicle: Option<u32>) -> Result<ExitCode, Fail> {
+    let r = mergebed::record::replay::replay(path, vehicle).map_err(Fail)?;
+    print!("{}", r.text());
+    Ok(if r.differs() {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
 }
 
 fn role(f: impl std::future::Future<Output = Result<(), String>>) -> Result<(), Fail> {
@@ -274,7 +352,9 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            foxglove,
             common,
+            record,
             net,
         } => run_cmd(
             scenario.as_deref(),
@@ -283,9 +363,15 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            foxglove,
             &common,
+            &record,
             &net,
         ),
+        Command::Replay { recording, vehicle } => match replay(&recording, vehicle) {
+            Ok(code) => return code,
+            Err(e) => Err(e),
+        },
         Command::Plant {
             id,
             vehicles,
@@ -298,7 +384,8 @@ fn main() -> ExitCode {
             mode,
             plants,
             common,
-        } => sim(&scenario, mode, plants, &common),
+            record,
+        } => sim(&scenario, mode, plants, &common, &record),
         Command::Compare {
             scenario,
             alpha,

@@ -39,7 +39,17 @@ impl TruthMerger {
 
     /// Observes every tick added so far, in tick order (every plant's frames must be in).
     pub fn observe_all(&mut self, m: &Model) {
-        for (tick, (t, bodies)) in std::mem::take(&mut self.frames) {
+        self.observe_until(m, Tick::MAX);
+    }
+
+    /// Observes the ticks added so far up to `last`, in tick order (every plant's frames of
+    /// those ticks must be in); later ones wait (the live view merges plants as they go).
+    pub fn observe_until(&mut self, m: &Model, last: Tick) {
+        let later = match last.checked_add(1) {
+            Some(next) => self.frames.split_off(&next),
+            None => BTreeMap::new(),
+        };
+        for (tick, (t, bodies)) in std::mem::replace(&mut self.frames, later) {
             let samples: Vec<TruthSample> = bodies.iter().map(|b| b.0).collect();
             let margins = self.monitor.observe(&samples, m);
             if self.keep_rows && tick.is_multiple_of(self.sense_every) {
@@ -59,6 +69,11 @@ impl TruthMerger {
                 }
             }
         }
+    }
+
+    /// The first tick not observed yet, if any is waiting.
+    pub fn first_waiting(&self) -> Option<Tick> {
+        self.frames.keys().next().copied()
     }
 
     pub fn monitor(&self) -> &SafetyMonitor {

@@ -14,15 +14,57 @@
 //! - [`Role::peer_lost`] when a vehicle's process goes away;
 //! - [`Role::is_done`] to know when to stop, then [`Role::figures`] for what it measured.
 //!
+//! A driver that records a run or shows it live also takes [`Role::observations`] after a call:
+//! what the role saw that its messages do not carry (a plant's ground truth, a vehicle's QP
+//! outcomes). Whether anyone takes them changes nothing the role decides.
+//!
 //! `now` is the driver's wall clock, microseconds since the process started, in realtime runs
 //! only (`None` in lockstep and in the simulator). It feeds latency figures and nothing else: no
 //! decision may depend on it, which is what keeps lockstep runs bit-exact.
 
+use crate::qp::QpStatus;
+use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::Message;
-use mergebed_protocol::{Rejection, VehicleId};
+use mergebed_protocol::{Rejection, Road, VehicleId};
+use serde::{Deserialize, Serialize};
 
 /// Wall-clock microseconds (realtime only); see the module documentation.
 pub type Now = Option<u64>;
+
+/// One body's true state at a tick, as a plant holds it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TruthBody {
+    pub vehicle: VehicleId,
+    pub road: Road,
+    pub x: f64,
+    pub v: f64,
+    /// The acceleration applied over the tick that ended here (0 once departed).
+    pub u: f64,
+    /// Has crossed the merging point.
+    pub departed: bool,
+}
+
+/// What a role saw that its wire messages do not carry, for recordings and live views only
+/// (never on the V2I channels, never counted in a run's figures).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Observation {
+    /// A plant's ground truth at one tick: every body it holds.
+    Truth {
+        tick: Tick,
+        t: f64,
+        bodies: Vec<TruthBody>,
+    },
+    /// A vehicle's QP that decided a command.
+    Solve {
+        vehicle: VehicleId,
+        tick: Tick,
+        t: f64,
+        status: QpStatus,
+        u: f64,
+        iterations: u32,
+    },
+}
 
 pub trait Role {
     /// What the role measured, handed over at the end of the run.
@@ -57,4 +99,10 @@ pub trait Role {
 
     /// What the role measured so far (also after an interrupted run).
     fn figures(&mut self) -> Self::Figures;
+
+    /// What happened inside the role since the last call that its messages do not show (see
+    /// [`Observation`]). None by default.
+    fn observations(&mut self) -> Vec<Observation> {
+        Vec::new()
+    }
 }

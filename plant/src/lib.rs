@@ -22,7 +22,7 @@ use mergebed_common::dynamics::{self, State};
 use mergebed_common::metrics::Accumulator;
 use mergebed_common::model::Model;
 use mergebed_common::noise::NoiseSource;
-use mergebed_common::role::{Now, Role};
+use mergebed_common::role::{Now, Observation, Role, TruthBody};
 use mergebed_common::safety::TruthSample;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{Measurement, Message, Sync};
@@ -105,6 +105,8 @@ pub struct Plant {
     latency_ms: Vec<f64>,
     /// Owned vehicles whose process was lost.
     lost: BTreeSet<VehicleId>,
+    /// Truth frames already handed out as observations.
+    observed: usize,
 }
 
 impl Plant {
@@ -133,6 +135,7 @@ impl Plant {
             finished: false,
             latency_ms: Vec::new(),
             lost: BTreeSet::new(),
+            observed: 0,
         }
     }
 
@@ -455,6 +458,31 @@ impl Role for Plant {
 
     fn is_done(&self) -> bool {
         self.finished
+    }
+
+    /// The truth frames recorded since the last call.
+    fn observations(&mut self) -> Vec<Observation> {
+        let from = self.observed.min(self.truth.len());
+        self.observed = self.truth.len();
+        self.truth[from..]
+            .iter()
+            .map(|f| Observation::Truth {
+                tick: f.tick,
+                t: f.t,
+                bodies: f
+                    .bodies
+                    .iter()
+                    .map(|(s, u)| TruthBody {
+                        vehicle: s.vehicle,
+                        road: s.road,
+                        x: s.state.x,
+                        v: s.state.v,
+                        u: *u,
+                        departed: s.departed,
+                    })
+                    .collect(),
+            })
+            .collect()
     }
 
     fn figures(&mut self) -> PlantFigures {

@@ -251,6 +251,22 @@ impl Keys {
     pub fn figures_all(&self) -> String {
         format!("{}/figures/**", self.root)
     }
+
+    /// Where a process started with `--monitor` publishes what its role observed (JSON, for a
+    /// live view; not part of the V2I protocol and never counted).
+    pub fn monitor(&self, member: Member) -> String {
+        format!(
+            "{}/monitor/{}/{}",
+            self.root,
+            member.role(),
+            member.number()
+        )
+    }
+
+    /// Every monitor key of this run.
+    pub fn monitor_all(&self) -> String {
+        format!("{}/monitor/**", self.root)
+    }
 }
 
 #[cfg(test)]
@@ -276,6 +292,7 @@ mod tests {
         );
         assert_eq!(k.channel_of("mergebed/r2/command/4"), None);
         assert_eq!(k.channel_of("mergebed/r1/figures/plant/0"), None);
+        assert_eq!(k.channel_of(&k.monitor(Member::Plant(0))), None);
         let v7 = k.liveliness(Member::Vehicle(7));
         assert_eq!(k.vehicle_of_token(&v7), Some(7));
         assert_eq!(k.vehicle_of_token(&k.liveliness(Member::Plant(0))), None);

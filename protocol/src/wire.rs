@@ -314,6 +314,42 @@ mod tests {
     }
 
     #[test]
+    fn sync_sizes_are_the_documented_ones() {
+        let size = |s: Sync| encode(&Message::Sync(s)).len();
+        for n in [0usize, 3] {
+            let measured: Vec<VehicleId> = (1..=n as u32).collect();
+            let instant = Sync::Instant {
+                plant: 1,
+                tick: 9,
+                measured,
+                finished: n == 0,
+            };
+            assert_eq!(size(instant), 31 + 4 * n);
+            let done = Sync::Done {
+                tick: 9,
+                commands: (1..=n as u32).map(|v| (v, 1)).collect(),
+            };
+            assert_eq!(size(done), 26 + 8 * n);
+        }
+        let go = Sync::Go {
+            vehicle: 2,
+            tick: 9,
+            measured: true,
+            neighbour_updates: 1,
+            index_updates: 0,
+        };
+        assert_eq!(size(go), 31);
+        let decided = Sync::Decided {
+            vehicle: 2,
+            tick: 9,
+            reports: 1,
+            commands: 1,
+        };
+        assert_eq!(size(decided), 30);
+        assert_eq!(size(Sync::End { tick: 9 }), 18);
+    }
+
+    #[test]
     fn bad_payloads_are_rejected_with_a_reason() {
         assert_eq!(decode(&[1, 0]), Err(DecodeError::TooShort(2)));
         let mut b = encode(&samples()[1]);

@@ -33,7 +33,7 @@ use mergebed_common::qp::{QpSolver, QpStatus};
 use mergebed_common::queue::Place;
 use mergebed_common::reference::Reference;
 use mergebed_common::report::EventCounts;
-use mergebed_common::role::{Now, Role};
+use mergebed_common::role::{Now, Observation, Role};
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{
     Command, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
@@ -137,6 +137,8 @@ pub struct Vehicle {
     keep_trace: bool,
     /// Every solve's time as clarabel measured it, microseconds (timing figures only).
     solve_us: Vec<f64>,
+    /// Trace lines already handed out as observations.
+    observed: usize,
 }
 
 impl Vehicle {
@@ -167,6 +169,7 @@ impl Vehicle {
             trace: Vec::new(),
             keep_trace: true,
             solve_us: Vec::new(),
+            observed: 0,
         }
     }
 
@@ -512,6 +515,24 @@ impl Role for Vehicle {
     /// Dropped from the queue or told the run ended: the process may exit.
     fn is_done(&self) -> bool {
         self.finished
+    }
+
+    /// The deciding QPs solved since the last call (from the QP trace: none without it).
+    fn observations(&mut self) -> Vec<Observation> {
+        let from = self.observed.min(self.trace.len());
+        self.observed = self.trace.len();
+        self.trace[from..]
+            .iter()
+            .filter(|l| l.record.decides)
+            .map(|l| Observation::Solve {
+                vehicle: l.vehicle,
+                tick: l.tick,
+                t: l.t,
+                status: l.record.solution.status,
+                u: l.record.solution.u,
+                iterations: l.record.solution.iterations,
+            })
+            .collect()
     }
 
     fn figures(&mut self) -> VehicleFigures {

@@ -12,9 +12,13 @@ use super::{open_session, NetArgs};
 use crate::assemble::{self, RunInfo};
 use crate::figures::ProcessFigures;
 use crate::output::{self, CrossingProgress, RunData};
+use crate::record::file::RunHeader;
+use crate::record::live::Live;
+use crate::record::merge;
 use mergebed_common::arrivals;
+use mergebed_common::model::Model;
 use mergebed_common::scenario::Scenario;
-use mergebed_protocol::keys::{Channel, Keys};
+use mergebed_protocol::keys::{Channel, Keys, Member};
 use mergebed_protocol::{Clock, Mode};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -35,6 +39,10 @@ pub struct Launch {
     pub timeout: f64,
     /// Silence the children's stderr and the launcher's own progress lines.
     pub quiet: bool,
+    /// Record the run into this MCAP file (each process records itself; the launcher merges).
+    pub record: Option<PathBuf>,
+    /// Serve a live Foxglove view on this address.
+    pub foxglove: Option<std::net::SocketAddr>,
 }
 
 /// The outcome of one launched run.
@@ -95,6 +103,8 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         .map_err(|e| format!("{}: {e}", scenario_file.display()))?;
     let figures_dir = l.out.join("figures");
     let _ = std::fs::remove_dir_all(&figures_dir);
+    let recordings_dir = l.out.join("recordings");
+    let _ = std::fs::remove_dir_all(&recordings_dir);
     let schedule = arrivals::schedule(&l.scenario);
     let id = run_id(&l.scenario, l.mode);
 
@@ -126,6 +136,24 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             .ok()
     };
 
+    let model = Model::from_scenario(&l.scenario);
+    let live = match l.foxglove {
+        Some(addr) => {
+            let vehicles: Vec<_> = schedule.iter().map(|a| a.vehicle).collect();
+            let live =
+                Live::start(addr, &session, &Keys::new(&id), &model, &vehicles, l.plants).await?;
+            if !l.quiet {
+                eprintln!(
+                    "Foxglove live view on ws://{}:{}: in Foxglove, Open connection > Foxglove WebSocket (layout: foxglove/mergebed-layout.json)",
+                    addr.ip(),
+                    live.port()
+                );
+            }
+            Some(live)
+        }
+        None => None,
+    };
+
     let exe =
         std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
     let mut common: Vec<String> = vec![
@@ -148,11 +176,24 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         common.push("--connect".into());
         common.push(e.clone());
     }
-    let spawn = |role: &str, extra: Vec<String>| -> Result<Child, String> {
+    if live.is_some() {
+        common.push("--monitor".into());
+    }
+    let recording_of = |m: Member| recordings_dir.join(format!("{}-{}.mcap", m.role(), m.number()));
+    let spawn = |member: Member, extra: Vec<String>| -> Result<Child, String> {
+        let role = member.role();
+        let record: Vec<String> = match l.record {
+            Some(_) => vec![
+                "--record".into(),
+                recording_of(member).display().to_string(),
+            ],
+            None => Vec::new(),
+        };
         let mut cmd = Command::new(&exe);
         cmd.arg(role)
             .args(&common)
             .args(extra)
+            .args(record)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(if l.quiet {
@@ -165,18 +206,15 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             .map_err(|e| format!("cannot start the {role} process: {e}"))
     };
     let mut children: Vec<(String, Child)> = Vec::new();
-    children.push(("coordinator".into(), spawn("coordinator", vec![])?));
-    for p in 0..l.plants {
-        children.push((
-            format!("plant {p}"),
-            spawn("plant", vec!["--id".into(), p.to_string()])?,
-        ));
-    }
-    for a in &schedule {
-        children.push((
-            format!("vehicle {}", a.vehicle),
-            spawn("vehicle", vec!["--id".into(), a.vehicle.to_string()])?,
-        ));
+    let mut members = vec![Member::Coordinator];
+    members.extend((0..l.plants).map(Member::Plant));
+    members.extend(schedule.iter().map(|a| Member::Vehicle(a.vehicle)));
+    for m in &members {
+        let extra = match m {
+            Member::Coordinator => vec![],
+            _ => vec!["--id".into(), m.number().to_string()],
+        };
+        children.push((m.to_string(), spawn(*m, extra)?));
     }
     if !l.quiet {
         eprintln!(
@@ -239,6 +277,9 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         }
     }
     progress.lock().expect("progress lock").finish();
+    if let Some(live) = live {
+        live.stop().await;
+    }
     super::close(&session).await;
     if !l.quiet && !failed.is_empty() {
         eprintln!("processes that did not exit cleanly: {}", failed.join(", "));
@@ -255,6 +296,18 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     };
     let data = assemble::from_processes(&info, read_figures(&figures_dir));
     output::write_run(&l.out, &data).map_err(|e| format!("{}: {e}", l.out.display()))?;
+    if let Some(path) = &l.record {
+        let header = RunHeader::new(&id, &l.scenario, l.mode, l.clock, l.plants, l.speed);
+        let mut inputs: Vec<PathBuf> = members.iter().copied().map(recording_of).collect();
+        inputs.retain(|p| p.exists());
+        let warnings = merge::merge(path, &inputs, &header, &model, &data)?;
+        for w in &warnings {
+            eprintln!("{w}");
+        }
+        if warnings.is_empty() {
+            let _ = std::fs::remove_dir_all(&recordings_dir);
+        }
+    }
     Ok(Launched {
         data,
         dir: l.out.clone(),

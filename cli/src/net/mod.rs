@@ -102,6 +102,17 @@ pub async fn close(session: &Session) {
     let _ = tokio::time::timeout(std::time::Duration::from_secs(2), session.close()).await;
 }
 
+/// A payload as a driver decodes what arrived on `channel`: a message of this protocol version
+/// that belongs on that channel, or why not. Replay decodes recorded inputs with it too.
+pub fn decode_for(channel: Channel, bytes: &[u8]) -> Result<Message, Rejection> {
+    let m = wire::decode(bytes).map_err(Rejection::from)?;
+    if Channel::of(&m) == channel {
+        Ok(m)
+    } else {
+        Err(Rejection::WrongChannel)
+    }
+}
+
 /// What a subscription delivers to a role's event loop.
 pub enum Incoming {
     /// A payload on one of the run's channels.
@@ -203,26 +214,23 @@ impl Link {
 
     /// Decodes a payload and counts it as received; a payload that does not decode, or decodes
     /// to a message of another channel, is counted as rejected (with its reason) and refused.
-    pub fn receive(&self, channel: Channel, bytes: &[u8]) -> Option<Message> {
+    pub fn receive(&self, channel: Channel, bytes: &[u8]) -> Result<Message, Rejection> {
         self.counts
             .lock()
             .expect("counts lock")
             .get_mut(channel)
             .received += 1;
-        let decoded = wire::decode(bytes).map_err(Rejection::from).and_then(|m| {
-            if Channel::of(&m) == channel {
-                Ok(m)
-            } else {
-                Err(Rejection::WrongChannel)
-            }
-        });
-        match decoded {
-            Ok(m) => Some(m),
-            Err(why) => {
-                self.reject(channel, &why);
-                None
-            }
+        let decoded = decode_for(channel, bytes);
+        if let Err(why) = &decoded {
+            self.reject(channel, why);
         }
+        decoded
+    }
+
+    /// Publishes a monitor payload (see [`Keys::monitor`]); not counted, and a failure only
+    /// costs the live view a sample.
+    pub async fn publish_monitor(&self, member: Member, payload: Vec<u8>) {
+        let _ = self.session.put(self.keys.monitor(member), payload).await;
     }
 
     /// Counts a message refused, by reason.

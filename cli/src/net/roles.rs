@@ -4,6 +4,9 @@
 use super::{open_session, Incoming, Link, NetArgs};
 use crate::args;
 use crate::figures::{ProcessFigures, RoleFigures};
+use crate::record::feed::Call;
+use crate::record::file::RunHeader;
+use crate::record::tap::Tap;
 use mergebed_common::arrivals::{self, owned_by, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::role::Role;
@@ -48,6 +51,13 @@ pub struct RoleArgs {
     /// Give up if the run has not started after this many seconds.
     #[arg(long, default_value = "120", value_parser = args::seconds)]
     pub start_timeout: f64,
+    /// Record this process's calls and messages into this MCAP file (`mergebed replay` reads it).
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
+    /// Publish what the role observes (a plant's ground truth, a vehicle's QP outcomes) on the
+    /// run's monitor keys, for a live view (`mergebed run --foxglove` sets it).
+    #[arg(long)]
+    pub monitor: bool,
     #[command(flatten)]
     pub net: NetArgs,
 }
@@ -96,6 +106,8 @@ struct Setup {
     wait_for_everyone: bool,
     /// Run [`Role::on_tick`] on the wall clock (realtime plants).
     ticks: bool,
+    /// A plant's vehicles (its recording names them, for replay).
+    vehicles: Option<Vec<VehicleId>>,
 }
 
 /// Every process of the run, by liveliness token.
@@ -140,12 +152,29 @@ async fn wait_for(ctx: &mut Ctx, expected: &BTreeSet<String>, timeout: f64) -> R
 
 /// The one loop of every role process: subscribe, announce itself, (wait for the run,) then feed
 /// the role every input in arrival order and publish what it answers, until it is done or the
-/// process is told to stop; then write and publish its figures.
+/// process is told to stop; then write and publish its figures. With `--record` every call and
+/// its result also go to the process's recording, with `--monitor` what the role observed to
+/// the run's monitor key.
 async fn serve<R>(args: &RoleArgs, mut ctx: Ctx, mut role: R, setup: Setup) -> Result<(), String>
 where
     R: Role,
     R::Figures: Into<RoleFigures>,
 {
+    let header = RunHeader::new(
+        &args.run_id,
+        &ctx.scenario,
+        args.mode,
+        args.clock,
+        args.plants,
+        args.speed,
+    );
+    let mut tap = Tap::new(
+        setup.member,
+        setup.vehicles.as_deref(),
+        &ctx.model,
+        args.record.as_deref().map(|p| (p, &header)),
+        args.monitor,
+    )?;
     let tx = ctx.tx.clone();
     ctx.link.subscribe(&setup.inputs, &tx).await?;
     if setup.watch_peers || setup.wait_for_everyone {
@@ -161,8 +190,15 @@ where
     let now = || realtime.then(|| epoch.elapsed().as_micros() as u64);
     let keys = ctx.link.keys.clone();
     let link = &ctx.link;
+    let member = setup.member;
 
-    link.publish_all(&role.start(now())).await?;
+    let n = now();
+    let first = role.start(n);
+    tap.call(&mut role, || Call::Start, n, None, Ok(&first));
+    link.publish_all(&first).await?;
+    if let Some(p) = tap.monitor_payload(role.is_done()) {
+        link.publish_monitor(member, p).await;
+    }
     let ticking = setup.ticks && realtime;
     let tick_wall = Duration::from_secs_f64(ctx.model.timebase.dt / args.speed);
     let mut next_tick = tokio::time::Instant::now() + tick_wall;
@@ -181,43 +217,73 @@ where
                 for item in batch {
                     let out = match item {
                         Incoming::Payload(channel, bytes) => {
-                            let Some(message) = link.receive(channel, &bytes) else { continue };
-                            match role.handle(&message, now()) {
+                            let n = now();
+                            let (input, result) = match link.receive(channel, &bytes) {
+                                Ok(message) => {
+                                    let result = role.handle(&message, n);
+                                    (Some(message), result)
+                                }
+                                // Counted by `receive`.
+                                Err(why) => (None, Err(why)),
+                            };
+                            tap.call(
+                                &mut role,
+                                || Call::Input { channel, payload: bytes.clone() },
+                                n,
+                                input.as_ref(),
+                                result.as_deref(),
+                            );
+                            match result {
                                 Ok(out) => out,
                                 Err(why) => {
-                                    link.reject(channel, &why);
+                                    if input.is_some() {
+                                        link.reject(channel, &why);
+                                    }
                                     continue;
                                 }
                             }
                         }
                         Incoming::Alive(key, false) => match keys.vehicle_of_token(&key) {
-                            Some(v) => role.peer_lost(v),
+                            Some(v) => {
+                                let out = role.peer_lost(v);
+                                tap.call(&mut role, || Call::PeerLost { vehicle: v }, None, None, Ok(&out));
+                                out
+                            }
                             None => continue,
                         },
                         Incoming::Alive(_, true) => continue,
                     };
                     link.publish_all(&out).await?;
                 }
-                link.publish_all(&role.on_idle()).await?;
+                let out = role.on_idle();
+                tap.call(&mut role, || Call::Idle, None, None, Ok(&out));
+                link.publish_all(&out).await?;
             }
             _ = tokio::time::sleep_until(next_tick), if ticking => {
                 let late = tokio::time::Instant::now().saturating_duration_since(next_tick);
                 lateness_ms.push(late.as_secs_f64() * 1000.0);
-                link.publish_all(&role.on_tick(now())).await?;
+                let n = now();
+                let out = role.on_tick(n);
+                tap.call(&mut role, || Call::Tick, n, None, Ok(&out));
+                link.publish_all(&out).await?;
                 next_tick += tick_wall;
             }
             _ = &mut interrupt => break,
         }
+        if let Some(p) = tap.monitor_payload(role.is_done()) {
+            link.publish_monitor(member, p).await;
+        }
     }
+    let recorded = tap.finish(role.is_done());
     let figures = ProcessFigures {
-        member: setup.member,
+        member,
         counts: link.counts(),
         lateness_ms,
         role: role.figures().into(),
     };
     link.finish(&figures, args.figures.as_deref()).await?;
     super::close(&link.session).await;
-    Ok(())
+    recorded
 }
 
 /// `mergebed plant`.
@@ -263,6 +329,7 @@ pub async fn plant(
         watch_peers: true,
         wait_for_everyone: true,
         ticks: true,
+        vehicles: Some(ids),
     };
     serve(&args, ctx, plant, setup).await
 }
@@ -278,6 +345,7 @@ pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
         watch_peers: true,
         wait_for_everyone: false,
         ticks: false,
+        vehicles: None,
     };
     serve(&args, ctx, coordinator, setup).await
 }
@@ -298,6 +366,7 @@ pub async fn vehicle(args: RoleArgs, id: VehicleId) -> Result<(), String> {
         watch_peers: false,
         wait_for_everyone: false,
         ticks: false,
+        vehicles: None,
     };
     serve(&args, ctx, vehicle, setup).await
 }

@@ -1,0 +1,371 @@
+//! `mergebed replay`: one more driver of the role state machines. It feeds a fresh machine each
+//! recorded call of a member, in order (start, inputs as the exact bytes received, batch ends,
+//! ticks, lost peers, with the recorded `now`), and checks that every call gives what it gave in
+//! the run: the same refusal, or the same messages byte for byte. The first difference is
+//! reported with its place and both sides. A role's decisions depend on nothing else, so a
+//! realtime run replays exactly, and a difference is a bug (or a recording of another build).
+
+use super::feed::{Call, Outcome};
+use super::file::{self, MemberRecord, Output, Recording};
+use crate::net::decode_for;
+use mergebed_common::arrivals::{self, owned_by, Arrival};
+use mergebed_common::model::Model;
+use mergebed_common::role::Role;
+use mergebed_coordinator::Coordinator;
+use mergebed_plant::Plant;
+use mergebed_protocol::keys::{Keys, Member};
+use mergebed_protocol::wire::{self, Message};
+use mergebed_protocol::{Rejection, VehicleId};
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// How one member's replay went.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    /// Every call gave what it gave in the run.
+    Same,
+    /// No difference, but the recording ends before the driver stopped (its process was killed
+    /// or the recording was cut): only the calls it holds were checked.
+    Incomplete(String),
+    /// The first call that gave something else.
+    Differs(String),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MemberReplay {
+    pub member: Member,
+    pub calls: usize,
+    pub outputs: usize,
+    pub verdict: Verdict,
+}
+
+/// The replay of a recording.
+#[derive(Debug, Clone)]
+pub struct Replay {
+    pub recording: String,
+    pub run_id: String,
+    pub members: Vec<MemberReplay>,
+}
+
+impl Replay {
+    pub fn differs(&self) -> bool {
+        self.members
+            .iter()
+            .any(|m| matches!(m.verdict, Verdict::Differs(_)))
+    }
+
+    /// What `mergebed replay` prints.
+    pub fn text(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(s, "replay of {} (run {})", self.recording, self.run_id);
+        for m in &self.members {
+            let head = format!("{}: {} calls, {} outputs", m.member, m.calls, m.outputs);
+            let _ = match &m.verdict {
+                Verdict::Same => writeln!(s, "{head}: same"),
+                Verdict::Incomplete(why) => writeln!(s, "{head}: same as far as recorded ({why})"),
+                Verdict::Differs(what) => writeln!(s, "{head}: DIFFERS\n{what}"),
+            };
+        }
+        let differ = self
+            .members
+            .iter()
+            .filter(|m| matches!(m.verdict, Verdict::Differs(_)))
+            .count();
+        let _ = if differ == 0 {
+            writeln!(s, "no difference in {} member(s)", self.members.len())
+        } else {
+            writeln!(s, "{differ} of {} member(s) differ", self.members.len())
+        };
+        s
+    }
+}
+
+fn show(bytes: &[u8]) -> String {
+    match wire::decode(bytes) {
+        Ok(m) => format!("{m:?}"),
+        Err(e) => format!("undecodable ({e}): {bytes:?}"),
+    }
+}
+
+fn describe(call: &Call, decoded: Option<&Message>) -> String {
+    match (call, decoded) {
+        (Call::Input { channel, .. }, Some(m)) => format!("input on {channel}: {m:?}"),
+        (Call::Input { channel, payload }, None) => {
+            format!(
+                "input on {channel} that did not decode ({} bytes)",
+                payload.len()
+            )
+        }
+        (Call::Start, _) => "start".into(),
+        (Call::Idle, _) => "idle (end of a batch)".into(),
+        (Call::Tick, _) => "tick".into(),
+        (Call::PeerLost { vehicle }, _) => format!("vehicle {vehicle} lost"),
+        (Call::Stop { done }, _) => format!("stop (done = {done})"),
+    }
+}
+
+/// Replays one member's feed into `role`.
+fn replay_member<R: Role>(
+    mut role: R,
+    member: Member,
+    rec: &MemberRecord,
+    keys: &Keys,
+) -> MemberReplay {
+    let total = rec.feed.len();
+    let mut used = 0;
+    let result = |calls: usize, outputs: usize, verdict| MemberReplay {
+        member,
+        calls,
+        outputs,
+        verdict,
+    };
+    for (i, entry) in rec.feed.iter().enumerate() {
+        let now = entry.now_us;
+        let mut decoded = None;
+        let got: Result<Vec<Message>, Rejection> = match &entry.call {
+            Call::Start => Ok(role.start(now)),
+            Call::Input { channel, payload } => match decode_for(*channel, payload) {
+                Ok(m) => {
+                    let r = role.handle(&m, now);
+                    decoded = Some(m);
+                    r
+                }
+                Err(why) => Err(why),
+            },
+            Call::Idle => Ok(role.on_idle()),
+            Call::Tick => Ok(role.on_tick(now)),
+            Call::PeerLost { vehicle } => Ok(role.peer_lost(*vehicle)),
+            Call::Stop { done } => {
+                if role.is_done() != *done {
+                    return result(
+                        i,
+                        used,
+                        Verdict::Differs(format!(
+                            "  at the end (call {i} of {total}): the run's role {} done, the replayed one {}",
+                            if *done { "was" } else { "was not" },
+                            if role.is_done() { "is" } else { "is not" },
+                        )),
+                    );
+                }
+                if i + 1 != total {
+                    return result(
+                        i,
+                        used,
+                        Verdict::Differs(format!(
+                            "  the feed goes on after its stop entry (call {i} of {total})"
+                        )),
+                    );
+                }
+                return result(
+                    total,
+                    used,
+                    if used == rec.outputs.len() {
+                        Verdict::Same
+                    } else {
+                        Verdict::Differs(format!(
+                            "  the recording has {} outputs after the last call",
+                            rec.outputs.len() - used
+                        ))
+                    },
+                );
+            }
+        };
+        let at = format!(
+            "  at call {i} of {total} ({})",
+            describe(&entry.call, decoded.as_ref())
+        );
+        match (&entry.outcome, &got) {
+            (Outcome::Refused(reason), Err(why)) if why.reason() == reason => continue,
+            (Outcome::Refused(reason), Err(why)) => {
+                return result(
+                    i,
+                    used,
+                    Verdict::Differs(format!(
+                        "{at}:\n    recorded: refused ({reason})\n    replayed: refused ({}: {why:?})",
+                        why.reason()
+                    )),
+                )
+            }
+            (Outcome::Refused(reason), Ok(out)) => {
+                return result(
+                    i,
+                    used,
+                    Verdict::Differs(format!(
+                        "{at}:\n    recorded: refused ({reason})\n    replayed: accepted, {} output(s){}",
+                        out.len(),
+                        out.first().map(|m| format!(", first {m:?}")).unwrap_or_default()
+                    )),
+                )
+            }
+            (Outcome::Published(n), Err(why)) => {
+                return result(
+                    i,
+                    used,
+                    Verdict::Differs(format!(
+                        "{at}:\n    recorded: accepted, {n} output(s)\n    replayed: refused ({}: {why:?})",
+                        why.reason()
+                    )),
+                )
+            }
+            (Outcome::Published(n), Ok(out)) => {
+                let n = *n as usize;
+                if used + n > rec.outputs.len() {
+                    return result(
+                        i,
+                        used,
+                        Verdict::Incomplete(format!(
+                            "the recording ends inside call {i} of {total}, whose outputs are not all in"
+                        )),
+                    );
+                }
+                let recorded: &[Output] = &rec.outputs[used..used + n];
+                for k in 0..n.max(out.len()) {
+                    let mine = out.get(k).map(|m| (keys.of(m), wire::encode(m)));
+                    let theirs = recorded.get(k);
+                    let same = match (&mine, theirs) {
+                        (Some((key, bytes)), Some(o)) => *key == o.key && *bytes == o.bytes,
+                        _ => false,
+                    };
+                    if !same {
+                        let rec_side = theirs
+                            .map(|o| format!("{} on {}", show(&o.bytes), o.key))
+                            .unwrap_or_else(|| "nothing (the call published fewer messages)".into());
+                        let rep_side = mine
+                            .map(|(key, bytes)| format!("{} on {key}", show(&bytes)))
+                            .unwrap_or_else(|| "nothing (the call published fewer messages)".into());
+                        return result(
+                            i,
+                            used + k,
+                            Verdict::Differs(format!(
+                                "{at}, output {k} of the call (output {} of {member}):\n    recorded: {rec_side}\n    replayed: {rep_side}",
+                                used + k
+                            )),
+                        );
+                    }
+                }
+                used += n;
+            }
+        }
+    }
+    result(
+        total,
+        used,
+        Verdict::Incomplete(format!(
+            "the feed ends after {total} calls without its stop entry: the process did not stop cleanly"
+        )),
+    )
+}
+
+/// The roles a recording's members were, rebuilt from its header.
+struct Cast {
+    model: Model,
+    schedule: Vec<Arrival>,
+    header: file::RunHeader,
+    seed: u64,
+}
+
+impl Cast {
+    fn replay(&self, member: Member, rec: &MemberRecord) -> Result<MemberReplay, String> {
+        let h = &self.header;
+        let keys = Keys::new(&h.run_id);
+        let check = |v: VehicleId| {
+            if self.schedule.iter().any(|a| a.vehicle == v) {
+                Ok(())
+            } else {
+                Err(format!(
+                    "the recording has a feed for vehicle {v}, which is not in its scenario"
+                ))
+            }
+        };
+        Ok(match member {
+            Member::Plant(p) => {
+                let owned: Vec<Arrival> = match &rec.vehicles {
+                    Some(list) => {
+                        for v in list {
+                            check(*v)?;
+                        }
+                        self.schedule
+                            .iter()
+                            .filter(|a| list.contains(&a.vehicle))
+                            .copied()
+                            .collect()
+                    }
+                    None => owned_by(&self.schedule, p, h.plants),
+                };
+                let plant = Plant::new(p, self.model.clone(), h.mode, h.clock, self.seed, owned);
+                replay_member(plant, member, rec, &keys)
+            }
+            Member::Coordinator => {
+                let roads = self.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
+                let c = Coordinator::new(roads, h.plants, h.clock, self.model.s);
+                replay_member(c, member, rec, &keys)
+            }
+            Member::Vehicle(v) => {
+                check(v)?;
+                let vehicle =
+                    mergebed_vehicle::Vehicle::new(v, h.mode, h.clock, self.model.clone());
+                replay_member(vehicle, member, rec, &keys)
+            }
+        })
+    }
+}
+
+/// Replays every member of the recording at `path` (or only `vehicle`).
+pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String> {
+    let Recording { header, members } = file::read(path)?;
+    let scenario = header
+        .scenario()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    if header.plants == 0 {
+        return Err(format!(
+            "{}: the recording says the run had 0 plants",
+            path.display()
+        ));
+    }
+    let cast = Cast {
+        model: Model::from_scenario(&scenario),
+        schedule: arrivals::schedule(&scenario),
+        seed: scenario.seed,
+        header: header.clone(),
+    };
+    let selected: Vec<(&Member, &MemberRecord)> = match vehicle {
+        Some(v) => {
+            let m = Member::Vehicle(v);
+            let rec = members.get(&m).ok_or_else(|| {
+                let have: Vec<String> = members
+                    .keys()
+                    .filter_map(|m| match m {
+                        Member::Vehicle(v) => Some(v.to_string()),
+                        _ => None,
+                    })
+                    .collect();
+                format!(
+                    "{} has no feed for vehicle {v} (it has vehicles {})",
+                    path.display(),
+                    if have.is_empty() {
+                        "none".to_string()
+                    } else {
+                        have.join(", ")
+                    }
+                )
+            })?;
+            vec![(members.get_key_value(&m).expect("found").0, rec)]
+        }
+        None => members.iter().collect(),
+    };
+    if selected.is_empty() {
+        return Err(format!("{} holds no feed to replay", path.display()));
+    }
+    let mut out = Vec::new();
+    for (member, rec) in selected {
+        out.push(
+            cast.replay(*member, rec)
+                .map_err(|e| format!("{}: {e}", path.display()))?,
+        );
+    }
+    Ok(Replay {
+        recording: path.display().to_string(),
+        run_id: header.run_id,
+        members: out,
+    })
+}
