@@ -691,3 +691,103 @@ fn reports_and_figures_follow_their_json_schemas() {
     let r = report(&out);
     assert_eq!(violations(&report_schema, &r), Vec::<String>::new());
 }
+
+/// The role processes started by hand (two plants, one owning vehicle 3 alone, as a robot bridge
+/// would), each with its own `--record`: every file replays on its own.
+#[test]
+fn every_role_process_records_itself_and_each_file_replays() {
+    let dir = temp_dir("record-roles");
+    let port = free_port();
+    let scenario = scenario_path("lab-5-robots.toml");
+    let common = |role: &str, extra: &[&str], file: &str| {
+        let mut c = Command::new(mergebed_bin());
+        c.arg(role)
+            .args(["--run-id", &format!("roles-{}", std::process::id())])
+            .arg("--scenario")
+            .arg(&scenario)
+            .args(["--plants", "2", "--record"])
+            .arg(dir.join(file))
+            .args(extra)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null());
+        c.spawn().unwrap()
+    };
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let mut children = vec![common(
+        "coordinator",
+        &["--listen", &listen],
+        "coordinator.mcap",
+    )];
+    let connect = ["--connect", listen.as_str()];
+    let with = |more: &[&'static str]| -> Vec<&str> {
+        connect
+            .iter()
+            .copied()
+            .chain(more.iter().copied())
+            .collect()
+    };
+    children.push(common(
+        "plant",
+        &with(&["--id", "0", "--vehicles", "1,2,4,5"]),
+        "plant-0.mcap",
+    ));
+    children.push(common(
+        "plant",
+        &with(&["--id", "1", "--vehicles", "3"]),
+        "plant-1.mcap",
+    ));
+    for v in ["1", "2", "3", "4", "5"] {
+        let file = format!("vehicle-{v}.mcap");
+        children.push(common("vehicle", &with(&["--id", v]), &file));
+    }
+    for c in children {
+        assert!(wait(c, Duration::from_secs(120)).success());
+    }
+    for file in [
+        "coordinator",
+        "plant-0",
+        "plant-1",
+        "vehicle-1",
+        "vehicle-3",
+        "vehicle-5",
+    ] {
+        let path = dir.join(format!("{file}.mcap"));
+        let out = replay(&path, &[]);
+        let stdout = text(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{file}: {stdout}{}",
+            text(&out.stderr)
+        );
+        assert!(
+            stdout.contains("no difference in 1 member(s)"),
+            "{file}: {stdout}"
+        );
+        assert!(
+            stdout.contains(&format!("{}: ", file.replace('-', " "))),
+            "{file}: {stdout}"
+        );
+    }
+    // A process's own recording has the decoded views of what it handled and sent.
+    let bytes = std::fs::read(dir.join("plant-1.mcap")).unwrap();
+    let topics: BTreeSet<String> = mcap::Summary::read(&bytes)
+        .unwrap()
+        .unwrap()
+        .channels
+        .values()
+        .map(|c| c.topic.clone())
+        .collect();
+    for t in [
+        "/vehicle/3/truth",
+        "/vehicle/3/measured",
+        "/vehicle/3/command",
+        "/scene",
+    ] {
+        assert!(topics.contains(t), "{t}: {topics:?}");
+    }
+    assert!(
+        !topics.contains("/vehicle/1/truth"),
+        "plant 1 owns only vehicle 3"
+    );
+}

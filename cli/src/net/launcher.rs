@@ -186,6 +186,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             Some(_) => vec![
                 "--record".into(),
                 recording_of(member).display().to_string(),
+                "--record-bare".into(),
             ],
             None => Vec::new(),
         };

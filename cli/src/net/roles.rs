@@ -54,6 +54,10 @@ pub struct RoleArgs {
     /// Record this process's calls and messages into this MCAP file (`mergebed replay` reads it).
     #[arg(long, value_name = "FILE.mcap")]
     pub record: Option<PathBuf>,
+    /// Record only the feed and the wire messages, not the decoded views (the launcher of
+    /// `mergebed run` rebuilds those for the whole run).
+    #[arg(long, hide = true, requires = "record")]
+    pub record_bare: bool,
     /// Publish what the role observes (a plant's ground truth, a vehicle's QP outcomes) on the
     /// run's monitor keys, for a live view (`mergebed run --foxglove` sets it).
     #[arg(long)]
@@ -173,6 +177,7 @@ where
         setup.vehicles.as_deref(),
         &ctx.model,
         args.record.as_deref().map(|p| (p, &header)),
+        args.record_bare,
         args.monitor,
     )?;
     let tx = ctx.tx.clone();

@@ -88,20 +88,22 @@ struct MonitorPayload<'a> {
 pub struct Tap {
     member: Member,
     writer: Option<Writer>,
-    views: Views,
+    /// `None`: a bare recording (feed and wire only; `mergebed run` rebuilds the views).
+    views: Option<Views>,
     monitor: bool,
     pending: Vec<Observation>,
     error: Option<String>,
 }
 
 impl Tap {
-    /// `record`: this process's recording, if any; `monitor`: gather observations for
-    /// [`Tap::monitor_payload`].
+    /// `record`: this process's recording, if any; `bare`: without the decoded views;
+    /// `monitor`: gather observations for [`Tap::monitor_payload`].
     pub fn new(
         member: Member,
         vehicles: Option<&[VehicleId]>,
         model: &Model,
         record: Option<(&Path, &RunHeader)>,
+        bare: bool,
         monitor: bool,
     ) -> Result<Tap, String> {
         let writer = match record {
@@ -115,7 +117,7 @@ impl Tap {
         Ok(Tap {
             member,
             writer,
-            views: Views::new(model),
+            views: (record.is_some() && !bare).then(|| Views::new(model)),
             monitor,
             pending: Vec::new(),
             error: None,
@@ -140,7 +142,11 @@ impl Tap {
         if !self.active() {
             return;
         }
-        let observations = role.observations();
+        let observations = if self.views.is_some() || self.monitor {
+            role.observations()
+        } else {
+            Vec::new()
+        };
         if let Some(w) = self.writer.as_mut().filter(|_| self.error.is_none()) {
             let (outcome, outputs) = match result {
                 Ok(out) => (Outcome::Published(out.len() as u32), out),
@@ -149,14 +155,16 @@ impl Tap {
             if let Err(e) = w.call(self.member, call(), now, input, outcome, outputs) {
                 self.error = Some(e);
             }
-            let mut sink = WriterSink {
-                writer: w,
-                error: &mut self.error,
-            };
-            for m in input.into_iter().chain(outputs) {
-                self.views.wire(m, &mut sink);
+            if let Some(views) = self.views.as_mut() {
+                let mut sink = WriterSink {
+                    writer: w,
+                    error: &mut self.error,
+                };
+                for m in input.into_iter().chain(outputs) {
+                    views.wire(m, &mut sink);
+                }
+                observe(views, &observations, &mut sink);
             }
-            observe(&mut self.views, &observations, &mut sink);
         }
         if self.monitor {
             self.pending.extend(observations);
