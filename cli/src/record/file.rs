@@ -33,6 +33,11 @@ use std::path::{Path, PathBuf};
 pub const WIRE_ENCODING: &str = "mergebed-wire-v1";
 /// Name of the metadata record that describes the run.
 pub const RUN_METADATA: &str = "mergebed.run";
+/// Chunk size of a run's recording (the MCAP default).
+const DEFAULT_CHUNK: u64 = 1 << 20;
+/// Chunk size of a process's own recording (see [`Writer::create_chunked`]).
+pub const PROCESS_CHUNK: u64 = 32 << 10;
+
 /// Channel metadata key: `wire`, `feed` or `view`.
 pub const KIND: &str = "mergebed.kind";
 
@@ -233,11 +238,23 @@ pub struct Writer {
 impl Writer {
     /// Creates `path` (replacing a file there) for a run whose tick lasts `dt` seconds.
     pub fn create(path: &Path, header: &RunHeader, dt: f64) -> Result<Writer, String> {
+        Writer::create_chunked(path, header, dt, DEFAULT_CHUNK)
+    }
+
+    /// [`Writer::create`] with chunks of about `chunk` bytes: a process killed before it closes
+    /// its file loses the chunk it was writing, so a process's own recording uses small ones.
+    pub fn create_chunked(
+        path: &Path,
+        header: &RunHeader,
+        dt: f64,
+        chunk: u64,
+    ) -> Result<Writer, String> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
         }
         let file = File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
         let options = mcap::WriteOptions::new()
+            .chunk_size(Some(chunk))
             .compression(None)
             .profile("")
             .library(format!("mergebed {}", env!("CARGO_PKG_VERSION")));

@@ -45,6 +45,9 @@ pub struct Replay {
     pub recording: String,
     pub run_id: String,
     pub members: Vec<MemberReplay>,
+    /// Processes of the run that a whole-run recording has no feed for (an outside process, or
+    /// one killed before its recording held anything).
+    pub missing: Vec<Member>,
 }
 
 impl Replay {
@@ -65,6 +68,14 @@ impl Replay {
                 Verdict::Incomplete(why) => writeln!(s, "{head}: same as far as recorded ({why})"),
                 Verdict::Differs(what) => writeln!(s, "{head}: DIFFERS\n{what}"),
             };
+        }
+        if !self.missing.is_empty() {
+            let names: Vec<String> = self.missing.iter().map(|m| m.to_string()).collect();
+            let _ = writeln!(
+                s,
+                "not in the recording (an outside process, or one killed before it wrote anything): {}",
+                names.join(", ")
+            );
         }
         let differ = self
             .members
@@ -356,6 +367,17 @@ pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String>
     if selected.is_empty() {
         return Err(format!("{} holds no feed to replay", path.display()));
     }
+    // A whole-run recording should hold every process of the run.
+    let missing = if vehicle.is_none() && members.len() > 1 {
+        let mut all = vec![Member::Coordinator];
+        all.extend((0..header.plants).map(Member::Plant));
+        all.extend(cast.schedule.iter().map(|a| Member::Vehicle(a.vehicle)));
+        all.into_iter()
+            .filter(|m| !members.contains_key(m))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let mut out = Vec::new();
     for (member, rec) in selected {
         out.push(
@@ -367,5 +389,6 @@ pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String>
         recording: path.display().to_string(),
         run_id: header.run_id,
         members: out,
+        missing,
     })
 }

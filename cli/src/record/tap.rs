@@ -7,7 +7,7 @@
 //! the launcher's `run.mcap` and the live view have them.
 
 use super::feed::{Call, Outcome};
-use super::file::{member_name, RunHeader, ViewSchema, Writer};
+use super::file::{member_name, RunHeader, ViewSchema, Writer, PROCESS_CHUNK};
 use super::views::{Sink, Solve, TruthRow, Views};
 use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Observation, Role};
@@ -108,7 +108,7 @@ impl Tap {
     ) -> Result<Tap, String> {
         let writer = match record {
             Some((path, header)) => {
-                let mut w = Writer::create(path, header, model.timebase.dt)?;
+                let mut w = Writer::create_chunked(path, header, model.timebase.dt, PROCESS_CHUNK)?;
                 w.member(member, vehicles)?;
                 Some(w)
             }
