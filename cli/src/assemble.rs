@@ -49,6 +49,7 @@ pub struct RunParts {
     pub sim_time: f64,
     pub wall_s: f64,
     pub interrupted: bool,
+    pub stalled: bool,
 }
 
 /// One run from the figures of its processes (each counted its own messages).
@@ -75,6 +76,7 @@ pub fn from_roles(
     let mut bodies = Vec::new();
     let mut latency_ms = Vec::new();
     let mut last_tick = 0;
+    let mut stalled = false;
     let mut vehicles = BTreeMap::new();
     let mut qp_us = Vec::new();
     let mut qp_trace = Vec::new();
@@ -87,6 +89,7 @@ pub fn from_roles(
                 merger.add(p.truth);
                 latency_ms.extend(p.latency_ms);
                 last_tick = last_tick.max(p.last_tick);
+                stalled |= p.stalled;
             }
             RoleFigures::Coordinator(c) => {
                 coordinator = c.counters;
@@ -125,6 +128,7 @@ pub fn from_roles(
         sim_time: model.timebase.time(last_tick),
         wall_s: info.wall_s,
         interrupted: info.interrupted,
+        stalled,
     };
     let reports = reports
         .into_iter()
@@ -256,6 +260,7 @@ pub fn report(p: &RunParts) -> Report {
         out_of_order_crossings: p.coordinator.out_of_order_crossings,
         sim_time: p.sim_time,
         interrupted: p.interrupted,
+        stalled: p.stalled,
         per_vehicle,
         timing: Timing {
             qp_us_p50: ms(&p.qp_us, 50.0),

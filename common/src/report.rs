@@ -135,6 +135,9 @@ pub struct Report {
     pub sim_time: f64,
     /// The run was interrupted (Ctrl-C or timeout): the figures are what was measured so far.
     pub interrupted: bool,
+    /// A plant ended the run because nothing had moved for a minute of simulated time (bodies
+    /// left standing in the zone are not `completed`).
+    pub stalled: bool,
     pub per_vehicle: Vec<PerVehicle>,
     pub timing: Timing,
 }

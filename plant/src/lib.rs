@@ -77,6 +77,9 @@ pub struct PlantFigures {
     /// Realtime: measurement sent -> command applied, ms, per command applied.
     pub latency_ms: Vec<f64>,
     pub last_tick: Tick,
+    /// The plant ended the run because nothing had moved for `STALL_S` (see `Plant::stalled`).
+    #[serde(default)]
+    pub stalled: bool,
 }
 
 /// Truth of all bodies of this plant at one tick.
@@ -86,6 +89,9 @@ pub struct TruthFrame {
     pub t: f64,
     pub bodies: Vec<(TruthSample, f64)>,
 }
+
+/// Simulated seconds without any motion after which a plant declares its run stalled.
+pub const STALL_S: f64 = 60.0;
 
 pub struct Plant {
     id: PlantId,
@@ -113,6 +119,8 @@ pub struct Plant {
     lost: BTreeSet<VehicleId>,
     /// Truth frames already handed out as observations.
     observed: usize,
+    /// The last tick at which some body moved.
+    last_motion: Tick,
 }
 
 impl Plant {
@@ -142,6 +150,7 @@ impl Plant {
             finished: false,
             latency_ms: Vec::new(),
             lost: BTreeSet::new(),
+            last_motion: 0,
             observed: 0,
         }
     }
@@ -218,7 +227,17 @@ impl Plant {
     }
 
     fn all_done(&self) -> bool {
-        self.pending.is_empty() && self.bodies.values().all(|b| b.retired || b.orphaned)
+        let settled =
+            self.pending.is_empty() && self.bodies.values().all(|b| b.retired || b.orphaned);
+        settled || self.stalled()
+    }
+
+    /// Nothing has moved for `STALL_S` of simulated time and no arrival is still to come: the
+    /// run cannot progress (every body left stands still, e.g. held behind a body that stopped
+    /// for good), so the plant ends it rather than run for ever; the report says so.
+    fn stalled(&self) -> bool {
+        let quiet = self.tick.saturating_sub(self.last_motion) as f64 * self.model.timebase.dt;
+        quiet >= STALL_S && self.pending.iter().all(|a| a.tick <= self.tick)
     }
 
     /// The process of an owned vehicle went away (liveliness).
@@ -271,6 +290,9 @@ impl Plant {
             if body.state.x >= retire_at {
                 body.retired = true;
             }
+        }
+        if self.bodies.values().any(|b| !b.retired && b.state.v > 0.0) {
+            self.last_motion = self.tick + 1;
         }
         // Crossings in id order, as the coordinator and the safety monitor apply them.
         for id in crossed {
@@ -533,6 +555,7 @@ impl Role for Plant {
             truth: std::mem::take(&mut self.truth),
             latency_ms: self.latency_ms.clone(),
             last_tick: self.tick,
+            stalled: self.stalled(),
         }
     }
 }
@@ -752,5 +775,26 @@ mod tests {
         });
         p.handle(&answer, Some(1540)).unwrap();
         assert_eq!(p.figures().latency_ms, vec![1.5]);
+    }
+
+    #[test]
+    fn a_run_where_nothing_moves_any_more_ends_as_stalled() {
+        // One robot, braked to a stop in the zone and held there.
+        let s = scenario(&["arrivals.explicit=[{road=\"main\",t=0.0,v0=0.5}]"]);
+        let mut p = realtime_plant(&s);
+        p.start(None);
+        p.handle(&command(1, 0, -2.0), None).unwrap();
+        let dt = s.sensing.rate_hz.recip() / 2.0;
+        let mut ticks = 0u64;
+        while !p.is_done() && ticks < 10_000 {
+            p.on_tick(None);
+            ticks += 1;
+        }
+        let f = p.figures();
+        assert!(p.is_done() && f.stalled, "after {ticks} ticks");
+        // Stopped within 0.25 s, then a minute of stillness.
+        let t = ticks as f64 * dt;
+        assert!((STALL_S..STALL_S + 1.0).contains(&t), "{t}");
+        assert!(f.bodies[0].t_cross.is_none());
     }
 }

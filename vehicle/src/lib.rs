@@ -131,6 +131,8 @@ pub struct Vehicle {
     /// neighbour was not guarded at the last solve).
     leader_guard: Option<StateBox>,
     merge_guard: Option<StateBox>,
+    /// The last QP was infeasible (its fallback is in force).
+    last_infeasible: bool,
     /// Own measured state at the last report (the event box centre).
     anchor: Option<State>,
     /// Tick of the measurement last reported.
@@ -173,6 +175,7 @@ impl Vehicle {
             merge: None,
             leader_guard: None,
             merge_guard: None,
+            last_infeasible: false,
             anchor: None,
             reported_tick: None,
             last_qp_slot: None,
@@ -310,9 +313,16 @@ impl Vehicle {
         let state = State::new(n.x, n.v);
         // Past the merging point nothing is controlled: a neighbour's news changes nothing
         // under cascade-free triggering (the paper's rule still re-reports).
+        // A vehicle held by its last decision (an infeasible QP's braking fallback, or standing
+        // still) has no own events to look forward to: it must hear about every move of its
+        // neighbours, or it would wait for ever behind one that has long gone (cascade-free
+        // triggering keeps safety, and this keeps progress).
+        let held = self.held();
         let needed = |guard: &Option<StateBox>, m: &Model, departed: bool| match m.cascade {
             Cascade::Paper => true,
-            Cascade::Guarded => !departed && guard.is_none_or(|g| m.needs_resolve(&g, state)),
+            Cascade::Guarded => {
+                !departed && (held || guard.is_none_or(|g| m.needs_resolve(&g, state)))
+            }
         };
         match n.neighbour {
             Neighbour::Leader if place.leader == Some(n.about) => {
@@ -436,6 +446,12 @@ impl Vehicle {
         self.own.map(|m| (m, State::new(m.x, m.v)))
     }
 
+    /// Its last decision holds it: the QP was infeasible (the fallback brakes), or it stands
+    /// still (its box will not move by itself).
+    fn held(&self) -> bool {
+        self.last_infeasible || self.own.is_some_and(|m| m.v <= self.model.noise.v)
+    }
+
     fn decide_event(&mut self, tick: Tick, out: &mut Vec<Message>) {
         let Some((m, me)) = self.measured() else {
             return;
@@ -499,6 +515,7 @@ impl Vehicle {
         };
         self.counters.qp_solved += 1;
         self.counters.qp_aux += decision.records.iter().filter(|r| !r.decides).count() as u64;
+        self.last_infeasible = decision.status != QpStatus::Solved;
         match decision.status {
             QpStatus::Solved => {}
             QpStatus::Infeasible => {
@@ -796,6 +813,32 @@ mod tests {
         v.handle(&leader_state(2, 2.1, 0.4), None).unwrap();
         v.handle(&leader_state(4, 2.2, 0.3), None).unwrap();
         assert_eq!(kinds(&v.on_idle()), ["C", "R"]);
+        assert_eq!(v.counters.qp_solved, 2);
+    }
+
+    #[test]
+    fn cascade_free_a_vehicle_standing_still_hears_every_move_of_its_leader() {
+        let mut v = vehicle(Mode::Event, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[
+                index(0, 2, Some(1)),
+                leader_state(0, 0.5, 0.0),
+                meas(2, 0, 0.0, 0.0),
+                go(0, true, 1, 1),
+            ],
+        );
+        assert_eq!(v.counters.qp_solved, 1);
+        // It stands still (its own box never moves); the leader moves on: it must re-solve,
+        // or it would wait for ever.
+        feed(
+            &mut v,
+            &[
+                leader_state(2, 0.8, 0.5),
+                meas(2, 2, 0.0, 0.0),
+                go(2, true, 1, 0),
+            ],
+        );
         assert_eq!(v.counters.qp_solved, 2);
     }
 
