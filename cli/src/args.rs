@@ -71,6 +71,19 @@ pub fn seconds(s: &str) -> Result<f64, String> {
     speed(s)
 }
 
+/// `--owner P=LIST`: plant P owns exactly the vehicles of LIST (comma-separated ids).
+pub fn owner(s: &str) -> Result<(u32, Vec<u32>), String> {
+    let bad = || format!("`{s}`: write PLANT=VEHICLE,VEHICLE..., e.g. 1=3");
+    let (p, list) = s.split_once('=').ok_or_else(bad)?;
+    let p: u32 = p.trim().parse().map_err(|_| bad())?;
+    let list = list
+        .split(',')
+        .map(|v| v.trim().parse::<u32>().ok().filter(|v| *v >= 1))
+        .collect::<Option<Vec<u32>>>()
+        .ok_or_else(bad)?;
+    Ok((p, list))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -87,6 +100,11 @@ mod tests {
             assert!(speed(bad).is_err(), "{bad}");
         }
         assert_eq!(plants("3"), Ok(3));
+        assert_eq!(owner("1=3"), Ok((1, vec![3])));
+        assert_eq!(owner("0=1, 2,4"), Ok((0, vec![1, 2, 4])));
+        for bad in ["1", "=3", "1=", "1=0", "x=1", "1=a"] {
+            assert!(owner(bad).is_err(), "{bad}");
+        }
         assert!(plants("0").is_err());
     }
 }

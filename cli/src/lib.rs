@@ -7,6 +7,7 @@
 //! - [`net`]: the Zenoh driver (`net::roles`) and the launcher (`net::launcher`).
 //! - [`figures`]: what one process measured; [`truth`]: the ground truth merged over plants;
 //!   [`assemble`]: figures to report; [`output`]: the run folder; [`svg`]: its plots.
+//! - [`secure`]: secure runs: the certificate set, the access rules, mutual TLS.
 
 pub mod args;
 pub mod assemble;
@@ -15,5 +16,6 @@ pub mod compare;
 pub mod figures;
 pub mod net;
 pub mod output;
+pub mod secure;
 pub mod svg;
 pub mod truth;

@@ -4,10 +4,12 @@
 use clap::{Args, Parser, Subcommand};
 use mergebed::args::{self, Modes};
 use mergebed::bus::{self, SimOptions};
-use mergebed::net::launcher::{self, Launch};
+use mergebed::net::launcher::{self, Launch, SecureRun};
 use mergebed::net::roles::{self, RoleArgs};
 use mergebed::net::NetArgs;
+use mergebed::secure::{certs, Policy};
 use mergebed::{compare, output};
+use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Clock;
 use std::path::{Path, PathBuf};
@@ -76,10 +78,55 @@ enum Command {
         /// Stop (and write what was measured) after this many wall seconds.
         #[arg(long, default_value = "1800", value_parser = args::seconds)]
         timeout: f64,
+        /// A secure run: mutual TLS on every link and the run's access rules on the router.
+        /// `--secure` alone makes a fresh certificate set in the run folder (`certs/`);
+        /// `--secure=DIR` uses a set made by `mergebed certs` (and its run id).
+        #[arg(long, value_name = "DIR", num_args = 0..=1, require_equals = true)]
+        secure: Option<Option<PathBuf>>,
         #[command(flatten)]
         common: ScenarioArgs,
         #[command(flatten)]
         net: NetArgs,
+    },
+    /// Make a run's certificate set for `--secure`: a run CA and one certificate and key per
+    /// identity (coordinator, plant-<p>, vehicle-<i>, host-<name>, launcher, monitor).
+    Certs {
+        /// The run the set is for (the processes' --run-id).
+        #[arg(long)]
+        run_id: String,
+        /// The folder to write (new or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// The run's vehicles are 1..=N.
+        #[arg(
+            long,
+            conflicts_with = "scenario",
+            required_unless_present = "scenario"
+        )]
+        vehicles: Option<u32>,
+        /// Take the vehicles from this scenario file.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Override scenario fields, as for `run`.
+        #[arg(long = "set", value_name = "KEY=VALUE", requires = "scenario")]
+        set: Vec<String>,
+        /// Number of plant processes (vehicles split round robin, as `run` splits them).
+        #[arg(long, default_value = "1", value_parser = args::plants)]
+        plants: u32,
+        /// Plant P owns exactly these vehicles, e.g. --owner 1=3 for a robot bridge as plant 1
+        /// owning vehicle 3 (repeatable); the others go round robin over the other plants.
+        #[arg(long = "owner", value_name = "P=LIST", value_parser = args::owner)]
+        owner: Vec<(u32, Vec<u32>)>,
+        /// Also make host-<name> identities for these machines' agents.
+        #[arg(long, value_delimiter = ',')]
+        hosts: Vec<String>,
+        /// Another name or address clients reach the router by (repeatable); 127.0.0.1,
+        /// localhost, ::1 and this machine's host name are always in.
+        #[arg(long = "san", value_name = "NAME")]
+        san: Vec<String>,
+        /// Validity of the certificates, days.
+        #[arg(long, default_value_t = 30)]
+        days: u32,
     },
     /// Run one plant process of a run (it owns --vehicles, or its round-robin share).
     Plant {
@@ -222,9 +269,19 @@ fn run_cmd(
     speed: f64,
     plants: u32,
     timeout: f64,
+    secure: Option<SecureRun>,
     args: &ScenarioArgs,
     net: &NetArgs,
 ) -> Result<(), Fail> {
+    if let Some(p) = path {
+        if p.join(certs::MANIFEST).exists() {
+            return Err(Fail(format!(
+                "{} is a certificate set, not a scenario: write --secure={}",
+                p.display(),
+                p.display()
+            )));
+        }
+    }
     let scenario = load_scenario(path, args)?;
     let base = args
         .out
@@ -247,6 +304,7 @@ fn run_cmd(
             net: net.clone(),
             timeout,
             quiet: false,
+            secure: secure.clone(),
         };
         let done = rt.block_on(launcher::launch(&launch)).map_err(Fail)?;
         println!("{}", output::run_summary(&done.data.report));
@@ -256,6 +314,57 @@ fn run_cmd(
                 "the run was interrupted; partial figures were written".into(),
             ));
         }
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn certs_cmd(
+    run_id: &str,
+    out: &Path,
+    vehicles: Option<u32>,
+    scenario: Option<&Path>,
+    set: &[String],
+    plants: u32,
+    owner: &[(u32, Vec<u32>)],
+    hosts: &[String],
+    san: &[String],
+    days: u32,
+) -> Result<(), Fail> {
+    let ids: Vec<u32> = match (vehicles, scenario) {
+        (Some(n), _) => (1..=n).collect(),
+        (None, Some(path)) => {
+            let args = ScenarioArgs {
+                seed: None,
+                set: set.to_vec(),
+                out: None,
+            };
+            let s = load_scenario(Some(path), &args)?;
+            arrivals::schedule(&s).iter().map(|a| a.vehicle).collect()
+        }
+        (None, None) => return Err(Fail("give --vehicles N or --scenario FILE".into())),
+    };
+    if ids.is_empty() {
+        return Err(Fail("the run has no vehicle".into()));
+    }
+    let policy = Policy::split(run_id, &ids, plants, owner, hosts)?;
+    let mut names = certs::default_router_names();
+    for n in san {
+        if !names.contains(n) {
+            names.push(n.clone());
+        }
+    }
+    let m = certs::issue(&policy, &names, days, out)?;
+    println!(
+        "certificate set for run {} in {}: {} identities, valid until {}",
+        m.run_id,
+        out.display(),
+        m.identities.len(),
+        m.not_after
+    );
+    println!("router names: {}", m.router_names.join(", "));
+    for (p, list) in m.plants.iter().enumerate() {
+        println!("plant-{p} owns vehicles {list:?}");
     }
     Ok(())
 }
@@ -274,6 +383,7 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            secure,
             common,
             net,
         } => run_cmd(
@@ -283,6 +393,7 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            secure.map(|d| d.map_or(SecureRun::Fresh, SecureRun::Set)),
             &common,
             &net,
         ),
@@ -291,6 +402,29 @@ fn main() -> ExitCode {
             vehicles,
             role: r,
         } => role(roles::plant(r, id, vehicles)),
+        Command::Certs {
+            run_id,
+            out,
+            vehicles,
+            scenario,
+            set,
+            plants,
+            owner,
+            hosts,
+            san,
+            days,
+        } => certs_cmd(
+            &run_id,
+            &out,
+            vehicles,
+            scenario.as_deref(),
+            &set,
+            plants,
+            &owner,
+            &hosts,
+            &san,
+            days,
+        ),
         Command::Coordinator { role: r } => role(roles::coordinator(r)),
         Command::Vehicle { id, role: r } => role(roles::vehicle(r, id)),
         Command::Sim {

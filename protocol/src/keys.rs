@@ -206,6 +206,48 @@ impl Keys {
         ]
     }
 
+    /// What a vehicle process publishes (besides its figures and its liveliness token): its
+    /// commands, its state reports and its lockstep answers. A secure run's access rules grant
+    /// exactly these.
+    pub fn vehicle_outputs(&self, vehicle: VehicleId) -> Vec<String> {
+        let r = &self.root;
+        vec![
+            format!("{r}/command/{vehicle}"),
+            format!("{r}/state/{vehicle}"),
+            format!("{r}/sync/decided/{vehicle}"),
+        ]
+    }
+
+    /// What a plant process publishes: the measurements of the vehicles it owns and its
+    /// lockstep instants.
+    pub fn plant_outputs(&self, plant: PlantId, owned: &[VehicleId]) -> Vec<String> {
+        let r = &self.root;
+        let mut keys: Vec<String> = owned
+            .iter()
+            .map(|v| format!("{r}/measurement/{v}"))
+            .collect();
+        keys.push(format!("{r}/sync/instant/{plant}"));
+        keys
+    }
+
+    /// What the coordinator publishes: neighbour and index updates to any vehicle, and the
+    /// barriers (`go`, `done`, `end`).
+    pub fn coordinator_outputs(&self) -> Vec<String> {
+        let r = &self.root;
+        vec![
+            format!("{r}/neighbour/*"),
+            format!("{r}/index/*"),
+            format!("{r}/sync/go/*"),
+            format!("{r}/sync/done"),
+            format!("{r}/sync/end"),
+        ]
+    }
+
+    /// Every key of this run (messages, liveliness tokens and figures): what a monitor watches.
+    pub fn everything(&self) -> String {
+        format!("{}/**", self.root)
+    }
+
     /// The liveliness token of a process.
     pub fn liveliness(&self, member: Member) -> String {
         format!("{}/alive/{}/{}", self.root, member.role(), member.number())

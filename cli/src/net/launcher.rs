@@ -12,6 +12,7 @@ use super::{open_session, NetArgs};
 use crate::assemble::{self, RunInfo};
 use crate::figures::ProcessFigures;
 use crate::output::{self, CrossingProgress, RunData};
+use crate::secure::{certs, denials, Identity, Policy, Secure};
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::{Channel, Keys};
@@ -35,6 +36,58 @@ pub struct Launch {
     pub timeout: f64,
     /// Silence the children's stderr and the launcher's own progress lines.
     pub quiet: bool,
+    /// A secure run (mutual TLS, access rules on the router).
+    pub secure: Option<SecureRun>,
+}
+
+/// Where a secure run's certificates come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SecureRun {
+    /// A fresh set for this run, in `<out>/certs`.
+    Fresh,
+    /// A set made by `mergebed certs`: the run takes its run id.
+    Set(PathBuf),
+}
+
+/// How long a fresh set of a run is valid.
+const FRESH_DAYS: u32 = 2;
+
+/// A secure run's credentials for the launcher, and the run id they are for.
+fn secure_setup(
+    l: &Launch,
+    how: &SecureRun,
+    fresh_id: String,
+    vehicles: &[mergebed_protocol::VehicleId],
+) -> Result<(String, Secure), String> {
+    let dir = match how {
+        SecureRun::Set(dir) => dir.clone(),
+        SecureRun::Fresh => {
+            let dir = l.out.join("certs");
+            let _ = std::fs::remove_dir_all(&dir);
+            let policy = Policy::split(&fresh_id, vehicles, l.plants, &[], &[])?;
+            let mut names = certs::default_router_names();
+            for e in &l.net.listen {
+                if let Some(host) = e
+                    .strip_prefix("tls/")
+                    .and_then(|r| r.rsplit_once(':'))
+                    .map(|(h, _)| h.to_string())
+                {
+                    if host != "0.0.0.0" && !names.contains(&host) {
+                        names.push(host);
+                    }
+                }
+            }
+            certs::issue(&policy, &names, FRESH_DAYS, &dir)?;
+            dir
+        }
+    };
+    let secure = Secure::load(&dir, Identity::Launcher)?;
+    let id = secure.policy().run_id().to_string();
+    secure
+        .policy()
+        .check_run(&id, vehicles, l.plants)
+        .map_err(|e| format!("--secure={}: {e}", dir.display()))?;
+    Ok((id, secure))
 }
 
 /// The outcome of one launched run.
@@ -89,6 +142,21 @@ fn interrupt(child: &Child) {
 /// Runs one mode of a scenario as real processes; returns the collected outputs.
 pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let started = Instant::now();
+    match &l.secure {
+        Some(SecureRun::Fresh) if !l.net.connect.is_empty() => {
+            return Err(
+                "--secure without a folder makes a fresh set that only this launcher \
+                 knows, so it must be the router: drop --connect, or make a set with \
+                 `mergebed certs` and give it to the router and to --secure=DIR"
+                    .into(),
+            );
+        }
+        // Refuse a set that cannot be read before anything is written.
+        Some(SecureRun::Set(dir)) => {
+            certs::Manifest::read(&certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?)?;
+        }
+        _ => {}
+    }
     std::fs::create_dir_all(&l.out).map_err(|e| format!("{}: {e}", l.out.display()))?;
     let scenario_file = l.out.join("scenario.toml");
     std::fs::write(&scenario_file, l.scenario.to_toml())
@@ -96,7 +164,15 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let figures_dir = l.out.join("figures");
     let _ = std::fs::remove_dir_all(&figures_dir);
     let schedule = arrivals::schedule(&l.scenario);
-    let id = run_id(&l.scenario, l.mode);
+    let vehicles: Vec<_> = schedule.iter().map(|a| a.vehicle).collect();
+    let (id, secure) = match &l.secure {
+        Some(how) => {
+            let (id, s) = secure_setup(l, how, run_id(&l.scenario, l.mode), &vehicles)?;
+            (id, Some(s))
+        }
+        None => (run_id(&l.scenario, l.mode), None),
+    };
+    let refused_before = denials::count();
 
     // The launcher's own session: the router (or a client of an outside one).
     let mut net = l.net.clone();
@@ -104,11 +180,12 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         net.connect.clone()
     } else {
         if net.listen.is_empty() {
-            net.listen = vec![format!("tcp/127.0.0.1:{}", free_port()?)];
+            let proto = if secure.is_some() { "tls" } else { "tcp" };
+            net.listen = vec![format!("{proto}/127.0.0.1:{}", free_port()?)];
         }
         child_endpoints(&net.listen)
     };
-    let session = open_session(&net).await?;
+    let session = open_session(&net, secure.as_ref()).await?;
     // Progress: the launcher listens to the run's index channel.
     let progress = Arc::new(Mutex::new(CrossingProgress::new(!l.quiet, schedule.len())));
     let _progress_sub = if l.quiet {
@@ -148,6 +225,10 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         common.push("--connect".into());
         common.push(e.clone());
     }
+    if let Some(s) = &secure {
+        common.push("--secure".into());
+        common.push(s.dir().display().to_string());
+    }
     let spawn = |role: &str, extra: Vec<String>| -> Result<Child, String> {
         let mut cmd = Command::new(&exe);
         cmd.arg(role)
@@ -186,6 +267,13 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             l.clock,
             l.mode
         );
+        if let Some(s) = &secure {
+            eprintln!(
+                "secure run: mutual TLS on {}, certificates in {}",
+                children_connect.join(", "),
+                s.dir().display()
+            );
+        }
     }
 
     // Wait for every child; Ctrl-C or the timeout interrupts them (they write what they have).
@@ -242,6 +330,10 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     super::close(&session).await;
     if !l.quiet && !failed.is_empty() {
         eprintln!("processes that did not exit cleanly: {}", failed.join(", "));
+    }
+    let refused = denials::count() - refused_before;
+    if refused > 0 {
+        eprintln!("the router refused {refused} message(s) or connection(s) during the run");
     }
 
     let info = RunInfo {

@@ -10,6 +10,7 @@ pub mod launcher;
 pub mod roles;
 
 use crate::figures::ProcessFigures;
+use crate::secure::Secure;
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::keys::{Channel, Keys, Member};
 use mergebed_protocol::wire::{self, Message};
@@ -43,8 +44,10 @@ fn json_list(items: &[String]) -> String {
     serde_json::to_string(items).expect("strings serialize")
 }
 
-/// Opens a session: a router when it listens, a client of the given endpoints otherwise.
-pub async fn open_session(net: &NetArgs) -> Result<Session, String> {
+/// Opens a session: a router when it listens, a client of the given endpoints otherwise. With
+/// `secure`, every link is mutual TLS with that identity, and a router enforces the run's access
+/// rules.
+pub async fn open_session(net: &NetArgs, secure: Option<&Secure>) -> Result<Session, String> {
     let mut config = match &net.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
             .map_err(|e| format!("--zenoh-config {}: {e}", path.display()))?,
@@ -77,6 +80,9 @@ pub async fn open_session(net: &NetArgs) -> Result<Session, String> {
     let scouting = if net.scouting { "true" } else { "false" };
     set(&mut config, "scouting/multicast/enabled", scouting)?;
     set(&mut config, "scouting/gossip/enabled", scouting)?;
+    if let Some(secure) = secure {
+        secure.configure(&mut config, &net.listen, &net.connect)?;
+    }
     zenoh::open(config)
         .await
         .map_err(|e| format!("cannot open a Zenoh session: {e}"))

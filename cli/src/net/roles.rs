@@ -4,6 +4,7 @@
 use super::{open_session, Incoming, Link, NetArgs};
 use crate::args;
 use crate::figures::{ProcessFigures, RoleFigures};
+use crate::secure::{Identity, Secure};
 use mergebed_common::arrivals::{self, owned_by, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::role::Role;
@@ -48,6 +49,10 @@ pub struct RoleArgs {
     /// Give up if the run has not started after this many seconds.
     #[arg(long, default_value = "120", value_parser = args::seconds)]
     pub start_timeout: f64,
+    /// A secure run: mutual TLS with this process's certificate from the set in DIR (made by
+    /// `mergebed certs`); a process that listens enforces the run's access rules.
+    #[arg(long, value_name = "DIR")]
+    pub secure: Option<PathBuf>,
     #[command(flatten)]
     pub net: NetArgs,
 }
@@ -70,13 +75,46 @@ fn load(args: &RoleArgs) -> Result<Scenario, String> {
         .map_err(|e| format!("{}: {e}", args.scenario.display()))
 }
 
-async fn connect(args: &RoleArgs) -> Result<Ctx, String> {
+/// What a process checks before it joins: its scenario, and in a secure run its credentials,
+/// which must be for this run, these vehicles and this many plants.
+struct Prepared {
+    scenario: Scenario,
+    schedule: Vec<Arrival>,
+    secure: Option<Secure>,
+}
+
+fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
     let scenario = load(args)?;
-    let session = open_session(&args.net).await?;
+    let schedule = arrivals::schedule(&scenario);
+    let secure = match &args.secure {
+        Some(dir) => {
+            let s = Secure::load(dir, Identity::of(member))?;
+            let vehicles: Vec<VehicleId> = schedule.iter().map(|a| a.vehicle).collect();
+            s.policy()
+                .check_run(&args.run_id, &vehicles, args.plants)
+                .map_err(|e| format!("--secure {}: {e}", dir.display()))?;
+            Some(s)
+        }
+        None => None,
+    };
+    Ok(Prepared {
+        scenario,
+        schedule,
+        secure,
+    })
+}
+
+async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, String> {
+    let Prepared {
+        scenario,
+        schedule,
+        secure,
+    } = prepared;
+    let session = open_session(&args.net, secure.as_ref()).await?;
     let (tx, rx) = mpsc::unbounded_channel();
     Ok(Ctx {
         model: Model::from_scenario(&scenario),
-        schedule: arrivals::schedule(&scenario),
+        schedule,
         scenario,
         link: Link::new(session, Keys::new(&args.run_id)),
         rx,
@@ -217,6 +255,11 @@ where
     };
     link.finish(&figures, args.figures.as_deref()).await?;
     super::close(&link.session).await;
+    // A secure process that listened was the run's router: say what it refused.
+    let refused = crate::secure::denials::count();
+    if refused > 0 {
+        eprintln!("the router refused {refused} message(s) or connection(s) during the run");
+    }
     Ok(())
 }
 
@@ -229,25 +272,47 @@ pub async fn plant(
     if id >= args.plants {
         return Err(format!("--id {id} must be below --plants {}", args.plants));
     }
-    let ctx = connect(&args).await?;
-    let owned: Vec<Arrival> = match &vehicles {
-        Some(list) => {
+    let prepared = prepare(&args, Member::Plant(id))?;
+    let schedule = &prepared.schedule;
+    let owned: Vec<Arrival> = match (&vehicles, &prepared.secure) {
+        (Some(list), _) => {
             for v in list {
-                if !ctx.schedule.iter().any(|a| a.vehicle == *v) {
+                if !schedule.iter().any(|a| a.vehicle == *v) {
                     return Err(format!(
                         "--vehicles: vehicle {v} is not in the scenario (it has {} vehicles)",
-                        ctx.schedule.len()
+                        schedule.len()
                     ));
                 }
             }
-            ctx.schedule
+            schedule
                 .iter()
                 .filter(|a| list.contains(&a.vehicle))
                 .copied()
                 .collect()
         }
-        None => owned_by(&ctx.schedule, id, args.plants),
+        // A secure run's set says which plant owns which vehicle (`mergebed certs --owner`).
+        (None, Some(secure)) => {
+            let mine = secure.policy().owned_by(id);
+            schedule
+                .iter()
+                .filter(|a| mine.contains(&a.vehicle))
+                .copied()
+                .collect()
+        }
+        (None, None) => owned_by(schedule, id, args.plants),
     };
+    if let Some(secure) = &prepared.secure {
+        let mut ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
+        ids.sort_unstable();
+        let granted = secure.policy().owned_by(id);
+        if ids != granted {
+            return Err(format!(
+                "--vehicles: the certificate set in {} gives plant {id} vehicles {granted:?}",
+                secure.dir().display()
+            ));
+        }
+    }
+    let ctx = connect(&args, prepared).await?;
     let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
     let plant = Plant::new(
         id,
@@ -269,7 +334,7 @@ pub async fn plant(
 
 /// `mergebed coordinator`.
 pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
-    let ctx = connect(&args).await?;
+    let ctx = connect(&args, prepare(&args, Member::Coordinator)?).await?;
     let roads = ctx.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
     let coordinator = Coordinator::new(roads, args.plants, args.clock, ctx.model.s);
     let setup = Setup {
@@ -284,13 +349,14 @@ pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
 
 /// `mergebed vehicle`.
 pub async fn vehicle(args: RoleArgs, id: VehicleId) -> Result<(), String> {
-    let ctx = connect(&args).await?;
-    if !ctx.schedule.iter().any(|a| a.vehicle == id) {
+    let prepared = prepare(&args, Member::Vehicle(id))?;
+    if !prepared.schedule.iter().any(|a| a.vehicle == id) {
         return Err(format!(
             "--id {id}: the scenario has vehicles 1..={}",
-            ctx.schedule.len()
+            prepared.schedule.len()
         ));
     }
+    let ctx = connect(&args, prepared).await?;
     let vehicle = Vehicle::new(id, args.mode, args.clock, ctx.model.clone());
     let setup = Setup {
         member: Member::Vehicle(id),

@@ -1,0 +1,249 @@
+//! Secure runs (`--secure`): mutual TLS on every link and per-key access rules on the router,
+//! both through zenoh's own TLS transport and access control (no crypto of ours).
+//!
+//! - [`certs`]: `mergebed certs`, a run's CA and one certificate per identity, with a manifest.
+//! - [`policy`]: who may publish and subscribe to what, generated from the run's vehicles and
+//!   plant ownership; pure, unit tested.
+//! - [`denials`]: the router's refusals on stderr.
+//! - [`Secure`] (here): one process's credentials, and the zenoh keys they set.
+//!
+//! Trust: the process that is the run's router (the launcher, or a coordinator or host that
+//! listens) enforces the rules on everyone else; its own session is not filtered, so only
+//! router-capable identities may listen, and their certificates are the only server
+//! certificates of a set.
+
+pub mod certs;
+pub mod denials;
+pub mod policy;
+
+use certs::Manifest;
+pub use policy::{Identity, Policy};
+use std::path::{Path, PathBuf};
+
+/// One process's credentials for a secure run: a certificate set's CA, and one identity's
+/// certificate and key from it. Only [`Secure::load`] makes one, and only when every file is
+/// there, so a secure session cannot be opened without an identity, and every zenoh key that
+/// secure mode needs is set from one place ([`Secure::configure`]).
+#[derive(Debug, Clone)]
+pub struct Secure {
+    identity: Identity,
+    dir: PathBuf,
+    ca: PathBuf,
+    cert: PathBuf,
+    key: PathBuf,
+    router: bool,
+    manifest: Manifest,
+    policy: Policy,
+}
+
+fn check_pem(path: &Path, marker: &str, what: &str) -> Result<(), String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if text.contains(marker) {
+        Ok(())
+    } else {
+        Err(format!("{}: not a PEM {what}", path.display()))
+    }
+}
+
+/// The host part of a `tls/HOST:PORT` endpoint (`[...]` kept for IPv6 literals).
+fn endpoint_host(endpoint: &str) -> Option<&str> {
+    let rest = endpoint.strip_prefix("tls/")?;
+    let rest = rest.split(['#', '?']).next()?;
+    let (host, port) = rest.rsplit_once(':')?;
+    (!host.is_empty() && port.parse::<u16>().is_ok()).then_some(host)
+}
+
+fn json(path: &Path) -> String {
+    serde_json::to_string(&path.display().to_string()).expect("a string serializes")
+}
+
+impl Secure {
+    /// Loads `identity`'s credentials from the certificate set in `dir`. Every error names the
+    /// file or the identity that is missing.
+    pub fn load(dir: &Path, identity: Identity) -> Result<Secure, String> {
+        let dir = certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?;
+        let manifest = Manifest::read(&dir)?;
+        let policy = manifest.policy()?;
+        let files = manifest.files(&identity).ok_or_else(|| {
+            let names: Vec<&str> = manifest
+                .identities
+                .iter()
+                .map(|f| f.name.as_str())
+                .collect();
+            format!(
+                "{}: no certificate for {identity} in this set (it has {})",
+                dir.join(certs::MANIFEST).display(),
+                names.join(", ")
+            )
+        })?;
+        let ca = dir.join(&manifest.ca);
+        let cert = dir.join(&files.cert);
+        let key = dir.join(&files.key);
+        check_pem(&ca, "BEGIN CERTIFICATE", "certificate")?;
+        check_pem(&cert, "BEGIN CERTIFICATE", "certificate")?;
+        check_pem(&key, "PRIVATE KEY", "private key")?;
+        Ok(Secure {
+            router: files.router && identity.can_route(),
+            identity,
+            dir,
+            ca,
+            cert,
+            key,
+            manifest,
+            policy,
+        })
+    }
+
+    pub fn identity(&self) -> &Identity {
+        &self.identity
+    }
+
+    /// The run's policy, from the set's manifest.
+    pub fn policy(&self) -> &Policy {
+        &self.policy
+    }
+
+    /// The set's folder (absolute).
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Sets every TLS key on `config` for a session that listens on `listen` and connects to
+    /// `connect`: TLS is the only link protocol, both ends present a certificate of the run's
+    /// CA, clients check the router's name, and a listening (router) session gets the run's
+    /// access rules and prints what it refuses.
+    pub fn configure(
+        &self,
+        config: &mut zenoh::Config,
+        listen: &[String],
+        connect: &[String],
+    ) -> Result<(), String> {
+        for e in listen.iter().chain(connect) {
+            let Some(host) = endpoint_host(e) else {
+                return Err(format!(
+                    "--secure: `{e}` is not a TLS endpoint; every link of a secure run is \
+                     tls/HOST:PORT"
+                ));
+            };
+            if host.starts_with('[') {
+                return Err(format!(
+                    "--secure: `{e}`: zenoh 1.10 cannot check a router's name given as an \
+                     IPv6 literal; use an IPv4 address or a host name"
+                ));
+            }
+        }
+        for e in connect {
+            let host = endpoint_host(e).expect("checked above");
+            if !self.manifest.router_names.iter().any(|n| n == host) {
+                return Err(format!(
+                    "--secure: `{e}`: the router certificates of {} are valid for {} only; \
+                     issue the set with `mergebed certs --san {host}`",
+                    self.dir.display(),
+                    self.manifest.router_names.join(", ")
+                ));
+            }
+        }
+        if !listen.is_empty() && !self.router {
+            return Err(format!(
+                "--secure: {} cannot listen: only launcher, coordinator and host-<name> hold \
+                 router certificates (connect to the run's router instead)",
+                self.identity
+            ));
+        }
+        let set = |c: &mut zenoh::Config, k: &str, v: &str| {
+            c.insert_json5(k, v)
+                .map_err(|e| format!("zenoh configuration {k}: {e}"))
+        };
+        let tls = "transport/link/tls";
+        set(config, "transport/link/protocols", r#"["tls"]"#)?;
+        set(
+            config,
+            &format!("{tls}/root_ca_certificate"),
+            &json(&self.ca),
+        )?;
+        set(config, &format!("{tls}/enable_mtls"), "true")?;
+        set(config, &format!("{tls}/verify_name_on_connect"), "true")?;
+        set(config, &format!("{tls}/close_link_on_expiration"), "true")?;
+        set(
+            config,
+            &format!("{tls}/connect_certificate"),
+            &json(&self.cert),
+        )?;
+        set(
+            config,
+            &format!("{tls}/connect_private_key"),
+            &json(&self.key),
+        )?;
+        if !listen.is_empty() {
+            set(
+                config,
+                &format!("{tls}/listen_certificate"),
+                &json(&self.cert),
+            )?;
+            set(
+                config,
+                &format!("{tls}/listen_private_key"),
+                &json(&self.key),
+            )?;
+            let acl = self.policy.access_control().to_string();
+            set(config, "access_control", &acl)?;
+            denials::install();
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn endpoints_must_be_tls_with_a_host_and_port() {
+        assert_eq!(endpoint_host("tls/127.0.0.1:7447"), Some("127.0.0.1"));
+        assert_eq!(endpoint_host("tls/robot.lab:7447#x=1"), Some("robot.lab"));
+        assert_eq!(endpoint_host("tls/[::1]:7447"), Some("[::1]"));
+        assert_eq!(endpoint_host("tcp/127.0.0.1:7447"), None);
+        assert_eq!(endpoint_host("tls/127.0.0.1"), None);
+        assert_eq!(endpoint_host("tls/:7447"), None);
+    }
+
+    #[test]
+    fn a_set_loads_only_with_every_file_and_configures_only_tls() {
+        let dir = std::env::temp_dir().join(format!("mergebed-secure-load-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let policy = Policy::split("r", &[1, 2], 1, &[], &[]).unwrap();
+        certs::issue(&policy, &["127.0.0.1".into()], 1, &dir).unwrap();
+
+        let v1 = Secure::load(&dir, Identity::Vehicle(1)).unwrap();
+        let mut c = zenoh::Config::default();
+        v1.configure(&mut c, &[], &["tls/127.0.0.1:7447".into()])
+            .unwrap();
+        let e = v1
+            .configure(&mut c, &["tls/127.0.0.1:7447".into()], &[])
+            .unwrap_err();
+        assert!(e.contains("cannot listen"), "{e}");
+        for bad in ["tcp/127.0.0.1:7447", "tls/[::1]:7447", "tls/10.0.0.9:7447"] {
+            assert!(v1.configure(&mut c, &[], &[bad.into()]).is_err(), "{bad}");
+        }
+        let l = Secure::load(&dir, Identity::Launcher).unwrap();
+        l.configure(
+            &mut zenoh::Config::default(),
+            &["tls/0.0.0.0:7447".into()],
+            &[],
+        )
+        .unwrap();
+
+        let e = Secure::load(&dir, Identity::Vehicle(9)).unwrap_err();
+        assert!(e.contains("no certificate for vehicle-9"), "{e}");
+        std::fs::remove_file(dir.join("vehicle-2.key")).unwrap();
+        let e = Secure::load(&dir, Identity::Vehicle(2)).unwrap_err();
+        assert!(e.contains("vehicle-2.key"), "{e}");
+        std::fs::remove_file(dir.join("ca.pem")).unwrap();
+        assert!(Secure::load(&dir, Identity::Vehicle(1))
+            .unwrap_err()
+            .contains("ca.pem"));
+        let e = Secure::load(&dir.join("nope"), Identity::Vehicle(1)).unwrap_err();
+        assert!(e.contains("nope"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
