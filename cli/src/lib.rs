@@ -8,6 +8,7 @@
 //! - [`figures`]: what one process measured; [`truth`]: the ground truth merged over plants;
 //!   [`assemble`]: figures to report; [`output`]: the run folder; [`plots`]: its plots.
 //! - [`record`]: MCAP recordings, `mergebed replay`, the live Foxglove view.
+//! - [`secure`]: secure runs: the certificate set, the access rules, mutual TLS.
 
 pub mod args;
 pub mod assemble;
@@ -18,4 +19,5 @@ pub mod net;
 pub mod output;
 pub mod plots;
 pub mod record;
+pub mod secure;
 pub mod truth;
