@@ -205,13 +205,14 @@ fn bad_scenario_files_are_refused_naming_the_field() {
         ("v_max = 1.0", "v_max = 0.0", "limits.v_max"),
         ("alpha = 0.05", "alpha = 1.5", "control.alpha"),
         (
-            "s = { x = 0.25, v = 0.05 }",
-            "s = { x = 0.001, v = 0.05 }",
+            "s = { x = 0.10, v = 0.03 }",
+            "s = { x = 0.001, v = 0.03 }",
             "event.s.x",
         ),
         ("phi = 0.18", "phi = 0.18\nphy = 2", "safety.phy"),
     ];
     for (from, to, field) in cases {
+        assert!(good.contains(from), "lab-5-robots.toml no longer has `{from}`");
         let path = dir.join("bad.toml");
         std::fs::write(&path, good.replace(from, to)).unwrap();
         let out = Command::new(mergebed_bin())

@@ -325,9 +325,9 @@ async fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
     use mergebed_protocol::wire::Message;
     let port = free_port();
     let session = test_router(port).await;
-    // Kill vehicle 3 two seconds after its entry (t = 3 s), cruising: killed at entry, its body
-    // would hold the braking command of its entry merge forever and stop in the zone, and the
-    // vehicles behind it with it (what a dead robot does; detecting that is the fault work).
+    // Kill vehicle 3 two seconds after its entry (t = 3 s). Its body's watchdog holds its speed
+    // (`plant.lost_fallback = "hold-speed"`, the default), so it drives through and does not
+    // stop the vehicles behind it, whatever it was commanding when it died.
     let (entered, _sub) = first_sample(&session, "mergebed/*/measurement/3", |_, bytes| {
         matches!(mergebed_protocol::wire::decode(bytes), Ok(Message::Measurement(m)) if m.t >= 5.0)
     })

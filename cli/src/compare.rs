@@ -5,6 +5,7 @@
 
 use crate::bus::{self, SimOptions};
 use crate::output::RunData;
+use crate::plots::{self, Series};
 use mergebed_common::report::Report;
 use mergebed_common::scenario::{Scenario, ScenarioError};
 use mergebed_protocol::Mode;
@@ -251,6 +252,86 @@ fn verdict(key: &str, p: &Pair) -> String {
         violations(t),
         e.travel_time_avg.unwrap_or(0.0) - t.travel_time_avg.unwrap_or(0.0),
     )
+}
+
+/// The trade-off of a sweep over a numeric field, as SVG files: QPs solved, infeasible QPs,
+/// violations by class and travel time against the swept value, both modes. Empty when a value
+/// is not a number.
+pub fn sweep_plots(key: &str, pairs: &[Pair]) -> Vec<(String, String)> {
+    let xs: Option<Vec<f64>> = pairs.iter().map(|p| p.value.parse::<f64>().ok()).collect();
+    let Some(xs) = xs else {
+        return Vec::new();
+    };
+    let curve = |name: &str, f: &dyn Fn(&Report) -> Option<f64>, pick: fn(&Pair) -> &Report| {
+        Series::new(
+            name,
+            xs.iter()
+                .zip(pairs)
+                .filter_map(|(x, p)| f(pick(p)).map(|y| (*x, y)))
+                .collect(),
+        )
+    };
+    let both = |f: &dyn Fn(&Report) -> Option<f64>| {
+        vec![
+            curve("event-triggered", f, |p| &p.event.report),
+            curve("time-driven", f, |p| &p.time.report),
+        ]
+    };
+    let violations = vec![
+        curve(
+            "event-triggered, controller",
+            &|r| Some(r.safety.violations_controller as f64),
+            |p| &p.event.report,
+        ),
+        curve(
+            "event-triggered, unavoidable",
+            &|r| Some(r.safety.violations_unavoidable as f64),
+            |p| &p.event.report,
+        ),
+        curve(
+            "time-driven, controller",
+            &|r| Some(r.safety.violations_controller as f64),
+            |p| &p.time.report,
+        ),
+        curve(
+            "time-driven, unavoidable",
+            &|r| Some(r.safety.violations_unavoidable as f64),
+            |p| &p.time.report,
+        ),
+    ];
+    vec![
+        (
+            "sweep_qps.svg".into(),
+            plots::curves(
+                "QPs solved",
+                key,
+                "QPs",
+                &both(&|r| Some(r.qp_solved as f64)),
+            ),
+        ),
+        (
+            "sweep_infeasible.svg".into(),
+            plots::curves(
+                "infeasible QPs",
+                key,
+                "QPs",
+                &both(&|r| Some(r.qp_infeasible as f64)),
+            ),
+        ),
+        (
+            "sweep_violations.svg".into(),
+            plots::curves("true violations by class", key, "episodes", &violations),
+        ),
+        (
+            "sweep_travel_time.svg".into(),
+            plots::curves(
+                "average travel time",
+                key,
+                "s",
+                &both(&|r| r.travel_time_avg),
+            ),
+        ),
+    ]
 }
 
 /// The ratios file of `compare`.

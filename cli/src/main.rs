@@ -8,7 +8,7 @@ use mergebed::net::launcher::{self, Launch, SecureRun};
 use mergebed::net::roles::{self, RoleArgs};
 use mergebed::net::NetArgs;
 use mergebed::secure::{certs, Policy};
-use mergebed::{compare, output};
+use mergebed::{compare, margins, output};
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Clock;
@@ -323,6 +323,7 @@ fn compare_cmd(
     );
     let pairs = compare::run(&scenarios, true);
     let wall = started.elapsed().as_secs_f64();
+    let mut fig5 = Vec::new();
     for p in &pairs {
         // alpha-0.1, event.s.v-0.5, or the base folder when nothing is swept.
         let dir = match &sweep {
@@ -339,8 +340,22 @@ fn compare_cmd(
         };
         output::write_run(&dir.join("event"), &p.event)?;
         output::write_run(&dir.join("time"), &p.time)?;
+        if let Some((svg, text)) = margins::figure5(&p.event.report.params, &p.event, &p.time) {
+            std::fs::write(dir.join("merge_margin.svg"), svg)?;
+            fig5.push(format!("- {key} {}: {text}", p.value));
+        }
     }
-    let table = compare::table(key, &pairs);
+    if let Some(sw) = &sweep {
+        for (name, svg) in compare::sweep_plots(&sw.key, &pairs) {
+            std::fs::write(base.join(name), svg)?;
+        }
+    }
+    let mut table = compare::table(key, &pairs);
+    if !fig5.is_empty() {
+        table.push_str("\n## The tightest merge, true and as the lab would have measured it\n\n");
+        table.push_str(&fig5.join("\n"));
+        table.push('\n');
+    }
     std::fs::create_dir_all(&base)?;
     std::fs::write(base.join("summary.md"), &table)?;
     let ratios = serde_json::to_string_pretty(&compare::ratios(key, &pairs))?;

@@ -60,6 +60,7 @@ enum Style {
 /// One chart: what [`draw`] needs.
 struct Chart<'a> {
     title: &'a str,
+    x_label: &'a str,
     y_label: &'a str,
     series: &'a [Series],
     refs: &'a [RefLine],
@@ -103,9 +104,27 @@ pub fn time_series(title: &str, y_label: &str, series: &[Series], refs: &[RefLin
             root,
             &Chart {
                 title,
+                x_label: "time (s)",
                 y_label,
                 series,
                 refs,
+                style: Style::Lines,
+            },
+        )
+    })
+}
+
+/// Several named curves of y against any x (a sweep's figures against the swept value).
+pub fn curves(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> String {
+    document((WIDTH, HEIGHT), |area| {
+        draw(
+            area,
+            &Chart {
+                title,
+                x_label,
+                y_label,
+                series,
+                refs: &[],
                 style: Style::Lines,
             },
         )
@@ -231,7 +250,7 @@ fn draw(area: &DrawingArea<SVGBackend, Shift>, c: &Chart) -> Result<(), String> 
         .map_err(err)?;
     chart
         .configure_mesh()
-        .x_desc("time (s)")
+        .x_desc(c.x_label)
         .y_desc(c.y_label)
         .light_line_style(RGBColor(0xee, 0xee, 0xee))
         .draw()
@@ -376,6 +395,7 @@ pub fn write_plots(dir: &Path, data: &RunData) -> io::Result<()> {
         stacked(&[
             Chart {
                 title: &speed_title,
+                x_label: "time (s)",
                 y_label: "v (m/s)",
                 series: &speed,
                 refs: &speed_refs,
@@ -383,6 +403,7 @@ pub fn write_plots(dir: &Path, data: &RunData) -> io::Result<()> {
             },
             Chart {
                 title: &control_title,
+                x_label: "time (s)",
                 y_label: "u (m/s^2)",
                 series: &control,
                 refs: &control_refs,
@@ -406,6 +427,7 @@ pub fn write_plots(dir: &Path, data: &RunData) -> io::Result<()> {
                 root,
                 &Chart {
                     title: &events_title,
+                    x_label: "time (s)",
                     y_label: "vehicle",
                     series: &events,
                     refs: &[],

@@ -2,7 +2,7 @@
 
 use crate::dynamics::State;
 use crate::event::StateBox;
-use crate::scenario::{Cascade, Insertion, Minima, Scenario, XV};
+use crate::scenario::{Cascade, Insertion, LostFallback, Minima, Scenario, XV};
 use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +38,8 @@ pub struct Model {
     pub actuation_every: u64,
     /// Per-tick retention factor of the drive lag, exp(-dt / tau) (0: no lag).
     pub lag_retention: f64,
+    /// What the body of a lost vehicle process does.
+    pub lost_fallback: LostFallback,
 }
 
 impl Model {
@@ -79,6 +81,7 @@ impl Model {
                 .plant
                 .tracking_lag
                 .map_or(0.0, |tau| (-timebase.dt / tau).exp()),
+            lost_fallback: s.plant.lost_fallback,
         }
     }
 

@@ -107,6 +107,26 @@ pub struct PlantSpec {
     /// command as a first-order lag (updated every tick). Absent: the command is applied exactly.
     #[serde(default)]
     pub tracking_lag: Option<f64>,
+    /// What the body of a vehicle whose process was lost does from then on (its robot's
+    /// watchdog). Default `hold-speed`.
+    #[serde(default)]
+    pub lost_fallback: LostFallback,
+}
+
+/// The watchdog of a body whose vehicle process was lost before it crossed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LostFallback {
+    /// u = 0: the body keeps the speed it had. What the lab's robots do when commands stop:
+    /// their velocity loop (v* += u DeltaT) keeps its last set-point. The body drives through
+    /// the zone and does not hold up the vehicles behind it.
+    #[default]
+    HoldSpeed,
+    /// The body keeps applying its last command (a braking command stops it in the zone, and
+    /// the vehicles behind it with it: the run then ends as `stalled`).
+    HoldCommand,
+    /// u = u_min until it stands still (a robot that stops when its link is gone).
+    Brake,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

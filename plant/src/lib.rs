@@ -26,7 +26,7 @@ use mergebed_common::noise::NoiseSource;
 use mergebed_common::queue::QueueTable;
 use mergebed_common::role::{Now, Observation, Role, TruthBody};
 use mergebed_common::safety::TruthSample;
-use mergebed_common::scenario::Insertion;
+use mergebed_common::scenario::{Insertion, LostFallback};
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{Measurement, Message, Sync};
 use mergebed_protocol::{Clock, Mode, PlantId, Rejection, Road, VehicleId};
@@ -62,8 +62,9 @@ struct Body {
     acc: Accumulator,
     noise: NoiseSource,
     retired: bool,
-    /// Its vehicle process was lost before the body crossed: it keeps its last command, but the
-    /// run no longer waits for it (a body braked to a stop would otherwise hold the run forever).
+    /// Its vehicle process was lost before the body crossed: it follows `plant.lost_fallback`,
+    /// and the run no longer waits for it (a body braked to a stop would otherwise hold the run
+    /// forever).
     orphaned: bool,
 }
 
@@ -205,6 +206,12 @@ impl Plant {
 
     fn spawn(&mut self, a: Arrival) {
         let t = self.model.timebase.time(self.tick);
+        let orphaned = self.lost.contains(&a.vehicle);
+        let commanded = if orphaned {
+            self.watchdog_command().unwrap_or(0.0)
+        } else {
+            0.0
+        };
         self.queue.arrive(a.vehicle, a.road);
         self.bodies.insert(
             a.vehicle,
@@ -212,7 +219,7 @@ impl Plant {
                 road: a.road,
                 state: State::new(0.0, a.v0),
                 u: 0.0,
-                commanded: 0.0,
+                commanded,
                 target: 0.0,
                 command_tick: None,
                 t0: t,
@@ -221,7 +228,7 @@ impl Plant {
                 acc: Accumulator::default(),
                 noise: NoiseSource::new(self.seed, a.vehicle, self.model.noise),
                 retired: false,
-                orphaned: self.lost.contains(&a.vehicle),
+                orphaned,
             },
         );
     }
@@ -240,15 +247,28 @@ impl Plant {
         quiet >= STALL_S && self.pending.iter().all(|a| a.tick <= self.tick)
     }
 
+    /// What the watchdog of a lost vehicle's body commands (`None`: its last command stays).
+    fn watchdog_command(&self) -> Option<f64> {
+        match self.model.lost_fallback {
+            LostFallback::HoldSpeed => Some(0.0),
+            LostFallback::HoldCommand => None,
+            LostFallback::Brake => Some(self.model.u_min),
+        }
+    }
+
     /// The process of an owned vehicle went away (liveliness).
     fn vehicle_lost(&mut self, vehicle: VehicleId) {
         if !self.owns(vehicle) {
             return;
         }
         self.lost.insert(vehicle);
+        let watchdog = self.watchdog_command();
         if let Some(b) = self.bodies.get_mut(&vehicle) {
             if b.t_cross.is_none() {
                 b.orphaned = true;
+                if let Some(u) = watchdog {
+                    b.commanded = u;
+                }
             }
         }
     }
@@ -393,6 +413,9 @@ impl Plant {
                     .bodies
                     .get_mut(&c.vehicle)
                     .ok_or(Rejection::NotMine(c.vehicle))?;
+                if body.orphaned {
+                    return Err(Rejection::VehicleLost(c.vehicle));
+                }
                 // Two commands of one instant are fine (the later wins); an older one is not. A
                 // command can never answer a measurement this plant has not taken yet.
                 if body.command_tick.is_some_and(|t| t > c.tick) || c.tick > self.tick {
@@ -451,7 +474,7 @@ impl Plant {
         let tick = *tick;
         self.done = None;
         for (v, commands) in std::mem::take(&mut self.held) {
-            let Some(body) = self.bodies.get_mut(&v) else {
+            let Some(body) = self.bodies.get_mut(&v).filter(|b| !b.orphaned) else {
                 continue;
             };
             // The last command decided at this instant wins (one per vehicle in practice).
@@ -796,5 +819,41 @@ mod tests {
         let t = ticks as f64 * dt;
         assert!((STALL_S..STALL_S + 1.0).contains(&t), "{t}");
         assert!(f.bodies[0].t_cross.is_none());
+    }
+
+    #[test]
+    fn a_lost_vehicles_body_follows_its_watchdog_and_refuses_late_commands() {
+        for (fallback, expect) in [
+            ("hold-speed", "same speed"),
+            ("hold-command", "slower"),
+            ("brake", "slowest"),
+        ] {
+            let s = scenario(&[&format!("plant.lost_fallback=\"{fallback}\"")]);
+            let mut p = realtime_plant(&s);
+            p.start(None);
+            p.handle(&command(1, 0, -0.5), None).unwrap();
+            p.on_tick(None);
+            p.peer_lost(1);
+            let v_lost = p.bodies[&1].state.v;
+            for _ in 0..6 {
+                p.on_tick(None);
+            }
+            let v = p.bodies[&1].state.v;
+            let dt = s.sensing.rate_hz.recip() / 2.0;
+            let braked = |u: f64| (v_lost + u * 6.0 * dt).max(0.0);
+            match expect {
+                "same speed" => assert_eq!(v, v_lost, "{fallback}"),
+                "slower" => assert!((v - braked(-0.5)).abs() < 1e-12, "{fallback}: {v}"),
+                _ => assert!(
+                    (v - braked(s.limits.u_min)).abs() < 1e-12,
+                    "{fallback}: {v}"
+                ),
+            }
+            assert_eq!(
+                p.handle(&command(1, 7, 1.0), None),
+                Err(Rejection::VehicleLost(1)),
+                "{fallback}"
+            );
+        }
     }
 }

@@ -28,6 +28,8 @@ pub enum Rejection {
     Stale,
     /// A lockstep barrier message for another instant than the one in progress.
     WrongInstant,
+    /// A command for a body whose vehicle process was lost (its watchdog has taken over).
+    VehicleLost(VehicleId),
 }
 
 impl Rejection {
@@ -44,6 +46,7 @@ impl Rejection {
             Rejection::NotANeighbour(_) => "not_a_neighbour",
             Rejection::Stale => "stale",
             Rejection::WrongInstant => "wrong_instant",
+            Rejection::VehicleLost(_) => "vehicle_lost",
         }
     }
 }
@@ -66,6 +69,12 @@ impl fmt::Display for Rejection {
             }
             Rejection::Stale => f.write_str("older than what the receiver already holds"),
             Rejection::WrongInstant => f.write_str("a barrier for another instant"),
+            Rejection::VehicleLost(v) => {
+                write!(
+                    f,
+                    "vehicle {v}'s process was lost: its body's watchdog drives it"
+                )
+            }
         }
     }
 }
