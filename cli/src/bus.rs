@@ -50,6 +50,9 @@ pub struct SimOptions {
     pub progress: bool,
     /// Scramble delivery order between senders with this seed (see the module documentation).
     pub shuffle: Option<u64>,
+    /// Send `Go` to every vehicle at every instant, as earlier builds did (tests check that
+    /// this changes no decision; see `Coordinator::go_to_everyone`).
+    pub go_to_everyone: bool,
 }
 
 /// What the bus records when asked to (see [`run_recorded`]).
@@ -101,6 +104,7 @@ impl SimOptions {
             keep_traces: true,
             progress: false,
             shuffle: None,
+            go_to_everyone: false,
         }
     }
 }
@@ -288,9 +292,9 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
     }
     let roads = schedule.iter().map(|a| (a.vehicle, a.road)).collect();
     subscriptions.add(nodes.len(), keys.coordinator_inputs());
-    nodes.push(Node::Coordinator(Coordinator::new(
-        roads, plants, clock, model.s,
-    )));
+    let mut coordinator = Coordinator::new(roads, plants, clock, opts.mode, &model);
+    coordinator.go_to_everyone(opts.go_to_everyone);
+    nodes.push(Node::Coordinator(coordinator));
     members.push((Member::Coordinator, None));
     for a in &schedule {
         let mut v = Vehicle::new(a.vehicle, opts.mode, clock, model.clone());

@@ -12,17 +12,26 @@
 //! gets `Go` once its leader and merge neighbour have decided and their reports have been
 //! forwarded. When all have decided, the plants get `Done` with the number of commands to wait
 //! for.
+//!
+//! A vehicle gets `Go` only when it may have something to decide at the instant (see
+//! [`Coordinator::has_work`]): an index or neighbour update of this instant, a Delta instant
+//! (time-driven), or (event-triggered) a measurement outside the box of its last report, which
+//! the coordinator sees as the vehicle does, from the same measurement and the same report. Any
+//! other vehicle would decide nothing: it counts as decided at once, without a message. On most
+//! event-triggered instants nobody has anything to decide and the instant costs the plants'
+//! `Instant` and one `Done`.
 
 use mergebed_common::dynamics::State;
 use mergebed_common::event::left_box;
+use mergebed_common::model::Model;
 use mergebed_common::queue::{Place, PlaceChange, QueueTable};
 use mergebed_common::role::{Now, Role};
 use mergebed_common::scenario::XV;
-use mergebed_protocol::timebase::Tick;
+use mergebed_protocol::timebase::{Tick, Timebase};
 use mergebed_protocol::wire::{
     IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
 };
-use mergebed_protocol::{Clock, Neighbour, PlantId, Rejection, Road, VehicleId};
+use mergebed_protocol::{Clock, Mode, Neighbour, PlantId, Rejection, Road, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -91,15 +100,32 @@ pub struct Coordinator {
     lost: BTreeSet<VehicleId>,
     ended: bool,
     counters: CoordinatorCounters,
-    /// Event box half-widths: the coordinator reports for a lost vehicle on the same rule.
+    /// Event box half-widths: the coordinator reports for a lost vehicle on the same rule, and
+    /// knows which vehicle has an own event at a lockstep instant.
     s: XV,
+    mode: Mode,
+    timebase: Timebase,
+    /// Each vehicle's latest measurement: its tick and the measured state (what it decides on).
+    measured: BTreeMap<VehicleId, (Tick, State)>,
+    /// The state each vehicle announced in its latest report (the centre of its event box),
+    /// refused or not: the vehicle re-centred its box either way.
+    anchors: BTreeMap<VehicleId, State>,
+    /// Send `Go` to every participant at every instant (the protocol of earlier builds).
+    go_to_everyone: bool,
 }
 
 impl Coordinator {
     /// `roads`: every vehicle of the run and its road (from the schedule); `plants`: how many
-    /// plant processes announce instants in lockstep.
-    /// `s`: the event box half-widths (see [`Coordinator::vehicle_lost`]).
-    pub fn new(roads: BTreeMap<VehicleId, Road>, plants: u32, clock: Clock, s: XV) -> Coordinator {
+    /// plant processes announce instants in lockstep; `mode` and `model` (its event boxes and
+    /// tick grid): the vehicles' decision rule, for [`Coordinator::vehicle_lost`] and
+    /// [`Coordinator::has_work`].
+    pub fn new(
+        roads: BTreeMap<VehicleId, Road>,
+        plants: u32,
+        clock: Clock,
+        mode: Mode,
+        model: &Model,
+    ) -> Coordinator {
         Coordinator {
             roads,
             lockstep: clock.is_lockstep(),
@@ -115,7 +141,45 @@ impl Coordinator {
             lost: BTreeSet::new(),
             ended: false,
             counters: CoordinatorCounters::default(),
-            s,
+            s: model.s,
+            mode,
+            timebase: model.timebase,
+            measured: BTreeMap::new(),
+            anchors: BTreeMap::new(),
+            go_to_everyone: false,
+        }
+    }
+
+    /// Lockstep: send `Go` to every vehicle of the queue at every instant, as earlier builds
+    /// did, whether it has something to decide or not. Only for tests that check that skipping
+    /// the vehicles with nothing to decide changes no decision.
+    pub fn go_to_everyone(&mut self, on: bool) {
+        self.go_to_everyone = on;
+    }
+
+    /// Whether `vehicle` may decide something at the lockstep instant `st`: it is sent an index
+    /// or neighbour update at this instant, or the instant is on the Delta grid (time-driven),
+    /// or (event-triggered) its latest measurement lies outside the box of its latest report
+    /// (its own event, on the vehicle's rule, `left_box`). A vehicle for which none holds has no
+    /// trigger: its decision would be to do nothing, so it needs no `Go`.
+    ///
+    /// The last instant (every plant finished) is the exception: everyone acknowledges it, so
+    /// that each vehicle holds all its measurements before `End` and what it receives never
+    /// depends on delivery order.
+    fn has_work(&self, st: &InstantState, vehicle: VehicleId) -> bool {
+        if self.go_to_everyone
+            || self.finished_plants.len() as u32 == self.plants
+            || st.index_sent.contains_key(&vehicle)
+            || st.neighbour_sent.contains_key(&vehicle)
+        {
+            return true;
+        }
+        match self.mode {
+            Mode::Time => self.timebase.is_qp(st.tick),
+            Mode::Event => match (self.anchors.get(&vehicle), self.measured.get(&vehicle)) {
+                (Some(anchor), Some((_, now))) => left_box(*anchor, *now, self.s),
+                _ => false,
+            },
         }
     }
 
@@ -139,6 +203,7 @@ impl Coordinator {
                 if !self.roads.contains_key(&r.vehicle) {
                     return Err(Rejection::UnknownVehicle(r.vehicle));
                 }
+                self.anchors.insert(r.vehicle, State::new(r.x, r.v));
                 if !self.queue.contains(r.vehicle) {
                     return Err(Rejection::NotInQueue(r.vehicle));
                 }
@@ -310,39 +375,57 @@ impl Coordinator {
         }
     }
 
-    /// Sends `Go` to every participant whose leader and merge neighbour have decided.
+    /// Sends `Go` to every participant whose leader and merge neighbour have decided, if it has
+    /// something to decide ([`Coordinator::has_work`]); one that has not counts as decided at
+    /// once, which may release its followers in turn.
     fn release(&self, st: &mut InstantState, out: &mut Vec<Message>) {
-        let candidates: Vec<VehicleId> = st
-            .participants
-            .iter()
-            .filter(|v| !st.released.contains(v) && !self.lost.contains(v))
-            .copied()
-            .collect();
-        for v in candidates {
-            // A vehicle no longer in the queue (dropped at this instant) depends on nobody.
-            let leaders_done = self.queue.place(v).is_none_or(|place| {
-                [place.leader, place.merge]
-                    .iter()
-                    .flatten()
-                    .all(|l| st.decided.contains(l) || self.lost.contains(l))
-            });
-            if !leaders_done {
-                continue;
+        loop {
+            let mut skipped = false;
+            let candidates: Vec<VehicleId> = st
+                .participants
+                .iter()
+                .filter(|v| !st.released.contains(v) && !self.lost.contains(v))
+                .copied()
+                .collect();
+            for v in candidates {
+                // A vehicle no longer in the queue (dropped at this instant) depends on nobody.
+                let leaders_done = self.queue.place(v).is_none_or(|place| {
+                    [place.leader, place.merge]
+                        .iter()
+                        .flatten()
+                        .all(|l| st.decided.contains(l) || self.lost.contains(l))
+                });
+                if !leaders_done {
+                    continue;
+                }
+                st.released.insert(v);
+                if !self.has_work(st, v) {
+                    st.decided.insert(v);
+                    skipped = true;
+                    continue;
+                }
+                out.push(Message::Sync(Sync::Go {
+                    vehicle: v,
+                    tick: st.tick,
+                    // Every vehicle of the queue was measured at least once (it arrived so).
+                    measurement: self.measured.get(&v).map_or(st.tick, |(t, _)| *t),
+                    neighbour_updates: st.neighbour_sent.get(&v).copied().unwrap_or(0),
+                    index_updates: st.index_sent.get(&v).copied().unwrap_or(0),
+                }));
             }
-            st.released.insert(v);
-            out.push(Message::Sync(Sync::Go {
-                vehicle: v,
-                tick: st.tick,
-                measured: st.expected.contains(&v),
-                neighbour_updates: st.neighbour_sent.get(&v).copied().unwrap_or(0),
-                index_updates: st.index_sent.get(&v).copied().unwrap_or(0),
-            }));
+            if !skipped {
+                return;
+            }
         }
     }
 
     /// What the localization stream of one instant causes: arrivals and crossings, then reports
     /// on behalf of lost vehicles.
     fn take_measurements(&mut self, measurements: &[Measurement], tick: Tick) -> Vec<Message> {
+        for m in measurements {
+            self.measured
+                .insert(m.vehicle, (m.tick, State::new(m.x, m.v)));
+        }
         let mut out = self.apply_lifecycle(measurements, tick);
         for m in measurements {
             out.extend(self.report_for_lost(m));
@@ -519,12 +602,27 @@ mod tests {
         })
     }
 
+    /// The lab model: event boxes s = (0.25 m, 0.05 m/s), 30 Hz, Delta = 0.05 s (one tick is
+    /// 1/60 s: sensing every 2 ticks, Delta every 3).
+    fn model() -> Model {
+        let text = include_str!("../../scenarios/lab-5-robots.toml");
+        let s = mergebed_common::scenario::Scenario::from_toml(text).unwrap();
+        let m = Model::from_scenario(&s);
+        assert_eq!(m.s, XV { x: 0.25, v: 0.05 });
+        m
+    }
+
     /// Realtime (no barriers): main 1, 2, 5 and merge 3, 4.
     fn lab() -> Coordinator {
         use Road::*;
         let roads = [(1, Main), (2, Main), (3, Merge), (4, Merge), (5, Main)];
-        let s = XV { x: 0.25, v: 0.05 };
-        let mut c = Coordinator::new(roads.into_iter().collect(), 1, Clock::Realtime, s);
+        let mut c = Coordinator::new(
+            roads.into_iter().collect(),
+            1,
+            Clock::Realtime,
+            Mode::Event,
+            &model(),
+        );
         for (id, road) in roads {
             c.handle(&meas(id, road, id as Tick, false), None).unwrap();
         }
@@ -611,9 +709,13 @@ mod tests {
 
     // --- Lockstep: the barrier protocol, fed message by message. ---
 
+    fn lockstep_in(mode: Mode, roads: &[(VehicleId, Road)]) -> Coordinator {
+        let roads = roads.iter().copied().collect();
+        Coordinator::new(roads, 1, Clock::Lockstep, mode, &model())
+    }
+
     fn lockstep(roads: &[(VehicleId, Road)]) -> Coordinator {
-        let s = XV { x: 0.25, v: 0.05 };
-        Coordinator::new(roads.iter().copied().collect(), 1, Clock::Lockstep, s)
+        lockstep_in(Mode::Event, roads)
     }
 
     fn instant(tick: Tick, measured: &[VehicleId], finished: bool) -> Message {
@@ -705,10 +807,124 @@ mod tests {
         use Road::Main;
         let mut c = lockstep(&[(1, Main)]);
         feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
-        assert_eq!(feed(&mut c, &[decided(1, 0, 0, 0)]), ["Done[]"]);
+        // 1 reports at x = 1 m: a measurement at x = 0 is outside its box (an own event).
+        assert_eq!(
+            feed(&mut c, &[report(1, 0), decided(1, 0, 1, 1)]),
+            ["Done[(1, 1)]"]
+        );
         feed(&mut c, &[instant(2, &[1], true), meas(1, Main, 2, false)]);
         assert_eq!(feed(&mut c, &[decided(1, 2, 0, 0)]), ["End2"]);
         assert!(c.is_done());
+    }
+
+    #[test]
+    fn everyone_acknowledges_the_last_instant_even_with_nothing_to_decide() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main)]);
+        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
+        assert_eq!(feed(&mut c, &[decided(1, 0, 0, 0)]), ["Done[]"]);
+        // 1 never reported (no box): nothing to decide at tick 2, no Go.
+        assert_eq!(
+            feed(&mut c, &[instant(2, &[1], false), meas(1, Main, 2, false)]),
+            ["Done[]"]
+        );
+        // The last instant (not measuring 1): 1 goes, on its measurement of tick 2, so that it
+        // holds it before End.
+        let last = c.handle(&instant(4, &[], true), None).unwrap();
+        assert_eq!(
+            last,
+            [Message::Sync(Sync::Go {
+                vehicle: 1,
+                tick: 4,
+                measurement: 2,
+                neighbour_updates: 0,
+                index_updates: 0,
+            })]
+        );
+        assert_eq!(feed(&mut c, &[decided(1, 4, 0, 0)]), ["End4"]);
+        assert!(c.is_done());
+    }
+
+    fn meas_at(vehicle: VehicleId, tick: Tick, x: f64) -> Message {
+        Message::Measurement(Measurement {
+            vehicle,
+            road: Road::Main,
+            tick,
+            t: 0.0,
+            x,
+            v: 0.5,
+            departed: false,
+            stamp_us: 0,
+        })
+    }
+
+    #[test]
+    fn event_triggered_only_vehicles_with_something_to_decide_get_go() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main), (2, Main)]);
+        // Tick 0: both arrive (index updates: both go, in order) and report at x = 1 m.
+        feed(
+            &mut c,
+            &[
+                instant(0, &[1, 2], false),
+                meas_at(1, 0, 1.0),
+                meas_at(2, 0, 1.0),
+            ],
+        );
+        feed(&mut c, &[report(1, 0), decided(1, 0, 1, 1)]);
+        assert_eq!(
+            feed(&mut c, &[report(2, 0), decided(2, 0, 1, 1)]),
+            ["Done[(1, 1), (2, 1)]"]
+        );
+        // Tick 2: both inside their boxes (|x - 1| < 0.25): no Go, the instant is done at once.
+        feed(&mut c, &[instant(2, &[1, 2], false), meas_at(1, 2, 1.2)]);
+        assert_eq!(feed(&mut c, &[meas_at(2, 2, 0.9)]), ["Done[]"]);
+        // Tick 4: 1 leaves its box (own event), 2 does not: only 1 goes.
+        feed(&mut c, &[instant(4, &[1, 2], false), meas_at(1, 4, 1.25)]);
+        assert_eq!(feed(&mut c, &[meas_at(2, 4, 1.0)]), ["G1:0/0"]);
+        // 1 decides without reporting: 2 still has nothing to decide.
+        assert_eq!(feed(&mut c, &[decided(1, 4, 0, 1)]), ["Done[(1, 1)]"]);
+        // Tick 6: 1 (still outside) reports; its follower 2 hears of it, so 2 goes too.
+        feed(&mut c, &[instant(6, &[1, 2], false), meas_at(1, 6, 1.3)]);
+        assert_eq!(feed(&mut c, &[meas_at(2, 6, 1.0)]), ["G1:0/0"]);
+        assert_eq!(feed(&mut c, &[report(1, 6)]), ["N2<1"]);
+        assert_eq!(feed(&mut c, &[decided(1, 6, 1, 1)]), ["G2:1/0"]);
+        assert_eq!(feed(&mut c, &[decided(2, 6, 0, 0)]), ["Done[(1, 1)]"]);
+    }
+
+    #[test]
+    fn time_driven_everyone_goes_on_delta_instants_and_nobody_between() {
+        use Road::Main;
+        let mut c = lockstep_in(Mode::Time, &[(1, Main), (2, Main)]);
+        feed(
+            &mut c,
+            &[
+                instant(0, &[1, 2], false),
+                meas_at(1, 0, 1.0),
+                meas_at(2, 0, 1.0),
+            ],
+        );
+        feed(&mut c, &[decided(1, 0, 0, 0)]);
+        assert_eq!(feed(&mut c, &[decided(2, 0, 0, 0)]), ["Done[]"]);
+        // Tick 2: a sensing instant off the Delta grid (every 3 ticks).
+        feed(&mut c, &[instant(2, &[1, 2], false), meas_at(1, 2, 1.0)]);
+        assert_eq!(feed(&mut c, &[meas_at(2, 2, 1.0)]), ["Done[]"]);
+        // Tick 3: on the grid, not a sensing instant: both go, leader first.
+        assert_eq!(feed(&mut c, &[instant(3, &[], false)]), ["G1:0/0"]);
+        assert_eq!(feed(&mut c, &[decided(1, 3, 0, 1)]), ["G2:0/0"]);
+    }
+
+    #[test]
+    fn go_to_everyone_restores_the_earlier_protocol() {
+        use Road::Main;
+        let mut c = lockstep(&[(1, Main)]);
+        c.go_to_everyone(true);
+        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
+        feed(&mut c, &[decided(1, 0, 0, 0)]);
+        assert_eq!(
+            feed(&mut c, &[instant(2, &[1], false), meas(1, Main, 2, false)]),
+            ["G1:0/0"]
+        );
     }
 
     #[test]

@@ -91,11 +91,14 @@ pub enum Sync {
         /// The plant has no body left and no arrival to come.
         finished: bool,
     },
-    /// Coordinator -> vehicle: decide at `tick` once you hold these inputs.
+    /// Coordinator -> vehicle: decide at `tick` once you hold these inputs: your own
+    /// measurement of tick `measurement` (your latest: `tick` itself when you are measured at
+    /// this instant, an earlier one at an instant that does not measure you), and this many
+    /// neighbour and index updates of this instant.
     Go {
         vehicle: VehicleId,
         tick: Tick,
-        measured: bool,
+        measurement: Tick,
         neighbour_updates: u32,
         index_updates: u32,
     },
@@ -334,11 +337,11 @@ mod tests {
         let go = Sync::Go {
             vehicle: 2,
             tick: 9,
-            measured: true,
+            measurement: 8,
             neighbour_updates: 1,
             index_updates: 0,
         };
-        assert_eq!(size(go), 31);
+        assert_eq!(size(go), 38);
         let decided = Sync::Decided {
             vehicle: 2,
             tick: 9,

@@ -61,6 +61,12 @@ pub struct VehicleCounters {
     pub events: EventCounts,
     pub reports: u64,
     pub commands: u64,
+    /// Lockstep, event-triggered: measurements that showed an own event (outside the box of the
+    /// last report) and were replaced by a newer one without a `Go` to decide on them. The
+    /// coordinator sends `Go` to every vehicle with an own event, so this is 0 unless the
+    /// coordinator breaks the protocol.
+    #[serde(default)]
+    pub missed_events: u64,
 }
 
 /// What a vehicle measured, handed over at the end of the run.
@@ -99,19 +105,20 @@ impl Triggers {
     }
 }
 
-/// A lockstep barrier: decide at `tick` once these inputs of that instant are in.
+/// A lockstep barrier: decide at `tick` once the own measurement of tick `measurement` and
+/// these updates of that instant are in.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Barrier {
     tick: Tick,
-    measured: bool,
+    measurement: Tick,
     neighbour_updates: u32,
     index_updates: u32,
 }
 
+/// The updates received for the instant `tick`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 struct Received {
     tick: Tick,
-    measured: bool,
     neighbour_updates: u32,
     index_updates: u32,
 }
@@ -148,6 +155,8 @@ pub struct Vehicle {
     triggers: Triggers,
     barrier: Option<Barrier>,
     received: Received,
+    /// Lockstep: the instant of the last `Go` released.
+    decided_tick: Option<Tick>,
     last_index_tick: Option<Tick>,
     counters: VehicleCounters,
     trace: Vec<QpTraceLine>,
@@ -184,6 +193,7 @@ impl Vehicle {
             triggers: Triggers::default(),
             barrier: None,
             received: Received::default(),
+            decided_tick: None,
             last_index_tick: None,
             counters: VehicleCounters::default(),
             trace: Vec::new(),
@@ -224,7 +234,7 @@ impl Vehicle {
             Message::Sync(Sync::Go {
                 vehicle,
                 tick,
-                measured,
+                measurement,
                 neighbour_updates,
                 index_updates,
             }) => {
@@ -236,7 +246,7 @@ impl Vehicle {
                 }
                 self.barrier = Some(Barrier {
                     tick: *tick,
-                    measured: *measured,
+                    measurement: *measurement,
                     neighbour_updates: *neighbour_updates,
                     index_updates: *index_updates,
                 });
@@ -284,6 +294,7 @@ impl Vehicle {
         if self.own.is_some_and(|o| o.tick >= m.tick) {
             return Err(Rejection::Stale);
         }
+        self.check_decided_on_own();
         if self.reference.is_none() {
             // Entry: the reference is computed once, from the first measurement, and never again.
             let m_ = &self.model;
@@ -298,8 +309,21 @@ impl Vehicle {
             self.departed = true;
         }
         self.own = Some(*m);
-        self.count_input(m.tick, |r| r.measured = true);
         Ok(())
+    }
+
+    /// Lockstep, event-triggered: a measurement about to be replaced that showed an own event
+    /// should have been decided on (see [`VehicleCounters::missed_events`]).
+    fn check_decided_on_own(&mut self) {
+        let Some(prev) = self.own else { return };
+        if !self.lockstep || self.mode != Mode::Event || self.finished || self.leaving {
+            return;
+        }
+        let undecided = self.decided_tick.is_none_or(|t| t < prev.tick);
+        let prev = State::new(prev.x, prev.v);
+        if undecided && self.anchor.is_some_and(|a| left_box(a, prev, self.model.s)) {
+            self.counters.missed_events += 1;
+        }
     }
 
     fn on_neighbour(&mut self, n: &NeighbourUpdate) -> Result<(), Rejection> {
@@ -372,19 +396,20 @@ impl Vehicle {
     fn try_release(&mut self, out: &mut Vec<Message>) {
         let Some(b) = self.barrier else { return };
         let r = self.received;
-        let have = |want: bool, got: bool| !want || got;
-        let ready = if b.measured || b.neighbour_updates > 0 || b.index_updates > 0 {
+        let measured = self.own.is_some_and(|o| o.tick >= b.measurement);
+        let updates = if b.neighbour_updates > 0 || b.index_updates > 0 {
             r.tick == b.tick
-                && have(b.measured, r.measured)
                 && r.neighbour_updates >= b.neighbour_updates
                 && r.index_updates >= b.index_updates
         } else {
             true
         };
+        let ready = measured && updates;
         if !ready {
             return;
         }
         self.barrier = None;
+        self.decided_tick = Some(b.tick);
         if self.leaving {
             self.finished = true;
             out.push(Message::Sync(Sync::Decided {
@@ -656,11 +681,11 @@ mod tests {
         })
     }
 
-    fn go(tick: Tick, measured: bool, neighbour_updates: u32, index_updates: u32) -> Message {
+    fn go(tick: Tick, measurement: Tick, neighbour_updates: u32, index_updates: u32) -> Message {
         Message::Sync(Sync::Go {
             vehicle: 2,
             tick,
-            measured,
+            measurement,
             neighbour_updates,
             index_updates,
         })
@@ -690,7 +715,7 @@ mod tests {
 
     #[test]
     fn lockstep_decides_when_the_barrier_is_complete_whatever_the_order() {
-        let inputs = [index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)];
+        let inputs = [index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)];
         for order in [[0, 1, 2], [2, 0, 1], [1, 2, 0], [2, 1, 0]] {
             let mut v = vehicle(Mode::Event, Clock::Lockstep);
             let mut out = Vec::new();
@@ -718,14 +743,56 @@ mod tests {
         let mut v = vehicle(Mode::Event, Clock::Lockstep);
         feed(
             &mut v,
-            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
         );
         // Instant 2: measured, still inside its box: no event, nothing but the acknowledgement.
-        let out = feed(&mut v, &[meas(2, 2, 0.02, 0.5), go(2, true, 0, 0)]);
+        let out = feed(&mut v, &[meas(2, 2, 0.02, 0.5), go(2, 2, 0, 0)]);
         assert_eq!(kinds(&out), ["D0/0"]);
-        // A Go that expects nothing decides on what the vehicle holds.
-        let out = feed(&mut v, &[go(4, false, 0, 0)]);
+        // A Go at an instant that does not measure it decides on the measurement it names.
+        let out = feed(&mut v, &[go(4, 2, 0, 0)]);
         assert_eq!(kinds(&out), ["D0/0"]);
+    }
+
+    #[test]
+    fn a_go_waits_for_the_measurement_it_names_even_from_an_earlier_instant() {
+        let mut v = vehicle(Mode::Time, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
+        );
+        // Tick 2 measured it without a Go (nothing to decide then); the Go of the Delta instant
+        // 3 names that measurement and arrives first: the vehicle waits for it.
+        assert!(feed(&mut v, &[go(3, 2, 0, 0)]).is_empty());
+        let out = feed(&mut v, &[meas(2, 2, 0.01, 0.5)]);
+        assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
+        let Message::StateReport(r) = &out[1] else {
+            unreachable!()
+        };
+        assert_eq!(
+            (r.tick, r.x),
+            (3, 0.01),
+            "decided at 3 on the measurement of 2"
+        );
+    }
+
+    #[test]
+    fn an_own_event_replaced_without_a_go_is_counted_as_missed() {
+        let s = model().s;
+        let mut v = vehicle(Mode::Event, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
+        );
+        // Inside the box, no Go: fine. Outside the box, no Go, then replaced: missed.
+        feed(&mut v, &[meas(2, 2, 0.5 * s.x, 0.5)]);
+        feed(&mut v, &[meas(2, 4, 0.5 * s.x, 0.5)]);
+        assert_eq!(v.figures().counters.missed_events, 0);
+        feed(&mut v, &[meas(2, 6, 2.0 * s.x, 0.5)]);
+        feed(&mut v, &[meas(2, 8, 2.0 * s.x, 0.5), go(8, 8, 0, 0)]);
+        assert_eq!(v.figures().counters.missed_events, 1);
+        // Decided on: nothing missed.
+        feed(&mut v, &[meas(2, 10, 2.0 * s.x, 0.5)]);
+        assert_eq!(v.figures().counters.missed_events, 1);
     }
 
     #[test]
@@ -733,14 +800,14 @@ mod tests {
         let mut v = vehicle(Mode::Event, Clock::Lockstep);
         feed(
             &mut v,
-            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
         );
         let s = model().s;
         // Just inside the box around the last report (x = 0, v = 0.5): no event.
-        let out = feed(&mut v, &[meas(2, 2, 0.9 * s.x, 0.5), go(2, true, 0, 0)]);
+        let out = feed(&mut v, &[meas(2, 2, 0.9 * s.x, 0.5), go(2, 2, 0, 0)]);
         assert_eq!(kinds(&out), ["D0/0"]);
         // On its edge: event 1 (own state), one QP, re-centred box.
-        let out = feed(&mut v, &[meas(2, 4, s.x, 0.5), go(4, true, 0, 0)]);
+        let out = feed(&mut v, &[meas(2, 4, s.x, 0.5), go(4, 4, 0, 0)]);
         assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
         assert_eq!(v.counters.events.own, 1);
         // A new state of its leader is event 2.
@@ -750,7 +817,7 @@ mod tests {
                 index(6, 2, Some(1)),
                 leader_state(6, 2.0, 0.5),
                 meas(2, 6, s.x, 0.5),
-                go(6, true, 1, 1),
+                go(6, 6, 1, 1),
             ],
         );
         assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
@@ -764,14 +831,14 @@ mod tests {
         let mut v = vehicle(Mode::Time, Clock::Lockstep);
         feed(
             &mut v,
-            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
         );
         let qp_every = model().timebase.qp_every;
         assert_eq!(qp_every, 3);
         // Sensing every 2 ticks, QPs every 3: tick 2 is not a QP instant, tick 3 is.
-        let out = feed(&mut v, &[meas(2, 2, 0.01, 0.5), go(2, true, 0, 0)]);
+        let out = feed(&mut v, &[meas(2, 2, 0.01, 0.5), go(2, 2, 0, 0)]);
         assert_eq!(kinds(&out), ["D0/0"]);
-        let out = feed(&mut v, &[go(3, false, 0, 0)]);
+        let out = feed(&mut v, &[go(3, 2, 0, 0)]);
         assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
     }
 
@@ -815,7 +882,7 @@ mod tests {
                     index(0, 2, Some(1)),
                     leader_state(0, 2.0, 0.5),
                     meas(2, 0, 0.0, 0.5),
-                    go(0, true, 1, 1),
+                    go(0, 0, 1, 1),
                 ],
             );
             // The leader re-centred its box further on, at the same speed.
@@ -824,7 +891,7 @@ mod tests {
                 &[
                     leader_state(2, 2.3, 0.5),
                     meas(2, 2, 0.01, 0.5),
-                    go(2, true, 1, 0),
+                    go(2, 2, 1, 0),
                 ],
             );
             assert_eq!(
@@ -893,12 +960,12 @@ mod tests {
         let mut v = vehicle(Mode::Event, Clock::Lockstep);
         feed(
             &mut v,
-            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, true, 0, 1)],
+            &[index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
         );
         // Dropped at instant 30, whose measurement is still on its way: not done yet.
         assert!(feed(&mut v, &[index(30, -1, None)]).is_empty());
         assert!(!v.is_done());
-        let out = feed(&mut v, &[go(30, true, 0, 1), meas(2, 30, 4.0, 0.5)]);
+        let out = feed(&mut v, &[go(30, 30, 0, 1), meas(2, 30, 4.0, 0.5)]);
         assert_eq!(kinds(&out), ["D0/0"], "it decides nothing");
         assert!(v.is_done());
     }

@@ -77,6 +77,11 @@ pub async fn open_session(net: &NetArgs) -> Result<Session, String> {
     let scouting = if net.scouting { "true" } else { "false" };
     set(&mut config, "scouting/multicast/enabled", scouting)?;
     set(&mut config, "scouting/gossip/enabled", scouting)?;
+    if !net.scouting {
+        // A router waits this long after it starts for scouted peers (500 ms by default, on
+        // every launcher start): with scouting off there are none to wait for.
+        set(&mut config, "scouting/delay", "0")?;
+    }
     zenoh::open(config)
         .await
         .map_err(|e| format!("cannot open a Zenoh session: {e}"))

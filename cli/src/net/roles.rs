@@ -346,7 +346,7 @@ pub async fn plant(
 pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
     let ctx = connect(&args).await?;
     let roads = ctx.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-    let coordinator = Coordinator::new(roads, args.plants, args.clock, ctx.model.s);
+    let coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
     let setup = Setup {
         member: Member::Coordinator,
         inputs: ctx.link.keys.coordinator_inputs(),

@@ -308,7 +308,7 @@ impl Cast {
             }
             Member::Coordinator => {
                 let roads = self.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-                let c = Coordinator::new(roads, h.plants, h.clock, self.model.s);
+                let c = Coordinator::new(roads, h.plants, h.clock, h.mode, &self.model);
                 replay_member(c, member, rec, &keys)
             }
             Member::Vehicle(v) => {
