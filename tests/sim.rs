@@ -212,7 +212,10 @@ fn bad_scenario_files_are_refused_naming_the_field() {
         ("phi = 0.18", "phi = 0.18\nphy = 2", "safety.phy"),
     ];
     for (from, to, field) in cases {
-        assert!(good.contains(from), "lab-5-robots.toml no longer has `{from}`");
+        assert!(
+            good.contains(from),
+            "lab-5-robots.toml no longer has `{from}`"
+        );
         let path = dir.join("bad.toml");
         std::fs::write(&path, good.replace(from, to)).unwrap();
         let out = Command::new(mergebed_bin())

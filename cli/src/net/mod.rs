@@ -80,6 +80,11 @@ pub async fn open_session(net: &NetArgs, secure: Option<&Secure>) -> Result<Sess
     let scouting = if net.scouting { "true" } else { "false" };
     set(&mut config, "scouting/multicast/enabled", scouting)?;
     set(&mut config, "scouting/gossip/enabled", scouting)?;
+    if !net.scouting {
+        // A router waits this long after it starts for scouted peers (500 ms by default, on
+        // every launcher start): with scouting off there are none to wait for.
+        set(&mut config, "scouting/delay", "0")?;
+    }
     if let Some(secure) = secure {
         secure.configure(&mut config, &net.listen, &net.connect)?;
     }

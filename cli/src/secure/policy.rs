@@ -530,7 +530,7 @@ mod tests {
             Message::Sync(Sync::Go {
                 vehicle: v,
                 tick: 1,
-                measured: true,
+                measurement: 1,
                 neighbour_updates: 0,
                 index_updates: 0,
             }),
