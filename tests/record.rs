@@ -279,6 +279,44 @@ fn a_realtime_lab_run_replays_without_a_difference() {
     );
 }
 
+/// Realtime decisions do not depend on how the driver batched a vehicle's inputs: the recorded
+/// inputs of a realtime run, re-cut (every input alone, each batch reversed, two batches as one)
+/// and fed to fresh vehicles, give nearly the same number of decisions (measured: 150 in the
+/// run; 151 each input alone, 158 reversed, 135 two batches as one). Not exactly the same:
+/// a vehicle that decides after each input may decide on a measurement and then again on the
+/// neighbour update that came with it, where the run decided once on both.
+#[test]
+fn realtime_decisions_hardly_depend_on_how_inputs_were_batched() {
+    use mergebed::record::replay::{rebatch, Rebatch};
+    let file = realtime_recording().join("run.mcap");
+    for how in [Rebatch::EachInput, Rebatch::Reversed, Rebatch::Pairs] {
+        let d = rebatch(&file, how).unwrap();
+        assert_eq!(d.len(), 5, "{how:?}: {d:?}");
+        let recorded: usize = d.iter().map(|x| x.recorded).sum();
+        let rebatched: usize = d.iter().map(|x| x.rebatched).sum();
+        assert!(recorded > 20, "{how:?}: {d:?}");
+        let drift = rebatched.abs_diff(recorded) as f64 / recorded as f64;
+        eprintln!(
+            "{how:?}: {recorded} recorded, {rebatched} re-cut ({:.1}%)",
+            100.0 * drift
+        );
+        // Taking two batches as one also skips a decision instant (the first batch's
+        // measurement is superseded by the second's before anything is decided): that one
+        // changes what the vehicle sees, not only how, and decides up to a fifth less often.
+        let bound = if how == Rebatch::Pairs { 0.20 } else { 0.10 };
+        assert!(
+            drift <= bound,
+            "{how:?}: {recorded} against {rebatched}: {d:?}"
+        );
+        for x in &d {
+            assert!(
+                x.rebatched.abs_diff(x.recorded) <= 3 + x.recorded / 5,
+                "{how:?}: {x:?}"
+            );
+        }
+    }
+}
+
 /// Rewrites a recording with one of vehicle 3's commands changed (a valid file, not a corrupt
 /// one): replay must point at that command.
 fn with_one_command_changed(src: &Path, dst: &Path) -> u64 {

@@ -2,6 +2,7 @@
 //! accounting, and bad scenario files.
 
 use mergebed::bus::{self, SimOptions};
+use mergebed_common::safety::ViolationClass;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
 mod support;
@@ -92,6 +93,68 @@ fn event_triggered_is_safe_over_several_seeds() {
             .unwrap();
         let r = bus::run(&s, &quick(Mode::Event)).report;
         assert_eq!(r.safety.violations, 0, "table1 seed {seed}: {:?}", r.safety);
+    }
+}
+
+/// Paper-like traffic (pure Poisson entries, some too tight to save): time-driven control is
+/// infeasible on about 1% of its QPs, as in Table I. Event-triggered control breaks a constraint
+/// it could have kept only where its QP had no admissible answer (the paper's guarantee holds
+/// while the QP is feasible): seed 11 has one such episode, a vehicle entering 40 m behind a
+/// merging neighbour that stands still, where the merge CBF lets it accelerate at first
+/// (L_g b2 = -phi x / L is ~0 near the entry) and braking at u_min comes too late. Held-back
+/// (`when-safe`) entries leave nothing unavoidable in either mode.
+#[test]
+fn paper_like_traffic_time_driven_is_infeasible_event_triggered_fails_only_when_infeasible() {
+    for seed in [7u64, 11] {
+        let s = load("table1-paper.toml")
+            .with_overrides(&[format!("seed={seed}")])
+            .unwrap();
+        let e = bus::run(&s, &quick(Mode::Event)).report;
+        let t = bus::run(&s, &quick(Mode::Time)).report;
+        let share = t.qp_infeasible as f64 / t.qp_solved as f64;
+        assert!(
+            share >= 0.005,
+            "seed {seed}: time-driven infeasible {share}"
+        );
+        assert!(e.qp_solved * 2 <= t.qp_solved, "seed {seed}");
+        assert!(
+            e.safety.violations_controller * 10 <= t.safety.violations_controller,
+            "seed {seed}: {} against {}",
+            e.safety.violations_controller,
+            t.safety.violations_controller
+        );
+        for v in e
+            .safety
+            .violating
+            .iter()
+            .filter(|v| v.class == ViolationClass::Controller)
+        {
+            let pv = e
+                .per_vehicle
+                .iter()
+                .find(|p| p.vehicle == v.vehicle)
+                .unwrap();
+            assert!(pv.qp_infeasible > 0, "seed {seed}: {v:?} with feasible QPs");
+        }
+        if seed == 7 {
+            assert_eq!(e.safety.violations_controller, 0, "{:?}", e.safety);
+        }
+    }
+    let safe = load("table1-paper.toml")
+        .with_overrides(&["arrivals.insertion=\"when-safe\"".into()])
+        .unwrap();
+    for mode in [Mode::Event, Mode::Time] {
+        let r = bus::run(&safe, &quick(mode)).report;
+        assert_eq!(r.completed, r.vehicles, "{mode:?}");
+        assert!(r.insertion.delayed > 0, "{mode:?}: nothing was held back");
+        assert_eq!(
+            r.safety.violations_unavoidable, 0,
+            "{mode:?}: {:?}",
+            r.safety
+        );
+        if mode == Mode::Event {
+            assert_eq!(r.safety.violations_controller, 0, "{:?}", r.safety);
+        }
     }
 }
 

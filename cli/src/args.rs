@@ -84,6 +84,19 @@ pub fn owner(s: &str) -> Result<(u32, Vec<u32>), String> {
     Ok((p, list))
 }
 
+/// `--rebatch`: how `mergebed replay` re-cuts a vehicle's recorded inputs.
+pub fn rebatch(s: &str) -> Result<crate::record::replay::Rebatch, String> {
+    use crate::record::replay::Rebatch;
+    match s {
+        "each-input" => Ok(Rebatch::EachInput),
+        "reversed" => Ok(Rebatch::Reversed),
+        "pairs" => Ok(Rebatch::Pairs),
+        _ => Err(format!(
+            "`{s}` is not a way to re-cut inputs: use each-input, reversed or pairs"
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -7,6 +7,7 @@ use mergebed::bus::{self, SimOptions};
 use mergebed::net::launcher::{self, Launch, SecureRun};
 use mergebed::net::roles::{self, RoleArgs};
 use mergebed::net::NetArgs;
+use mergebed::record::replay::Rebatch;
 use mergebed::secure::{certs, Policy};
 use mergebed::{compare, margins, output};
 use mergebed_common::arrivals;
@@ -135,6 +136,11 @@ enum Command {
         /// Only this vehicle's controller (default: every member of the run).
         #[arg(long)]
         vehicle: Option<u32>,
+        /// Instead of checking, re-cut each vehicle's recorded inputs into other batches
+        /// (each-input, reversed, pairs) and print how many commands it decides then against
+        /// the run: realtime decisions should not depend on how the driver batched its inputs.
+        #[arg(long, value_parser = args::rebatch)]
+        rebatch: Option<Rebatch>,
     },
     /// Make a run's certificate set for `--secure`: a run CA and one certificate and key per
     /// identity (coordinator, plant-<p>, vehicle-<i>, host-<name>, launcher, monitor).
@@ -442,6 +448,19 @@ fn run_cmd(
     Ok(())
 }
 
+fn rebatch(path: &Path, how: Rebatch) -> Result<(), Fail> {
+    let d = mergebed::record::replay::rebatch(path, how).map_err(Fail)?;
+    println!("commands decided per vehicle, as recorded / re-cut ({how:?}):");
+    for x in &d {
+        println!("  vehicle {}: {} / {}", x.vehicle, x.recorded, x.rebatched);
+    }
+    let (a, b): (usize, usize) = d
+        .iter()
+        .fold((0, 0), |(a, b), x| (a + x.recorded, b + x.rebatched));
+    println!("  total: {a} / {b}");
+    Ok(())
+}
+
 fn replay(path: &Path, vehicle: Option<u32>) -> Result<ExitCode, Fail> {
     let r = mergebed::record::replay::replay(path, vehicle).map_err(Fail)?;
     print!("{}", r.text());
@@ -535,7 +554,14 @@ fn main() -> ExitCode {
             &record,
             &net,
         ),
-        Command::Replay { recording, vehicle } => match replay(&recording, vehicle) {
+        Command::Replay {
+            recording,
+            vehicle: _,
+            rebatch: Some(how),
+        } => rebatch(&recording, how),
+        Command::Replay {
+            recording, vehicle, ..
+        } => match replay(&recording, vehicle) {
             Ok(code) => return code,
             Err(e) => Err(e),
         },

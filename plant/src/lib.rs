@@ -181,7 +181,10 @@ impl Plant {
                 waiting.push(a);
                 continue;
             }
-            if when_safe && !self.entry_viable(&a) {
+            // A held-back entry waits for a sensing tick, as scheduled ones do: a body that
+            // appeared between two samples would move under no command until its first one
+            // (and could leave the viable set it entered in).
+            if when_safe && (!self.model.timebase.is_sensing(self.tick) || !self.entry_viable(&a)) {
                 blocked.insert(a.road);
                 waiting.push(a);
                 continue;
@@ -855,5 +858,27 @@ mod tests {
                 "{fallback}"
             );
         }
+    }
+
+    #[test]
+    fn a_held_back_entry_enters_on_a_sensing_tick_once_viable() {
+        // Robot 2 is scheduled 0.1 s behind a slow robot 1, much faster: not viable then.
+        let s = scenario(&[
+            "arrivals.insertion=\"when-safe\"",
+            "arrivals.explicit=[{road=\"main\",t=0.0,v0=0.2},{road=\"main\",t=0.1,v0=1.0}]",
+        ]);
+        let mut p = realtime_plant(&s);
+        p.start(None);
+        let scheduled = p.model.timebase.tick_at_or_after(0.1);
+        let mut ticks = 0;
+        while !p.bodies.contains_key(&2) && ticks < 2_000 {
+            p.on_tick(None);
+            ticks += 1;
+        }
+        assert!(p.bodies.contains_key(&2), "never entered");
+        assert!(p.tick > scheduled, "entered at once, at tick {}", p.tick);
+        assert!(p.model.timebase.is_sensing(p.tick), "tick {}", p.tick);
+        let (me, leader) = (p.bodies[&2].state, p.bodies[&1].state);
+        assert!(insertion::viable(me, Some(leader), None, &p.model));
     }
 }

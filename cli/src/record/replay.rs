@@ -392,3 +392,156 @@ pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String>
         missing,
     })
 }
+
+/// How to re-cut a vehicle's recorded inputs before feeding them again (issue: realtime
+/// decisions must not depend on how the driver happened to batch what it received).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rebatch {
+    /// Every input its own batch: the vehicle decides after each one.
+    EachInput,
+    /// The recorded batches, each in reverse arrival order.
+    Reversed,
+    /// Two consecutive recorded batches taken as one (a driver that woke up half as often).
+    Pairs,
+}
+
+/// A vehicle's decisions over its recorded inputs: as recorded and as re-cut.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decisions {
+    pub vehicle: VehicleId,
+    /// Commands it published in the run.
+    pub recorded: usize,
+    /// Commands a fresh vehicle publishes on the same inputs, re-cut.
+    pub rebatched: usize,
+}
+
+/// Feeds every recorded vehicle's inputs, re-cut as `how` says, to a fresh vehicle and counts
+/// the commands it decides. Only the batching changes: the inputs, their `now` and the other
+/// calls (start, lost peers) stay as recorded.
+pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
+    let Recording { header, members } = file::read(path)?;
+    let scenario = header
+        .scenario()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let model = Model::from_scenario(&scenario);
+    let mut out = Vec::new();
+    for (member, rec) in &members {
+        let Member::Vehicle(v) = *member else {
+            continue;
+        };
+        let recorded = rec
+            .outputs
+            .iter()
+            .filter(|o| matches!(wire::decode(&o.bytes), Ok(Message::Command(_))))
+            .count();
+        let mut vehicle =
+            mergebed_vehicle::Vehicle::new(v, header.mode, header.clock, model.clone());
+        let mut rebatched = 0;
+        let mut count = |msgs: Vec<Message>| {
+            rebatched += msgs
+                .iter()
+                .filter(|m| matches!(m, Message::Command(_)))
+                .count();
+        };
+        for run in recut(&rec.feed, how) {
+            match run {
+                Cut::Batch(entries) => {
+                    for e in entries {
+                        if let Call::Input { channel, payload } = &e.call {
+                            if let Ok(m) = decode_for(*channel, payload) {
+                                // A refusal changes nothing in the vehicle: skip it as it did.
+                                if let Ok(msgs) = vehicle.handle(&m, e.now_us) {
+                                    count(msgs);
+                                }
+                            }
+                        }
+                    }
+                    count(vehicle.on_idle());
+                }
+                Cut::Other(e) => match &e.call {
+                    Call::Start => count(vehicle.start(e.now_us)),
+                    Call::Tick => count(vehicle.on_tick(e.now_us)),
+                    Call::PeerLost { vehicle: p } => count(vehicle.peer_lost(*p)),
+                    _ => {}
+                },
+            }
+        }
+        out.push(Decisions {
+            vehicle: v,
+            recorded,
+            rebatched,
+        });
+    }
+    if out.is_empty() {
+        return Err(format!("{} holds no vehicle feed", path.display()));
+    }
+    Ok(out)
+}
+
+/// A feed cut into batches of inputs (each closed by an idle call) and the calls between them.
+enum Cut<'a> {
+    Batch(Vec<&'a super::feed::Entry>),
+    Other(&'a super::feed::Entry),
+}
+
+fn recut(feed: &[super::feed::Entry], how: Rebatch) -> Vec<Cut<'_>> {
+    // The recorded cut first: inputs up to each idle call form a batch.
+    let mut cuts = Vec::new();
+    let mut batch = Vec::new();
+    for e in feed {
+        match e.call {
+            Call::Input { .. } => batch.push(e),
+            Call::Idle => cuts.push(Cut::Batch(std::mem::take(&mut batch))),
+            Call::Stop { .. } => {}
+            _ => {
+                if !batch.is_empty() {
+                    cuts.push(Cut::Batch(std::mem::take(&mut batch)));
+                }
+                cuts.push(Cut::Other(e));
+            }
+        }
+    }
+    if !batch.is_empty() {
+        cuts.push(Cut::Batch(batch));
+    }
+    match how {
+        Rebatch::EachInput => cuts
+            .into_iter()
+            .flat_map(|c| match c {
+                Cut::Batch(b) => b.into_iter().map(|e| Cut::Batch(vec![e])).collect(),
+                other => vec![other],
+            })
+            .collect(),
+        Rebatch::Reversed => cuts
+            .into_iter()
+            .map(|c| match c {
+                Cut::Batch(mut b) => {
+                    b.reverse();
+                    Cut::Batch(b)
+                }
+                other => other,
+            })
+            .collect(),
+        Rebatch::Pairs => {
+            let mut merged: Vec<Cut> = Vec::new();
+            let mut open = false;
+            for c in cuts {
+                match (c, merged.last_mut()) {
+                    (Cut::Batch(b), Some(Cut::Batch(prev))) if open => {
+                        prev.extend(b);
+                        open = false;
+                    }
+                    (Cut::Batch(b), _) => {
+                        merged.push(Cut::Batch(b));
+                        open = true;
+                    }
+                    (other, _) => {
+                        merged.push(other);
+                        open = false;
+                    }
+                }
+            }
+            merged
+        }
+    }
+}
