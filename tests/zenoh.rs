@@ -1,8 +1,6 @@
 //! The distributed system end to end: real `mergebed` processes, real Zenoh sessions on
 //! loopback, each test on its own ports.
 
-use mergebed::bus::{self, SimOptions};
-use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
 mod support;
 use serde_json::Value;
@@ -11,15 +9,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::{mergebed_bin, scenario_path, temp_dir};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use support::{comparable, free_port, mergebed_bin, scenario_path, sim_report, temp_dir};
 
 fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
@@ -58,22 +48,6 @@ fn report(dir: &Path) -> Value {
 
 /// The report minus what may differ between a Zenoh run and the bus: timing, the clock name,
 /// and the lockstep sync traffic.
-fn comparable(mut v: Value) -> Value {
-    let map = v.as_object_mut().unwrap();
-    map.remove("timing");
-    map.remove("clock");
-    map["messages"].as_object_mut().unwrap().remove("sync");
-    v
-}
-
-fn sim_report(name: &str, mode: Mode) -> Value {
-    let text = std::fs::read_to_string(scenario_path(name)).unwrap();
-    let s = Scenario::from_toml(&text).unwrap();
-    let mut o = SimOptions::new(mode);
-    o.keep_traces = false;
-    serde_json::to_value(bus::run(&s, &o).report).unwrap()
-}
-
 /// A Zenoh router of the test's own on `port` (scouting off), for runs to `--connect` to.
 async fn test_router(port: u16) -> zenoh::Session {
     let mut config = zenoh::Config::default();

@@ -1,11 +1,12 @@
 //! What one process of a run measured: its role's figures plus what its driver counted. A role
-//! process writes this (as JSON) at its end; the launcher, `mergebed collect` and the in-memory
+//! process writes this (as JSON) at its end; the launcher, `mergebed report` and the in-memory
 //! bus all turn a set of them into one report with [`crate::assemble`].
 
 use mergebed_coordinator::CoordinatorFigures;
 use mergebed_plant::PlantFigures;
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::keys::Member;
+use mergebed_protocol::{Clock, Mode};
 use mergebed_vehicle::VehicleFigures;
 use serde::{Deserialize, Serialize};
 
@@ -28,6 +29,21 @@ pub struct ProcessFigures {
     #[serde(default)]
     pub lateness_ms: Vec<f64>,
     pub role: RoleFigures,
+    /// Which run these figures are of, so that figures gathered by hand (`mergebed report`) can
+    /// be checked to belong together. Absent in figures of an outside process that omits it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<RunStamp>,
+}
+
+/// The run a process took part in, as it was told on its command line.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RunStamp {
+    pub run_id: String,
+    /// [`mergebed_common::scenario::Scenario::hash`] of the scenario it ran (overrides applied).
+    pub scenario_hash: String,
+    pub mode: Mode,
+    pub clock: Clock,
+    pub plants: u32,
 }
 
 impl ProcessFigures {

@@ -6,7 +6,8 @@
 //! - [`bus`]: the in-memory bus; [`compare`]: event-triggered against time-driven, Table I style.
 //! - [`net`]: the Zenoh driver (`net::roles`) and the launcher (`net::launcher`).
 //! - [`figures`]: what one process measured; [`truth`]: the ground truth merged over plants;
-//!   [`assemble`]: figures to report; [`output`]: the run folder; [`plots`]: its plots;
+//!   [`assemble`]: figures to report; [`collect`]: a report from figures gathered by hand;
+//!   [`output`]: the run folder; [`plots`]: its plots;
 //!   [`margins`]: the Fig. 5 margin plot, true and as measured.
 //! - [`record`]: MCAP recordings, `mergebed replay`, the live Foxglove view.
 //! - [`secure`]: secure runs: the certificate set, the access rules, mutual TLS.
@@ -14,6 +15,7 @@
 pub mod args;
 pub mod assemble;
 pub mod bus;
+pub mod collect;
 pub mod compare;
 pub mod figures;
 pub mod margins;

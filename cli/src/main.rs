@@ -128,6 +128,18 @@ enum Command {
         #[command(flatten)]
         net: NetArgs,
     },
+    /// Assemble the run folder of a run started by hand (roles started on their own with
+    /// --figures DIR, e.g. on several machines) from its processes' figures files, gathered in
+    /// one folder: the same report.json, summary and plots as `mergebed run` writes.
+    Report {
+        /// The folder holding the figures files (<role>-<id>.json).
+        figures: PathBuf,
+        /// The scenario file the processes ran (with the same --set overrides).
+        #[arg(long)]
+        scenario: PathBuf,
+        #[command(flatten)]
+        args: ScenarioArgs,
+    },
     /// Replay a recording: feed each role's recorded inputs to a fresh state machine and check
     /// that it decides the same (prints the first difference; exit code 1 if there is one).
     Replay {
@@ -448,6 +460,28 @@ fn run_cmd(
     Ok(())
 }
 
+fn report_cmd(figures: &Path, path: &Path, args: &ScenarioArgs) -> Result<(), Fail> {
+    let scenario = load_scenario(Some(path), args)?;
+    let g = mergebed::collect::from_figures(figures, &scenario).map_err(Fail)?;
+    for w in &g.warnings {
+        eprintln!("{w}");
+    }
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!("{}-report-{}", scenario.name, g.run.run_id))
+    });
+    output::write_run(&out, &g.data)?;
+    println!(
+        "run {}: {} mode, {} clock, assembled from {}",
+        g.run.run_id,
+        g.run.mode.name(),
+        g.run.clock.name(),
+        figures.display()
+    );
+    println!("{}", output::run_summary(&g.data.report));
+    println!("run folder: {}", out.display());
+    Ok(())
+}
+
 fn rebatch(path: &Path, how: Rebatch) -> Result<(), Fail> {
     let d = mergebed::record::replay::rebatch(path, how).map_err(Fail)?;
     println!("commands decided per vehicle, as recorded / re-cut ({how:?}):");
@@ -554,6 +588,11 @@ fn main() -> ExitCode {
             &record,
             &net,
         ),
+        Command::Report {
+            figures,
+            scenario,
+            args,
+        } => report_cmd(&figures, &scenario, &args),
         Command::Replay {
             recording,
             vehicle: _,

@@ -3,7 +3,7 @@
 
 use super::{open_session, Incoming, Link, NetArgs};
 use crate::args;
-use crate::figures::{ProcessFigures, RoleFigures};
+use crate::figures::{ProcessFigures, RoleFigures, RunStamp};
 use crate::record::feed::Call;
 use crate::record::file::RunHeader;
 use crate::record::tap::Tap;
@@ -323,6 +323,13 @@ where
         counts: link.counts(),
         lateness_ms,
         role: role.figures().into(),
+        run: Some(RunStamp {
+            run_id: args.run_id.clone(),
+            scenario_hash: ctx.scenario.hash(),
+            mode: args.mode,
+            clock: args.clock,
+            plants: args.plants,
+        }),
     };
     link.finish(&figures, args.figures.as_deref()).await?;
     super::close(&link.session).await;
