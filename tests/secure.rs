@@ -159,7 +159,7 @@ async fn router(dir: &Path, port: u16) -> zenoh::Session {
         listen: vec![tls(port)],
         ..NetArgs::default()
     };
-    open_session(&net, Some(&secure)).await.unwrap()
+    open_session(&net, Some(&secure), 1.0).await.unwrap()
 }
 
 /// A client of the router on `port` holding `identity`'s credentials from `dir`.
@@ -169,7 +169,7 @@ async fn client(dir: &Path, identity: Identity, port: u16) -> zenoh::Session {
         connect: vec![tls(port)],
         ..NetArgs::default()
     };
-    open_session(&net, Some(&secure)).await.unwrap()
+    open_session(&net, Some(&secure), 1.0).await.unwrap()
 }
 
 /// A zenoh client configured by hand (no mergebed checks), giving up after 3 s.

@@ -46,8 +46,6 @@ fn report(dir: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
 }
 
-/// The report minus what may differ between a Zenoh run and the bus: timing, the clock name,
-/// and the lockstep sync traffic.
 /// A Zenoh router of the test's own on `port` (scouting off), for runs to `--connect` to.
 async fn test_router(port: u16) -> zenoh::Session {
     let mut config = zenoh::Config::default();
@@ -329,6 +327,54 @@ async fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
     assert!(std::fs::read_to_string(dir.join("summary.md"))
         .unwrap()
         .contains("Lost vehicle processes: [3]"));
+    assert_nothing_left(&needle);
+    session.close().await.unwrap();
+}
+
+/// A vehicle process frozen for 3 s (SIGSTOP: its connection stays open, it just goes silent,
+/// as behind a cut link) is lost after the 1 s lease (Zenoh's default of 10 s would not notice
+/// it): its body's watchdog takes over and the run goes on. When it wakes up it stays out: the
+/// coordinator tells it it has left the queue and it exits cleanly, writing its figures.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() {
+    use mergebed_protocol::wire::Message;
+    let port = free_port();
+    let session = test_router(port).await;
+    let (entered, _sub) = first_sample(&session, "mergebed/*/measurement/3", |_, bytes| {
+        matches!(mergebed_protocol::wire::decode(bytes), Ok(Message::Measurement(m)) if m.t >= 4.0)
+    })
+    .await;
+    let dir = temp_dir("freeze");
+    let needle = dir.display().to_string();
+    let child = start_realtime(&dir, 1, "--connect", &endpoint(port));
+    wait_until(&entered, Duration::from_secs(60), "vehicle 3 at t = 4 s").await;
+    let pids = pids_of(&needle, "--id 3");
+    assert_eq!(pids.len(), 1, "vehicle 3's process: {pids:?}");
+    let signal = |sig: &str| {
+        assert!(Command::new("kill")
+            .args([sig, &pids[0]])
+            .status()
+            .unwrap()
+            .success());
+    };
+    signal("-STOP");
+    // The freeze itself (not a wait for a condition): three leases long.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    signal("-CONT");
+    let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(120)))
+        .await
+        .unwrap();
+    assert!(status.success());
+    let r = report(&dir);
+    assert_eq!(
+        r["lost_vehicles"],
+        serde_json::json!([3]),
+        "{}",
+        r["lost_vehicles"]
+    );
+    assert!(r["completed"].as_u64().unwrap() >= 4);
+    // Vehicle 3 stopped on its own once told it was out, and wrote what it measured.
+    assert!(dir.join("figures/vehicle-3.json").exists());
     assert_nothing_left(&needle);
     session.close().await.unwrap();
 }

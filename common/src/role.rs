@@ -94,6 +94,13 @@ pub trait Role {
         Vec::new()
     }
 
+    /// The liveliness token of `vehicle` is up (at start, or again after it was lost: a frozen
+    /// process or a cut link that came back).
+    fn peer_back(&mut self, vehicle: VehicleId) -> Vec<Message> {
+        let _ = vehicle;
+        Vec::new()
+    }
+
     /// Nothing more to do: the driver may stop and collect the figures.
     fn is_done(&self) -> bool;
 

@@ -232,6 +232,32 @@ pub struct ScenarioSpec {
     #[serde(default)]
     pub plant: PlantSpec,
     pub arrivals: ArrivalsSpec,
+    #[serde(default)]
+    pub network: NetworkSpec,
+}
+
+/// The network between the processes of a run over Zenoh (`sim` has none).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkSpec {
+    /// Zenoh link lease, s: a process (or a host) that goes silent this long is cut off, its
+    /// liveliness token goes away, and the run treats it as lost (docs/architecture.md). A
+    /// killed process is seen at once (its connection closes); a frozen one, or one behind a
+    /// cut link, only after the lease. Default 1 s.
+    #[serde(default = "default_lease")]
+    pub lease_s: f64,
+}
+
+fn default_lease() -> f64 {
+    1.0
+}
+
+impl Default for NetworkSpec {
+    fn default() -> Self {
+        NetworkSpec {
+            lease_s: default_lease(),
+        }
+    }
 }
 
 /// A scenario error: where it is, what is wrong, and how to fix it.
@@ -520,6 +546,13 @@ impl ScenarioSpec {
             .map_err(|m| err("control.delta_t", m))?;
         if let Some(lag) = self.plant.tracking_lag {
             positive("plant.tracking_lag", lag)?;
+        }
+        let lease = self.network.lease_s;
+        if !(0.1..=600.0).contains(&lease) {
+            return Err(err(
+                "network.lease_s",
+                format!("must be between 0.1 and 600 s, got {lease}"),
+            ));
         }
         if let Some(period) = self.plant.actuation_period {
             positive("plant.actuation_period", period)?;

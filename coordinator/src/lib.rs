@@ -203,6 +203,12 @@ impl Coordinator {
                 if !self.roads.contains_key(&r.vehicle) {
                     return Err(Rejection::UnknownVehicle(r.vehicle));
                 }
+                // Once lost, the coordinator reports for the vehicle from localization; a
+                // report of the process itself (back after a freeze or a cut link) would
+                // contradict those.
+                if self.lost.contains(&r.vehicle) {
+                    return Err(Rejection::VehicleLost(r.vehicle));
+                }
                 self.anchors.insert(r.vehicle, State::new(r.x, r.v));
                 if !self.queue.contains(r.vehicle) {
                     return Err(Rejection::NotInQueue(r.vehicle));
@@ -562,6 +568,23 @@ impl Role for Coordinator {
         self.vehicle_lost(vehicle)
     }
 
+    /// A lost vehicle's process is back (it froze, or its link was cut, longer than the lease):
+    /// it stays out. Its body is under the plant's watchdog and the coordinator reports for it,
+    /// so it is told it has left the queue (index -1), and it stops.
+    fn peer_back(&mut self, vehicle: VehicleId) -> Vec<Message> {
+        if !self.lost.contains(&vehicle) || self.ended {
+            return Vec::new();
+        }
+        let tick = self.measured.values().map(|(t, _)| *t).max().unwrap_or(0);
+        vec![Message::Index(IndexUpdate {
+            vehicle,
+            tick,
+            index: -1,
+            leader: None,
+            merge: None,
+        })]
+    }
+
     /// The run is over (every plant finished).
     fn is_done(&self) -> bool {
         self.ended
@@ -709,6 +732,27 @@ mod tests {
         assert!(neighbour_updates(&c.handle(&at(1.1), None).unwrap()).is_empty());
         let out = c.handle(&at(1.3), None).unwrap();
         assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
+    }
+
+    #[test]
+    fn a_lost_vehicle_that_comes_back_stays_out() {
+        let mut c = lab();
+        c.handle(&report(4, 10), None).unwrap();
+        // Its token at start: nothing to say.
+        assert!(c.peer_back(4).is_empty());
+        c.peer_lost(4);
+        // Back (a freeze or a cut link longer than the lease): its reports are refused, and it
+        // is told it has left the queue.
+        assert_eq!(
+            c.handle(&report(4, 30), None),
+            Err(Rejection::VehicleLost(4))
+        );
+        let out = c.peer_back(4);
+        assert!(
+            matches!(out.as_slice(), [Message::Index(i)] if i.vehicle == 4 && i.index == -1),
+            "{out:?}"
+        );
+        assert_eq!(c.figures().counters.lost_vehicles, vec![4]);
     }
 
     // --- Lockstep: the barrier protocol, fed message by message. ---

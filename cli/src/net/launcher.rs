@@ -195,7 +195,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         }
         child_endpoints(&net.listen)
     };
-    let session = open_session(&net, secure.as_ref()).await?;
+    let session = open_session(&net, secure.as_ref(), l.scenario.network.lease_s).await?;
     // Progress: the launcher listens to the run's index channel.
     let progress = Arc::new(Mutex::new(CrossingProgress::new(!l.quiet, schedule.len())));
     let _progress_sub = if l.quiet {

@@ -46,8 +46,13 @@ fn json_list(items: &[String]) -> String {
 
 /// Opens a session: a router when it listens, a client of the given endpoints otherwise. With
 /// `secure`, every link is mutual TLS with that identity, and a router enforces the run's access
-/// rules.
-pub async fn open_session(net: &NetArgs, secure: Option<&Secure>) -> Result<Session, String> {
+/// rules. `lease_s` (the scenario's `network.lease_s`) is the link lease: how long a silent peer
+/// keeps its session (and its liveliness token).
+pub async fn open_session(
+    net: &NetArgs,
+    secure: Option<&Secure>,
+    lease_s: f64,
+) -> Result<Session, String> {
     let mut config = match &net.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
             .map_err(|e| format!("--zenoh-config {}: {e}", path.display()))?,
@@ -77,6 +82,14 @@ pub async fn open_session(net: &NetArgs, secure: Option<&Secure>) -> Result<Sess
             "{period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2}",
         )?;
     }
+    // Zenoh's default lease is 10 s: a frozen process, or one behind a cut link, would hold its
+    // liveliness token that long. Keep-alives go out four times a lease.
+    let lease_ms = (lease_s * 1000.0).round() as u64;
+    set(
+        &mut config,
+        "transport/link/tx/lease",
+        &lease_ms.to_string(),
+    )?;
     let scouting = if net.scouting { "true" } else { "false" };
     set(&mut config, "scouting/multicast/enabled", scouting)?;
     set(&mut config, "scouting/gossip/enabled", scouting)?;

@@ -124,7 +124,7 @@ async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, String> {
         schedule,
         secure,
     } = prepared;
-    let session = open_session(&args.net, secure.as_ref()).await?;
+    let session = open_session(&args.net, secure.as_ref(), scenario.network.lease_s).await?;
     let (tx, rx) = mpsc::unbounded_channel();
     Ok(Ctx {
         model: Model::from_scenario(&scenario),
@@ -294,7 +294,14 @@ where
                             }
                             None => continue,
                         },
-                        Incoming::Alive(_, true) => continue,
+                        Incoming::Alive(key, true) => match keys.vehicle_of_token(&key) {
+                            Some(v) => {
+                                let out = role.peer_back(v);
+                                tap.call(&mut role, || Call::PeerBack { vehicle: v }, None, None, Ok(&out));
+                                out
+                            }
+                            None => continue,
+                        },
                     };
                     link.publish_all(&out).await?;
                 }

@@ -34,6 +34,9 @@ pub enum Call {
     /// The driver stopped; `done` is what [`mergebed_common::role::Role::is_done`] said then
     /// (false: interrupted).
     Stop { done: bool },
+    /// [`mergebed_common::role::Role::peer_back`] (last, so that the earlier variants keep
+    /// their numbers in recordings).
+    PeerBack { vehicle: VehicleId },
 }
 
 /// What a call gave.

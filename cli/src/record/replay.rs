@@ -111,6 +111,7 @@ fn describe(call: &Call, decoded: Option<&Message>) -> String {
         (Call::Idle, _) => "idle (end of a batch)".into(),
         (Call::Tick, _) => "tick".into(),
         (Call::PeerLost { vehicle }, _) => format!("vehicle {vehicle} lost"),
+        (Call::PeerBack { vehicle }, _) => format!("vehicle {vehicle} back"),
         (Call::Stop { done }, _) => format!("stop (done = {done})"),
     }
 }
@@ -146,6 +147,7 @@ fn replay_member<R: Role>(
             Call::Idle => Ok(role.on_idle()),
             Call::Tick => Ok(role.on_tick(now)),
             Call::PeerLost { vehicle } => Ok(role.peer_lost(*vehicle)),
+            Call::PeerBack { vehicle } => Ok(role.peer_back(*vehicle)),
             Call::Stop { done } => {
                 if role.is_done() != *done {
                     return result(
@@ -462,6 +464,7 @@ pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
                     Call::Start => count(vehicle.start(e.now_us)),
                     Call::Tick => count(vehicle.on_tick(e.now_us)),
                     Call::PeerLost { vehicle: p } => count(vehicle.peer_lost(*p)),
+                    Call::PeerBack { vehicle: p } => count(vehicle.peer_back(*p)),
                     _ => {}
                 },
             }
