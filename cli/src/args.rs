@@ -84,6 +84,63 @@ pub fn owner(s: &str) -> Result<(u32, Vec<u32>), String> {
     Ok((p, list))
 }
 
+/// `--ids LIST`: vehicle ids as ranges and single ids, e.g. `1-50` or `1,3,7-9` (each id >= 1,
+/// no id twice); the ids in ascending order.
+pub fn ids(s: &str) -> Result<Vec<u32>, String> {
+    let bad = |part: &str| {
+        format!(
+            "`{part}` in `{s}`: write ids >= 1 as A-B ranges or single ids, e.g. 1-50 or 1,3,7-9"
+        )
+    };
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim) {
+        let id = |x: &str| x.trim().parse::<u32>().ok().filter(|v| *v >= 1);
+        let (a, b) = match part.split_once('-') {
+            Some((a, b)) => (
+                id(a).ok_or_else(|| bad(part))?,
+                id(b).ok_or_else(|| bad(part))?,
+            ),
+            None => {
+                let v = id(part).ok_or_else(|| bad(part))?;
+                (v, v)
+            }
+        };
+        if a > b {
+            return Err(format!("`{part}` in `{s}`: a range goes from low to high"));
+        }
+        out.extend(a..=b);
+    }
+    out.sort_unstable();
+    if let Some(w) = out.windows(2).find(|w| w[0] == w[1]) {
+        return Err(format!("vehicle {} is listed twice in `{s}`", w[0]));
+    }
+    Ok(out)
+}
+
+/// `--per-process N`: vehicles per process, at least one.
+pub fn per_process(s: &str) -> Result<u32, String> {
+    plants(s)
+}
+
+/// Compact form of a sorted id list for a command line: `1-3,5`.
+pub fn ids_text(ids: &[u32]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < ids.len() {
+        let mut j = i;
+        while j + 1 < ids.len() && ids[j + 1] == ids[j] + 1 {
+            j += 1;
+        }
+        parts.push(if i == j {
+            ids[i].to_string()
+        } else {
+            format!("{}-{}", ids[i], ids[j])
+        });
+        i = j + 1;
+    }
+    parts.join(",")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -106,5 +163,15 @@ mod tests {
             assert!(owner(bad).is_err(), "{bad}");
         }
         assert!(plants("0").is_err());
+        assert_eq!(ids("1-3"), Ok(vec![1, 2, 3]));
+        assert_eq!(ids("7, 1,3-4"), Ok(vec![1, 3, 4, 7]));
+        for bad in ["", "0", "1-", "-2", "3-1", "1,1", "1-3,2", "a", "1..3"] {
+            assert!(ids(bad).is_err(), "{bad}");
+        }
+        assert_eq!(ids_text(&[1, 2, 3, 5, 7, 8]), "1-3,5,7-8");
+        assert_eq!(
+            ids(&ids_text(&[1, 2, 3, 5, 7, 8])),
+            Ok(vec![1, 2, 3, 5, 7, 8])
+        );
     }
 }

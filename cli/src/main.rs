@@ -111,6 +111,11 @@ enum Command {
         /// Stop (and write what was measured) after this many wall seconds.
         #[arg(long, default_value = "1800", value_parser = args::seconds)]
         timeout: f64,
+        /// Vehicles per process: 1 (the default) gives each vehicle its own process; N > 1
+        /// hosts N vehicle roles per process (`mergebed vehicles`), each still its own Zenoh
+        /// session and identity. See README: isolation against memory and start-up.
+        #[arg(long, default_value = "1", value_parser = args::per_process)]
+        per_process: u32,
         /// Serve a live Foxglove view (WebSocket) on ADDR while the run goes (default
         /// 127.0.0.1:8765; see README).
         #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
@@ -197,6 +202,17 @@ enum Command {
         /// The vehicle (its arrival number, from 1).
         #[arg(long)]
         id: u32,
+        #[command(flatten)]
+        role: RoleArgs,
+    },
+    /// Run many vehicles in one process (`mergebed run --per-process N` starts these): each
+    /// vehicle is still its own Zenoh session, keys, liveliness token, figures file and, in a
+    /// secure run, certificate; only the process is shared.
+    Vehicles {
+        /// The vehicles, e.g. --ids 1-50 or --ids 1,3,7-9.
+        #[arg(long, value_parser = args::ids)]
+        ids: ::std::vec::Vec<u32>,
+        /// With --record, the path must contain {id}: each vehicle records into its own file.
         #[command(flatten)]
         role: RoleArgs,
     },
@@ -382,6 +398,7 @@ fn run_cmd(
     speed: f64,
     plants: u32,
     timeout: f64,
+    per_process: u32,
     foxglove: Option<std::net::SocketAddr>,
     secure: Option<SecureRun>,
     args: &ScenarioArgs,
@@ -423,6 +440,7 @@ fn run_cmd(
             out,
             net: net.clone(),
             timeout,
+            per_process,
             quiet: false,
             foxglove,
             secure: secure.clone(),
@@ -517,6 +535,7 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            per_process,
             foxglove,
             secure,
             common,
@@ -529,6 +548,7 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            per_process,
             foxglove,
             secure.map(|d| d.map_or(SecureRun::Fresh, SecureRun::Set)),
             &common,
@@ -569,6 +589,7 @@ fn main() -> ExitCode {
         ),
         Command::Coordinator { role: r } => role(roles::coordinator(r)),
         Command::Vehicle { id, role: r } => role(roles::vehicle(r, id)),
+        Command::Vehicles { ids, role: r } => role(roles::vehicles(r, ids)),
         Command::Sim {
             scenario,
             mode,

@@ -38,6 +38,9 @@ pub struct Launch {
     pub net: NetArgs,
     /// Give up (and write what was measured) after this many wall seconds.
     pub timeout: f64,
+    /// Vehicles per process: 1 = one `mergebed vehicle` process each; N > 1 = `mergebed
+    /// vehicles` processes hosting N consecutive vehicles each.
+    pub per_process: u32,
     /// Silence the children's stderr and the launcher's own progress lines.
     pub quiet: bool,
     /// Record the run into this MCAP file (each process records itself; the launcher merges).
@@ -261,60 +264,87 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         common.push("--monitor".into());
     }
     let recording_of = |m: Member| recordings_dir.join(format!("{}-{}.mcap", m.role(), m.number()));
-    let spawn = |member: Member, extra: Vec<String>| -> Result<Child, String> {
-        let role = member.role();
-        let record: Vec<String> = match l.record {
-            Some(_) => vec![
-                "--record".into(),
-                recording_of(member).display().to_string(),
-                "--record-bare".into(),
-            ],
-            None => Vec::new(),
+    // A process: its subcommand, its own arguments, and where it records (a `vehicles` process
+    // records each vehicle into the file `recording_of` names, through its {id} path).
+    let spawn =
+        |command: &str, extra: Vec<String>, record: Option<PathBuf>| -> Result<Child, String> {
+            let record: Vec<String> = match (&l.record, record) {
+                (Some(_), Some(file)) => vec![
+                    "--record".into(),
+                    file.display().to_string(),
+                    "--record-bare".into(),
+                ],
+                _ => Vec::new(),
+            };
+            let mut cmd = Command::new(&exe);
+            cmd.arg(command)
+                .args(&common)
+                .args(extra)
+                .args(record)
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(if l.quiet {
+                    Stdio::null()
+                } else {
+                    Stdio::inherit()
+                })
+                .kill_on_drop(true);
+            // If the launcher itself dies (even by SIGKILL), its children are told to stop (SIGTERM:
+            // they write what they measured and exit) instead of running on as orphans.
+            // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
+            // lock is touched between fork and exec.
+            unsafe {
+                cmd.pre_exec(|| {
+                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    Ok(())
+                });
+            }
+            cmd.spawn()
+                .map_err(|e| format!("cannot start the {command} process: {e}"))
         };
-        let mut cmd = Command::new(&exe);
-        cmd.arg(role)
-            .args(&common)
-            .args(extra)
-            .args(record)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(if l.quiet {
-                Stdio::null()
-            } else {
-                Stdio::inherit()
-            })
-            .kill_on_drop(true);
-        // If the launcher itself dies (even by SIGKILL), its children are told to stop (SIGTERM:
-        // they write what they measured and exit) instead of running on as orphans.
-        // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
-        // lock is touched between fork and exec.
-        unsafe {
-            cmd.pre_exec(|| {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-        cmd.spawn()
-            .map_err(|e| format!("cannot start the {role} process: {e}"))
-    };
     let mut children: Vec<(String, Child)> = Vec::new();
     let mut members = vec![Member::Coordinator];
     members.extend((0..l.plants).map(Member::Plant));
-    members.extend(schedule.iter().map(|a| Member::Vehicle(a.vehicle)));
     for m in &members {
         let extra = match m {
             Member::Coordinator => vec![],
             _ => vec!["--id".into(), m.number().to_string()],
         };
-        children.push((m.to_string(), spawn(*m, extra)?));
+        children.push((
+            m.to_string(),
+            spawn(m.role(), extra, Some(recording_of(*m)))?,
+        ));
     }
+    let per = l.per_process.max(1) as usize;
+    for group in vehicles.chunks(per) {
+        if per == 1 {
+            let m = Member::Vehicle(group[0]);
+            let extra = vec!["--id".into(), group[0].to_string()];
+            children.push((
+                m.to_string(),
+                spawn("vehicle", extra, Some(recording_of(m)))?,
+            ));
+        } else {
+            let mut ids = group.to_vec();
+            ids.sort_unstable();
+            let list = crate::args::ids_text(&ids);
+            let record = recordings_dir.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID));
+            let extra = vec!["--ids".into(), list.clone()];
+            children.push((
+                format!("vehicles {list}"),
+                spawn("vehicles", extra, Some(record))?,
+            ));
+        }
+    }
+    members.extend(vehicles.iter().map(|v| Member::Vehicle(*v)));
     if !l.quiet {
         eprintln!(
-            "run {id}: {} processes ({} vehicles), {} clock, {} mode",
+            "run {id}: {} processes ({} vehicles, {} per process), {} clock, {} mode",
             children.len(),
             schedule.len(),
+            per,
             l.clock,
             l.mode
         );

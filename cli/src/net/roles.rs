@@ -426,13 +426,24 @@ pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
 
 /// `mergebed vehicle`.
 pub async fn vehicle(args: RoleArgs, id: VehicleId) -> Result<(), String> {
-    let prepared = prepare(&args, Member::Vehicle(id))?;
+    let prepared = prepare_vehicle(&args, id)?;
+    serve_vehicle(args, id, prepared).await
+}
+
+/// A vehicle's checks before it joins: its scenario has it, and in a secure run its own
+/// certificate (`vehicle-<id>`) is for this run.
+fn prepare_vehicle(args: &RoleArgs, id: VehicleId) -> Result<Prepared, String> {
+    let prepared = prepare(args, Member::Vehicle(id))?;
     if !prepared.schedule.iter().any(|a| a.vehicle == id) {
         return Err(format!(
             "--id {id}: the scenario has vehicles 1..={}",
             prepared.schedule.len()
         ));
     }
+    Ok(prepared)
+}
+
+async fn serve_vehicle(args: RoleArgs, id: VehicleId, prepared: Prepared) -> Result<(), String> {
     let ctx = connect(&args, prepared).await?;
     let vehicle = Vehicle::new(id, args.mode, args.clock, ctx.model.clone());
     let setup = Setup {
@@ -444,4 +455,55 @@ pub async fn vehicle(args: RoleArgs, id: VehicleId) -> Result<(), String> {
         vehicles: None,
     };
     serve(&args, ctx, vehicle, setup).await
+}
+
+/// What `{id}` in a `mergebed vehicles --record` path becomes.
+pub const RECORD_ID: &str = "{id}";
+
+/// `mergebed vehicles`: many vehicle roles in one process. Each is exactly what `mergebed
+/// vehicle --id <i>` would be (its own Zenoh session, keys, liveliness token, figures file,
+/// recording and, in a secure run, its own certificate), run as one task of this process's
+/// runtime through the same [`serve`] loop; only the process (and so a crash or a kill -9) is
+/// shared. Every vehicle is checked before any joins; the process ends when all have.
+pub async fn vehicles(args: RoleArgs, ids: Vec<VehicleId>) -> Result<(), String> {
+    if ids.is_empty() {
+        return Err("--ids: no vehicle".into());
+    }
+    if let Some(path) = &args.record {
+        if ids.len() > 1 && !path.to_string_lossy().contains(RECORD_ID) {
+            return Err(format!(
+                "--record {}: with several vehicles the path must contain {RECORD_ID} (each \
+                 vehicle records into its own file, e.g. vehicle-{RECORD_ID}.mcap)",
+                path.display()
+            ));
+        }
+    }
+    let mut ready = Vec::with_capacity(ids.len());
+    for &id in &ids {
+        let mut own = args.clone();
+        own.record = args
+            .record
+            .as_ref()
+            .map(|p| PathBuf::from(p.to_string_lossy().replace(RECORD_ID, &id.to_string())));
+        let prepared = prepare_vehicle(&own, id)?;
+        ready.push((own, id, prepared));
+    }
+    let mut tasks = tokio::task::JoinSet::new();
+    for (own, id, prepared) in ready {
+        tasks.spawn(async move { (id, serve_vehicle(own, id, prepared).await) });
+    }
+    let mut failed = Vec::new();
+    while let Some(done) = tasks.join_next().await {
+        match done {
+            Ok((_, Ok(()))) => {}
+            Ok((id, Err(e))) => failed.push(format!("vehicle {id}: {e}")),
+            Err(e) => failed.push(format!("a vehicle task failed: {e}")),
+        }
+    }
+    if failed.is_empty() {
+        Ok(())
+    } else {
+        failed.sort();
+        Err(failed.join("; "))
+    }
 }

@@ -1,0 +1,272 @@
+//! Many vehicle roles in one process (`mergebed vehicles`, `mergebed run --per-process N`): the
+//! same decisions as one process per vehicle, each vehicle still its own identity, and a killed
+//! multi-vehicle process loses exactly its vehicles.
+
+use mergebed::bus::{self, SimOptions};
+use mergebed_common::scenario::Scenario;
+use mergebed_protocol::Mode;
+mod support;
+use serde_json::Value;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use support::{mergebed_bin, scenario_path, temp_dir};
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn start_run(scenario: &Path, out: &Path, extra: &[&str]) -> Child {
+    Command::new(mergebed_bin())
+        .arg("run")
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("start mergebed run")
+}
+
+fn wait(mut child: Child, limit: Duration) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("mergebed run did not finish within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn report(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+}
+
+/// The report minus what may differ between two runs of the same traffic over Zenoh: timing,
+/// the clock name, and the lockstep sync traffic.
+fn comparable(mut v: Value) -> Value {
+    let map = v.as_object_mut().unwrap();
+    map.remove("timing");
+    map.remove("clock");
+    map["messages"].as_object_mut().unwrap().remove("sync");
+    v
+}
+
+/// Processes still running whose command line mentions `needle`.
+fn processes(needle: &str) -> Vec<String> {
+    let out = Command::new("ps")
+        .args(["-eo", "pid,args"])
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| l.contains(needle) && l.contains("mergebed") && !l.contains(" ps "))
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn vehicles_hosted_three_per_process_decide_as_one_per_process() {
+    let lab = scenario_path("lab-5-robots.toml");
+    let one = temp_dir("per-process-1");
+    let three = temp_dir("per-process-3");
+    for (dir, per) in [(&one, "1"), (&three, "3")] {
+        let port = endpoint(free_port());
+        let child = start_run(
+            &lab,
+            dir,
+            &["--mode", "both", "--per-process", per, "--listen", &port],
+        );
+        assert!(
+            wait(child, Duration::from_secs(120)).success(),
+            "--per-process {per}"
+        );
+    }
+    for mode in ["event", "time"] {
+        let a = report(&one.join(mode));
+        let b = report(&three.join(mode));
+        assert_eq!(b["completed"], 5, "{mode}");
+        assert!(b["lost_vehicles"].as_array().unwrap().is_empty(), "{mode}");
+        assert_eq!(comparable(a), comparable(b), "{mode}");
+        // One figures file per vehicle, as with one process each (what assemble reads).
+        for v in 1..=5 {
+            assert!(three
+                .join(mode)
+                .join(format!("figures/vehicle-{v}.json"))
+                .exists());
+        }
+    }
+    // And both equal the in-process simulator.
+    let s = Scenario::from_toml(&std::fs::read_to_string(&lab).unwrap()).unwrap();
+    let mut o = SimOptions::new(Mode::Event);
+    o.keep_traces = false;
+    let sim = serde_json::to_value(bus::run(&s, &o).report).unwrap();
+    assert_eq!(comparable(sim), comparable(report(&three.join("event"))));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_multi_vehicle_process_loses_all_its_vehicles() {
+    use mergebed_protocol::wire::Message;
+    let port = free_port();
+    let mut config = zenoh::Config::default();
+    for (key, value) in [
+        ("mode", r#""router""#.to_string()),
+        ("listen/endpoints", format!(r#"["{}"]"#, endpoint(port))),
+        ("scouting/multicast/enabled", "false".to_string()),
+        ("scouting/gossip/enabled", "false".to_string()),
+    ] {
+        config.insert_json5(key, &value).unwrap();
+    }
+    let session = zenoh::open(config).await.unwrap();
+    // Two vehicles per process: {1, 2}, {3, 4}, {5}. Vehicles 3 (entered at 3 s) and 4 (at
+    // 4.6 s) are both in the zone at t = 5 s: kill their process then.
+    let seen: Arc<Mutex<bool>> = Arc::default();
+    let sink = seen.clone();
+    let _sub = session
+        .declare_subscriber("mergebed/*/measurement/3")
+        .callback(move |sample| {
+            if let Ok(Message::Measurement(m)) =
+                mergebed_protocol::wire::decode(&sample.payload().to_bytes())
+            {
+                if m.t >= 5.0 {
+                    *sink.lock().unwrap() = true;
+                }
+            }
+        })
+        .await
+        .unwrap();
+    let dir = temp_dir("kill-many");
+    let needle = dir.display().to_string();
+    let child = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &dir,
+        &[
+            "--clock",
+            "realtime",
+            "--speed",
+            "2",
+            "--per-process",
+            "2",
+            "--connect",
+            &endpoint(port),
+        ],
+    );
+    let t0 = Instant::now();
+    while !*seen.lock().unwrap() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "vehicle 3 at t = 5 s"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let hosts: Vec<String> = processes(&needle)
+        .into_iter()
+        .filter(|l| l.contains(" vehicles ") && l.contains("--ids 3-4"))
+        .collect();
+    assert_eq!(hosts.len(), 1, "the process of vehicles 3 and 4: {hosts:?}");
+    let pid = hosts[0].split_whitespace().next().unwrap().to_string();
+    assert!(Command::new("kill")
+        .args(["-9", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(120)))
+        .await
+        .unwrap();
+    assert!(status.success());
+    let r = report(&dir);
+    assert_eq!(r["lost_vehicles"], serde_json::json!([3, 4]));
+    assert_eq!(r["vehicles"], 5);
+    assert!(r["completed"].as_u64().unwrap() >= 3, "{}", r["completed"]);
+    assert!(std::fs::read_to_string(dir.join("summary.md"))
+        .unwrap()
+        .contains("Lost vehicle processes: [3, 4]"));
+    let left = processes(&needle);
+    assert!(left.is_empty(), "left behind: {left:?}");
+    session.close().await.unwrap();
+}
+
+#[test]
+fn each_hosted_vehicle_of_a_secure_run_uses_its_own_certificate() {
+    let dir = temp_dir("secure-many");
+    let set = dir.join("certs");
+    let made = Command::new(mergebed_bin())
+        .args(["certs", "--run-id", "many", "--vehicles", "2", "--out"])
+        .arg(&set)
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{made:?}");
+    // A secure run with two vehicles per process completes, every link mutual TLS.
+    let run = dir.join("run");
+    let child = start_run(
+        &scenario_path("lab-2-robots.toml"),
+        &run,
+        &[
+            "--per-process",
+            "2",
+            &format!("--secure={}", set.display()),
+            "--listen",
+            &format!("tls/127.0.0.1:{}", free_port()),
+        ],
+    );
+    assert!(wait(child, Duration::from_secs(120)).success());
+    let r = report(&run);
+    assert_eq!(r["completed"], 2);
+    assert!(r["lost_vehicles"].as_array().unwrap().is_empty());
+    // Without vehicle 2's key the process refuses to start, naming that vehicle's identity:
+    // it never borrows vehicle 1's.
+    std::fs::remove_file(set.join("vehicle-2.key")).unwrap();
+    let out = Command::new(mergebed_bin())
+        .args(["vehicles", "--ids", "1-2", "--run-id", "many", "--scenario"])
+        .arg(scenario_path("lab-2-robots.toml"))
+        .arg(format!("--secure={}", set.display()))
+        .args(["--connect", &format!("tls/127.0.0.1:{}", free_port())])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("vehicle-2.key"), "{err}");
+}
+
+#[test]
+fn a_multi_vehicle_process_refuses_bad_ids_and_a_shared_recording() {
+    let lab = scenario_path("lab-5-robots.toml");
+    let common = |ids: &str, extra: &[&str]| {
+        let out = Command::new(mergebed_bin())
+            .args(["vehicles", "--ids", ids, "--run-id", "x", "--scenario"])
+            .arg(&lab)
+            .args(["--connect", &endpoint(free_port())])
+            .args(extra)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
+    };
+    let (code, err) = common("1-9", &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("--id 6"), "{err}");
+    let (code, err) = common("3-1", &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("low to high"), "{err}");
+    let (code, err) = common("1-2", &["--record", "/tmp/one.mcap"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("{id}"), "{err}");
+}
