@@ -93,3 +93,60 @@ proptest::proptest! {
         proptest::prop_assert_eq!(fifo, shuffled);
     }
 }
+
+/// The most intervals [t0, t_cross) that overlap: vehicles in the zone at once, from the
+/// per-vehicle report (an independent count of what `max_in_zone` counts from the true states).
+fn overlap(r: &mergebed_common::report::Report) -> usize {
+    let mut edges: Vec<(f64, i32)> = Vec::new();
+    for v in &r.per_vehicle {
+        edges.push((v.t0, 1));
+        edges.push((v.t_cross.expect("every vehicle crossed"), -1));
+    }
+    // At equal times a crossing comes before an entry.
+    edges.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let (mut now, mut most) = (0i32, 0i32);
+    for (_, d) in edges {
+        now += d;
+        most = most.max(now);
+    }
+    most as usize
+}
+
+#[test]
+fn max_in_zone_counts_the_bodies_between_entry_and_the_merging_point() {
+    // lab-5: vehicle 1 crosses at ~3.96 s, before vehicle 5 enters at 5.4 s, when 2, 3 and 4
+    // are still in the zone: four at once.
+    let r = bus::run(&load("lab-5-robots.toml"), &quick(Mode::Event)).report;
+    assert_eq!(r.max_in_zone, 4);
+    assert_eq!(r.max_in_zone, overlap(&r));
+    // Two robots, and a third that enters long after both crossed: two at once.
+    let text = std::fs::read_to_string(scenario_path("lab-2-robots.toml")).unwrap();
+    let three = text.replace(
+        "  { road = \"merge\", t = 0.3, v0 = 0.8 },\n",
+        "  { road = \"merge\", t = 0.3, v0 = 0.8 },\n  { road = \"main\", t = 20.0, v0 = 0.6 },\n",
+    );
+    assert_ne!(text, three, "the lab-2 arrivals changed: update this test");
+    let r = bus::run(&Scenario::from_toml(&three).unwrap(), &quick(Mode::Event)).report;
+    assert_eq!((r.vehicles, r.completed), (3, 3));
+    assert_eq!(r.max_in_zone, 2);
+    assert_eq!(r.max_in_zone, overlap(&r));
+}
+
+#[test]
+fn crowd_puts_more_than_a_hundred_vehicles_in_the_zone_at_once() {
+    let s = load("crowd.toml");
+    s.check_plants(1).unwrap();
+    assert!(
+        s.check_plants(2).is_err(),
+        "when-safe insertion needs one plant"
+    );
+    let r = bus::run(&s, &quick(Mode::Event)).report;
+    assert!(r.max_in_zone >= 100, "max_in_zone {}", r.max_in_zone);
+    assert_eq!(r.completed, r.vehicles);
+    assert_eq!(
+        r.safety.violations_controller, 0,
+        "{:?}",
+        r.safety.violating
+    );
+    assert!(!r.stalled);
+}

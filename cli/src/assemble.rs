@@ -50,6 +50,7 @@ pub struct RunParts {
     pub wall_s: f64,
     pub interrupted: bool,
     pub stalled: bool,
+    pub max_in_zone: usize,
 }
 
 /// One run from the figures of its processes (each counted its own messages).
@@ -129,6 +130,7 @@ pub fn from_roles(
         wall_s: info.wall_s,
         interrupted: info.interrupted,
         stalled,
+        max_in_zone: merger.max_in_zone,
     };
     let reports = reports
         .into_iter()
@@ -224,6 +226,7 @@ pub fn report(p: &RunParts) -> Report {
             .iter()
             .filter(|v| v.travel_time.is_some())
             .count(),
+        max_in_zone: p.max_in_zone,
         travel_time_avg,
         energy_avg,
         fuel_avg,

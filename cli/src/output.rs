@@ -222,6 +222,10 @@ pub fn run_summary(r: &Report) -> String {
             "vehicles completed",
             format!("{} / {}", r.completed, r.vehicles),
         ),
+        (
+            "most vehicles in the zone at once",
+            r.max_in_zone.to_string(),
+        ),
         ("travel time avg (s)", fmt(r.travel_time_avg, 3)),
         ("avg integral u^2/2", fmt(r.energy_avg, 3)),
         ("fuel avg (mL)", fmt(r.fuel_avg, 3)),

@@ -15,6 +15,17 @@ pub struct TruthMerger {
     keep_rows: bool,
     sense_every: u64,
     pub rows: Vec<SampleRow>,
+    /// The most bodies in the control zone at once so far (see [`in_zone`]).
+    pub max_in_zone: usize,
+}
+
+/// Bodies in the control zone: between x = 0 and the merging point (x = road.length), not yet
+/// departed.
+pub fn in_zone<'a>(m: &Model, bodies: impl IntoIterator<Item = &'a TruthSample>) -> usize {
+    bodies
+        .into_iter()
+        .filter(|b| !b.departed && b.state.x >= 0.0 && b.state.x < m.length)
+        .count()
 }
 
 impl TruthMerger {
@@ -26,6 +37,7 @@ impl TruthMerger {
             keep_rows,
             sense_every,
             rows: Vec::new(),
+            max_in_zone: 0,
         }
     }
 
@@ -51,6 +63,7 @@ impl TruthMerger {
         };
         for (tick, (t, bodies)) in std::mem::replace(&mut self.frames, later) {
             let samples: Vec<TruthSample> = bodies.iter().map(|b| b.0).collect();
+            self.max_in_zone = self.max_in_zone.max(in_zone(m, &samples));
             let margins = self.monitor.observe(t, &samples, m);
             if self.keep_rows && tick.is_multiple_of(self.sense_every) {
                 for (s, u) in &bodies {

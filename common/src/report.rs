@@ -108,6 +108,9 @@ pub struct Report {
     pub vehicles: usize,
     /// Vehicles that crossed the merging point.
     pub completed: usize,
+    /// The most vehicles in the control zone at once (true states with 0 <= x < road.length,
+    /// not yet departed, over every tick of the run).
+    pub max_in_zone: usize,
     pub travel_time_avg: Option<f64>,
     pub energy_avg: Option<f64>,
     pub fuel_avg: Option<f64>,
