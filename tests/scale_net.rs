@@ -270,3 +270,56 @@ fn a_multi_vehicle_process_refuses_bad_ids_and_a_shared_recording() {
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("{id}"), "{err}");
 }
+
+/// `mergebed bench` is a measuring tool: here only that it runs on a tiny setting and says what
+/// it measured.
+#[test]
+fn the_bench_runs_on_a_tiny_setting_and_prints_its_figures() {
+    let dir = temp_dir("bench");
+    let out = Command::new(mergebed_bin())
+        .args([
+            "bench",
+            "--only",
+            "lockstep",
+            "--quick",
+            "--per-process",
+            "2",
+        ])
+        .arg("--out")
+        .arg(&dir)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("lockstep lab-5: simulated s per wall s"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("lockstep table1-sparse (6 vehicles)"),
+        "{stdout}"
+    );
+    let v: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("bench.json")).unwrap()).unwrap();
+    assert_eq!(v["per_process"], 2);
+    for case in ["lab5", "table1"] {
+        let x = &v["lockstep"][case];
+        let (sim, wall) = (x["sim_s"].as_f64().unwrap(), x["wall_s"].as_f64().unwrap());
+        assert!(sim > 1.0 && wall > 0.0, "{case}: {x}");
+        assert!((x["sim_per_wall"].as_f64().unwrap() - sim / wall).abs() < 1e-9);
+        assert!(x["cpu_total_s"].as_f64().unwrap() > 0.0, "{case}: {x}");
+    }
+    // Parts not asked for are not run.
+    assert!(v.get("realtime").is_none() && v.get("dense").is_none());
+    let bad = Command::new(mergebed_bin())
+        .args(["bench", "--only", "fast"])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("lockstep, realtime or dense"));
+}

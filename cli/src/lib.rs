@@ -9,10 +9,12 @@
 //!   [`assemble`]: figures to report; [`output`]: the run folder; [`plots`]: its plots;
 //!   [`margins`]: the Fig. 5 margin plot, true and as measured.
 //! - [`record`]: MCAP recordings, `mergebed replay`, the live Foxglove view.
+//! - [`bench`]: `mergebed bench`, speed and scale figures on this machine.
 //! - [`secure`]: secure runs: the certificate set, the access rules, mutual TLS.
 
 pub mod args;
 pub mod assemble;
+pub mod bench;
 pub mod bus;
 pub mod compare;
 pub mod figures;

@@ -216,6 +216,28 @@ enum Command {
         #[command(flatten)]
         role: RoleArgs,
     },
+    /// Measure speed and scale on this machine: lockstep simulated seconds per wall second
+    /// (lab-5 with road.length=60, table1-sparse), realtime crowd.toml at speed 1 (tick
+    /// lateness, latency, CPU and memory per vehicle, QP solve times), event-triggered against
+    /// time-driven on dense traffic. Prints a table and writes bench.json (a measurement, not a
+    /// test: the full bench takes about 15 minutes).
+    Bench {
+        /// Only these parts (repeatable): lockstep, realtime, dense. Default: all.
+        #[arg(long, value_delimiter = ',', value_parser = mergebed::bench::Part::from_str)]
+        only: Vec<mergebed::bench::Part>,
+        /// Vehicles per process in every run (as `run --per-process`).
+        #[arg(long, default_value = "1", value_parser = args::per_process)]
+        per_process: u32,
+        /// Small settings: checks that the bench runs; the figures mean nothing.
+        #[arg(long)]
+        quick: bool,
+        /// Output folder (default: runs/bench).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Give up on one run after this many wall seconds.
+        #[arg(long, default_value = "1200", value_parser = args::seconds)]
+        timeout: f64,
+    },
     /// Event-triggered against time-driven on the same traffic, printed like Table I.
     Compare {
         /// Scenario file (TOML).
@@ -555,6 +577,27 @@ fn main() -> ExitCode {
             &record,
             &net,
         ),
+        Command::Bench {
+            only,
+            per_process,
+            quick,
+            out,
+            timeout,
+        } => {
+            let parts = if only.is_empty() {
+                mergebed::bench::Part::ALL.to_vec()
+            } else {
+                only
+            };
+            let b = mergebed::bench::Bench {
+                parts,
+                per_process,
+                quick,
+                out: out.unwrap_or_else(mergebed::bench::default_out),
+                timeout,
+            };
+            mergebed::bench::run(&b).map(|_| ()).map_err(Fail)
+        }
         Command::Replay { recording, vehicle } => match replay(&recording, vehicle) {
             Ok(code) => return code,
             Err(e) => Err(e),

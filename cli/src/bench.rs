@@ -1,0 +1,577 @@
+//! `mergebed bench`: the scale and speed figures of issue 11, measured on this machine. A
+//! measuring tool, not a test: it starts `mergebed run` as a child process per case (so every
+//! figure includes start-up, the router and every process of a run, as a user sees it), reads
+//! the run's report and figures, and samples CPU time and peak RSS of the run's processes from
+//! `/proc` while it goes.
+//!
+//! Parts (`--only`):
+//! - `lockstep`: simulated seconds per wall second on lab-5 with road.length = 60 and on
+//!   table1-sparse (102 processes).
+//! - `realtime`: crowd.toml at speed 1: vehicles in the zone, tick lateness, latency measurement
+//!   -> command, QP solve times, CPU and memory per vehicle.
+//! - `dense`: the issue's dense slice (table1-sparse, 40 vehicles, 0.5 veh/s per road, 1.5 s
+//!   headway, 100 m exit) event-triggered against time-driven, in lockstep and in realtime; and
+//!   lab-5 realtime event-triggered QPs against lockstep's.
+
+use crate::figures::ProcessFigures;
+use crate::net::launcher::read_figures;
+use mergebed_common::metrics::percentile;
+use mergebed_common::report::Report;
+use mergebed_common::scenario::Scenario;
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+
+const LAB5: &str = include_str!("../../scenarios/lab-5-robots.toml");
+const TABLE1: &str = include_str!("../../scenarios/table1-sparse.toml");
+const CROWD: &str = include_str!("../../scenarios/crowd.toml");
+
+/// The dense slice of issue 11 (on table1-sparse, which was table1.toml then).
+const DENSE: [&str; 5] = [
+    "arrivals.poisson.count=40",
+    "arrivals.poisson.rate_main=0.5",
+    "arrivals.poisson.rate_merge=0.5",
+    "arrivals.poisson.min_headway=1.5",
+    "road.exit_length=100",
+];
+
+/// One part of the bench.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Part {
+    Lockstep,
+    Realtime,
+    Dense,
+}
+
+impl Part {
+    pub const ALL: [Part; 3] = [Part::Lockstep, Part::Realtime, Part::Dense];
+}
+
+impl FromStr for Part {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Part, String> {
+        match s {
+            "lockstep" => Ok(Part::Lockstep),
+            "realtime" => Ok(Part::Realtime),
+            "dense" => Ok(Part::Dense),
+            _ => Err(format!(
+                "unknown bench part `{s}`: use lockstep, realtime or dense"
+            )),
+        }
+    }
+}
+
+/// What to bench.
+pub struct Bench {
+    pub parts: Vec<Part>,
+    pub per_process: u32,
+    /// Small settings (a check that the bench runs, not a measurement).
+    pub quick: bool,
+    pub out: PathBuf,
+    /// Give up on one run after this many wall seconds.
+    pub timeout: f64,
+}
+
+/// What the CPU and memory of one process of a run came to (its last sample).
+#[derive(Debug, Clone, Default)]
+struct Usage {
+    role: String,
+    vehicles: usize,
+    cpu_s: f64,
+    hwm_kib: u64,
+}
+
+/// One measured run.
+struct Measured {
+    report: Report,
+    lateness_ms: Vec<f64>,
+    /// CPU of the launcher and every process it waited for (getrusage of the children).
+    cpu_total_s: f64,
+    /// Peak RSS of the largest process of the run (getrusage), KiB.
+    max_rss_kib: u64,
+    procs: Vec<Usage>,
+    wall_s: f64,
+}
+
+impl Measured {
+    fn sim_per_wall(&self) -> f64 {
+        self.report.sim_time / self.wall_s
+    }
+
+    fn of_role(&self, role: &str) -> impl Iterator<Item = &Usage> {
+        let role = role.to_string();
+        self.procs.iter().filter(move |u| u.role == role)
+    }
+
+    fn vehicle_usage(&self) -> (usize, f64, u64) {
+        let mut n = 0;
+        let mut cpu = 0.0;
+        let mut kib = 0;
+        for u in self.of_role("vehicle").chain(self.of_role("vehicles")) {
+            n += u.vehicles;
+            cpu += u.cpu_s;
+            kib += u.hwm_kib;
+        }
+        (n, cpu, kib)
+    }
+}
+
+fn children_rusage() -> (f64, u64) {
+    // SAFETY: getrusage(2) fills the struct we pass; nothing else is touched.
+    let mut r: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe {
+        libc::getrusage(libc::RUSAGE_CHILDREN, &mut r);
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    (tv(r.ru_utime) + tv(r.ru_stime), r.ru_maxrss as u64)
+}
+
+fn clock_ticks() -> f64 {
+    // SAFETY: sysconf(3) reads a constant of the system.
+    let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if t > 0 {
+        t as f64
+    } else {
+        100.0
+    }
+}
+
+/// The CPU time (s) and parent of a process, from /proc/<pid>/stat.
+fn stat_of(pid: u32, ticks: f64) -> Option<(u32, f64)> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces: fields resume after it.
+    let rest = &text[text.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // After the name: state (3), ppid (4), ..., utime (14), stime (15).
+    let ppid = f.get(1)?.parse().ok()?;
+    let utime: f64 = f.get(11)?.parse().ok()?;
+    let stime: f64 = f.get(12)?.parse().ok()?;
+    Some((ppid, (utime + stime) / ticks))
+}
+
+fn hwm_of(pid: u32) -> Option<u64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+}
+
+/// The role and number of vehicles of a run's process, from its command line.
+fn role_of(pid: u32) -> Option<(String, usize)> {
+    let raw = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+    let args: Vec<String> = raw
+        .split(|b| *b == 0)
+        .map(|a| String::from_utf8_lossy(a).into_owned())
+        .collect();
+    let role = args.get(1)?.clone();
+    let vehicles = match role.as_str() {
+        "vehicle" => 1,
+        "vehicles" => args
+            .iter()
+            .position(|a| a == "--ids")
+            .and_then(|i| args.get(i + 1))
+            .and_then(|l| crate::args::ids(l).ok())
+            .map_or(0, |v| v.len()),
+        _ => 0,
+    };
+    Some((role, vehicles))
+}
+
+/// Samples every child of `parent` into `seen` (the last sample of each process is kept).
+fn sample(parent: u32, ticks: f64, seen: &mut BTreeMap<u32, Usage>) {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return;
+    };
+    for e in dir.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else {
+            continue;
+        };
+        let Some((ppid, cpu_s)) = stat_of(pid, ticks) else {
+            continue;
+        };
+        if ppid != parent {
+            continue;
+        }
+        let slot = seen.entry(pid).or_default();
+        if slot.role.is_empty() {
+            match role_of(pid) {
+                Some((role, vehicles)) => {
+                    slot.role = role;
+                    slot.vehicles = vehicles;
+                }
+                None => continue,
+            }
+        }
+        slot.cpu_s = slot.cpu_s.max(cpu_s);
+        if let Some(h) = hwm_of(pid) {
+            slot.hwm_kib = slot.hwm_kib.max(h);
+        }
+    }
+}
+
+fn free_port() -> Result<u16, String> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| format!("no free port: {e}"))?;
+    l.local_addr()
+        .map(|a| a.port())
+        .map_err(|e| format!("no free port: {e}"))
+}
+
+fn scenario(text: &str, origin: &str, set: &[String]) -> Result<Scenario, String> {
+    Scenario::from_toml(text)
+        .and_then(|s| s.with_overrides(set))
+        .map_err(|e| format!("{origin}: {e}"))
+}
+
+impl Bench {
+    /// Runs one case: `mergebed run` of `s` in a child process, sampled until it ends.
+    fn run(
+        &self,
+        name: &str,
+        s: &Scenario,
+        mode: &str,
+        clock: &str,
+        speed: f64,
+    ) -> Result<Measured, String> {
+        let dir = self.out.join(name);
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let file = dir.join("input.toml");
+        std::fs::write(&file, s.to_toml()).map_err(|e| format!("{}: {e}", file.display()))?;
+        let log = dir.join("stderr.log");
+        let stderr = std::fs::File::create(&log).map_err(|e| format!("{}: {e}", log.display()))?;
+        let exe =
+            std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
+        eprintln!("bench: {name} ({} vehicles, {mode}, {clock})", {
+            mergebed_common::arrivals::schedule(s).len()
+        });
+        let (cpu0, _) = children_rusage();
+        let started = Instant::now();
+        let mut child = Command::new(exe)
+            .arg("run")
+            .arg(&file)
+            .arg("--out")
+            .arg(dir.join("run"))
+            .args([
+                "--mode",
+                mode,
+                "--clock",
+                clock,
+                "--speed",
+                &speed.to_string(),
+            ])
+            .args(["--per-process", &self.per_process.to_string()])
+            .args(["--timeout", &self.timeout.to_string(), "--no-record"])
+            .args(["--listen", &format!("tcp/127.0.0.1:{}", free_port()?)])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(stderr)
+            .spawn()
+            .map_err(|e| format!("cannot start mergebed run: {e}"))?;
+        let ticks = clock_ticks();
+        let mut seen = BTreeMap::new();
+        let status = loop {
+            if let Some(status) = child.try_wait().map_err(|e| e.to_string())? {
+                break status;
+            }
+            sample(child.id(), ticks, &mut seen);
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let wall_s = started.elapsed().as_secs_f64();
+        let (cpu1, max_rss_kib) = children_rusage();
+        let run = dir.join("run");
+        let text = std::fs::read_to_string(run.join("report.json")).map_err(|e| {
+            format!(
+                "{name}: the run wrote no report ({status}; see {}): {e}",
+                log.display()
+            )
+        })?;
+        let report: Report =
+            serde_json::from_str(&text).map_err(|e| format!("{name}: report.json: {e}"))?;
+        let figures: Vec<ProcessFigures> = read_figures(&run.join("figures"));
+        let lateness_ms = figures.into_iter().flat_map(|f| f.lateness_ms).collect();
+        Ok(Measured {
+            report,
+            lateness_ms,
+            cpu_total_s: cpu1 - cpu0,
+            max_rss_kib,
+            procs: seen.into_values().collect(),
+            wall_s,
+        })
+    }
+}
+
+/// One printed row: what, value, target.
+struct Table {
+    text: String,
+}
+
+impl Table {
+    fn new() -> Table {
+        Table {
+            text: String::from("| figure | measured | target |\n|---|---|---|\n"),
+        }
+    }
+    fn row(&mut self, what: &str, value: String, target: &str) {
+        let _ = writeln!(self.text, "| {what} | {value} | {target} |");
+    }
+}
+
+fn f(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".into(), |v| format!("{v:.digits$}"))
+}
+
+fn ratio(a: u64, b: u64) -> Option<f64> {
+    (b > 0).then(|| a as f64 / b as f64)
+}
+
+/// Runs the bench; prints the table and writes `bench.json` in `out`.
+pub fn run(b: &Bench) -> Result<Value, String> {
+    std::fs::create_dir_all(&b.out).map_err(|e| format!("{}: {e}", b.out.display()))?;
+    let mut table = Table::new();
+    let mut out = serde_json::Map::new();
+    out.insert("per_process".into(), json!(b.per_process));
+    out.insert("quick".into(), json!(b.quick));
+    let q = b.quick;
+    if b.parts.contains(&Part::Lockstep) {
+        let lab_set: Vec<String> = if q {
+            vec![]
+        } else {
+            vec!["road.length=60".into()]
+        };
+        let lab = scenario(LAB5, "lab-5-robots", &lab_set)?;
+        let t1_set: Vec<String> = if q {
+            vec!["arrivals.poisson.count=6".into()]
+        } else {
+            vec![]
+        };
+        let t1 = scenario(TABLE1, "table1-sparse", &t1_set)?;
+        let a = b.run("lockstep-lab5", &lab, "event", "lockstep", 1.0)?;
+        let t = b.run("lockstep-table1", &t1, "event", "lockstep", 1.0)?;
+        let lab_name = if q { "lab-5" } else { "lab-5 road.length=60" };
+        table.row(
+            &format!("lockstep {lab_name}: simulated s per wall s"),
+            format!(
+                "{:.1}x ({:.1} s in {:.2} s)",
+                a.sim_per_wall(),
+                a.report.sim_time,
+                a.wall_s
+            ),
+            ">= 50x",
+        );
+        table.row(
+            &format!(
+                "lockstep table1-sparse ({} vehicles): simulated s per wall s",
+                t.report.vehicles
+            ),
+            format!(
+                "{:.1}x ({:.1} s in {:.2} s)",
+                t.sim_per_wall(),
+                t.report.sim_time,
+                t.wall_s
+            ),
+            ">= 30x",
+        );
+        out.insert(
+            "lockstep".into(),
+            json!({
+                "lab5": {
+                    "road_length": lab.road.length,
+                    "sim_s": a.report.sim_time,
+                    "wall_s": a.wall_s,
+                    "sim_per_wall": a.sim_per_wall(),
+                    "cpu_total_s": a.cpu_total_s,
+                },
+                "table1": {
+                    "vehicles": t.report.vehicles,
+                    "sim_s": t.report.sim_time,
+                    "wall_s": t.wall_s,
+                    "sim_per_wall": t.sim_per_wall(),
+                    "cpu_total_s": t.cpu_total_s,
+                },
+            }),
+        );
+    }
+    if b.parts.contains(&Part::Realtime) {
+        let set: Vec<String> = if q {
+            vec!["arrivals.poisson.count=8".into(), "road.length=300".into()]
+        } else {
+            vec![]
+        };
+        let crowd = scenario(CROWD, "crowd", &set)?;
+        let m = b.run("realtime-crowd", &crowd, "event", "realtime", 1.0)?;
+        let r = &m.report;
+        let (n, cpu, kib) = m.vehicle_usage();
+        let per = |x: f64| (n > 0).then(|| x / n as f64);
+        let cpu_pct = per(cpu).map(|c| 100.0 * c / m.wall_s);
+        let rss_mib = per(kib as f64 / 1024.0);
+        let plant_cpu: f64 = m.of_role("plant").map(|u| u.cpu_s).sum();
+        let coord_cpu: f64 = m.of_role("coordinator").map(|u| u.cpu_s).sum();
+        let late50 = percentile(&m.lateness_ms, 50.0);
+        let late99 = percentile(&m.lateness_ms, 99.0);
+        table.row(
+            "realtime crowd: vehicles in the zone at once / completed",
+            format!("{} / {} of {}", r.max_in_zone, r.completed, r.vehicles),
+            ">= 100, all",
+        );
+        table.row(
+            "realtime crowd: tick lateness p50 / p99 (ms)",
+            format!("{} / {}", f(late50, 2), f(late99, 2)),
+            "p99 <= 5",
+        );
+        table.row(
+            "realtime crowd: latency measurement -> command p50 / p99 (ms)",
+            format!(
+                "{} / {}",
+                f(r.timing.latency_ms_p50, 2),
+                f(r.timing.latency_ms_p99, 2)
+            ),
+            "p99 <= 10",
+        );
+        table.row(
+            "realtime crowd: QP solve p50 / p99 (us)",
+            format!(
+                "{} / {}",
+                f(r.timing.qp_us_p50, 0),
+                f(r.timing.qp_us_p99, 0)
+            ),
+            "",
+        );
+        table.row(
+            "realtime crowd: CPU per vehicle (% of a core) / peak RSS per vehicle (MiB)",
+            format!("{} / {}", f(cpu_pct, 2), f(rss_mib, 1)),
+            "",
+        );
+        table.row(
+            "realtime crowd: CPU s plant / coordinator / all vehicles / whole run",
+            format!(
+                "{plant_cpu:.1} / {coord_cpu:.1} / {cpu:.1} / {:.1} (wall {:.0} s)",
+                m.cpu_total_s, m.wall_s
+            ),
+            "",
+        );
+        out.insert(
+            "realtime".into(),
+            json!({
+                "scenario": r.scenario,
+                "vehicles": r.vehicles,
+                "completed": r.completed,
+                "max_in_zone": r.max_in_zone,
+                "controller_violations": r.safety.violations_controller,
+                "tick_lateness_ms_p50": late50,
+                "tick_lateness_ms_p99": late99,
+                "latency_ms_p50": r.timing.latency_ms_p50,
+                "latency_ms_p99": r.timing.latency_ms_p99,
+                "qp_us_p50": r.timing.qp_us_p50,
+                "qp_us_p99": r.timing.qp_us_p99,
+                "cpu_pct_per_vehicle": cpu_pct,
+                "cpu_s_per_vehicle": per(cpu),
+                "peak_rss_mib_per_vehicle": rss_mib,
+                "peak_rss_mib_largest_process": m.max_rss_kib as f64 / 1024.0,
+                "cpu_s_plant": plant_cpu,
+                "cpu_s_coordinator": coord_cpu,
+                "cpu_s_vehicles": cpu,
+                "cpu_s_total": m.cpu_total_s,
+                "vehicle_processes": m.of_role("vehicle").chain(m.of_role("vehicles")).count(),
+                "wall_s": m.wall_s,
+                "sim_s": r.sim_time,
+                "interrupted": r.interrupted,
+            }),
+        );
+    }
+    if b.parts.contains(&Part::Dense) {
+        let mut set: Vec<String> = DENSE.iter().map(|s| s.to_string()).collect();
+        if q {
+            set[0] = "arrivals.poisson.count=8".into();
+        }
+        let dense = scenario(TABLE1, "table1-sparse (dense slice)", &set)?;
+        let mut dense_json = serde_json::Map::new();
+        for clock in ["lockstep", "realtime"] {
+            let e = b.run(&format!("dense-{clock}-event"), &dense, "event", clock, 1.0)?;
+            let t = b.run(&format!("dense-{clock}-time"), &dense, "time", clock, 1.0)?;
+            let (er, tr) = (&e.report, &t.report);
+            let qp = ratio(er.qp_solved, tr.qp_solved);
+            let v2i = ratio(er.messages.v2i_sent(), tr.messages.v2i_sent());
+            table.row(
+                &format!(
+                    "dense {clock}: event-triggered QPs / V2I messages, share of time-driven's"
+                ),
+                format!(
+                    "{} / {} ({} / {} QPs, {} / {} V2I)",
+                    f(qp.map(|x| 100.0 * x), 1) + "%",
+                    f(v2i.map(|x| 100.0 * x), 1) + "%",
+                    er.qp_solved,
+                    tr.qp_solved,
+                    er.messages.v2i_sent(),
+                    tr.messages.v2i_sent()
+                ),
+                "<= 50% / <= 50%",
+            );
+            table.row(
+                &format!("dense {clock}: controller violations event / time"),
+                format!(
+                    "{} / {}",
+                    er.safety.violations_controller, tr.safety.violations_controller
+                ),
+                "0",
+            );
+            dense_json.insert(
+                clock.into(),
+                json!({
+                    "event": {"qp_solved": er.qp_solved, "qp_aux": er.qp_aux, "v2i_sent": er.messages.v2i_sent(),
+                              "events": er.events, "controller_violations": er.safety.violations_controller,
+                              "completed": er.completed, "latency_ms_p99": er.timing.latency_ms_p99},
+                    "time": {"qp_solved": tr.qp_solved, "v2i_sent": tr.messages.v2i_sent(),
+                             "controller_violations": tr.safety.violations_controller,
+                             "completed": tr.completed, "latency_ms_p99": tr.timing.latency_ms_p99},
+                    "qp_ratio": qp,
+                    "v2i_ratio": v2i,
+                }),
+            );
+        }
+        let lab = scenario(LAB5, "lab-5-robots", &[])?;
+        let l = b.run("lab5-lockstep-event", &lab, "event", "lockstep", 1.0)?;
+        let r = b.run("lab5-realtime-event", &lab, "event", "realtime", 1.0)?;
+        let x = ratio(r.report.qp_solved, l.report.qp_solved);
+        table.row(
+            "lab-5 event-triggered QPs, realtime / lockstep",
+            format!(
+                "{}x ({} / {}; infeasible {} / {})",
+                f(x, 2),
+                r.report.qp_solved,
+                l.report.qp_solved,
+                r.report.qp_infeasible,
+                l.report.qp_infeasible
+            ),
+            "<= 1.25x",
+        );
+        dense_json.insert(
+            "lab5_realtime_vs_lockstep".into(),
+            json!({
+                "realtime_qp_solved": r.report.qp_solved,
+                "lockstep_qp_solved": l.report.qp_solved,
+                "realtime_qp_infeasible": r.report.qp_infeasible,
+                "lockstep_qp_infeasible": l.report.qp_infeasible,
+                "ratio": x,
+            }),
+        );
+        out.insert("dense".into(), Value::Object(dense_json));
+    }
+    let value = Value::Object(out);
+    let file = b.out.join("bench.json");
+    let text = serde_json::to_string_pretty(&value).expect("bench json") + "\n";
+    std::fs::write(&file, text).map_err(|e| format!("{}: {e}", file.display()))?;
+    let md = b.out.join("bench.md");
+    std::fs::write(&md, &table.text).map_err(|e| format!("{}: {e}", md.display()))?;
+    println!("{}", table.text);
+    println!("bench.json: {}", file.display());
+    Ok(value)
+}
+
+/// Where the bench writes by default.
+pub fn default_out() -> PathBuf {
+    Path::new("runs").join("bench")
+}
