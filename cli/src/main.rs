@@ -112,6 +112,11 @@ enum Command {
         /// Stop (and write what was measured) after this many wall seconds.
         #[arg(long, default_value = "1800", value_parser = args::seconds)]
         timeout: f64,
+        /// Vehicles per process: 1 (the default) gives each vehicle its own process; N > 1
+        /// hosts N vehicle roles per process (`mergebed vehicles`), each still its own Zenoh
+        /// session and identity. See README: isolation against memory and start-up.
+        #[arg(long, default_value = "1", value_parser = args::per_process)]
+        per_process: u32,
         /// Serve a live Foxglove view (WebSocket) on ADDR while the run goes (default
         /// 127.0.0.1:8765; see README).
         #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
@@ -217,6 +222,39 @@ enum Command {
         id: u32,
         #[command(flatten)]
         role: RoleArgs,
+    },
+    /// Run many vehicles in one process (`mergebed run --per-process N` starts these): each
+    /// vehicle is still its own Zenoh session, keys, liveliness token, figures file and, in a
+    /// secure run, certificate; only the process is shared.
+    Vehicles {
+        /// The vehicles, e.g. --ids 1-50 or --ids 1,3,7-9.
+        #[arg(long, value_parser = args::ids)]
+        ids: ::std::vec::Vec<u32>,
+        /// With --record, the path must contain {id}: each vehicle records into its own file.
+        #[command(flatten)]
+        role: RoleArgs,
+    },
+    /// Measure speed and scale on this machine: lockstep simulated seconds per wall second
+    /// (lab-5 with road.length=60, table1-sparse), realtime crowd.toml at speed 1 (tick
+    /// lateness, latency, CPU and memory per vehicle, QP solve times), event-triggered against
+    /// time-driven on dense traffic. Prints a table and writes bench.json (a measurement, not a
+    /// test: the full bench takes about 15 minutes).
+    Bench {
+        /// Only these parts (repeatable): lockstep, realtime, dense. Default: all.
+        #[arg(long, value_delimiter = ',', value_parser = mergebed::bench::Part::from_str)]
+        only: Vec<mergebed::bench::Part>,
+        /// Vehicles per process in every run (as `run --per-process`).
+        #[arg(long, default_value = "1", value_parser = args::per_process)]
+        per_process: u32,
+        /// Small settings: checks that the bench runs; the figures mean nothing.
+        #[arg(long)]
+        quick: bool,
+        /// Output folder (default: runs/bench).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Give up on one run after this many wall seconds.
+        #[arg(long, default_value = "1200", value_parser = args::seconds)]
+        timeout: f64,
     },
     /// Event-triggered against time-driven on the same traffic, printed like Table I.
     Compare {
@@ -400,6 +438,7 @@ fn run_cmd(
     speed: f64,
     plants: u32,
     timeout: f64,
+    per_process: u32,
     foxglove: Option<std::net::SocketAddr>,
     secure: Option<SecureRun>,
     args: &ScenarioArgs,
@@ -441,6 +480,7 @@ fn run_cmd(
             out,
             net: net.clone(),
             timeout,
+            per_process,
             quiet: false,
             foxglove,
             secure: secure.clone(),
@@ -570,6 +610,7 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            per_process,
             foxglove,
             secure,
             common,
@@ -582,12 +623,34 @@ fn main() -> ExitCode {
             speed,
             plants,
             timeout,
+            per_process,
             foxglove,
             secure.map(|d| d.map_or(SecureRun::Fresh, SecureRun::Set)),
             &common,
             &record,
             &net,
         ),
+        Command::Bench {
+            only,
+            per_process,
+            quick,
+            out,
+            timeout,
+        } => {
+            let parts = if only.is_empty() {
+                mergebed::bench::Part::ALL.to_vec()
+            } else {
+                only
+            };
+            let b = mergebed::bench::Bench {
+                parts,
+                per_process,
+                quick,
+                out: out.unwrap_or_else(mergebed::bench::default_out),
+                timeout,
+            };
+            mergebed::bench::run(&b).map(|_| ()).map_err(Fail)
+        }
         Command::Report {
             figures,
             scenario,
@@ -634,6 +697,7 @@ fn main() -> ExitCode {
         ),
         Command::Coordinator { role: r } => role(roles::coordinator(r)),
         Command::Vehicle { id, role: r } => role(roles::vehicle(r, id)),
+        Command::Vehicles { ids, role: r } => role(roles::vehicles(r, ids)),
         Command::Sim {
             scenario,
             mode,
