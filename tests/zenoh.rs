@@ -321,7 +321,11 @@ async fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
     assert!(status.success());
     let r = report(&dir);
     assert_eq!(r["lost_vehicles"], serde_json::json!([3]));
-    // The others were not held up, and the lost body kept going under its last command.
+    let f = &r["faults"][0];
+    assert_eq!(f["vehicle"], 3, "{f}");
+    assert!(f["detected_t"].as_f64().unwrap() >= 5.0, "{f}");
+    assert!(f["back_t"].is_null(), "{f}");
+    // The others were not held up, and the lost body kept going under its watchdog.
     assert_eq!(r["vehicles"], 5);
     assert!(r["completed"].as_u64().unwrap() >= 4);
     assert!(std::fs::read_to_string(dir.join("summary.md"))
@@ -373,6 +377,18 @@ async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() 
         r["lost_vehicles"]
     );
     assert!(r["completed"].as_u64().unwrap() >= 4);
+    // The fault in the report: seen after the freeze began, the body held its speed, the
+    // process came back later and was kept out.
+    let f = &r["faults"][0];
+    assert_eq!(f["vehicle"], 3, "{f}");
+    assert_eq!(f["fallback"], "hold-speed", "{f}");
+    let detected = f["detected_t"].as_f64().unwrap();
+    assert!(detected >= 4.0, "{f}");
+    assert!(f["back_t"].as_f64().unwrap() > detected, "{f}");
+    assert!(f["until_t"].as_f64().unwrap() >= detected, "{f}");
+    assert!(std::fs::read_to_string(dir.join("summary.md"))
+        .unwrap()
+        .contains("- vehicle 3 lost at"));
     // Vehicle 3 stopped on its own once told it was out, and wrote what it measured.
     assert!(dir.join("figures/vehicle-3.json").exists());
     assert_nothing_left(&needle);

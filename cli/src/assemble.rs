@@ -9,7 +9,7 @@ use mergebed_common::arrivals::Arrival;
 use mergebed_common::metrics::percentile;
 use mergebed_common::model::Model;
 use mergebed_common::report::{
-    averages, EventCounts, InsertionFigures, PerVehicle, Report, SafetyFigures, Timing,
+    averages, EventCounts, Fault, InsertionFigures, PerVehicle, Report, SafetyFigures, Timing,
 };
 use mergebed_common::safety::{SafetySummary, ViolationClass};
 use mergebed_common::scenario::Scenario;
@@ -51,6 +51,7 @@ pub struct RunParts {
     pub interrupted: bool,
     pub stalled: bool,
     pub max_in_zone: usize,
+    pub faults: Vec<Fault>,
 }
 
 /// One run from the figures of its processes (each counted its own messages).
@@ -105,7 +106,37 @@ pub fn from_roles(
             }
         }
     }
+    // Each loss is watched from its detection to the body's crossing (or the end of the run).
+    let end = model.timebase.time(last_tick);
+    let crossing = |v: VehicleId| {
+        bodies
+            .iter()
+            .find(|b: &&BodyFigures| b.vehicle == v)
+            .and_then(|b| b.t_cross)
+            .unwrap_or(end)
+    };
+    for l in &coordinator.losses {
+        let from = model.timebase.time(l.detected_tick);
+        merger.watch(l.vehicle, from, crossing(l.vehicle).max(from));
+    }
     merger.observe_all(&model);
+    let faults = coordinator
+        .losses
+        .iter()
+        .zip(&merger.windows)
+        .map(|(l, w)| Fault {
+            kind: "vehicle_lost".into(),
+            vehicle: l.vehicle,
+            detected_t: w.from,
+            last_report_t: l.last_report_tick.map(|t| model.timebase.time(t)),
+            back_t: l.back_tick.map(|t| model.timebase.time(t)),
+            fallback: model.lost_fallback,
+            until_t: w.to,
+            min_b_rear: w.own_rear,
+            min_b_merge: w.own_merge,
+            min_b_others: w.others,
+        })
+        .collect();
     // A vehicle process that left no figures was lost too, even if liveliness missed it.
     for a in &info.schedule {
         if !vehicles.contains_key(&a.vehicle) && !coordinator.lost_vehicles.contains(&a.vehicle) {
@@ -131,6 +162,7 @@ pub fn from_roles(
         interrupted: info.interrupted,
         stalled,
         max_in_zone: merger.max_in_zone,
+        faults,
     };
     let reports = reports
         .into_iter()
@@ -260,6 +292,7 @@ pub fn report(p: &RunParts) -> Report {
             violating: p.safety.episodes.clone(),
         },
         lost_vehicles: p.coordinator.lost_vehicles.clone(),
+        faults: p.faults.clone(),
         out_of_order_crossings: p.coordinator.out_of_order_crossings,
         sim_time: p.sim_time,
         interrupted: p.interrupted,

@@ -319,6 +319,26 @@ pub fn run_summary(r: &Report) -> String {
     }
     if !r.lost_vehicles.is_empty() {
         let _ = writeln!(s, "\nLost vehicle processes: {:?}", r.lost_vehicles);
+        let m = |b: Option<f64>| b.map_or("-".to_string(), |b| format!("{b:.3}"));
+        for f in &r.faults {
+            let heard = f.last_report_t.map_or("no report before".to_string(), |t| {
+                format!("last report at {t:.2} s")
+            });
+            let back = f.back_t.map_or(String::new(), |t| {
+                format!(", back at {t:.2} s and kept out")
+            });
+            let _ = writeln!(
+                s,
+                "- vehicle {} lost at {:.2} s ({heard}{back}); its body: {}; until {:.2} s its min true b1 / b2 {} / {} m, everyone else's min {} m",
+                f.vehicle,
+                f.detected_t,
+                f.fallback.name(),
+                f.until_t,
+                m(f.min_b_rear),
+                m(f.min_b_merge),
+                m(f.min_b_others)
+            );
+        }
     }
     s
 }

@@ -7,6 +7,7 @@ use mergebed_common::model::Model;
 use mergebed_common::safety::{SafetyMonitor, TruthSample};
 use mergebed_plant::TruthFrame;
 use mergebed_protocol::timebase::Tick;
+use mergebed_protocol::VehicleId;
 use std::collections::BTreeMap;
 
 pub struct TruthMerger {
@@ -17,6 +18,25 @@ pub struct TruthMerger {
     pub rows: Vec<SampleRow>,
     /// The most bodies in the control zone at once so far (see [`in_zone`]).
     pub max_in_zone: usize,
+    /// Time windows (of faults) over which the smallest true margins are kept.
+    pub windows: Vec<MarginWindow>,
+}
+
+/// The smallest true margins over a time window: of one vehicle, and of every other one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MarginWindow {
+    pub vehicle: VehicleId,
+    pub from: f64,
+    pub to: f64,
+    pub own_rear: Option<f64>,
+    pub own_merge: Option<f64>,
+    pub others: Option<f64>,
+}
+
+fn lower(slot: &mut Option<f64>, value: Option<f64>) {
+    if let Some(v) = value {
+        *slot = Some(slot.map_or(v, |s| s.min(v)));
+    }
 }
 
 /// Bodies in the control zone: between x = 0 and the merging point (x = road.length), not yet
@@ -38,7 +58,21 @@ impl TruthMerger {
             sense_every,
             rows: Vec::new(),
             max_in_zone: 0,
+            windows: Vec::new(),
         }
+    }
+
+    /// Keeps the smallest true margins between `from` and `to` (s): `vehicle`'s own, and the
+    /// smallest of everyone else's. Register before observing.
+    pub fn watch(&mut self, vehicle: VehicleId, from: f64, to: f64) {
+        self.windows.push(MarginWindow {
+            vehicle,
+            from,
+            to,
+            own_rear: None,
+            own_merge: None,
+            others: None,
+        });
     }
 
     /// Adds one plant's frames (plants may come in any order).
@@ -65,6 +99,21 @@ impl TruthMerger {
             let samples: Vec<TruthSample> = bodies.iter().map(|b| b.0).collect();
             self.max_in_zone = self.max_in_zone.max(in_zone(m, &samples));
             let margins = self.monitor.observe(t, &samples, m);
+            for w in self
+                .windows
+                .iter_mut()
+                .filter(|w| (w.from..=w.to).contains(&t))
+            {
+                for g in &margins {
+                    if g.vehicle == w.vehicle {
+                        lower(&mut w.own_rear, g.rear);
+                        lower(&mut w.own_merge, g.merge);
+                    } else {
+                        lower(&mut w.others, g.rear);
+                        lower(&mut w.others, g.merge);
+                    }
+                }
+            }
             if self.keep_rows && tick.is_multiple_of(self.sense_every) {
                 for (s, u) in &bodies {
                     let mg = margins.iter().find(|g| g.vehicle == s.vehicle);

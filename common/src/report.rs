@@ -2,7 +2,7 @@
 //! here and are never renamed; figures that may differ between two equal runs live only under `timing`.
 
 use crate::safety::Violation;
-use crate::scenario::Scenario;
+use crate::scenario::{LostFallback, Scenario};
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::{Clock, Mode, Road, VehicleId};
 use serde::{Deserialize, Serialize};
@@ -30,6 +30,32 @@ impl EventCounts {
         self.entry += o.entry;
         self.relation += o.relation;
     }
+}
+
+/// A fault the run went through: today, a vehicle process lost (killed, frozen, or cut off for
+/// longer than the lease).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fault {
+    /// `vehicle_lost`.
+    pub kind: String,
+    pub vehicle: VehicleId,
+    /// When the run saw it (the coordinator's latest measurement then), s.
+    pub detected_t: f64,
+    /// The vehicle's last state report before it, s: the fault began at or after this (an
+    /// event-triggered vehicle is silent between its events), so `detected_t - last_report_t`
+    /// bounds the detection delay from above.
+    pub last_report_t: Option<f64>,
+    /// When its process came back and was told to stay out, s.
+    pub back_t: Option<f64>,
+    /// What its body did from then on (`plant.lost_fallback`).
+    pub fallback: LostFallback,
+    /// Until when the margins below are taken: the body's crossing, or the end of the run, s.
+    pub until_t: f64,
+    /// The lost body's own smallest true margins over [detected_t, until_t], m.
+    pub min_b_rear: Option<f64>,
+    pub min_b_merge: Option<f64>,
+    /// The smallest true margin of every other vehicle over the same time, m.
+    pub min_b_others: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -132,6 +158,9 @@ pub struct Report {
     pub insertion: InsertionFigures,
     /// Vehicles whose process was lost during the run.
     pub lost_vehicles: Vec<VehicleId>,
+    /// Each fault: what, when, detected how soon, what the roles did, the true margins during.
+    #[serde(default)]
+    pub faults: Vec<Fault>,
     /// CAVs that crossed out of FIFO order.
     pub out_of_order_crossings: u64,
     /// Simulated time at the end of the run, s.

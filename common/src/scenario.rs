@@ -129,6 +129,17 @@ pub enum LostFallback {
     Brake,
 }
 
+impl LostFallback {
+    /// The name a scenario file uses.
+    pub fn name(self) -> &'static str {
+        match self {
+            LostFallback::HoldSpeed => "hold-speed",
+            LostFallback::HoldCommand => "hold-command",
+            LostFallback::Brake => "brake",
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EventSpec {

@@ -42,6 +42,21 @@ pub struct CoordinatorCounters {
     pub out_of_order_crossings: u64,
     pub reports_routed: u64,
     pub lost_vehicles: Vec<VehicleId>,
+    /// Each loss, with when the coordinator saw it and whether the process came back.
+    #[serde(default)]
+    pub losses: Vec<Loss>,
+}
+
+/// A vehicle process the run lost (its liveliness token went away before its body crossed).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Loss {
+    pub vehicle: VehicleId,
+    /// The latest measurement tick the coordinator held when the token went away.
+    pub detected_tick: Tick,
+    /// The tick of the vehicle's last state report before that (none: it never reported).
+    pub last_report_tick: Option<Tick>,
+    /// The latest measurement tick when its token came up again (it was told to stay out).
+    pub back_tick: Option<Tick>,
 }
 
 /// What the coordinator measured, handed over at the end of the run.
@@ -290,11 +305,22 @@ impl Coordinator {
             self.ended || (self.seen.contains(&vehicle) && !self.queue.contains(vehicle));
         if self.roads.contains_key(&vehicle) && !finished && self.lost.insert(vehicle) {
             self.counters.lost_vehicles.push(vehicle);
+            self.counters.losses.push(Loss {
+                vehicle,
+                detected_tick: self.latest_tick(),
+                last_report_tick: self.last_report.get(&vehicle).map(|r| r.tick),
+                back_tick: None,
+            });
             if self.lockstep {
                 self.advance(&mut out);
             }
         }
         out
+    }
+
+    /// The latest measurement tick the coordinator holds (its notion of now).
+    fn latest_tick(&self) -> Tick {
+        self.measured.values().map(|(t, _)| *t).max().unwrap_or(0)
     }
 
     /// Moves the lockstep instant forward as far as the inputs allow.
@@ -575,7 +601,16 @@ impl Role for Coordinator {
         if !self.lost.contains(&vehicle) || self.ended {
             return Vec::new();
         }
-        let tick = self.measured.values().map(|(t, _)| *t).max().unwrap_or(0);
+        let tick = self.latest_tick();
+        if let Some(l) = self
+            .counters
+            .losses
+            .iter_mut()
+            .rev()
+            .find(|l| l.vehicle == vehicle && l.back_tick.is_none())
+        {
+            l.back_tick = Some(tick);
+        }
         vec![Message::Index(IndexUpdate {
             vehicle,
             tick,
@@ -753,6 +788,10 @@ mod tests {
             "{out:?}"
         );
         assert_eq!(c.figures().counters.lost_vehicles, vec![4]);
+        let losses = &c.figures().counters.losses;
+        assert_eq!(losses.len(), 1);
+        assert_eq!(losses[0].last_report_tick, Some(10));
+        assert!(losses[0].back_tick.is_some());
     }
 
     // --- Lockstep: the barrier protocol, fed message by message. ---
