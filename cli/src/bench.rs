@@ -91,8 +91,6 @@ struct Measured {
     lateness_ms: Vec<f64>,
     /// CPU of the launcher and every process it waited for (getrusage of the children).
     cpu_total_s: f64,
-    /// Peak RSS of the largest process of the run (getrusage), KiB.
-    max_rss_kib: u64,
     procs: Vec<Usage>,
     wall_s: f64,
 }
@@ -120,14 +118,14 @@ impl Measured {
     }
 }
 
-fn children_rusage() -> (f64, u64) {
+fn children_cpu_s() -> f64 {
     // SAFETY: getrusage(2) fills the struct we pass; nothing else is touched.
     let mut r: libc::rusage = unsafe { std::mem::zeroed() };
     unsafe {
         libc::getrusage(libc::RUSAGE_CHILDREN, &mut r);
     }
     let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    (tv(r.ru_utime) + tv(r.ru_stime), r.ru_maxrss as u64)
+    tv(r.ru_utime) + tv(r.ru_stime)
 }
 
 fn clock_ticks() -> f64 {
@@ -181,8 +179,17 @@ fn role_of(pid: u32) -> Option<(String, usize)> {
     Some((role, vehicles))
 }
 
-/// Samples every child of `parent` into `seen` (the last sample of each process is kept).
+/// Samples the launcher `parent` and every child of it into `seen` (the last sample of each
+/// process is kept).
 fn sample(parent: u32, ticks: f64, seen: &mut BTreeMap<u32, Usage>) {
+    if let Some((_, cpu_s)) = stat_of(parent, ticks) {
+        let slot = seen.entry(parent).or_default();
+        slot.role = "launcher".into();
+        slot.cpu_s = slot.cpu_s.max(cpu_s);
+        if let Some(h) = hwm_of(parent) {
+            slot.hwm_kib = slot.hwm_kib.max(h);
+        }
+    }
     let Ok(dir) = std::fs::read_dir("/proc") else {
         return;
     };
@@ -248,7 +255,7 @@ impl Bench {
         eprintln!("bench: {name} ({} vehicles, {mode}, {clock})", {
             mergebed_common::arrivals::schedule(s).len()
         });
-        let (cpu0, _) = children_rusage();
+        let cpu0 = children_cpu_s();
         let started = Instant::now();
         let mut child = Command::new(exe)
             .arg("run")
@@ -281,7 +288,7 @@ impl Bench {
             std::thread::sleep(Duration::from_millis(100));
         };
         let wall_s = started.elapsed().as_secs_f64();
-        let (cpu1, max_rss_kib) = children_rusage();
+        let cpu1 = children_cpu_s();
         let run = dir.join("run");
         let text = std::fs::read_to_string(run.join("report.json")).map_err(|e| {
             format!(
@@ -297,7 +304,6 @@ impl Bench {
             report,
             lateness_ms,
             cpu_total_s: cpu1 - cpu0,
-            max_rss_kib,
             procs: seen.into_values().collect(),
             wall_s,
         })
@@ -409,6 +415,9 @@ pub fn run(b: &Bench) -> Result<Value, String> {
         let cpu_pct = per(cpu).map(|c| 100.0 * c / m.wall_s);
         let rss_mib = per(kib as f64 / 1024.0);
         let plant_cpu: f64 = m.of_role("plant").map(|u| u.cpu_s).sum();
+        let mib = |us: &mut dyn Iterator<Item = &Usage>| {
+            us.map(|u| u.hwm_kib).max().unwrap_or(0) as f64 / 1024.0
+        };
         let coord_cpu: f64 = m.of_role("coordinator").map(|u| u.cpu_s).sum();
         let late50 = percentile(&m.lateness_ms, 50.0);
         let late99 = percentile(&m.lateness_ms, 99.0);
@@ -446,10 +455,12 @@ pub fn run(b: &Bench) -> Result<Value, String> {
             "",
         );
         table.row(
-            "realtime crowd: CPU s plant / coordinator / all vehicles / whole run",
+            "realtime crowd: CPU s launcher (router) / plant / coordinator / all vehicles / whole run",
             format!(
-                "{plant_cpu:.1} / {coord_cpu:.1} / {cpu:.1} / {:.1} (wall {:.0} s)",
-                m.cpu_total_s, m.wall_s
+                "{:.1} / {plant_cpu:.1} / {coord_cpu:.1} / {cpu:.1} / {:.1} (wall {:.0} s)",
+                m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
+                m.cpu_total_s,
+                m.wall_s
             ),
             "",
         );
@@ -470,7 +481,10 @@ pub fn run(b: &Bench) -> Result<Value, String> {
                 "cpu_pct_per_vehicle": cpu_pct,
                 "cpu_s_per_vehicle": per(cpu),
                 "peak_rss_mib_per_vehicle": rss_mib,
-                "peak_rss_mib_largest_process": m.max_rss_kib as f64 / 1024.0,
+                "peak_rss_mib_plant": mib(&mut m.of_role("plant")),
+                "peak_rss_mib_coordinator": mib(&mut m.of_role("coordinator")),
+                "peak_rss_mib_launcher": mib(&mut m.of_role("launcher")),
+                "cpu_s_launcher": m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
                 "cpu_s_plant": plant_cpu,
                 "cpu_s_coordinator": coord_cpu,
                 "cpu_s_vehicles": cpu,
