@@ -7,51 +7,17 @@ use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
-use support::{mergebed_bin, scenario_path, temp_dir};
+use std::time::Duration;
+use support::{free_port, mergebed_bin, report, scenario_path, temp_dir, text, wait};
 use tokio_tungstenite::tungstenite::{client::IntoClientRequest, http::HeaderValue, Message};
 
 const VIEWS: [&str; 5] = ["truth", "measured", "command", "event", "qp"];
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn start_run(out: &Path, extra: &[&str]) -> Child {
-    Command::new(mergebed_bin())
-        .arg("run")
-        .arg(scenario_path("lab-5-robots.toml"))
-        .arg("--out")
-        .arg(out)
-        .arg("--listen")
-        .arg(format!("tcp/127.0.0.1:{}", free_port()))
-        .args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("start mergebed run")
-}
-
-fn wait(mut child: Child, limit: Duration) -> std::process::ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            panic!("mergebed run did not finish within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn report(dir: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let mut args = vec!["--listen", &listen];
+    args.extend(extra);
+    support::start_run(&scenario_path("lab-5-robots.toml"), out, &args)
 }
 
 fn replay(file: &Path, extra: &[&str]) -> Output {
@@ -61,10 +27,6 @@ fn replay(file: &Path, extra: &[&str]) -> Output {
         .args(extra)
         .output()
         .expect("run mergebed replay")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
 }
 
 /// A recorded lockstep run of the lab scenario (one per test binary run).

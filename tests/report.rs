@@ -7,24 +7,10 @@ use mergebed_protocol::Mode;
 use serde_json::Value;
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
-use support::{comparable, free_port, mergebed_bin, scenario_path, sim_report, temp_dir};
-
-/// Waits for a child at most `limit`, killing it after that.
-fn wait(mut child: Child, limit: Duration) -> bool {
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status.success();
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            let _ = child.wait();
-            return false;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
+use std::time::Duration;
+use support::{
+    comparable, free_port, mergebed_bin, scenario_path, sim_report, temp_dir, text, wait,
+};
 
 fn role(args: &[&str]) -> Child {
     Command::new(mergebed_bin())
@@ -46,10 +32,6 @@ fn report_of(figures: &Path, out: &Path, extra: &[&str]) -> Output {
         .args(extra)
         .output()
         .unwrap()
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
 }
 
 #[test]
@@ -81,7 +63,10 @@ fn figures_gathered_by_hand_make_the_launchers_report() {
         children.push(with(&["vehicle", "--id", id], &["--connect", &endpoint]));
     }
     for c in children {
-        assert!(wait(c, Duration::from_secs(120)), "a role process failed");
+        assert!(
+            wait(c, Duration::from_secs(120)).success(),
+            "a role process failed"
+        );
     }
 
     let out = dir.join("run");

@@ -1,22 +1,11 @@
 //! Scale: lockstep barriers that skip the vehicles with nothing to decide, many vehicle roles
 //! in one process, the crowd scenario.
 
-use mergebed::bus::{self, SimOptions};
+use mergebed::bus;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
 mod support;
-use support::scenario_path;
-
-fn load(name: &str) -> Scenario {
-    let text = std::fs::read_to_string(scenario_path(name)).unwrap();
-    Scenario::from_toml(&text).unwrap()
-}
-
-fn quick(mode: Mode) -> SimOptions {
-    let mut o = SimOptions::new(mode);
-    o.keep_traces = false;
-    o
-}
+use support::{load, quick, scenario_path};
 
 /// Dense traffic, small enough for CI: 16 vehicles, 0.6 veh/s per road, 1 s minimum headway
 /// (followers and merges interact at most instants, so chains of `Go` are long).

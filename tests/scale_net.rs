@@ -7,77 +7,13 @@ use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
 mod support;
 use serde_json::Value;
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::{mergebed_bin, scenario_path, temp_dir};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn endpoint(port: u16) -> String {
-    format!("tcp/127.0.0.1:{port}")
-}
-
-fn start_run(scenario: &Path, out: &Path, extra: &[&str]) -> Child {
-    Command::new(mergebed_bin())
-        .arg("run")
-        .arg(scenario)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("start mergebed run")
-}
-
-fn wait(mut child: Child, limit: Duration) -> std::process::ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            panic!("mergebed run did not finish within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn report(dir: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
-}
-
-/// The report minus what may differ between two runs of the same traffic over Zenoh: timing,
-/// the clock name, and the lockstep sync traffic.
-fn comparable(mut v: Value) -> Value {
-    let map = v.as_object_mut().unwrap();
-    map.remove("timing");
-    map.remove("clock");
-    map["messages"].as_object_mut().unwrap().remove("sync");
-    v
-}
-
-/// Processes still running whose command line mentions `needle`.
-fn processes(needle: &str) -> Vec<String> {
-    let out = Command::new("ps")
-        .args(["-eo", "pid,args"])
-        .output()
-        .unwrap();
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter(|l| l.contains(needle) && l.contains("mergebed") && !l.contains(" ps "))
-        .map(str::to_string)
-        .collect()
-}
+use support::{
+    comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, start_run,
+    temp_dir, wait,
+};
 
 #[test]
 fn vehicles_hosted_three_per_process_decide_as_one_per_process() {
@@ -173,7 +109,7 @@ async fn a_killed_multi_vehicle_process_loses_all_its_vehicles() {
         );
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    let hosts: Vec<String> = processes(&needle)
+    let hosts: Vec<String> = leftovers(&needle)
         .into_iter()
         .filter(|l| l.contains(" vehicles ") && l.contains("--ids 3-4"))
         .collect();
@@ -195,7 +131,7 @@ async fn a_killed_multi_vehicle_process_loses_all_its_vehicles() {
     assert!(std::fs::read_to_string(dir.join("summary.md"))
         .unwrap()
         .contains("Lost vehicle processes: [3, 4]"));
-    let left = processes(&needle);
+    let left = leftovers(&needle);
     assert!(left.is_empty(), "left behind: {left:?}");
     session.close().await.unwrap();
 }

@@ -20,15 +20,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::{mergebed_bin, scenario_path, temp_dir};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use support::{free_port, mergebed_bin, scenario_path, temp_dir};
 
 fn tls(port: u16) -> String {
     format!("tls/127.0.0.1:{port}")

@@ -8,18 +8,7 @@ use mergebed_protocol::Mode;
 mod support;
 use std::collections::BTreeMap;
 use std::process::Command;
-use support::{mergebed_bin, scenario_path, temp_dir};
-
-fn load(name: &str) -> Scenario {
-    let text = std::fs::read_to_string(scenario_path(name)).unwrap();
-    Scenario::from_toml(&text).unwrap()
-}
-
-fn quick(mode: Mode) -> SimOptions {
-    let mut o = SimOptions::new(mode);
-    o.keep_traces = false;
-    o
-}
+use support::{load, mergebed_bin, quick, scenario_path, temp_dir};
 
 /// A CI-sized slice of the Table I scenario: 30 vehicles instead of 100.
 fn table1_small() -> Scenario {

@@ -3,48 +3,15 @@
 
 use mergebed_protocol::Mode;
 mod support;
-use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::{comparable, free_port, mergebed_bin, scenario_path, sim_report, temp_dir};
-
-fn endpoint(port: u16) -> String {
-    format!("tcp/127.0.0.1:{port}")
-}
-
-fn start_run(scenario: &Path, out: &Path, extra: &[&str]) -> Child {
-    Command::new(mergebed_bin())
-        .arg("run")
-        .arg(scenario)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("start mergebed run")
-}
-
-fn wait(mut child: Child, limit: Duration) -> std::process::ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            panic!("mergebed run did not finish within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn report(dir: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
-}
+use support::{
+    comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, sim_report,
+    start_run, temp_dir, wait,
+};
 
 /// A Zenoh router of the test's own on `port` (scouting off), for runs to `--connect` to.
 async fn test_router(port: u16) -> zenoh::Session {
@@ -73,19 +40,6 @@ fn start_realtime(dir: &Path, speed: u32, join: &str, endpoint: &str) -> Child {
 fn assert_nothing_left(needle: &str) {
     let left = leftovers(needle);
     assert!(left.is_empty(), "left behind: {left:?}");
-}
-
-/// Processes still running whose command line mentions `needle`.
-fn leftovers(needle: &str) -> Vec<String> {
-    let out = Command::new("ps")
-        .args(["-eo", "pid,args"])
-        .output()
-        .unwrap();
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter(|l| l.contains(needle) && l.contains("mergebed") && !l.contains(" ps "))
-        .map(str::to_string)
-        .collect()
 }
 
 #[test]

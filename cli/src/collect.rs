@@ -4,7 +4,7 @@
 //! writes, once they are checked to be of one run and of the scenario given.
 
 use crate::assemble::{self, RunInfo};
-use crate::figures::{ProcessFigures, RunStamp};
+use crate::figures::{self, ProcessFigures, RunStamp};
 use crate::output::RunData;
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
@@ -27,20 +27,11 @@ pub struct Gathered {
 /// copied) and a file that does not parse are warnings.
 pub fn from_figures(dir: &Path, scenario: &Scenario) -> Result<Gathered, String> {
     let shown = dir.display();
-    let entries = std::fs::read_dir(dir).map_err(|e| format!("cannot read {shown}: {e}"))?;
-    let mut paths: Vec<PathBuf> = entries
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "json"))
-        .collect();
-    paths.sort();
+    let paths = figures::files_in(dir).map_err(|e| format!("cannot read {shown}: {e}"))?;
     let mut warnings = Vec::new();
     let mut by_member: BTreeMap<Member, (PathBuf, ProcessFigures)> = BTreeMap::new();
     for path in paths {
-        let parsed = std::fs::read(&path)
-            .map_err(|e| e.to_string())
-            .and_then(|b| serde_json::from_slice::<ProcessFigures>(&b).map_err(|e| e.to_string()));
-        let figures = match parsed {
+        let figures = match figures::read_file(&path) {
             Ok(f) => f,
             Err(e) => {
                 warnings.push(format!(
@@ -65,13 +56,17 @@ pub fn from_figures(dir: &Path, scenario: &Scenario) -> Result<Gathered, String>
             "{shown} holds no figures files (the <role>-<id>.json files that processes started with --figures write)"
         ));
     }
-    let Some((_, coordinator)) = by_member.get(&Member::Coordinator) else {
+    let Some((path, coordinator)) = by_member.get(&Member::Coordinator) else {
         return Err(format!(
-            "{shown} has no coordinator figures (coordinator-0.json): the report needs them (the queue, the crossings, the lost vehicles)"
+            "{shown} has no coordinator figures ({}): the report needs them (the queue, the crossings, the lost vehicles)",
+            ProcessFigures::file_name_of(Member::Coordinator)
         ));
     };
     let run = coordinator.run.clone().ok_or_else(|| {
-        format!("{shown}/coordinator-0.json does not say which run it is of (written by a build before run stamps)")
+        format!(
+            "{} does not say which run it is of (written by a build before run stamps)",
+            path.display()
+        )
     })?;
     // One run: every stamped file must carry the coordinator's stamp.
     for (path, f) in by_member.values() {
@@ -105,7 +100,7 @@ pub fn from_figures(dir: &Path, scenario: &Scenario) -> Result<Gathered, String>
         .map_err(|e| format!("{}: {e}", scenario.name))?;
     let missing_plants: Vec<String> = (0..run.plants)
         .filter(|p| !by_member.contains_key(&Member::Plant(*p)))
-        .map(|p| format!("plant-{p}.json"))
+        .map(|p| ProcessFigures::file_name_of(Member::Plant(p)))
         .collect();
     if !missing_plants.is_empty() {
         return Err(format!(

@@ -254,6 +254,11 @@ fn verdict(key: &str, p: &Pair) -> String {
     )
 }
 
+/// Which mode's report of a compare point.
+type Pick = fn(&Pair) -> &Report;
+/// A count read off a report.
+type Count = fn(&Report) -> u64;
+
 /// The trade-off of a sweep over a numeric field, as SVG files: QPs solved, infeasible QPs,
 /// violations by class and travel time against the swept value, both modes. Empty when a value
 /// is not a number.
@@ -262,7 +267,7 @@ pub fn sweep_plots(key: &str, pairs: &[Pair]) -> Vec<(String, String)> {
     let Some(xs) = xs else {
         return Vec::new();
     };
-    let curve = |name: &str, f: &dyn Fn(&Report) -> Option<f64>, pick: fn(&Pair) -> &Report| {
+    let curve = |name: &str, f: &dyn Fn(&Report) -> Option<f64>, pick: Pick| {
         Series::new(
             name,
             xs.iter()
@@ -271,34 +276,32 @@ pub fn sweep_plots(key: &str, pairs: &[Pair]) -> Vec<(String, String)> {
                 .collect(),
         )
     };
-    let both = |f: &dyn Fn(&Report) -> Option<f64>| {
-        vec![
-            curve("event-triggered", f, |p| &p.event.report),
-            curve("time-driven", f, |p| &p.time.report),
-        ]
-    };
-    let violations = vec![
-        curve(
-            "event-triggered, controller",
-            &|r| Some(r.safety.violations_controller as f64),
-            |p| &p.event.report,
-        ),
-        curve(
-            "event-triggered, unavoidable",
-            &|r| Some(r.safety.violations_unavoidable as f64),
-            |p| &p.event.report,
-        ),
-        curve(
-            "time-driven, controller",
-            &|r| Some(r.safety.violations_controller as f64),
-            |p| &p.time.report,
-        ),
-        curve(
-            "time-driven, unavoidable",
-            &|r| Some(r.safety.violations_unavoidable as f64),
-            |p| &p.time.report,
-        ),
+    let modes: [(&str, Pick); 2] = [
+        ("event-triggered", |p| &p.event.report),
+        ("time-driven", |p| &p.time.report),
     ];
+    let both = |f: &dyn Fn(&Report) -> Option<f64>| {
+        modes
+            .iter()
+            .map(|(name, pick)| curve(name, f, *pick))
+            .collect::<Vec<_>>()
+    };
+    let classes: [(&str, Count); 2] = [
+        ("controller", |r| r.safety.violations_controller),
+        ("unavoidable", |r| r.safety.violations_unavoidable),
+    ];
+    let violations = modes
+        .iter()
+        .flat_map(|(mode, pick)| {
+            classes.iter().map(move |(class, count)| {
+                curve(
+                    &format!("{mode}, {class}"),
+                    &|r| Some(count(r) as f64),
+                    *pick,
+                )
+            })
+        })
+        .collect::<Vec<_>>();
     vec![
         (
             "sweep_qps.svg".into(),

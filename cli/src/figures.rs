@@ -9,6 +9,7 @@ use mergebed_protocol::keys::Member;
 use mergebed_protocol::{Clock, Mode};
 use mergebed_vehicle::VehicleFigures;
 use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 
 /// The role's own figures.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -49,8 +50,31 @@ pub struct RunStamp {
 impl ProcessFigures {
     /// The file name a process's figures are written under in a figures folder.
     pub fn file_name(&self) -> String {
-        format!("{}-{}.json", self.member.role(), self.member.number())
+        Self::file_name_of(self.member)
     }
+
+    /// The file name of `member`'s figures (`coordinator-0.json`, `plant-<p>.json`, ...).
+    pub fn file_name_of(member: Member) -> String {
+        format!("{}-{}.json", member.role(), member.number())
+    }
+}
+
+/// The figures files (`*.json`) in a figures folder, sorted by name.
+pub fn files_in(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    paths.sort();
+    Ok(paths)
+}
+
+/// Reads one figures file.
+pub fn read_file(path: &Path) -> Result<ProcessFigures, String> {
+    std::fs::read(path)
+        .map_err(|e| e.to_string())
+        .and_then(|b| serde_json::from_slice(&b).map_err(|e| e.to_string()))
 }
 
 impl From<PlantFigures> for RoleFigures {

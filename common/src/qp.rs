@@ -488,11 +488,10 @@ mod tests {
         }
     }
 
-    #[test]
-    fn unconstrained_solution_is_u_ref() {
-        let mut solver = QpSolver::new();
-        let input = QpInput {
-            u_ref: 0.7,
+    /// A QP with no CBF row and a slack CLF row: only the bounds [-2, 2] constrain u.
+    fn unconstrained(u_ref: f64) -> QpInput {
+        QpInput {
+            u_ref,
             lambda: 10.0,
             cbf: [None; CBF_ROWS],
             clf: ClfRow {
@@ -501,7 +500,13 @@ mod tests {
             },
             u_min: -2.0,
             u_max: 2.0,
-        };
+        }
+    }
+
+    #[test]
+    fn unconstrained_solution_is_u_ref() {
+        let mut solver = QpSolver::new();
+        let input = unconstrained(0.7);
         let s = solver.solve(&input);
         assert_eq!(s.status, QpStatus::Solved);
         assert!((s.u - 0.7).abs() < 1e-6);
@@ -510,17 +515,7 @@ mod tests {
     #[test]
     fn an_infeasible_qp_names_the_constraints_that_make_it_so() {
         let mut solver = QpSolver::new();
-        let base = QpInput {
-            u_ref: 0.0,
-            lambda: 10.0,
-            cbf: [None; CBF_ROWS],
-            clf: ClfRow {
-                coef_u: 0.0,
-                rhs: 0.0,
-            },
-            u_min: -2.0,
-            u_max: 2.0,
-        };
+        let base = unconstrained(0.0);
         // a u <= r: the rear row asks u <= -3, beyond braking: infeasible on its own.
         let mut rear = base;
         rear.cbf[ROW_REAR] = Some(UBound { a: 1.0, r: -3.0 });

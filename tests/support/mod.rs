@@ -7,7 +7,9 @@ use mergebed::bus::{self, SimOptions};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
 use serde_json::Value;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 /// The `mergebed` binary cargo built for this test run.
 pub fn mergebed_bin() -> PathBuf {
@@ -48,11 +50,77 @@ pub fn comparable(mut v: Value) -> Value {
     v
 }
 
-/// The in-process simulator's report of a repository scenario, as JSON.
-pub fn sim_report(name: &str, mode: Mode) -> Value {
+/// A repository scenario, validated.
+pub fn load(name: &str) -> Scenario {
     let text = std::fs::read_to_string(scenario_path(name)).unwrap();
-    let s = Scenario::from_toml(&text).unwrap();
+    Scenario::from_toml(&text).unwrap()
+}
+
+/// Simulator options for `mode` without the per-sample traces (the tests read the report).
+pub fn quick(mode: Mode) -> SimOptions {
     let mut o = SimOptions::new(mode);
     o.keep_traces = false;
-    serde_json::to_value(bus::run(&s, &o).report).unwrap()
+    o
+}
+
+/// The in-process simulator's report of a repository scenario, as JSON.
+pub fn sim_report(name: &str, mode: Mode) -> Value {
+    serde_json::to_value(bus::run(&load(name), &quick(mode)).report).unwrap()
+}
+
+/// A TCP endpoint on loopback.
+pub fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// `mergebed run SCENARIO --out OUT EXTRA...` (stdout discarded, stderr inherited).
+pub fn start_run(scenario: &Path, out: &Path, extra: &[&str]) -> Child {
+    Command::new(mergebed_bin())
+        .arg("run")
+        .arg(scenario)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("start mergebed run")
+}
+
+/// Waits for `child` at most `limit`; kills it and fails the test after that.
+pub fn wait(mut child: Child, limit: Duration) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("mergebed did not finish within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A run folder's report.json.
+pub fn report(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+}
+
+/// A process's output as text.
+pub fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// mergebed processes still running whose command line mentions `needle`.
+pub fn leftovers(needle: &str) -> Vec<String> {
+    let out = Command::new("ps")
+        .args(["-eo", "pid,args"])
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| l.contains(needle) && l.contains("mergebed") && !l.contains(" ps "))
+        .map(str::to_string)
+        .collect()
 }

@@ -10,7 +10,7 @@
 
 use super::{open_session, NetArgs};
 use crate::assemble::{self, RunInfo};
-use crate::figures::ProcessFigures;
+use crate::figures::{self, ProcessFigures};
 use crate::output::{self, CrossingProgress, RunData};
 use crate::record::file::RunHeader;
 use crate::record::live::Live;
@@ -452,22 +452,13 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
 
 /// Every process's figures file in `dir` (a file that does not parse is named and skipped).
 pub fn read_figures(dir: &Path) -> Vec<ProcessFigures> {
-    let Ok(entries) = std::fs::read_dir(dir) else {
+    let Ok(paths) = figures::files_in(dir) else {
         return Vec::new();
     };
-    let mut paths: Vec<PathBuf> = entries
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "json"))
-        .collect();
-    paths.sort();
     paths
         .iter()
         .filter_map(|p| {
-            let parsed = std::fs::read(p)
-                .map_err(|e| e.to_string())
-                .and_then(|b| serde_json::from_slice(&b).map_err(|e| e.to_string()));
-            parsed
+            figures::read_file(p)
                 .map_err(|e| eprintln!("ignoring figures file {}: {e}", p.display()))
                 .ok()
         })

@@ -286,22 +286,18 @@ where
                                 }
                             }
                         }
-                        Incoming::Alive(key, false) => match keys.vehicle_of_token(&key) {
-                            Some(v) => {
-                                let out = role.peer_lost(v);
-                                tap.call(&mut role, || Call::PeerLost { vehicle: v }, None, None, Ok(&out));
-                                out
-                            }
-                            None => continue,
-                        },
-                        Incoming::Alive(key, true) => match keys.vehicle_of_token(&key) {
-                            Some(v) => {
-                                let out = role.peer_back(v);
-                                tap.call(&mut role, || Call::PeerBack { vehicle: v }, None, None, Ok(&out));
-                                out
-                            }
-                            None => continue,
-                        },
+                        Incoming::Alive(key, up) => {
+                            let Some(vehicle) = keys.vehicle_of_token(&key) else {
+                                continue;
+                            };
+                            let (out, call) = if up {
+                                (role.peer_back(vehicle), Call::PeerBack { vehicle })
+                            } else {
+                                (role.peer_lost(vehicle), Call::PeerLost { vehicle })
+                            };
+                            tap.call(&mut role, || call, None, None, Ok(&out));
+                            out
+                        }
                     };
                     link.publish_all(&out).await?;
                 }

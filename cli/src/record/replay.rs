@@ -10,7 +10,7 @@ use super::file::{self, MemberRecord, Output, Recording};
 use crate::net::decode_for;
 use mergebed_common::arrivals::{self, owned_by, Arrival};
 use mergebed_common::model::Model;
-use mergebed_common::role::Role;
+use mergebed_common::role::{Now, Role};
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
@@ -116,6 +116,27 @@ fn describe(call: &Call, decoded: Option<&Message>) -> String {
     }
 }
 
+/// Makes one recorded call on `role` (a stop is the caller's): what it gave, and the input as
+/// decoded (none when it did not decode, or the call was not an input).
+fn apply<R: Role>(
+    role: &mut R,
+    call: &Call,
+    now: Now,
+) -> (Result<Vec<Message>, Rejection>, Option<Message>) {
+    match call {
+        Call::Start => (Ok(role.start(now)), None),
+        Call::Input { channel, payload } => match decode_for(*channel, payload) {
+            Ok(m) => (role.handle(&m, now), Some(m)),
+            Err(why) => (Err(why), None),
+        },
+        Call::Idle => (Ok(role.on_idle()), None),
+        Call::Tick => (Ok(role.on_tick(now)), None),
+        Call::PeerLost { vehicle } => (Ok(role.peer_lost(*vehicle)), None),
+        Call::PeerBack { vehicle } => (Ok(role.peer_back(*vehicle)), None),
+        Call::Stop { .. } => (Ok(Vec::new()), None),
+    }
+}
+
 /// Replays one member's feed into `role`.
 fn replay_member<R: Role>(
     mut role: R,
@@ -132,22 +153,7 @@ fn replay_member<R: Role>(
         verdict,
     };
     for (i, entry) in rec.feed.iter().enumerate() {
-        let now = entry.now_us;
-        let mut decoded = None;
-        let got: Result<Vec<Message>, Rejection> = match &entry.call {
-            Call::Start => Ok(role.start(now)),
-            Call::Input { channel, payload } => match decode_for(*channel, payload) {
-                Ok(m) => {
-                    let r = role.handle(&m, now);
-                    decoded = Some(m);
-                    r
-                }
-                Err(why) => Err(why),
-            },
-            Call::Idle => Ok(role.on_idle()),
-            Call::Tick => Ok(role.on_tick(now)),
-            Call::PeerLost { vehicle } => Ok(role.peer_lost(*vehicle)),
-            Call::PeerBack { vehicle } => Ok(role.peer_back(*vehicle)),
+        let (got, decoded) = match &entry.call {
             Call::Stop { done } => {
                 if role.is_done() != *done {
                     return result(
@@ -182,6 +188,7 @@ fn replay_member<R: Role>(
                     },
                 );
             }
+            call => apply(&mut role, call, entry.now_us),
         };
         let at = format!(
             "  at call {i} of {total} ({})",
@@ -445,28 +452,21 @@ pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
                 .filter(|m| matches!(m, Message::Command(_)))
                 .count();
         };
+        // A refusal changes nothing in the vehicle: it is skipped, as it was in the run.
+        let mut feed = |call: &Call, now: Now| {
+            if let (Ok(msgs), _) = apply(&mut vehicle, call, now) {
+                count(msgs);
+            }
+        };
         for run in recut(&rec.feed, how) {
             match run {
                 Cut::Batch(entries) => {
                     for e in entries {
-                        if let Call::Input { channel, payload } = &e.call {
-                            if let Ok(m) = decode_for(*channel, payload) {
-                                // A refusal changes nothing in the vehicle: skip it as it did.
-                                if let Ok(msgs) = vehicle.handle(&m, e.now_us) {
-                                    count(msgs);
-                                }
-                            }
-                        }
+                        feed(&e.call, e.now_us);
                     }
-                    count(vehicle.on_idle());
+                    feed(&Call::Idle, None);
                 }
-                Cut::Other(e) => match &e.call {
-                    Call::Start => count(vehicle.start(e.now_us)),
-                    Call::Tick => count(vehicle.on_tick(e.now_us)),
-                    Call::PeerLost { vehicle: p } => count(vehicle.peer_lost(*p)),
-                    Call::PeerBack { vehicle: p } => count(vehicle.peer_back(*p)),
-                    _ => {}
-                },
+                Cut::Other(e) => feed(&e.call, e.now_us),
             }
         }
         out.push(Decisions {
