@@ -8,8 +8,10 @@ use crate::truth::TruthMerger;
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::metrics::percentile;
 use mergebed_common::model::Model;
+use mergebed_common::network::{NetworkCounts, FAULTABLE};
 use mergebed_common::report::{
-    averages, EventCounts, Fault, InsertionFigures, PerVehicle, Report, SafetyFigures, Timing,
+    averages, EventCounts, Fault, InsertionFigures, NetworkFigures, PartitionFigures, PerVehicle,
+    Report, SafetyFigures, Timing,
 };
 use mergebed_common::safety::{SafetySummary, ViolationClass};
 use mergebed_common::scenario::Scenario;
@@ -52,6 +54,7 @@ pub struct RunParts {
     pub stalled: bool,
     pub max_in_zone: usize,
     pub faults: Vec<Fault>,
+    pub network: NetworkFigures,
 }
 
 /// One run from the figures of its processes (each counted its own messages).
@@ -73,6 +76,7 @@ pub fn from_roles(
     messages: MessageCounts,
     lateness_ms: Vec<f64>,
 ) -> RunData {
+    let mut messages = messages;
     let model = Model::from_scenario(&info.scenario);
     let mut merger = TruthMerger::new(info.keep_traces, model.timebase.sense_every);
     let mut bodies = Vec::new();
@@ -84,9 +88,11 @@ pub fn from_roles(
     let mut qp_trace = Vec::new();
     let mut coordinator = CoordinatorCounters::default();
     let mut reports = Vec::new();
+    let mut network = NetworkCounts::default();
     for role in roles {
         match role {
             RoleFigures::Plant(p) => {
+                network.add(&p.network);
                 bodies.extend(p.bodies);
                 merger.add(p.truth);
                 latency_ms.extend(p.latency_ms);
@@ -94,10 +100,12 @@ pub fn from_roles(
                 stalled |= p.stalled;
             }
             RoleFigures::Coordinator(c) => {
+                network.add(&c.network);
                 coordinator = c.counters;
                 reports = c.reports;
             }
             RoleFigures::Vehicle(v) => {
+                network.add(&v.network);
                 qp_us.extend(v.solve_us);
                 if info.keep_traces {
                     qp_trace.extend(v.trace);
@@ -119,11 +127,52 @@ pub fn from_roles(
         let from = model.timebase.time(l.detected_tick);
         merger.watch(l.vehicle, from, crossing(l.vehicle).max(from));
     }
+    // Each partition is watched over its window, for each vehicle it cuts off.
+    let partitions = &info.scenario.network.partitions;
+    for p in partitions {
+        for v in &p.vehicles {
+            merger.watch(*v, p.from_s, p.to_s);
+        }
+    }
     merger.observe_all(&model);
+    let (loss_windows, partition_windows) = merger.windows.split_at(coordinator.losses.len());
+    let mut partition_windows = partition_windows.iter();
+    let partitions = partitions
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let windows: Vec<_> = partition_windows.by_ref().take(p.vehicles.len()).collect();
+            let min = |f: &dyn Fn(&crate::truth::MarginWindow) -> Option<f64>| {
+                windows.iter().filter_map(|w| f(w)).reduce(f64::min)
+            };
+            PartitionFigures {
+                vehicles: p.vehicles.clone(),
+                from_s: p.from_s,
+                to_s: p.to_s,
+                channels: p.channels().iter().map(|c| c.name().to_string()).collect(),
+                dropped: network.partitions.get(&i).copied().unwrap_or(0),
+                min_b_rear: min(&|w| w.own_rear),
+                min_b_merge: min(&|w| w.own_merge),
+                min_b_others: min(&|w| w.others),
+            }
+        })
+        .collect();
+    for (name, f) in &network.channels {
+        if let Some(c) = FAULTABLE.into_iter().find(|c| c.name() == name) {
+            let count = messages.get_mut(c);
+            count.dropped += f.dropped;
+            count.delayed += f.delayed;
+        }
+    }
+    let network = NetworkFigures {
+        perfect: model.network.is_perfect(),
+        seed: model.network.seed,
+        partitions,
+    };
     let faults = coordinator
         .losses
         .iter()
-        .zip(&merger.windows)
+        .zip(loss_windows)
         .map(|(l, w)| Fault {
             kind: "vehicle_lost".into(),
             vehicle: l.vehicle,
@@ -163,6 +212,7 @@ pub fn from_roles(
         stalled,
         max_in_zone: merger.max_in_zone,
         faults,
+        network,
     };
     let reports = reports
         .into_iter()
@@ -293,6 +343,7 @@ pub fn report(p: &RunParts) -> Report {
         },
         lost_vehicles: p.coordinator.lost_vehicles.clone(),
         faults: p.faults.clone(),
+        network: p.network.clone(),
         out_of_order_crossings: p.coordinator.out_of_order_crossings,
         sim_time: p.sim_time,
         interrupted: p.interrupted,

@@ -10,7 +10,8 @@
 //!   [`metrics`]: effort, fuel, percentiles.
 //! - [`arrivals`]: the seeded arrival schedule and which plant owns which vehicle;
 //!   [`insertion`]: when a held-back entry is viable;
-//!   [`noise`]: seeded measurement noise.
+//!   [`noise`]: seeded measurement noise; [`network`]: the emulated network (loss, delay,
+//!   partitions), applied by each receiving role.
 //! - [`role`]: the one interface every role state machine offers its drivers.
 //! - [`report`]: the report of a run.
 //!
@@ -24,6 +25,7 @@ pub mod event;
 pub mod insertion;
 pub mod metrics;
 pub mod model;
+pub mod network;
 pub mod noise;
 pub mod qp;
 pub mod queue;

@@ -2,6 +2,7 @@
 
 use crate::dynamics::State;
 use crate::event::StateBox;
+use crate::network::NetworkModel;
 use crate::scenario::{Cascade, Insertion, LostFallback, Minima, Scenario, XV};
 use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
@@ -40,6 +41,10 @@ pub struct Model {
     pub lag_retention: f64,
     /// What the body of a lost vehicle process does.
     pub lost_fallback: LostFallback,
+    /// The emulated network's faults, applied by each receiving role (derived from the
+    /// scenario, never serialized on its own).
+    #[serde(skip)]
+    pub network: NetworkModel,
 }
 
 impl Model {
@@ -82,6 +87,7 @@ impl Model {
                 .tracking_lag
                 .map_or(0.0, |tau| (-timebase.dt / tau).exp()),
             lost_fallback: s.plant.lost_fallback,
+            network: NetworkModel::from_scenario(s, &timebase),
         }
     }
 

@@ -58,6 +58,33 @@ pub struct Fault {
     pub min_b_others: Option<f64>,
 }
 
+/// The emulated network of a run (`[network]`): what it was and what it did. Per-channel
+/// `dropped` and `delayed` counts are in `messages`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct NetworkFigures {
+    /// No loss, no delay, no partition configured.
+    pub perfect: bool,
+    /// The seed of the fault draws.
+    pub seed: u64,
+    pub partitions: Vec<PartitionFigures>,
+}
+
+/// One scheduled partition and what happened during it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PartitionFigures {
+    pub vehicles: Vec<VehicleId>,
+    pub from_s: f64,
+    pub to_s: f64,
+    pub channels: Vec<String>,
+    /// Messages it cut.
+    pub dropped: u64,
+    /// The smallest true margins of the cut-off vehicles over [from_s, to_s], m.
+    pub min_b_rear: Option<f64>,
+    pub min_b_merge: Option<f64>,
+    /// The smallest true margin of every other vehicle over the same time, m.
+    pub min_b_others: Option<f64>,
+}
+
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct InsertionFigures {
     /// Vehicles whose entry was held back.
@@ -161,6 +188,9 @@ pub struct Report {
     /// Each fault: what, when, detected how soon, what the roles did, the true margins during.
     #[serde(default)]
     pub faults: Vec<Fault>,
+    /// The emulated network: configured faults, seed, partitions.
+    #[serde(default)]
+    pub network: NetworkFigures,
     /// CAVs that crossed out of FIFO order.
     pub out_of_order_crossings: u64,
     /// Simulated time at the end of the run, s.

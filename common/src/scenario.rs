@@ -10,7 +10,8 @@
 //! drivers accept. A `Scenario` cannot be changed in place: [`Scenario::with_overrides`] makes a
 //! new one and validates it again.
 
-use mergebed_protocol::Road;
+use mergebed_protocol::keys::Channel;
+use mergebed_protocol::{Road, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::ops::Deref;
@@ -247,7 +248,8 @@ pub struct ScenarioSpec {
     pub network: NetworkSpec,
 }
 
-/// The network between the processes of a run over Zenoh (`sim` has none).
+/// The network between the processes of a run: the Zenoh lease, and the emulated faults
+/// (`common/src/network.rs`) that every clock applies the same way, `sim` included.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NetworkSpec {
@@ -257,6 +259,101 @@ pub struct NetworkSpec {
     /// cut link, only after the lease. Default 1 s.
     #[serde(default = "default_lease")]
     pub lease_s: f64,
+    /// Seed of the fault draws; default: derived from the scenario's `seed`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Loss probability of each V2I message (state, neighbour, index), unless `channels` says
+    /// otherwise for a channel. Default 0.
+    #[serde(default)]
+    pub loss: f64,
+    /// Fixed delay of each V2I message, s (rounded to the tick grid). Default 0.
+    #[serde(default)]
+    pub delay_s: f64,
+    /// Extra V2I delay drawn uniformly from [0, jitter_s] per message, s. Default 0.
+    #[serde(default)]
+    pub jitter_s: f64,
+    /// Per-channel settings; the only way to fault `measurement` (plant -> vehicle) and
+    /// `command` (vehicle -> plant).
+    #[serde(default, skip_serializing_if = "ChannelsSpec::is_empty")]
+    pub channels: ChannelsSpec,
+    /// Scheduled cuts between vehicles and the rest of the run.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub partitions: Vec<PartitionSpec>,
+}
+
+/// Faults of one channel (each unset field takes the `[network]` default for V2I channels, 0
+/// for the others).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelFaultSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delay_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jitter_s: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelsSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measurement: Option<ChannelFaultSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<ChannelFaultSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<ChannelFaultSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub neighbour: Option<ChannelFaultSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub index: Option<ChannelFaultSpec>,
+}
+
+impl ChannelsSpec {
+    pub fn is_empty(&self) -> bool {
+        *self == ChannelsSpec::default()
+    }
+
+    pub fn get(&self, channel: Channel) -> Option<&ChannelFaultSpec> {
+        match channel {
+            Channel::Measurement => self.measurement.as_ref(),
+            Channel::Command => self.command.as_ref(),
+            Channel::State => self.state.as_ref(),
+            Channel::Neighbour => self.neighbour.as_ref(),
+            Channel::Index => self.index.as_ref(),
+            Channel::Sync => None,
+        }
+    }
+}
+
+/// Messages of `channels` from or for `vehicles` are lost while their instant is in
+/// `[from_s, to_s)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PartitionSpec {
+    pub vehicles: Vec<VehicleId>,
+    pub from_s: f64,
+    pub to_s: f64,
+    /// Channel names; default the V2I ones: state, neighbour, index (the vehicle still has its
+    /// localization and its drive).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub channels: Option<Vec<String>>,
+}
+
+impl PartitionSpec {
+    /// The channels it cuts (names checked by validation).
+    pub fn channels(&self) -> Vec<Channel> {
+        match &self.channels {
+            None => vec![Channel::State, Channel::Neighbour, Channel::Index],
+            Some(names) => names.iter().filter_map(|n| channel_named(n)).collect(),
+        }
+    }
+}
+
+fn channel_named(name: &str) -> Option<Channel> {
+    crate::network::FAULTABLE
+        .into_iter()
+        .find(|c| c.name() == name)
 }
 
 fn default_lease() -> f64 {
@@ -267,7 +364,91 @@ impl Default for NetworkSpec {
     fn default() -> Self {
         NetworkSpec {
             lease_s: default_lease(),
+            seed: None,
+            loss: 0.0,
+            delay_s: 0.0,
+            jitter_s: 0.0,
+            channels: ChannelsSpec::default(),
+            partitions: Vec::new(),
         }
+    }
+}
+
+impl NetworkSpec {
+    fn validate(&self) -> Result<(), ScenarioError> {
+        let lease = self.lease_s;
+        if !(0.1..=600.0).contains(&lease) {
+            return Err(err(
+                "network.lease_s",
+                format!("must be between 0.1 and 600 s, got {lease}"),
+            ));
+        }
+        let check = |field: String, loss: Option<f64>, delay: Option<f64>, jitter: Option<f64>| {
+            if let Some(p) = loss {
+                if !(0.0..=1.0).contains(&p) {
+                    return Err(err(
+                        &format!("{field}loss"),
+                        format!("is a probability, between 0 and 1, got {p}"),
+                    ));
+                }
+            }
+            for (name, d) in [("delay_s", delay), ("jitter_s", jitter)] {
+                if let Some(d) = d {
+                    if !(0.0..=60.0).contains(&d) {
+                        return Err(err(
+                            &format!("{field}{name}"),
+                            format!("must be between 0 and 60 s, got {d}"),
+                        ));
+                    }
+                }
+            }
+            Ok(())
+        };
+        check(
+            "network.".into(),
+            Some(self.loss),
+            Some(self.delay_s),
+            Some(self.jitter_s),
+        )?;
+        for channel in crate::network::FAULTABLE {
+            if let Some(c) = self.channels.get(channel) {
+                check(
+                    format!("network.channels.{}.", channel.name()),
+                    c.loss,
+                    c.delay_s,
+                    c.jitter_s,
+                )?;
+            }
+        }
+        for (i, p) in self.partitions.iter().enumerate() {
+            let field = format!("network.partitions[{i}]");
+            if p.vehicles.is_empty() {
+                return Err(err(&field, "lists no vehicles: give vehicles = [1, 2]"));
+            }
+            if !(p.from_s >= 0.0 && p.to_s > p.from_s) {
+                return Err(err(
+                    &field,
+                    format!(
+                        "needs 0 <= from_s < to_s, got from_s = {} and to_s = {}",
+                        p.from_s, p.to_s
+                    ),
+                ));
+            }
+            if let Some(bad) = p
+                .channels
+                .iter()
+                .flatten()
+                .find(|n| channel_named(n).is_none())
+            {
+                return Err(err(
+                    &format!("{field}.channels"),
+                    format!(
+                        "unknown channel \"{bad}\": one of measurement, command, state, neighbour, index"
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -558,13 +739,7 @@ impl ScenarioSpec {
         if let Some(lag) = self.plant.tracking_lag {
             positive("plant.tracking_lag", lag)?;
         }
-        let lease = self.network.lease_s;
-        if !(0.1..=600.0).contains(&lease) {
-            return Err(err(
-                "network.lease_s",
-                format!("must be between 0.1 and 600 s, got {lease}"),
-            ));
-        }
+        self.network.validate()?;
         if let Some(period) = self.plant.actuation_period {
             positive("plant.actuation_period", period)?;
             tb.ticks_in(period).ok_or_else(|| {

@@ -24,9 +24,11 @@
 use mergebed_common::dynamics::State;
 use mergebed_common::event::left_box;
 use mergebed_common::model::Model;
+use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::queue::{Place, PlaceChange, QueueTable};
 use mergebed_common::role::{Now, Role};
 use mergebed_common::scenario::XV;
+use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::{Tick, Timebase};
 use mergebed_protocol::wire::{
     IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
@@ -65,6 +67,9 @@ pub struct CoordinatorFigures {
     pub counters: CoordinatorCounters,
     /// (decision tick, vehicle) of every state report routed, in arrival order.
     pub reports: Vec<(Tick, VehicleId)>,
+    /// State reports the emulated network lost or delayed on their way here.
+    #[serde(default)]
+    pub network: NetworkCounts,
 }
 
 /// Book-keeping of the lockstep instant in progress.
@@ -127,6 +132,12 @@ pub struct Coordinator {
     anchors: BTreeMap<VehicleId, State>,
     /// Send `Go` to every participant at every instant (the protocol of earlier builds).
     go_to_everyone: bool,
+    /// The emulated network on the state channel.
+    edge: Edge,
+    /// The emulated network may lose or delay something: the coordinator can no longer see
+    /// each vehicle's inputs as the vehicle does, so every vehicle gets `Go` at every instant
+    /// (and takes what its network held for it then).
+    faulty: bool,
 }
 
 impl Coordinator {
@@ -162,6 +173,8 @@ impl Coordinator {
             measured: BTreeMap::new(),
             anchors: BTreeMap::new(),
             go_to_everyone: false,
+            edge: Edge::new(model.network.clone(), &[Channel::State]),
+            faulty: !model.network.is_perfect(),
         }
     }
 
@@ -183,6 +196,7 @@ impl Coordinator {
     /// depends on delivery order.
     fn has_work(&self, st: &InstantState, vehicle: VehicleId) -> bool {
         if self.go_to_everyone
+            || self.faulty
             || self.finished_plants.len() as u32 == self.plants
             || st.index_sent.contains_key(&vehicle)
             || st.neighbour_sent.contains_key(&vehicle)
@@ -212,6 +226,7 @@ impl Coordinator {
                         .insert(m.vehicle, *m);
                 } else {
                     out.extend(self.take_measurements(&[*m], m.tick));
+                    out.extend(self.release_reports(self.latest_tick()));
                 }
             }
             Message::StateReport(r) => {
@@ -224,17 +239,18 @@ impl Coordinator {
                 if self.lost.contains(&r.vehicle) {
                     return Err(Rejection::VehicleLost(r.vehicle));
                 }
-                self.anchors.insert(r.vehicle, State::new(r.x, r.v));
-                if !self.queue.contains(r.vehicle) {
-                    return Err(Rejection::NotInQueue(r.vehicle));
-                }
-                self.reports.push((r.tick, r.vehicle));
-                let routed = self.route(r);
+                // The barrier counts a report once it reached the process, whatever the
+                // emulated network does with it.
                 if let Some(i) = self.instant.as_mut() {
-                    i.count_sent(&routed);
                     *i.reports.entry(r.vehicle).or_default() += 1;
                 }
-                out.extend(routed);
+                if self.edge.admit(message) == Admit::Deliver {
+                    let routed = self.take_report(r, r.tick)?;
+                    if let Some(i) = self.instant.as_mut() {
+                        i.count_sent(&routed);
+                    }
+                    out.extend(routed);
+                }
             }
             Message::Sync(Sync::Instant {
                 plant,
@@ -352,7 +368,8 @@ impl Coordinator {
                 .unwrap_or_default();
             self.pending.retain(|t, _| *t > tick);
             st.started = true;
-            let sent = self.take_measurements(&measurements, tick);
+            let mut sent = self.take_measurements(&measurements, tick);
+            sent.extend(self.release_reports(tick));
             st.count_sent(&sent);
             // A vehicle dropped from the queue at this instant still takes part in it (it
             // decides nothing, then leaves): its process must not leave while messages of the
@@ -546,17 +563,46 @@ impl Coordinator {
         if !due {
             return Vec::new();
         }
-        self.route(&StateReport {
-            vehicle: m.vehicle,
-            tick: m.tick,
-            t: m.t,
-            x: m.x,
-            v: m.v,
-        })
+        self.route(
+            &StateReport {
+                vehicle: m.vehicle,
+                tick: m.tick,
+                t: m.t,
+                x: m.x,
+                v: m.v,
+            },
+            m.tick,
+        )
     }
 
-    /// Forwards a state report to the followers it affects.
-    fn route(&mut self, r: &StateReport) -> Vec<Message> {
+    /// A vehicle's report as the network delivers it: the centre of its event box, forwarded
+    /// to its followers stamped with instant `at` (later than its own when it was delayed:
+    /// followers count updates by the instant they are sent at).
+    fn take_report(&mut self, r: &StateReport, at: Tick) -> Result<Vec<Message>, Rejection> {
+        self.anchors.insert(r.vehicle, State::new(r.x, r.v));
+        if !self.queue.contains(r.vehicle) {
+            return Err(Rejection::NotInQueue(r.vehicle));
+        }
+        self.reports.push((r.tick, r.vehicle));
+        Ok(self.route(r, at))
+    }
+
+    /// The reports the emulated network held until instant `now`, forwarded now. One that can
+    /// no longer be used (its vehicle left the queue, or was lost, meanwhile) is dropped.
+    fn release_reports(&mut self, now: Tick) -> Vec<Message> {
+        let mut out = Vec::new();
+        for m in self.edge.release(now) {
+            if let Message::StateReport(r) = m {
+                if !self.lost.contains(&r.vehicle) {
+                    out.extend(self.take_report(&r, now).unwrap_or_default());
+                }
+            }
+        }
+        out
+    }
+
+    /// Forwards a state report to the followers it affects, as news of instant `at`.
+    fn route(&mut self, r: &StateReport, at: Tick) -> Vec<Message> {
         self.last_report.insert(r.vehicle, *r);
         self.counters.reports_routed += 1;
         let mut out = Vec::new();
@@ -568,7 +614,7 @@ impl Coordinator {
                 to,
                 about: r.vehicle,
                 neighbour,
-                tick: r.tick,
+                tick: at,
                 t: r.t,
                 x: r.x,
                 v: r.v,
@@ -629,6 +675,7 @@ impl Role for Coordinator {
         CoordinatorFigures {
             counters: self.counters.clone(),
             reports: self.reports.clone(),
+            network: self.edge.counts().clone(),
         }
     }
 }

@@ -22,13 +22,15 @@ use mergebed_common::dynamics::{self, State};
 use mergebed_common::insertion;
 use mergebed_common::metrics::Accumulator;
 use mergebed_common::model::Model;
+use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::noise::NoiseSource;
 use mergebed_common::queue::QueueTable;
 use mergebed_common::role::{Now, Observation, Role, TruthBody};
 use mergebed_common::safety::TruthSample;
 use mergebed_common::scenario::{Insertion, LostFallback};
+use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
-use mergebed_protocol::wire::{Measurement, Message, Sync};
+use mergebed_protocol::wire::{Command, Measurement, Message, Sync};
 use mergebed_protocol::{Clock, Mode, PlantId, Rejection, Road, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -81,6 +83,9 @@ pub struct PlantFigures {
     /// The plant ended the run because nothing had moved for `STALL_S` (see `Plant::stalled`).
     #[serde(default)]
     pub stalled: bool,
+    /// Commands the emulated network lost or delayed on their way here.
+    #[serde(default)]
+    pub network: NetworkCounts,
 }
 
 /// Truth of all bodies of this plant at one tick.
@@ -108,8 +113,11 @@ pub struct Plant {
     queue: QueueTable,
     bodies: BTreeMap<VehicleId, Body>,
     tick: Tick,
-    /// Commands received for the instant in progress (lockstep), by vehicle.
-    held: BTreeMap<VehicleId, Vec<(Tick, f64, u64)>>,
+    /// Commands received for the instant in progress (lockstep), by vehicle, with whether the
+    /// emulated network delivered them now (the barrier counts them all).
+    held: BTreeMap<VehicleId, Vec<(Tick, f64, bool)>>,
+    /// The emulated network on the command channel.
+    edge: Edge,
     /// `Done` received and waiting for its commands.
     done: Option<(Tick, BTreeMap<VehicleId, u32>)>,
     truth: Vec<TruthFrame>,
@@ -134,6 +142,7 @@ impl Plant {
         seed: u64,
         schedule: Vec<Arrival>,
     ) -> Plant {
+        let edge = Edge::new(model.network.clone(), &[Channel::Command]);
         Plant {
             id,
             model,
@@ -146,6 +155,7 @@ impl Plant {
             bodies: BTreeMap::new(),
             tick: 0,
             held: BTreeMap::new(),
+            edge,
             done: None,
             truth: Vec::new(),
             finished: false,
@@ -394,6 +404,7 @@ impl Plant {
         if self.finished || self.lockstep {
             return out;
         }
+        self.apply_released(now);
         self.integrate();
         self.measurements(now, &mut out);
         if self.all_done() {
@@ -424,18 +435,14 @@ impl Plant {
                 if body.command_tick.is_some_and(|t| t > c.tick) || c.tick > self.tick {
                     return Err(Rejection::Stale);
                 }
+                let delivered = self.edge.admit(message) == Admit::Deliver;
                 if self.lockstep {
                     self.held
                         .entry(c.vehicle)
                         .or_default()
-                        .push((c.tick, c.u, c.stamp_us));
-                } else {
-                    body.command_tick = Some(c.tick);
-                    body.commanded = c.u.clamp(self.model.u_min, self.model.u_max);
-                    if let Some(now) = now {
-                        self.latency_ms
-                            .push(now.saturating_sub(c.stamp_us) as f64 / 1000.0);
-                    }
+                        .push((c.tick, c.u, delivered));
+                } else if delivered {
+                    self.apply_command(c, now);
                 }
             }
             Message::Sync(Sync::Done { tick, commands }) => {
@@ -476,14 +483,18 @@ impl Plant {
         }
         let tick = *tick;
         self.done = None;
+        // Commands the network delayed to this instant first: they are older.
+        self.apply_released(None);
         for (v, commands) in std::mem::take(&mut self.held) {
-            let Some(body) = self.bodies.get_mut(&v).filter(|b| !b.orphaned) else {
-                continue;
-            };
             // The last command decided at this instant wins (one per vehicle in practice).
-            if let Some((t, u, _)) = commands.into_iter().rev().find(|c| c.0 == tick) {
-                body.command_tick = Some(t);
-                body.commanded = u.clamp(self.model.u_min, self.model.u_max);
+            if let Some((t, u, true)) = commands.into_iter().rev().find(|c| c.0 == tick) {
+                let c = Command {
+                    vehicle: v,
+                    tick: t,
+                    u,
+                    stamp_us: 0,
+                };
+                self.apply_command(&c, None);
             }
         }
         if self.finished {
@@ -497,6 +508,31 @@ impl Plant {
             }
         }
         self.emit_instant(out);
+    }
+
+    /// A command takes effect (unless its vehicle was lost or a newer one is in force).
+    fn apply_command(&mut self, c: &Command, now: Now) {
+        let Some(body) = self.bodies.get_mut(&c.vehicle).filter(|b| !b.orphaned) else {
+            return;
+        };
+        if body.command_tick.is_some_and(|t| t > c.tick) {
+            return;
+        }
+        body.command_tick = Some(c.tick);
+        body.commanded = c.u.clamp(self.model.u_min, self.model.u_max);
+        if let Some(now) = now {
+            self.latency_ms
+                .push(now.saturating_sub(c.stamp_us) as f64 / 1000.0);
+        }
+    }
+
+    /// Applies the commands the emulated network held until now.
+    fn apply_released(&mut self, now: Now) {
+        for m in self.edge.release(self.tick) {
+            if let Message::Command(c) = m {
+                self.apply_command(&c, now);
+            }
+        }
     }
 
     /// Truth-side figures of every body spawned so far.
@@ -582,6 +618,7 @@ impl Role for Plant {
             latency_ms: self.latency_ms.clone(),
             last_tick: self.tick,
             stalled: self.stalled(),
+            network: self.edge.counts().clone(),
         }
     }
 }
@@ -590,7 +627,6 @@ impl Role for Plant {
 mod tests {
     use super::*;
     use mergebed_common::scenario::Scenario;
-    use mergebed_protocol::wire::Command;
 
     fn scenario(overrides: &[&str]) -> Scenario {
         let s = Scenario::from_toml(include_str!("../../scenarios/lab-2-robots.toml")).unwrap();

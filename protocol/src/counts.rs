@@ -19,6 +19,12 @@ pub struct ChannelCount {
     /// `rejected`, split by [`Rejection::reason`].
     #[serde(default)]
     pub rejected_by_reason: BTreeMap<String, u64>,
+    /// Received, then lost by the emulated network (scenario `[network]`; 0 on a perfect one).
+    #[serde(default)]
+    pub dropped: u64,
+    /// Received, then held by the emulated network's delay before the receiver took them.
+    #[serde(default)]
+    pub delayed: u64,
 }
 
 impl ChannelCount {
@@ -27,6 +33,8 @@ impl ChannelCount {
         self.received += other.received;
         self.bytes += other.bytes;
         self.rejected += other.rejected;
+        self.dropped += other.dropped;
+        self.delayed += other.delayed;
         for (reason, n) in &other.rejected_by_reason {
             *self.rejected_by_reason.entry(reason.clone()).or_default() += n;
         }

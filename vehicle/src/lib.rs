@@ -33,12 +33,14 @@ use mergebed_common::controller::{decide_event, decide_time_driven, Neighbours, 
 use mergebed_common::dynamics::State;
 use mergebed_common::event::{left_box, StateBox};
 use mergebed_common::model::Model;
+use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::qp::{QpSolver, QpStatus};
 use mergebed_common::queue::Place;
 use mergebed_common::reference::Reference;
 use mergebed_common::report::EventCounts;
 use mergebed_common::role::{Now, Observation, Role};
 use mergebed_common::scenario::Cascade;
+use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{
     Command, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
@@ -77,6 +79,9 @@ pub struct VehicleFigures {
     /// Every solve's time as clarabel measured it, microseconds (timing figures only).
     pub solve_us: Vec<f64>,
     pub trace: Vec<QpTraceLine>,
+    /// Inputs the emulated network lost or delayed on their way here.
+    #[serde(default)]
+    pub network: NetworkCounts,
 }
 
 /// One line of the QP trace.
@@ -132,6 +137,13 @@ pub struct Vehicle {
     reference: Option<Reference>,
     place: Option<Place>,
     own: Option<Measurement>,
+    /// Lockstep: the tick of the latest own measurement that reached the process (taken or not:
+    /// barriers wait for arrivals, the emulated network decides what is taken).
+    arrived_own: Option<Tick>,
+    /// The emulated network on the measurement, neighbour and index channels.
+    edge: Edge,
+    /// Realtime: the latest instant of any input that arrived (held inputs come due by it).
+    clock: Tick,
     leader: Option<(VehicleId, State)>,
     merge: Option<(VehicleId, State)>,
     /// The boxes the current QP guards for the leader and the merge neighbour (`None`: that
@@ -171,6 +183,10 @@ pub struct Vehicle {
 
 impl Vehicle {
     pub fn new(id: VehicleId, mode: Mode, clock: Clock, model: Model) -> Vehicle {
+        let edge = Edge::new(
+            model.network.clone(),
+            &[Channel::Measurement, Channel::Neighbour, Channel::Index],
+        );
         Vehicle {
             id,
             mode,
@@ -180,6 +196,9 @@ impl Vehicle {
             reference: None,
             place: None,
             own: None,
+            arrived_own: None,
+            edge,
+            clock: 0,
             leader: None,
             merge: None,
             leader_guard: None,
@@ -220,20 +239,16 @@ impl Vehicle {
     fn ingest(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
         let mut out = Vec::new();
         match message {
-            Message::Measurement(m) => {
-                self.on_measurement(m)?;
-                self.note_pending(m.tick);
-            }
-            Message::NeighbourUpdate(n) => {
-                self.on_neighbour(n)?;
-                // A decision is stamped with the instant of the own measurement it uses: the
-                // neighbour's report may come from another plant whose clock runs ahead, and a
-                // command stamped with that plant's tick would be refused by this one's.
-                if let Some(own) = self.own {
-                    self.note_pending(own.tick);
+            Message::Measurement(_) | Message::NeighbourUpdate(_) | Message::Index(_) => {
+                let tick = self.arrive(message)?;
+                self.clock = self.clock.max(tick);
+                if self.edge.admit(message) == Admit::Deliver {
+                    self.take(message)?;
+                }
+                if !self.lockstep {
+                    self.take_released(self.clock);
                 }
             }
-            Message::Index(i) => self.on_index(i)?,
             Message::Sync(Sync::Go {
                 vehicle,
                 tick,
@@ -265,6 +280,65 @@ impl Vehicle {
         Ok(out)
     }
 
+    /// An input reached the process: check it is addressed here and count it for the lockstep
+    /// barrier (whatever the emulated network does with it next). Its instant.
+    fn arrive(&mut self, message: &Message) -> Result<Tick, Rejection> {
+        match message {
+            Message::Measurement(m) => {
+                if m.vehicle != self.id {
+                    return Err(Rejection::NotMine(m.vehicle));
+                }
+                self.arrived_own = Some(self.arrived_own.map_or(m.tick, |t| t.max(m.tick)));
+                Ok(m.tick)
+            }
+            Message::NeighbourUpdate(n) => {
+                if n.to != self.id {
+                    return Err(Rejection::NotMine(n.to));
+                }
+                self.count_input(n.tick, |r| r.neighbour_updates += 1);
+                Ok(n.tick)
+            }
+            Message::Index(i) => {
+                if i.vehicle != self.id {
+                    return Err(Rejection::NotMine(i.vehicle));
+                }
+                self.count_input(i.tick, |r| r.index_updates += 1);
+                Ok(i.tick)
+            }
+            _ => Err(Rejection::Unexpected),
+        }
+    }
+
+    /// Takes an input the network delivered.
+    fn take(&mut self, message: &Message) -> Result<(), Rejection> {
+        match message {
+            Message::Measurement(m) => {
+                self.on_measurement(m)?;
+                self.note_pending(m.tick);
+            }
+            Message::NeighbourUpdate(n) => {
+                self.on_neighbour(n)?;
+                // A decision is stamped with the instant of the own measurement it uses: the
+                // neighbour's report may come from another plant whose clock runs ahead, and a
+                // command stamped with that plant's tick would be refused by this one's.
+                if let Some(own) = self.own {
+                    self.note_pending(own.tick);
+                }
+            }
+            Message::Index(i) => self.on_index(i)?,
+            _ => return Err(Rejection::Unexpected),
+        }
+        Ok(())
+    }
+
+    /// Takes the inputs the emulated network held until instant `now`. One that is no longer of
+    /// use (stale, or about a neighbour that changed meanwhile) is simply dropped.
+    fn take_released(&mut self, now: Tick) {
+        for m in self.edge.release(now) {
+            let _ = self.take(&m);
+        }
+    }
+
     /// Realtime: decides on everything taken since the last decision (nothing in lockstep).
     fn decide_pending(&mut self) -> Vec<Message> {
         let mut out = Vec::new();
@@ -281,6 +355,10 @@ impl Vehicle {
     }
 
     fn count_input(&mut self, tick: Tick, kind: fn(&mut Received)) {
+        if tick < self.received.tick {
+            // News of an earlier instant than the one being counted: no barrier waits for it.
+            return;
+        }
         if self.received.tick != tick {
             self.received = Received {
                 tick,
@@ -291,9 +369,6 @@ impl Vehicle {
     }
 
     fn on_measurement(&mut self, m: &Measurement) -> Result<(), Rejection> {
-        if m.vehicle != self.id {
-            return Err(Rejection::NotMine(m.vehicle));
-        }
         if self.own.is_some_and(|o| o.tick >= m.tick) {
             return Err(Rejection::Stale);
         }
@@ -330,9 +405,6 @@ impl Vehicle {
     }
 
     fn on_neighbour(&mut self, n: &NeighbourUpdate) -> Result<(), Rejection> {
-        if n.to != self.id {
-            return Err(Rejection::NotMine(n.to));
-        }
         let place = self.place.ok_or(Rejection::NotANeighbour(n.about))?;
         let state = State::new(n.x, n.v);
         // Past the merging point nothing is controlled: a neighbour's news changes nothing
@@ -359,19 +431,14 @@ impl Vehicle {
             }
             _ => return Err(Rejection::NotANeighbour(n.about)),
         }
-        self.count_input(n.tick, |r| r.neighbour_updates += 1);
         Ok(())
     }
 
     fn on_index(&mut self, i: &IndexUpdate) -> Result<(), Rejection> {
-        if i.vehicle != self.id {
-            return Err(Rejection::NotMine(i.vehicle));
-        }
         if self.last_index_tick.is_some_and(|t| t > i.tick) {
             return Err(Rejection::Stale);
         }
         self.last_index_tick = Some(i.tick);
-        self.count_input(i.tick, |r| r.index_updates += 1);
         if i.index < 0 {
             self.place = None;
             if self.lockstep {
@@ -406,7 +473,7 @@ impl Vehicle {
     fn try_release(&mut self, out: &mut Vec<Message>) {
         let Some(b) = self.barrier else { return };
         let r = self.received;
-        let measured = self.own.is_some_and(|o| o.tick >= b.measurement);
+        let measured = self.arrived_own.is_some_and(|t| t >= b.measurement);
         let updates = if b.neighbour_updates > 0 || b.index_updates > 0 {
             r.tick == b.tick
                 && r.neighbour_updates >= b.neighbour_updates
@@ -420,6 +487,7 @@ impl Vehicle {
         }
         self.barrier = None;
         self.decided_tick = Some(b.tick);
+        self.take_released(b.tick);
         if self.leaving {
             self.finished = true;
             out.push(Message::Sync(Sync::Decided {
@@ -642,6 +710,7 @@ impl Role for Vehicle {
             counters: self.counters.clone(),
             solve_us: self.solve_us.clone(),
             trace: std::mem::take(&mut self.trace),
+            network: self.edge.counts().clone(),
         }
     }
 }
