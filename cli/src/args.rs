@@ -154,6 +154,69 @@ pub fn ids_text(ids: &[u32]) -> String {
     parts.join(",")
 }
 
+/// A machine's agent name (`mergebed host --name`, `run --hosts`): letters, digits, `-`, `_`
+/// and `.`, at most 63, so that it is one chunk of a key expression and a certificate name.
+/// `local` is taken: `--place ROLE=local` means the launcher's own machine.
+pub fn host_name(s: &str) -> Result<String, String> {
+    let ok = !s.is_empty()
+        && s.len() <= 63
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if !ok {
+        return Err(format!(
+            "host name `{s}`: use letters, digits, `-`, `_` and `.` (at most 63)"
+        ));
+    }
+    if s == LOCAL {
+        return Err(format!(
+            "host name `{LOCAL}` is taken: it means the launcher's machine in --place"
+        ));
+    }
+    Ok(s.to_string())
+}
+
+/// `--place ROLE=local`: on the launcher's machine.
+pub const LOCAL: &str = "local";
+
+/// What `--place` puts somewhere.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Placed {
+    Coordinator,
+    /// `plant`: every plant; `plant-P`: plant P.
+    Plant(Option<u32>),
+    /// `vehicle-I`.
+    Vehicle(u32),
+}
+
+/// One `--place ROLE=HOST` item: `coordinator`, `plant`, `plant-P` or `vehicle-I` on a host of
+/// `--hosts` or on `local`.
+pub fn place(s: &str) -> Result<(Placed, String), String> {
+    let bad = || {
+        format!("`{s}`: write ROLE=HOST with ROLE coordinator, plant, plant-P or vehicle-I, e.g. plant=b,vehicle-3=local")
+    };
+    let (role, host) = s.split_once('=').ok_or_else(bad)?;
+    let (role, host) = (role.trim(), host.trim());
+    let number = |x: &str| x.parse::<u32>().map_err(|_| bad());
+    let placed = match role {
+        "coordinator" => Placed::Coordinator,
+        "plant" => Placed::Plant(None),
+        _ => match role.split_once('-') {
+            Some(("plant", p)) => Placed::Plant(Some(number(p)?)),
+            Some(("vehicle", v)) => match number(v)? {
+                0 => return Err(format!("`{s}`: vehicles are numbered from 1")),
+                v => Placed::Vehicle(v),
+            },
+            _ => return Err(bad()),
+        },
+    };
+    let host = if host == LOCAL {
+        LOCAL.to_string()
+    } else {
+        host_name(host).map_err(|e| format!("`{s}`: {e}"))?
+    };
+    Ok((placed, host))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -186,5 +249,34 @@ mod tests {
             ids(&ids_text(&[1, 2, 3, 5, 7, 8])),
             Ok(vec![1, 2, 3, 5, 7, 8])
         );
+    }
+
+    #[test]
+    fn hosts_and_places_are_checked_where_they_are_parsed() {
+        assert_eq!(host_name("lab-b.1"), Ok("lab-b.1".into()));
+        for bad in ["", "a/b", "a*", "local", &"x".repeat(64)] {
+            assert!(host_name(bad).is_err(), "{bad}");
+        }
+        assert_eq!(place("plant=b"), Ok((Placed::Plant(None), "b".into())));
+        assert_eq!(place("plant-1=b"), Ok((Placed::Plant(Some(1)), "b".into())));
+        assert_eq!(
+            place("coordinator=a"),
+            Ok((Placed::Coordinator, "a".into()))
+        );
+        assert_eq!(
+            place("vehicle-3=local"),
+            Ok((Placed::Vehicle(3), "local".into()))
+        );
+        for bad in [
+            "plant",
+            "=b",
+            "vehicle-0=b",
+            "vehicle=b",
+            "robot-1=b",
+            "plant-x=b",
+            "plant=a/b",
+        ] {
+            assert!(place(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -157,3 +157,108 @@ pub fn from_figures(dir: &Path, scenario: &Scenario) -> Result<Gathered, String>
         warnings,
     })
 }
+
+/// How long [`over_zenoh`] waits.
+pub struct Wait {
+    /// For the coordinator's figures (it publishes them at the run's end).
+    pub timeout: std::time::Duration,
+    /// Once the coordinator's are in, for the others'.
+    pub grace: std::time::Duration,
+}
+
+/// `mergebed collect`: joins the network, takes every figures publication of run `run_id`
+/// (`mergebed/<run>/figures/<role>/<id>`, which every role process makes at its end) into
+/// `dir`, until the coordinator's, every plant's and every scheduled vehicle's are in, or the
+/// grace after the coordinator's is over; then assembles them as [`from_figures`] does (with
+/// its checks). No coordinator within the timeout is an error naming what did come.
+pub async fn over_zenoh(
+    net: &crate::net::NetArgs,
+    run_id: &str,
+    scenario: &Scenario,
+    dir: &Path,
+    wait: &Wait,
+) -> Result<Gathered, String> {
+    use mergebed_protocol::keys::Keys;
+    let session = crate::net::open_session(net, None, scenario.network.lease_s).await?;
+    let keys = Keys::new(run_id);
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
+    let sub = session
+        .declare_subscriber(keys.figures_all())
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str().to_string();
+            let _ = tx.send((key, sample.payload().to_bytes().into_owned()));
+        })
+        .await
+        .map_err(|e| format!("cannot subscribe to {}: {e}", keys.figures_all()))?;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let scheduled: BTreeSet<u32> = arrivals::schedule(scenario)
+        .iter()
+        .map(|a| a.vehicle)
+        .collect();
+    let mut got: BTreeSet<Member> = BTreeSet::new();
+    let mut warnings = Vec::new();
+    let mut plants: Option<u32> = None;
+    let mut over_at: Option<tokio::time::Instant> = None;
+    let deadline = tokio::time::Instant::now() + wait.timeout;
+    let result = loop {
+        let complete = plants.is_some_and(|n| {
+            (0..n).all(|p| got.contains(&Member::Plant(p)))
+                && scheduled.iter().all(|v| got.contains(&Member::Vehicle(*v)))
+        });
+        if complete {
+            break Ok(());
+        }
+        let limit = over_at.map_or(deadline, |t| (t + wait.grace).min(deadline));
+        match tokio::time::timeout_at(limit, rx.recv()).await {
+            Ok(Some((key, bytes))) => {
+                let f: ProcessFigures = match serde_json::from_slice(&bytes) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        warnings.push(format!("ignoring {key}: not a figures publication ({e})"));
+                        continue;
+                    }
+                };
+                if key != keys.figures(f.member) {
+                    warnings.push(format!(
+                        "ignoring {key}: it holds the figures of {}",
+                        f.member
+                    ));
+                    continue;
+                }
+                if let Some(stamp) = f.run.as_ref().filter(|s| s.run_id != run_id) {
+                    warnings.push(format!("ignoring {key}: figures of run {}", stamp.run_id));
+                    continue;
+                }
+                let file = dir.join(f.file_name());
+                std::fs::write(&file, &bytes).map_err(|e| format!("{}: {e}", file.display()))?;
+                if f.member == Member::Coordinator {
+                    plants = f.run.as_ref().map(|s| s.plants).or(Some(1));
+                    over_at = Some(tokio::time::Instant::now());
+                }
+                got.insert(f.member);
+            }
+            Ok(None) => break Err("the Zenoh session closed".to_string()),
+            Err(_) if over_at.is_some() => break Ok(()),
+            Err(_) => {
+                let seen: Vec<String> = got.iter().map(|m| m.to_string()).collect();
+                break Err(format!(
+                    "no figures of run {run_id}'s coordinator within {} s (it publishes them at the run's end){}",
+                    wait.timeout.as_secs_f64(),
+                    if seen.is_empty() {
+                        String::new()
+                    } else {
+                        format!("; got those of {}", seen.join(", "))
+                    }
+                ));
+            }
+        }
+    };
+    drop(sub);
+    crate::net::close(&session).await;
+    result?;
+    let mut g = from_figures(dir, scenario)?;
+    warnings.append(&mut g.warnings);
+    g.warnings = warnings;
+    Ok(g)
+}

@@ -126,10 +126,62 @@ enum Command {
         /// `--secure=DIR` uses a set made by `mergebed certs` (and its run id).
         #[arg(long, value_name = "DIR", num_args = 0..=1, require_equals = true)]
         secure: Option<Option<PathBuf>>,
+        /// Spread the vehicle processes over these machines' agents (`mergebed host --name`),
+        /// round robin; waits for them (see --hosts-timeout). Needs --listen on an address
+        /// they reach.
+        #[arg(long, value_delimiter = ',', value_parser = args::host_name)]
+        hosts: Vec<String>,
+        /// Put other processes on a host too, e.g. --place plant=b,coordinator=a,vehicle-3=b
+        /// (ROLE: coordinator, plant, plant-P, vehicle-I; HOST: one of --hosts or `local`).
+        #[arg(long, value_delimiter = ',', value_parser = args::place, requires = "hosts")]
+        place: Vec<(args::Placed, String)>,
+        /// How long to wait for the --hosts agents, s.
+        #[arg(long, default_value = "30", value_parser = args::seconds)]
+        hosts_timeout: f64,
         #[command(flatten)]
         common: ScenarioArgs,
         #[command(flatten)]
         record: RecordArgs,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// A machine's agent: joins a launcher's network and runs the role processes a launcher
+    /// (`mergebed run --hosts NAME`) assigns to this machine, reports their exits and figures
+    /// back, and stops them when the run ends or the launcher goes away. It only starts
+    /// mergebed roles, from a typed request it checks; it serves one run at a time.
+    Host {
+        /// This machine's name in `run --hosts` (letters, digits, -, _, .).
+        #[arg(long, value_parser = args::host_name)]
+        name: String,
+        /// Where the runs' scenario and figures files are kept while they run (default: a
+        /// folder in the temporary directory).
+        #[arg(long)]
+        work: Option<PathBuf>,
+        /// Link lease, s: how long a silent launcher is waited for before its run is stopped.
+        #[arg(long, default_value = "1", value_parser = args::seconds)]
+        lease: f64,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// Collect over Zenoh the figures of a run whose roles were started by hand (each
+    /// publishes its figures at its end) and write its run folder, as `mergebed report` does
+    /// from files. Start it before the run ends (before it starts, to be sure).
+    Collect {
+        /// The run (the processes' --run-id).
+        #[arg(long)]
+        run_id: String,
+        /// The scenario file the processes ran (with the same --set overrides).
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Give up after this many seconds without the coordinator's figures.
+        #[arg(long, default_value = "3600", value_parser = args::seconds)]
+        timeout: f64,
+        /// Once the coordinator's figures are in (the run is over), how long to wait for the
+        /// others', s.
+        #[arg(long, default_value = "5", value_parser = args::seconds)]
+        grace: f64,
+        #[command(flatten)]
+        args: ScenarioArgs,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -441,6 +493,7 @@ fn run_cmd(
     per_process: u32,
     foxglove: Option<std::net::SocketAddr>,
     secure: Option<SecureRun>,
+    hosts: &HostsArgs,
     args: &ScenarioArgs,
     record: &RecordArgs,
     net: &NetArgs,
@@ -484,6 +537,9 @@ fn run_cmd(
             quiet: false,
             foxglove,
             secure: secure.clone(),
+            hosts: hosts.hosts.clone(),
+            place: hosts.place.clone(),
+            hosts_timeout: hosts.timeout,
         };
         let done = rt.block_on(launcher::launch(&launch)).map_err(Fail)?;
         println!("{}", output::run_summary(&done.data.report));
@@ -497,6 +553,66 @@ fn run_cmd(
             ));
         }
     }
+    Ok(())
+}
+
+/// `run --hosts`, `--place`, `--hosts-timeout`.
+struct HostsArgs {
+    hosts: Vec<String>,
+    place: Vec<(args::Placed, String)>,
+    timeout: f64,
+}
+
+fn host_cmd(name: String, work: Option<PathBuf>, lease: f64, net: NetArgs) -> Result<(), Fail> {
+    let work = work.unwrap_or_else(|| std::env::temp_dir().join(format!("mergebed-host-{name}")));
+    let args = mergebed::net::host::HostArgs {
+        name,
+        net,
+        work,
+        lease_s: lease,
+    };
+    runtime()?
+        .block_on(mergebed::net::host::agent(args))
+        .map_err(Fail)
+}
+
+fn collect_cmd(
+    run_id: &str,
+    path: &Path,
+    timeout: f64,
+    grace: f64,
+    args: &ScenarioArgs,
+    net: &NetArgs,
+) -> Result<(), Fail> {
+    mergebed::net::host::check_run_id(run_id).map_err(|e| Fail(format!("--run-id: {e}")))?;
+    let scenario = load_scenario(Some(path), args)?;
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!("{}-collect-{run_id}", scenario.name))
+    });
+    let figures = out.join("figures");
+    let wait = mergebed::collect::Wait {
+        timeout: std::time::Duration::from_secs_f64(timeout),
+        grace: std::time::Duration::from_secs_f64(grace),
+    };
+    eprintln!("collecting run {run_id}: waiting for its processes' figures (at most {timeout} s)");
+    let g = runtime()?
+        .block_on(mergebed::collect::over_zenoh(
+            net, run_id, &scenario, &figures, &wait,
+        ))
+        .map_err(Fail)?;
+    for w in &g.warnings {
+        eprintln!("{w}");
+    }
+    output::write_run(&out, &g.data)?;
+    println!(
+        "run {}: {} mode, {} clock, collected over Zenoh into {}",
+        g.run.run_id,
+        g.run.mode.name(),
+        g.run.clock.name(),
+        figures.display()
+    );
+    println!("{}", output::run_summary(&g.data.report));
+    println!("run folder: {}", out.display());
     Ok(())
 }
 
@@ -613,6 +729,9 @@ fn main() -> ExitCode {
             per_process,
             foxglove,
             secure,
+            hosts,
+            place,
+            hosts_timeout,
             common,
             record,
             net,
@@ -626,6 +745,11 @@ fn main() -> ExitCode {
             per_process,
             foxglove,
             secure.map(|d| d.map_or(SecureRun::Fresh, SecureRun::Set)),
+            &HostsArgs {
+                hosts,
+                place,
+                timeout: hosts_timeout,
+            },
             &common,
             &record,
             &net,
@@ -695,6 +819,20 @@ fn main() -> ExitCode {
             &san,
             days,
         ),
+        Command::Host {
+            name,
+            work,
+            lease,
+            net,
+        } => host_cmd(name, work, lease, net),
+        Command::Collect {
+            run_id,
+            scenario,
+            timeout,
+            grace,
+            args,
+            net,
+        } => collect_cmd(&run_id, &scenario, timeout, grace, &args, &net),
         Command::Coordinator { role: r } => role(roles::coordinator(r)),
         Command::Vehicle { id, role: r } => role(roles::vehicle(r, id)),
         Command::Vehicles { ids, role: r } => role(roles::vehicles(r, ids)),

@@ -284,6 +284,57 @@ impl Keys {
     pub fn monitor_all(&self) -> String {
         format!("{}/monitor/**", self.root)
     }
+
+    /// The liveliness token of the run's launcher (`mergebed run`): the host agents serving the
+    /// run stop its processes when it goes away.
+    pub fn launcher(&self) -> String {
+        format!("{}/launcher", self.root)
+    }
+}
+
+/// The keys of one machine's agent (`mergebed host --name <name>`). They live outside every
+/// run's namespace (`mergebed-host/<name>/`): an agent outlives the runs it serves.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct HostKeys {
+    root: String,
+}
+
+impl HostKeys {
+    /// Every agent's keys start with this.
+    pub const PREFIX: &'static str = "mergebed-host";
+
+    pub fn new(name: &str) -> HostKeys {
+        HostKeys {
+            root: format!("{}/{name}", Self::PREFIX),
+        }
+    }
+
+    /// The agent's liveliness token: it is up and reachable.
+    pub fn alive(&self) -> String {
+        format!("{}/alive", self.root)
+    }
+
+    /// Every agent's liveliness token.
+    pub fn alive_all() -> String {
+        format!("{}/*/alive", Self::PREFIX)
+    }
+
+    /// The agent a liveliness key belongs to.
+    pub fn name_of_token(key: &str) -> Option<&str> {
+        let rest = key.strip_prefix(Self::PREFIX)?.strip_prefix('/')?;
+        let name = rest.strip_suffix("/alive")?;
+        (!name.is_empty() && !name.contains('/')).then_some(name)
+    }
+
+    /// The agent's queryable: a launcher's requests (spawn, stop, status), one reply each.
+    pub fn request(&self) -> String {
+        format!("{}/request", self.root)
+    }
+
+    /// Where the agent publishes each of its processes' exit (with its figures).
+    pub fn exits(&self) -> String {
+        format!("{}/exit", self.root)
+    }
 }
 
 #[cfg(test)]
@@ -318,5 +369,21 @@ mod tests {
         }
         assert_eq!(Keys::new("r2").vehicle_of_token(&v7), None);
         assert_eq!(k.member_of_token("mergebed/r1/alive/robot/1"), None);
+        assert_eq!(k.launcher(), "mergebed/r1/launcher");
+        assert_eq!(k.member_of_token(&k.launcher()), None);
+        assert_eq!(k.channel_of(&k.launcher()), None);
+    }
+
+    #[test]
+    fn host_keys_live_outside_every_run() {
+        let h = HostKeys::new("b");
+        assert_eq!(h.alive(), "mergebed-host/b/alive");
+        assert_eq!(h.request(), "mergebed-host/b/request");
+        assert_eq!(h.exits(), "mergebed-host/b/exit");
+        assert_eq!(HostKeys::name_of_token(&h.alive()), Some("b"));
+        assert_eq!(HostKeys::name_of_token("mergebed-host/b/request"), None);
+        assert_eq!(HostKeys::name_of_token("mergebed-host//alive"), None);
+        assert_eq!(HostKeys::name_of_token("mergebed/b/alive"), None);
+        assert!(!h.alive().starts_with(Keys::new("b").root()));
     }
 }

@@ -8,7 +8,9 @@
 //! (or, with `--connect`, a client of an outside router, like its children), so an outside
 //! process (a monitor, a robot bridge) can join with `--connect` to the same endpoint.
 
+use super::host::{self, HostReply, HostRequest, Process, ProcessExit, SpawnRequest};
 use super::{open_session, NetArgs};
+use crate::args::{Placed, LOCAL};
 use crate::assemble::{self, RunInfo};
 use crate::figures::{self, ProcessFigures};
 use crate::output::{self, CrossingProgress, RunData};
@@ -20,7 +22,7 @@ use mergebed_common::arrivals;
 use mergebed_common::model::Model;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::{Channel, Keys, Member};
-use mergebed_protocol::{Clock, Mode};
+use mergebed_protocol::{Clock, Mode, VehicleId};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::sync::{Arc, Mutex};
@@ -49,6 +51,205 @@ pub struct Launch {
     pub foxglove: Option<std::net::SocketAddr>,
     /// A secure run (mutual TLS, access rules on the router).
     pub secure: Option<SecureRun>,
+    /// Machines' agents (`mergebed host --name`) to spread the vehicles over (round robin).
+    pub hosts: Vec<String>,
+    /// Where else processes go: `(role, host or "local")`.
+    pub place: Vec<(Placed, String)>,
+    /// How long to wait for the hosts' agents, s.
+    pub hosts_timeout: f64,
+}
+
+/// How long a host has to answer a request.
+const ASK_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Once the run is over on this machine, how long the hosts still have to report their
+/// processes' exits before they are told to stop them (then they get their agent's grace).
+const REMOTE_GRACE: Duration = Duration::from_secs(10);
+
+/// Where a process runs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Site {
+    Local,
+    Host(String),
+}
+
+/// A process on a host, and its exit once reported.
+struct Remote {
+    host: String,
+    process: Process,
+    exit: Option<ProcessExit>,
+}
+
+/// What the hosts tell the launcher while a run goes.
+enum RemoteEvent {
+    Exit(ProcessExit),
+    /// A host's token came (`true`) or went.
+    Host(String, bool),
+}
+
+/// The processes of a run and where each runs: the coordinator and the plants here unless
+/// placed, every vehicle placed or else round robin over the hosts (here without hosts),
+/// `per_process` vehicles of one site to a process.
+fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>, String> {
+    let mut seen = std::collections::BTreeSet::new();
+    for (what, h) in &l.place {
+        if h != LOCAL && !l.hosts.contains(h) {
+            return Err(format!(
+                "--place: host `{h}` is not one of --hosts ({}), nor `local`",
+                l.hosts.join(",")
+            ));
+        }
+        match what {
+            Placed::Plant(Some(p)) if *p >= l.plants => {
+                return Err(format!(
+                    "--place: plant-{p}, but the run has {} plant(s) (plant-0..)",
+                    l.plants
+                ))
+            }
+            Placed::Vehicle(v) if !vehicles.contains(v) => {
+                return Err(format!(
+                    "--place: vehicle-{v}, but the scenario has vehicles 1..={}",
+                    vehicles.len()
+                ))
+            }
+            _ => {}
+        }
+        let overlaps = match what {
+            Placed::Plant(None) => seen.iter().any(|s| matches!(s, Placed::Plant(_))),
+            Placed::Plant(Some(_)) => seen.contains(&Placed::Plant(None)) || seen.contains(what),
+            _ => seen.contains(what),
+        };
+        if overlaps {
+            return Err(format!("--place: {what:?} is placed twice"));
+        }
+        seen.insert(*what);
+    }
+    let site_of = |what: &dyn Fn(&Placed) -> bool| {
+        l.place.iter().find(|(p, _)| what(p)).map(|(_, h)| {
+            if h == LOCAL {
+                Site::Local
+            } else {
+                Site::Host(h.clone())
+            }
+        })
+    };
+    let mut out = vec![(
+        Process::Coordinator,
+        site_of(&|p| *p == Placed::Coordinator).unwrap_or(Site::Local),
+    )];
+    for id in 0..l.plants {
+        let site = site_of(&|p| matches!(p, Placed::Plant(None)) || *p == Placed::Plant(Some(id)));
+        out.push((Process::Plant { id }, site.unwrap_or(Site::Local)));
+    }
+    // Each vehicle's site, then per site groups of `per_process` in arrival order.
+    let mut next = 0usize;
+    let sites: Vec<Site> = vehicles
+        .iter()
+        .map(|v| {
+            site_of(&|p| *p == Placed::Vehicle(*v)).unwrap_or_else(|| {
+                if l.hosts.is_empty() {
+                    Site::Local
+                } else {
+                    next += 1;
+                    Site::Host(l.hosts[(next - 1) % l.hosts.len()].clone())
+                }
+            })
+        })
+        .collect();
+    let mut order: Vec<Site> = Vec::new();
+    for s in &sites {
+        if !order.contains(s) {
+            order.push(s.clone());
+        }
+    }
+    let per = l.per_process.max(1) as usize;
+    for site in order {
+        let mine: Vec<VehicleId> = vehicles
+            .iter()
+            .zip(&sites)
+            .filter(|(_, s)| **s == site)
+            .map(|(v, _)| *v)
+            .collect();
+        for group in mine.chunks(per) {
+            let p = if per == 1 {
+                Process::Vehicle { id: group[0] }
+            } else {
+                Process::Vehicles {
+                    ids: group.to_vec(),
+                }
+            };
+            out.push((p, site.clone()));
+        }
+    }
+    Ok(out)
+}
+
+/// Subscribes to the hosts' exit publications of run `id` and to their tokens coming and going.
+async fn watch_hosts(
+    session: &zenoh::Session,
+    id: &str,
+    tx: tokio::sync::mpsc::UnboundedSender<RemoteEvent>,
+) -> Result<Vec<zenoh::pubsub::Subscriber<()>>, String> {
+    let exits_tx = tx.clone();
+    let run = id.to_string();
+    let exits = session
+        .declare_subscriber(format!(
+            "{}/*/exit",
+            mergebed_protocol::keys::HostKeys::PREFIX
+        ))
+        .callback(move |sample| {
+            if let Ok(e) = serde_json::from_slice::<ProcessExit>(&sample.payload().to_bytes()) {
+                if e.run_id == run {
+                    let _ = exits_tx.send(RemoteEvent::Exit(e));
+                }
+            }
+        })
+        .await
+        .map_err(|e| format!("cannot watch the hosts' exits: {e}"))?;
+    let tokens = session
+        .liveliness()
+        .declare_subscriber(mergebed_protocol::keys::HostKeys::alive_all())
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str();
+            if let Some(name) = mergebed_protocol::keys::HostKeys::name_of_token(key) {
+                let up = sample.kind() == zenoh::sample::SampleKind::Put;
+                let _ = tx.send(RemoteEvent::Host(name.to_string(), up));
+            }
+        })
+        .await
+        .map_err(|e| format!("cannot watch the hosts: {e}"))?;
+    Ok(vec![exits, tokens])
+}
+
+/// Takes a host's report of one of its processes' end (once; a repeat is ignored): its
+/// figures go into the run's figures folder. What went wrong, if anything.
+fn record_exit(remotes: &mut [Remote], exit: ProcessExit, figures_dir: &Path) -> Option<String> {
+    let r = remotes
+        .iter_mut()
+        .find(|r| r.host == exit.host && r.process == exit.process && r.exit.is_none())?;
+    let name = format!("{} on host {}", r.process.name(), r.host);
+    let members = r.process.members();
+    let mut problems = Vec::new();
+    for v in &exit.figures {
+        match serde_json::from_value::<ProcessFigures>(v.clone()) {
+            Ok(f) if members.contains(&f.member) => {
+                let file = figures_dir.join(f.file_name());
+                let written = std::fs::create_dir_all(figures_dir).and_then(|_| {
+                    std::fs::write(&file, serde_json::to_vec(&f).expect("figures serialize"))
+                });
+                if let Err(e) = written {
+                    problems.push(format!("{}: {e}", file.display()));
+                }
+            }
+            Ok(f) => problems.push(format!("figures of {} from it, which it is not", f.member)),
+            Err(e) => problems.push(format!("figures that do not parse ({e})")),
+        }
+    }
+    if !exit.success() {
+        problems.insert(0, exit.describe());
+    }
+    r.exit = Some(exit);
+    (!problems.is_empty()).then(|| format!("{name} ({})", problems.join("; ")))
 }
 
 /// Where a secure run's certificates come from.
@@ -116,7 +317,7 @@ fn free_port() -> Result<u16, String> {
 }
 
 /// Where the children connect: the launcher's listen endpoints, with wildcard hosts made local.
-fn child_endpoints(listen: &[String]) -> Vec<String> {
+pub(super) fn child_endpoints(listen: &[String]) -> Vec<String> {
     listen
         .iter()
         .map(|e| e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]"))
@@ -162,11 +363,29 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                     .into(),
             );
         }
+        Some(_) if !l.hosts.is_empty() => {
+            return Err(
+                "--hosts with --secure is not supported yet: the run's access rules give \
+                 host agents no keys; start the roles by hand with their certificates \
+                 (README, Secure runs)"
+                    .into(),
+            );
+        }
         // Refuse a set that cannot be read before anything is written.
         Some(SecureRun::Set(dir)) => {
             certs::Manifest::read(&certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?)?;
         }
         _ => {}
+    }
+    if !l.hosts.is_empty() && l.net.listen.is_empty() && l.net.connect.is_empty() {
+        return Err(
+            "--hosts: give --listen ENDPOINT on an address the hosts reach (e.g. \
+                    --listen tcp/0.0.0.0:7447), or --connect a router they connect to too"
+                .into(),
+        );
+    }
+    if l.hosts.is_empty() && !l.place.is_empty() {
+        return Err("--place needs --hosts: the machines to place processes on".into());
     }
     std::fs::create_dir_all(&l.out).map_err(|e| format!("{}: {e}", l.out.display()))?;
     let scenario_file = l.out.join("scenario.toml");
@@ -199,6 +418,12 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         child_endpoints(&net.listen)
     };
     let session = open_session(&net, secure.as_ref(), l.scenario.network.lease_s).await?;
+    // The hosts serving this run stop its processes when this token goes away.
+    let launcher_token = session
+        .liveliness()
+        .declare_token(Keys::new(&id).launcher())
+        .await
+        .map_err(|e| format!("cannot declare liveliness: {e}"))?;
     // Progress: the launcher listens to the run's index channel.
     let progress = Arc::new(Mutex::new(CrossingProgress::new(!l.quiet, schedule.len())));
     let _progress_sub = if l.quiet {
@@ -304,50 +529,110 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             cmd.spawn()
                 .map_err(|e| format!("cannot start the {command} process: {e}"))
         };
-    let mut children: Vec<(String, Child)> = Vec::new();
-    let mut members = vec![Member::Coordinator];
-    members.extend((0..l.plants).map(Member::Plant));
-    for m in &members {
-        let extra = match m {
-            Member::Coordinator => vec![],
-            _ => vec!["--id".into(), m.number().to_string()],
+    // Where each process runs; the hosts are asked first, so that a refusal stops the run
+    // before anything starts here.
+    let placed = placement(l, &vehicles)?;
+    let hosts_used: Vec<String> = {
+        let mut h: Vec<String> = placed
+            .iter()
+            .filter_map(|(_, s)| match s {
+                Site::Host(h) => Some(h.clone()),
+                Site::Local => None,
+            })
+            .collect();
+        h.sort();
+        h.dedup();
+        h
+    };
+    let (remote_tx, mut remote_rx) = tokio::sync::mpsc::unbounded_channel::<RemoteEvent>();
+    let mut remotes: Vec<Remote> = Vec::new();
+    let mut _remote_watch = Vec::new();
+    if !l.hosts.is_empty() {
+        _remote_watch = watch_hosts(&session, &id, remote_tx.clone()).await?;
+        host::wait_for_hosts(&session, &l.hosts, Duration::from_secs_f64(l.hosts_timeout)).await?;
+        let request = |processes: Vec<Process>| {
+            HostRequest::Spawn(SpawnRequest {
+                protocol: host::HOST_PROTOCOL,
+                run_id: id.clone(),
+                scenario: l.scenario.to_toml(),
+                scenario_hash: l.scenario.hash(),
+                mode: l.mode,
+                clock: l.clock,
+                speed: l.speed,
+                plants: l.plants,
+                processes,
+                monitor: live.is_some(),
+            })
         };
-        children.push((
-            m.to_string(),
-            spawn(m.role(), extra, Some(recording_of(*m)))?,
-        ));
-    }
-    let per = l.per_process.max(1) as usize;
-    for group in vehicles.chunks(per) {
-        if per == 1 {
-            let m = Member::Vehicle(group[0]);
-            let extra = vec!["--id".into(), group[0].to_string()];
-            children.push((
-                m.to_string(),
-                spawn("vehicle", extra, Some(recording_of(m)))?,
-            ));
-        } else {
-            let mut ids = group.to_vec();
-            ids.sort_unstable();
-            let list = crate::args::ids_text(&ids);
-            let record = recordings_dir.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID));
-            let extra = vec!["--ids".into(), list.clone()];
-            children.push((
-                format!("vehicles {list}"),
-                spawn("vehicles", extra, Some(record))?,
-            ));
+        let mut accepted: Vec<String> = Vec::new();
+        for h in &hosts_used {
+            let mine: Vec<Process> = placed
+                .iter()
+                .filter(|(_, s)| *s == Site::Host(h.clone()))
+                .map(|(p, _)| p.clone())
+                .collect();
+            let refusal = match host::ask(&session, h, &request(mine.clone()), ASK_TIMEOUT).await {
+                Ok(HostReply::Accepted { .. }) => None,
+                Ok(HostReply::Refused { reason }) => {
+                    Some(format!("host {h} refused the run: {reason}"))
+                }
+                Ok(other) => Some(format!(
+                    "host {h} answered the spawn request with {other:?}"
+                )),
+                Err(e) => Some(e),
+            };
+            if let Some(why) = refusal {
+                for done in &accepted {
+                    let stop = HostRequest::Stop { run_id: id.clone() };
+                    let _ = host::ask(&session, done, &stop, ASK_TIMEOUT).await;
+                }
+                return Err(why);
+            }
+            accepted.push(h.clone());
+            remotes.extend(mine.into_iter().map(|process| Remote {
+                host: h.clone(),
+                process,
+                exit: None,
+            }));
         }
     }
+    let mut children: Vec<(String, Child)> = Vec::new();
+    for (p, site) in &placed {
+        if *site != Site::Local {
+            continue;
+        }
+        let (command, extra) = p.command();
+        let record = match p {
+            Process::Vehicles { .. } => {
+                recordings_dir.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID))
+            }
+            other => recording_of(other.members()[0]),
+        };
+        children.push((p.name(), spawn(command, extra, Some(record))?));
+    }
+    let mut members = vec![Member::Coordinator];
+    members.extend((0..l.plants).map(Member::Plant));
     members.extend(vehicles.iter().map(|v| Member::Vehicle(*v)));
     if !l.quiet {
         eprintln!(
             "run {id}: {} processes ({} vehicles, {} per process), {} clock, {} mode",
-            children.len(),
+            placed.len(),
             schedule.len(),
-            per,
+            l.per_process.max(1),
             l.clock,
             l.mode
         );
+        for h in &hosts_used {
+            let on: Vec<String> = remotes
+                .iter()
+                .filter(|r| r.host == *h)
+                .map(|r| r.process.name())
+                .collect();
+            eprintln!("  on host {h}: {}", on.join(", "));
+        }
+        if l.record.is_some() && !remotes.is_empty() {
+            eprintln!("  (the recording holds the processes of this machine only)");
+        }
         if let Some(s) = &secure {
             eprintln!(
                 "secure run: mutual TLS on {}, certificates in {}",
@@ -357,56 +642,157 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         }
     }
 
-    // Wait for every child; Ctrl-C or the timeout interrupts them (they write what they have).
+    // Wait for every process, here and on the hosts; Ctrl-C or the timeout interrupts them
+    // (they write what they have).
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(l.timeout);
     let mut interrupted = false;
+    let mut interrupt_sent = false;
     let mut failed: Vec<String> = Vec::new();
+    let mut local_done = vec![false; children.len()];
+    let mut grace: Option<tokio::time::Instant> = None;
+    let mut coordinator_done = false;
+    // Once the run is over here, how long the hosts still have to report.
+    let mut remote_limit: Option<tokio::time::Instant> = None;
+    let mut remote_stop_sent = false;
+    let mut poll = tokio::time::interval(Duration::from_secs(1));
+    let mut poll_hosts: std::collections::BTreeSet<String> = Default::default();
     let ctrl_c = super::shutdown_signal();
     tokio::pin!(ctrl_c);
-    for (name, child) in children.iter_mut() {
-        loop {
-            tokio::select! {
-                status = child.wait() => {
-                    match status {
-                        Ok(s) if s.success() => {}
-                        Ok(s) => failed.push(format!("{name} ({s})")),
-                        Err(e) => failed.push(format!("{name} ({e})")),
+    let ask_all = |hosts: Vec<String>, request: HostRequest| {
+        for h in hosts {
+            let session = session.clone();
+            let request = request.clone();
+            let tx = remote_tx.clone();
+            tokio::spawn(async move {
+                if let Ok(HostReply::Status { exits, .. }) =
+                    host::ask(&session, &h, &request, ASK_TIMEOUT).await
+                {
+                    for e in exits {
+                        let _ = tx.send(RemoteEvent::Exit(e));
                     }
-                    break;
                 }
-                _ = &mut ctrl_c, if !interrupted => {
-                    interrupted = true;
-                }
-                _ = tokio::time::sleep_until(deadline), if !interrupted => {
-                    interrupted = true;
-                }
+            });
+        }
+    };
+    let pending_hosts = |remotes: &[Remote]| -> Vec<String> {
+        let mut h: Vec<String> = remotes
+            .iter()
+            .filter(|r| r.exit.is_none())
+            .map(|r| r.host.clone())
+            .collect();
+        h.sort();
+        h.dedup();
+        h
+    };
+    loop {
+        for (i, (name, child)) in children.iter_mut().enumerate() {
+            if local_done[i] {
+                continue;
             }
-            if interrupted {
+            match child.try_wait() {
+                Ok(None) => continue,
+                Ok(Some(s)) if s.success() => {}
+                Ok(Some(s)) => failed.push(format!("{name} ({s})")),
+                Err(e) => failed.push(format!("{name} ({e})")),
+            }
+            local_done[i] = true;
+            coordinator_done |= name == "coordinator";
+        }
+        for r in &remotes {
+            coordinator_done |= r.exit.is_some() && r.process == Process::Coordinator;
+        }
+        let local_pending = local_done.iter().any(|d| !d);
+        let remote_pending = remotes.iter().any(|r| r.exit.is_none());
+        if !local_pending && !remote_pending {
+            break;
+        }
+        let now = tokio::time::Instant::now();
+        if let Some(g) = grace {
+            if now >= g {
+                for (i, (name, c)) in children.iter_mut().enumerate() {
+                    if !local_done[i] {
+                        let _ = c.kill().await;
+                        failed.push(format!("{name} (killed after the grace period)"));
+                        local_done[i] = true;
+                    }
+                }
+                grace = None;
+            }
+        }
+        if !local_pending && (coordinator_done || interrupted) && remote_limit.is_none() {
+            remote_limit = Some(now + REMOTE_GRACE);
+        }
+        if let Some(limit) = remote_limit {
+            if now >= limit && !remote_stop_sent {
+                // Over here, still running there: stop them, and give them the agent's grace.
+                ask_all(
+                    pending_hosts(&remotes),
+                    HostRequest::Stop { run_id: id.clone() },
+                );
+                remote_stop_sent = true;
+                remote_limit = Some(now + host::STOP_GRACE + ASK_TIMEOUT);
+            } else if now >= limit {
+                for r in remotes.iter().filter(|r| r.exit.is_none()) {
+                    failed.push(format!(
+                        "{} on host {} (no exit reported)",
+                        r.process.name(),
+                        r.host
+                    ));
+                }
                 break;
             }
         }
-        if interrupted {
-            break;
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+            Some(event) = remote_rx.recv() => match event {
+                RemoteEvent::Exit(exit) => {
+                    if let Some(problem) = record_exit(&mut remotes, exit, &figures_dir) {
+                        failed.push(problem);
+                    }
+                }
+                RemoteEvent::Host(h, up) => {
+                    if !remotes.iter().any(|r| r.host == h && r.exit.is_none()) {
+                        continue;
+                    }
+                    if up {
+                        // Back after a cut: ask what happened meanwhile.
+                        poll_hosts.insert(h.clone());
+                        ask_all(vec![h], HostRequest::Status { run_id: id.clone() });
+                    } else if !l.quiet {
+                        eprintln!("host {h} went away; its processes are waited for until it comes back or the run ends");
+                    }
+                }
+            },
+            _ = poll.tick(), if remote_limit.is_some() || !poll_hosts.is_empty() => {
+                // Exits are published as they happen; when the run is over here (or a host
+                // came back), ask too, in case a publication was missed.
+                let mut hosts = pending_hosts(&remotes);
+                if remote_limit.is_none() {
+                    hosts.retain(|h| poll_hosts.contains(h));
+                }
+                ask_all(hosts, HostRequest::Status { run_id: id.clone() });
+            }
+            _ = &mut ctrl_c, if !interrupted => interrupted = true,
+            _ = tokio::time::sleep_until(deadline), if !interrupted => interrupted = true,
         }
-    }
-    if interrupted {
-        if !l.quiet {
-            eprintln!("interrupting the run: every process writes what it measured");
-        }
-        for (_, c) in children.iter() {
-            interrupt(c);
-        }
-        let grace = tokio::time::Instant::now() + Duration::from_secs(10);
-        for (name, c) in children.iter_mut() {
-            match tokio::time::timeout_at(grace, c.wait()).await {
-                Ok(_) => {}
-                Err(_) => {
-                    let _ = c.kill().await;
-                    failed.push(format!("{name} (killed after the grace period)"));
+        if interrupted && !interrupt_sent {
+            interrupt_sent = true;
+            if !l.quiet {
+                eprintln!("interrupting the run: every process writes what it measured");
+            }
+            for (i, (_, c)) in children.iter().enumerate() {
+                if !local_done[i] {
+                    interrupt(c);
                 }
             }
+            ask_all(
+                pending_hosts(&remotes),
+                HostRequest::Stop { run_id: id.clone() },
+            );
+            grace = Some(tokio::time::Instant::now() + Duration::from_secs(10));
         }
     }
+    drop(launcher_token);
     progress.lock().expect("progress lock").finish();
     if let Some(live) = live {
         live.stop().await;

@@ -6,6 +6,7 @@
 //! writes its figures (a JSON file for a local launcher, and a publication on `figures/` for a
 //! remote one).
 
+pub mod host;
 pub mod launcher;
 pub mod roles;
 
@@ -53,6 +54,18 @@ pub async fn open_session(
     secure: Option<&Secure>,
     lease_s: f64,
 ) -> Result<Session, String> {
+    let config = session_config(net, secure, lease_s)?;
+    zenoh::open(config)
+        .await
+        .map_err(|e| format!("cannot open a Zenoh session: {e}"))
+}
+
+/// The configuration [`open_session`] opens (a host agent adds to it before it opens).
+pub fn session_config(
+    net: &NetArgs,
+    secure: Option<&Secure>,
+    lease_s: f64,
+) -> Result<zenoh::Config, String> {
     let mut config = match &net.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
             .map_err(|e| format!("--zenoh-config {}: {e}", path.display()))?,
@@ -101,9 +114,7 @@ pub async fn open_session(
     if let Some(secure) = secure {
         secure.configure(&mut config, &net.listen, &net.connect)?;
     }
-    zenoh::open(config)
-        .await
-        .map_err(|e| format!("cannot open a Zenoh session: {e}"))
+    Ok(config)
 }
 
 /// Resolves on Ctrl-C (SIGINT) or SIGTERM: every process then stops and writes what it has.
