@@ -192,6 +192,10 @@ pub async fn over_zenoh(
         .map_err(|e| format!("cannot subscribe to {}: {e}", keys.figures_all()))?;
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    eprintln!(
+        "collecting run {run_id}: listening for its figures (at most {} s for the coordinator's)",
+        wait.timeout.as_secs_f64()
+    );
     let scheduled: BTreeSet<u32> = arrivals::schedule(scenario)
         .iter()
         .map(|a| a.vehicle)
@@ -257,7 +261,25 @@ pub async fn over_zenoh(
     drop(sub);
     crate::net::close(&session).await;
     result?;
-    let mut g = from_figures(dir, scenario)?;
+    let mut missing: Vec<String> = (0..plants.unwrap_or(0))
+        .map(Member::Plant)
+        .chain(scheduled.iter().map(|v| Member::Vehicle(*v)))
+        .filter(|m| !got.contains(m))
+        .map(|m| m.to_string())
+        .collect();
+    let hint = (!missing.is_empty()).then(|| {
+        missing.truncate(10);
+        format!(
+            "{} s after the coordinator's figures, none yet from {}: if the run's router exited with the run, what they published last was lost with it (make `mergebed collect --listen` the router, or connect it to one that stays)",
+            wait.grace.as_secs_f64(),
+            missing.join(", ")
+        )
+    });
+    let mut g = from_figures(dir, scenario).map_err(|e| match &hint {
+        Some(h) => format!("{e}\n{h}"),
+        None => e,
+    })?;
+    warnings.extend(hint);
     warnings.append(&mut g.warnings);
     g.warnings = warnings;
     Ok(g)

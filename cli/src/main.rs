@@ -594,7 +594,6 @@ fn collect_cmd(
         timeout: std::time::Duration::from_secs_f64(timeout),
         grace: std::time::Duration::from_secs_f64(grace),
     };
-    eprintln!("collecting run {run_id}: waiting for its processes' figures (at most {timeout} s)");
     let g = runtime()?
         .block_on(mergebed::collect::over_zenoh(
             net, run_id, &scenario, &figures, &wait,

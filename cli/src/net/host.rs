@@ -384,6 +384,7 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
         serving: None,
         history: VecDeque::new(),
     };
+    let client = args.net.listen.is_empty();
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -395,7 +396,16 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
             Some(event) = rx.recv() => match event {
                 Event::LauncherGone(run) => agent.stop(&run, "its launcher went away"),
             },
-            _ = tick.tick() => agent.reap().await,
+            _ = tick.tick() => {
+                // A client cut off from its router does not hear the launcher's token go (the
+                // router would tell it): no router is the same news.
+                if client && agent.serving.is_some() && !agent.connected().await {
+                    if let Some(run) = agent.serving.as_ref().map(|s| s.run_id.clone()) {
+                        agent.stop(&run, "its launcher went away (the link to it is down)");
+                    }
+                }
+                agent.reap().await
+            }
             _ = &mut shutdown => break,
         }
     }
@@ -618,6 +628,11 @@ impl Agent {
             run_id: req.run_id,
             processes: names,
         })
+    }
+
+    /// Whether the session has a router to talk to.
+    async fn connected(&self) -> bool {
+        self.session.info().routers_zid().await.next().is_some()
     }
 
     /// Tells every process of `run` to stop (SIGTERM); what still runs after [`STOP_GRACE`]

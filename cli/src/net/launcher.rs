@@ -387,6 +387,11 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     if l.hosts.is_empty() && !l.place.is_empty() {
         return Err("--place needs --hosts: the machines to place processes on".into());
     }
+    let scheduled: Vec<VehicleId> = arrivals::schedule(&l.scenario)
+        .iter()
+        .map(|a| a.vehicle)
+        .collect();
+    placement(l, &scheduled)?;
     std::fs::create_dir_all(&l.out).map_err(|e| format!("{}: {e}", l.out.display()))?;
     let scenario_file = l.out.join("scenario.toml");
     std::fs::write(&scenario_file, l.scenario.to_toml())
