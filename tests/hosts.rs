@@ -815,16 +815,18 @@ fn run_hosts_names_the_agents_that_never_came() {
     assert_eq!(out.status.code(), Some(2));
     let err = text(&out.stderr);
     assert!(err.contains("no agent of b, c joined within 1 s"), "{err}");
-    // Bad placements are refused before anything starts.
-    for (place, what) in [
-        ("vehicle-9=b", "vehicle-9"),
-        ("plant=z", "host `z`"),
-        ("plant=b,plant-0=b", "placed twice"),
+    // Bad hosts and placements are refused before anything starts.
+    for (hosts, place, what) in [
+        ("b,c", "vehicle-9=b", "vehicle-9"),
+        ("b,c", "plant=z", "host `z`"),
+        ("b,c", "plant=b,plant-0=b", "placed twice"),
+        ("b,b", "plant=b", "listed twice"),
+        ("b,local", "plant=b", "`local` is taken"),
     ] {
         let out = Command::new(mergebed_bin())
             .args(["run"])
             .arg(scenario_path("lab-2-robots.toml"))
-            .args(["--listen", &endpoint(free_port()), "--hosts", "b"])
+            .args(["--listen", &endpoint(free_port()), "--hosts", hosts])
             .args(["--place", place, "--no-record", "--out"])
             .arg(dir.join("bad"))
             .output()
@@ -832,8 +834,71 @@ fn run_hosts_names_the_agents_that_never_came() {
         assert_eq!(out.status.code(), Some(2), "{place}");
         assert!(
             text(&out.stderr).contains(what),
-            "{place}: {}",
+            "{hosts} {place}: {}",
             text(&out.stderr)
         );
+        assert!(
+            !dir.join("bad").exists(),
+            "{hosts} {place}: wrote a run folder"
+        );
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_launcher_killed_by_sigkill_has_its_hosts_stop_their_processes() {
+    let port = free_port();
+    let session = test_router(port).await;
+    let dir = temp_dir("hosts-sigkill");
+    let name = format!("orphan-{}", std::process::id());
+    let needle = dir.display().to_string();
+    let mut agent = Command::new(mergebed_bin())
+        .args([
+            "host",
+            "--connect",
+            &endpoint(port),
+            "--name",
+            &name,
+            "--work",
+        ])
+        .arg(dir.join("work"))
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = Lines::of(&mut agent);
+    log.wait_for(&format!("host {name}: ready"), Duration::from_secs(30));
+    let mut run = Command::new(mergebed_bin())
+        .args(["run"])
+        .arg(scenario_path("lab-5-robots.toml"))
+        .args([
+            "--clock",
+            "realtime",
+            "--connect",
+            &endpoint(port),
+            "--hosts",
+            &name,
+        ])
+        .args(["--no-record", "--out"])
+        .arg(dir.join("run"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    log.wait_for("started vehicle 1", Duration::from_secs(30));
+    let agent_pid = agent.id();
+    assert_eq!(children_of(agent_pid).len(), 5);
+    run.kill().unwrap(); // SIGKILL: the launcher tells nobody.
+    run.wait().unwrap();
+    log.wait_for("its launcher went away", Duration::from_secs(10));
+    let t0 = Instant::now();
+    while !children_of(agent_pid).is_empty() && t0.elapsed() < Duration::from_secs(15) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(children_of(agent_pid).is_empty(), "{}", log.all());
+    log.wait_for("is over", Duration::from_secs(5));
+    assert!(terminate(agent, Duration::from_secs(15)).success());
+    let left = leftovers(&needle);
+    assert!(left.is_empty(), "left behind: {left:?}");
+    session.close().await.unwrap();
 }

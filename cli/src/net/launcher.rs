@@ -7,6 +7,11 @@
 //! anyone's i_p or i_c) or the run ends. The launcher is the Zenoh router everyone connects to
 //! (or, with `--connect`, a client of an outside router, like its children), so an outside
 //! process (a monitor, a robot bridge) can join with `--connect` to the same endpoint.
+//!
+//! With `--hosts`, processes also run on other machines, started there by their agents
+//! (`mergebed host`, [`super::host`]): the launcher places them ([`placement`]), asks each host
+//! to start its share before it starts its own, and takes each remote process's exit report
+//! (with its figures) as it takes a local child's exit, so the run folder is the same.
 
 use super::host::{self, HostReply, HostRequest, Process, ProcessExit, SpawnRequest};
 use super::{open_session, NetArgs};
@@ -383,6 +388,15 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                     --listen tcp/0.0.0.0:7447), or --connect a router they connect to too"
                 .into(),
         );
+    }
+    if let Some(h) = l
+        .hosts
+        .iter()
+        .enumerate()
+        .find(|(i, h)| l.hosts[..*i].contains(h))
+        .map(|(_, h)| h)
+    {
+        return Err(format!("--hosts: host `{h}` is listed twice"));
     }
     if l.hosts.is_empty() && !l.place.is_empty() {
         return Err("--place needs --hosts: the machines to place processes on".into());
