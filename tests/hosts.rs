@@ -258,6 +258,17 @@ fn a_lockstep_run_over_two_hosts_equals_sim_in_both_modes() {
                 .exists());
         }
     }
+    // The recording holds every process, those of B too (their agent sent them back), and
+    // replays to the same decisions.
+    let replay = Command::new(mergebed_bin())
+        .arg("replay")
+        .arg(out.join("event/run.mcap"))
+        .output()
+        .unwrap();
+    let said = text(&replay.stdout);
+    assert!(replay.status.success(), "{said}");
+    assert!(said.contains("no difference in 7 member(s)"), "{said}");
+    assert!(said.contains("vehicle 5:"), "{said}");
     // The vehicles ran in B, under the agent, one run after the other.
     let log = agent_log.all();
     assert_eq!(
@@ -486,6 +497,7 @@ fn spawn_request(run_id: &str, processes: Vec<Process>) -> SpawnRequest {
         plants: 1,
         processes,
         monitor: false,
+        record: false,
     }
 }
 

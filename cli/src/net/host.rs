@@ -68,6 +68,9 @@ pub struct SpawnRequest {
     /// Start the processes with `--monitor` (a live view).
     #[serde(default)]
     pub monitor: bool,
+    /// Record each process (`--record`, bare) and send the recordings back with the exits.
+    #[serde(default)]
+    pub record: bool,
 }
 
 /// One process an agent may start: a role of a run, never anything else.
@@ -170,6 +173,41 @@ pub struct ProcessExit {
     pub figures: Vec<serde_json::Value>,
     /// Its members that left no figures.
     pub missing: Vec<Member>,
+    /// The recordings it made (a `record` request), one per member.
+    #[serde(default)]
+    pub recordings: Vec<Recording>,
+}
+
+/// One member's recording (MCAP, bare: the feed and the wire messages), base64 in the JSON.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Recording {
+    pub member: Member,
+    pub mcap_base64: String,
+}
+
+impl Recording {
+    fn read(member: Member, path: &std::path::Path) -> Option<Recording> {
+        use base64::Engine as _;
+        let bytes = std::fs::read(path).ok()?;
+        Some(Recording {
+            member,
+            mcap_base64: base64::engine::general_purpose::STANDARD.encode(bytes),
+        })
+    }
+
+    /// The MCAP bytes.
+    pub fn bytes(&self) -> Result<Vec<u8>, String> {
+        use base64::Engine as _;
+        base64::engine::general_purpose::STANDARD
+            .decode(&self.mcap_base64)
+            .map_err(|e| format!("the recording of {} is not base64: {e}", self.member))
+    }
+}
+
+/// Where a member's recording is, in a recordings folder (as the launcher names them).
+pub fn recording_file(dir: &std::path::Path, member: Member) -> PathBuf {
+    dir.join(format!("{}-{}.mcap", member.role(), member.number()))
 }
 
 impl ProcessExit {
@@ -571,13 +609,30 @@ impl Agent {
         if req.monitor {
             common.push("--monitor".into());
         }
+        let recordings = dir.join("recordings");
         let mut running = Vec::new();
         for p in &req.processes {
             let (sub, extra) = p.command();
+            let record: Vec<String> = if req.record {
+                let file = match p {
+                    Process::Vehicles { .. } => {
+                        recordings.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID))
+                    }
+                    other => recording_file(&recordings, other.members()[0]),
+                };
+                vec![
+                    "--record".into(),
+                    file.display().to_string(),
+                    "--record-bare".into(),
+                ]
+            } else {
+                Vec::new()
+            };
             let mut cmd = Command::new(&self.exe);
             cmd.arg(sub)
                 .args(&common)
                 .args(extra)
+                .args(record)
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())
                 .stderr(Stdio::inherit())
@@ -692,6 +747,11 @@ impl Agent {
             use std::os::unix::process::ExitStatusExt;
             let mut figures = Vec::new();
             let mut missing = Vec::new();
+            let recordings: Vec<Recording> = process
+                .members()
+                .into_iter()
+                .filter_map(|m| Recording::read(m, &recording_file(&s.dir.join("recordings"), m)))
+                .collect();
             for m in process.members() {
                 let file = s.dir.join("figures").join(ProcessFigures::file_name_of(m));
                 match figures::read_file(&file)
@@ -710,6 +770,7 @@ impl Agent {
                 process,
                 figures,
                 missing,
+                recordings,
             };
             eprintln!(
                 "host {}: run {}: {} ended ({})",
@@ -831,6 +892,7 @@ mod tests {
                 Process::Vehicles { ids: vec![2, 3] },
             ],
             monitor: false,
+            record: false,
         }
     }
 

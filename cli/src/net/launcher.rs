@@ -228,7 +228,12 @@ async fn watch_hosts(
 
 /// Takes a host's report of one of its processes' end (once; a repeat is ignored): its
 /// figures go into the run's figures folder. What went wrong, if anything.
-fn record_exit(remotes: &mut [Remote], exit: ProcessExit, figures_dir: &Path) -> Option<String> {
+fn record_exit(
+    remotes: &mut [Remote],
+    exit: ProcessExit,
+    figures_dir: &Path,
+    recordings_dir: &Path,
+) -> Option<String> {
     let r = remotes
         .iter_mut()
         .find(|r| r.host == exit.host && r.process == exit.process && r.exit.is_none())?;
@@ -248,6 +253,21 @@ fn record_exit(remotes: &mut [Remote], exit: ProcessExit, figures_dir: &Path) ->
             }
             Ok(f) => problems.push(format!("figures of {} from it, which it is not", f.member)),
             Err(e) => problems.push(format!("figures that do not parse ({e})")),
+        }
+    }
+    for rec in &exit.recordings {
+        if !members.contains(&rec.member) {
+            problems.push(format!("a recording of {}, which it is not", rec.member));
+            continue;
+        }
+        let file = host::recording_file(recordings_dir, rec.member);
+        let written = rec.bytes().and_then(|b| {
+            std::fs::create_dir_all(recordings_dir)
+                .and_then(|_| std::fs::write(&file, b))
+                .map_err(|e| format!("{}: {e}", file.display()))
+        });
+        if let Err(e) = written {
+            problems.push(e);
         }
     }
     if !exit.success() {
@@ -581,6 +601,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 plants: l.plants,
                 processes,
                 monitor: live.is_some(),
+                record: l.record.is_some(),
             })
         };
         let mut accepted: Vec<String> = Vec::new();
@@ -648,9 +669,6 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 .map(|r| r.process.name())
                 .collect();
             eprintln!("  on host {h}: {}", on.join(", "));
-        }
-        if l.record.is_some() && !remotes.is_empty() {
-            eprintln!("  (the recording holds the processes of this machine only)");
         }
         if let Some(s) = &secure {
             eprintln!(
@@ -765,7 +783,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             _ = tokio::time::sleep(Duration::from_millis(20)) => {}
             Some(event) = remote_rx.recv() => match event {
                 RemoteEvent::Exit(exit) => {
-                    if let Some(problem) = record_exit(&mut remotes, exit, &figures_dir) {
+                    if let Some(problem) = record_exit(&mut remotes, exit, &figures_dir, &recordings_dir) {
                         failed.push(problem);
                     }
                 }
