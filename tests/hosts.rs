@@ -542,6 +542,8 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
     // the scenario lacks, a scenario that does not parse, a run id that is no key chunk.
     let reason = refused(ask(&session, &name, b"rm -rf /".to_vec()).await);
     assert!(reason.starts_with("malformed request"), "{reason}");
+    let reason = refused(ask(&session, &name, br#"{"exec": {"run_id": "r"}}"#.to_vec()).await);
+    assert!(reason.contains("unknown variant `exec`"), "{reason}");
     let mut v = serde_json::to_value(HostRequest::Spawn(spawn_request("r", vec![]))).unwrap();
     v["spawn"]["processes"] = serde_json::json!([{"role": "robot", "id": 1}]);
     let reason = refused(ask(&session, &name, serde_json::to_vec(&v).unwrap()).await);
