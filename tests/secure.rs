@@ -474,6 +474,7 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
             Message::StateReport(StateReport {
                 vehicle: 3,
                 tick: m.tick,
+                seq: 1,
                 t: m.t,
                 x: m.x + 1.0,
                 v: 0.0,
@@ -483,6 +484,7 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
                 about: 2,
                 neighbour: Neighbour::Leader,
                 tick: m.tick,
+                seq: 1,
                 t: m.t,
                 x: m.x - 50.0,
                 v: 0.0,

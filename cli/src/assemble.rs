@@ -168,6 +168,12 @@ pub fn from_roles(
         perfect: model.network.is_perfect(),
         seed: model.network.seed,
         partitions,
+        missed_reports: coordinator.missed_reports,
+        missed_updates: vehicles.values().map(|c| c.missed_updates).sum(),
+        relations_adopted: vehicles.values().map(|c| c.relations_adopted).sum(),
+        filled_in: coordinator.filled_in,
+        unheard_neighbour: vehicles.values().map(|c| c.unheard_neighbour).sum(),
+        superseded: coordinator.superseded,
     };
     let faults = coordinator
         .losses

@@ -204,6 +204,7 @@ pub fn table(key: &str, pairs: &[Pair]) -> String {
             );
         }
     }
+    s.push_str(&network_section(key, pairs));
     let _ = writeln!(s, "\n## What event-triggered control did on this traffic\n");
     for p in pairs {
         let _ = writeln!(s, "- {}", verdict(key, p));
@@ -216,6 +217,64 @@ pub fn table(key: &str, pairs: &[Pair]) -> String {
             .map(|p| format!("{key} {}: {}", p.value, p.event.report.qp_aux))
             .collect::<Vec<_>>()
             .join(", ")
+    );
+    s
+}
+
+/// The emulated network's faults and what the roles did about them, when any was configured.
+fn network_section(key: &str, pairs: &[Pair]) -> String {
+    let faulty = |r: &Report| !r.network.perfect;
+    if !pairs
+        .iter()
+        .any(|p| faulty(&p.event.report) || faulty(&p.time.report))
+    {
+        return String::new();
+    }
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\n## The network: faults, and what the roles did about them\n\n| {key} | mode | dropped (state / neighbour / index / measurement / command) | delayed | reports missed / filled in / superseded | updates missed | relations adopted | unheard neighbour |\n|---|---|---|---|---|---|---|---|"
+    );
+    for p in pairs {
+        for (name, r) in [("event", &p.event.report), ("time", &p.time.report)] {
+            let m = &r.messages;
+            let n = &r.network;
+            let delayed: u64 = m.by_name().map(|(_, c)| c.delayed).sum();
+            let _ = writeln!(
+                s,
+                "| {} | {name} | {} / {} / {} / {} / {} | {delayed} | {} / {} / {} | {} | {} | {} |",
+                p.value,
+                m.state.dropped,
+                m.neighbour.dropped,
+                m.index.dropped,
+                m.measurement.dropped,
+                m.command.dropped,
+                n.missed_reports,
+                n.filled_in,
+                n.superseded,
+                n.missed_updates,
+                n.relations_adopted,
+                n.unheard_neighbour,
+            );
+        }
+    }
+    for p in pairs {
+        for part in &p.event.report.network.partitions {
+            let _ = writeln!(
+                s,
+                "- {key} {}: partition of vehicles {:?} from {} s to {} s ({}): {} messages cut",
+                p.value,
+                part.vehicles,
+                part.from_s,
+                part.to_s,
+                part.channels.join(", "),
+                part.dropped
+            );
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\nA lost report is filled in by the coordinator from localization a sensing period later (`network.fill_in`); a lost neighbour update is seen as a gap in its sequence numbers when the next one comes, and makes that one an event; a lost index update is recovered from the next neighbour update. What a follower guarded between a lost update and the next one is not guaranteed: the true violations above are the evidence (docs/model.md, \"On a lossy network\")."
     );
     s
 }

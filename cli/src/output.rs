@@ -340,5 +340,41 @@ pub fn run_summary(r: &Report) -> String {
             );
         }
     }
+    if !r.network.perfect {
+        let n = &r.network;
+        let per_channel: Vec<String> = r
+            .messages
+            .by_name()
+            .filter(|(_, c)| c.dropped + c.delayed > 0)
+            .map(|(name, c)| format!("{name} {} dropped, {} delayed", c.dropped, c.delayed))
+            .collect();
+        let _ = writeln!(
+            s,
+            "\nEmulated network (seed {}): {}. Reports missed {}, filled in from localization {}, superseded {}; neighbour updates missed {}; relations adopted {}; decisions with an unheard neighbour {}.",
+            n.seed,
+            if per_channel.is_empty() { "nothing dropped or delayed".to_string() } else { per_channel.join("; ") },
+            n.missed_reports,
+            n.filled_in,
+            n.superseded,
+            n.missed_updates,
+            n.relations_adopted,
+            n.unheard_neighbour
+        );
+        let m = |b: Option<f64>| b.map_or("-".to_string(), |b| format!("{b:.3}"));
+        for p in &n.partitions {
+            let _ = writeln!(
+                s,
+                "- partition of vehicles {:?} from {:.2} s to {:.2} s ({}): {} messages cut; their min true b1 / b2 {} / {} m, everyone else's min {} m",
+                p.vehicles,
+                p.from_s,
+                p.to_s,
+                p.channels.join(", "),
+                p.dropped,
+                m(p.min_b_rear),
+                m(p.min_b_merge),
+                m(p.min_b_others)
+            );
+        }
+    }
     s
 }

@@ -99,9 +99,13 @@ impl Model {
     /// move in one sensing period before the sample that shows the event (the sampling caveat of
     /// docs/model.md: at 30 Hz and |u| = 2 the speed moves 0.067 m/s per sample). Guarding this
     /// wider box keeps the theorem's guarantee on the true state, at the price of some
-    /// conservativeness.
+    /// conservativeness. On an emulated network that delays V2I messages (or loses reports,
+    /// which the coordinator fills in a sensing period late) a follower hears of a new box late,
+    /// so the box grows by what the state can move in that lag too
+    /// ([`NetworkModel::v2i_lag_s`]).
     pub fn guard_box(&self) -> XV {
-        let period = self.timebase.dt * self.timebase.sense_every as f64;
+        let sensing = self.timebase.dt * self.timebase.sense_every as f64;
+        let period = sensing + self.network.v2i_lag_s(self.timebase.dt, sensing);
         XV {
             x: self.s.x + self.noise.x + self.v_max * period,
             v: self.s.v + self.noise.v + self.u_max.max(-self.u_min) * period,

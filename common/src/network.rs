@@ -71,6 +71,9 @@ pub struct NetworkModel {
     pub seed: u64,
     pub channels: [ChannelFaults; 5],
     pub partitions: Vec<Partition>,
+    /// The coordinator fills in a report that did not come from localization
+    /// (`network.fill_in`; see the coordinator's `report_from_localization`).
+    pub fill_in: bool,
 }
 
 impl NetworkModel {
@@ -106,12 +109,35 @@ impl NetworkModel {
             seed: n.seed.unwrap_or(s.seed ^ 0x6e65_7477_6f72_6b00),
             channels,
             partitions,
+            fill_in: n.fill_in,
         }
     }
 
     /// No loss, no delay, no partition: every message is taken as it arrives.
     pub fn is_perfect(&self) -> bool {
         self.channels.iter().all(ChannelFaults::is_perfect) && self.partitions.is_empty()
+    }
+
+    /// The longest a follower can hear of a neighbour's new report later than on a perfect
+    /// network, s: the worst delay up (state) and down (neighbour), plus a sensing period when
+    /// reports can be lost and the coordinator fills them in ([`NetworkModel::fill_in`]). Lost
+    /// neighbour updates are not bounded: see PROTOCOL.md, "On a lossy network".
+    pub fn v2i_lag_s(&self, dt: f64, sensing_period: f64) -> f64 {
+        let worst = |c: Channel| {
+            let f = self.faults(c);
+            (f.delay + f.jitter) as f64 * dt
+        };
+        let reports_lost = self.faults(Channel::State).loss > 0.0
+            || self
+                .partitions
+                .iter()
+                .any(|p| p.channels.contains(&Channel::State));
+        let fill_in = if reports_lost && self.fill_in {
+            sensing_period
+        } else {
+            0.0
+        };
+        worst(Channel::State) + worst(Channel::Neighbour) + fill_in
     }
 
     pub fn faults(&self, channel: Channel) -> ChannelFaults {
@@ -316,6 +342,7 @@ mod tests {
         Message::StateReport(StateReport {
             vehicle,
             tick,
+            seq: 0,
             t: 0.0,
             x: 0.0,
             v: 0.0,

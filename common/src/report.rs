@@ -67,6 +67,20 @@ pub struct NetworkFigures {
     /// The seed of the fault draws.
     pub seed: u64,
     pub partitions: Vec<PartitionFigures>,
+    /// State reports lost on the way to the coordinator (gaps in their sequence numbers).
+    pub missed_reports: u64,
+    /// Neighbour updates lost on the way to followers (gaps in their sequence numbers).
+    pub missed_updates: u64,
+    /// Relations (leader or merge neighbour) vehicles took from a neighbour update because the
+    /// index update that set them was lost or late.
+    pub relations_adopted: u64,
+    /// Reports the coordinator made from localization for vehicles whose report did not come.
+    pub filled_in: u64,
+    /// Decisions taken knowing a neighbour but not yet its state (its update late or lost):
+    /// braking instead of a QP blind to it.
+    pub unheard_neighbour: u64,
+    /// Late reports not forwarded because a newer state of their vehicle already was.
+    pub superseded: u64,
 }
 
 /// One scheduled partition and what happened during it.

@@ -279,6 +279,16 @@ pub struct NetworkSpec {
     /// Scheduled cuts between vehicles and the rest of the run.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub partitions: Vec<PartitionSpec>,
+    /// Event-triggered: the coordinator reports from localization for a vehicle whose report
+    /// should have come and did not (lost or late), so that followers never guard a box the
+    /// vehicle has left for longer than a sensing period. Default true; false shows what the
+    /// paper's scheme does on a lossy network without it.
+    #[serde(default = "yes")]
+    pub fill_in: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// Faults of one channel (each unset field takes the `[network]` default for V2I channels, 0
@@ -370,6 +380,7 @@ impl Default for NetworkSpec {
             jitter_s: 0.0,
             channels: ChannelsSpec::default(),
             partitions: Vec::new(),
+            fill_in: true,
         }
     }
 }

@@ -47,6 +47,18 @@ pub struct CoordinatorCounters {
     /// Each loss, with when the coordinator saw it and whether the process came back.
     #[serde(default)]
     pub losses: Vec<Loss>,
+    /// State reports the network lost on the way here, as the gaps in their sequence numbers
+    /// show.
+    #[serde(default)]
+    pub missed_reports: u64,
+    /// Reports made from localization for a vehicle whose report did not come (see
+    /// [`Coordinator::report_from_localization`]).
+    #[serde(default)]
+    pub filled_in: u64,
+    /// Reports that came after a newer state of their vehicle had been forwarded (delayed ones,
+    /// overtaken by a fill-in): not forwarded.
+    #[serde(default)]
+    pub superseded: u64,
 }
 
 /// A vehicle process the run lost (its liveliness token went away before its body crossed).
@@ -134,6 +146,12 @@ pub struct Coordinator {
     go_to_everyone: bool,
     /// The emulated network on the state channel.
     edge: Edge,
+    /// Fill in lost reports from localization (`network.fill_in`, event-triggered runs).
+    fill_in: bool,
+    /// The sequence number of the latest report of each vehicle.
+    report_seq: BTreeMap<VehicleId, u32>,
+    /// Updates sent per (follower, vehicle it is about): their sequence numbers.
+    update_seq: BTreeMap<(VehicleId, VehicleId), u32>,
     /// The emulated network may lose or delay something: the coordinator can no longer see
     /// each vehicle's inputs as the vehicle does, so every vehicle gets `Go` at every instant
     /// (and takes what its network held for it then).
@@ -174,6 +192,9 @@ impl Coordinator {
             anchors: BTreeMap::new(),
             go_to_everyone: false,
             edge: Edge::new(model.network.clone(), &[Channel::State]),
+            fill_in: model.network.fill_in && mode == Mode::Event,
+            report_seq: BTreeMap::new(),
+            update_seq: BTreeMap::new(),
             faulty: !model.network.is_perfect(),
         }
     }
@@ -471,13 +492,16 @@ impl Coordinator {
     /// What the localization stream of one instant causes: arrivals and crossings, then reports
     /// on behalf of lost vehicles.
     fn take_measurements(&mut self, measurements: &[Measurement], tick: Tick) -> Vec<Message> {
-        for m in measurements {
-            self.measured
-                .insert(m.vehicle, (m.tick, State::new(m.x, m.v)));
-        }
+        let previous: Vec<Option<(Tick, State)>> = measurements
+            .iter()
+            .map(|m| {
+                self.measured
+                    .insert(m.vehicle, (m.tick, State::new(m.x, m.v)))
+            })
+            .collect();
         let mut out = self.apply_lifecycle(measurements, tick);
-        for m in measurements {
-            out.extend(self.report_for_lost(m));
+        for (m, previous) in measurements.iter().zip(previous) {
+            out.extend(self.report_from_localization(m, previous));
         }
         out
     }
@@ -535,38 +559,54 @@ impl Coordinator {
             }));
             for (about, neighbour) in [(leader, Neighbour::Leader), (merge, Neighbour::Merge)] {
                 let Some(about) = about else { continue };
-                if let Some(r) = self.last_report.get(&about) {
-                    out.push(Message::NeighbourUpdate(NeighbourUpdate {
-                        to: v,
-                        about,
-                        neighbour,
-                        tick,
-                        t: r.t,
-                        x: r.x,
-                        v: r.v,
-                    }));
+                if let Some(r) = self.last_report.get(&about).copied() {
+                    out.push(self.update(v, neighbour, &r, tick));
                 }
             }
         }
         out
     }
 
-    fn report_for_lost(&mut self, m: &Measurement) -> Vec<Message> {
-        if !self.lost.contains(&m.vehicle) || !self.queue.contains(m.vehicle) {
+    /// Reports for a vehicle from the localization stream, on its own event rule, when its own
+    /// report cannot be counted on:
+    /// - its process was lost: whenever its measured state `m` leaves the box around the last
+    ///   state forwarded for it;
+    /// - fill-in (event-triggered, `network.fill_in`): its `previous` measurement had already
+    ///   left that box, so it should have reported on it, and no report came in the sensing
+    ///   period since (lost, or held by the network). Its followers would otherwise guard a box
+    ///   it has left until its next report gets through; with the fill-in they are at most one
+    ///   sensing period late. On a perfect network this never fires in lockstep (every report
+    ///   of an instant is in before the next), and in realtime only for a report more than a
+    ///   sensing period late.
+    fn report_from_localization(
+        &mut self,
+        m: &Measurement,
+        previous: Option<(Tick, State)>,
+    ) -> Vec<Message> {
+        if !self.queue.contains(m.vehicle) {
             return Vec::new();
         }
-        let now = State::new(m.x, m.v);
-        let due = self
-            .last_report
-            .get(&m.vehicle)
-            .is_none_or(|r| left_box(State::new(r.x, r.v), now, self.s));
+        let last = self.last_report.get(&m.vehicle);
+        let outside = |s: State| last.is_none_or(|r| left_box(State::new(r.x, r.v), s, self.s));
+        let due = if self.lost.contains(&m.vehicle) {
+            outside(State::new(m.x, m.v))
+        } else if self.fill_in {
+            // Never reported at all (its first report was lost): due as well.
+            previous.is_some_and(|(tick, s)| last.is_none_or(|r| r.tick < tick) && outside(s))
+        } else {
+            false
+        };
         if !due {
             return Vec::new();
+        }
+        if !self.lost.contains(&m.vehicle) {
+            self.counters.filled_in += 1;
         }
         self.route(
             &StateReport {
                 vehicle: m.vehicle,
                 tick: m.tick,
+                seq: 0,
                 t: m.t,
                 x: m.x,
                 v: m.v,
@@ -580,8 +620,20 @@ impl Coordinator {
     /// followers count updates by the instant they are sent at).
     fn take_report(&mut self, r: &StateReport, at: Tick) -> Result<Vec<Message>, Rejection> {
         self.anchors.insert(r.vehicle, State::new(r.x, r.v));
+        if r.seq > 0 {
+            let last = self.report_seq.insert(r.vehicle, r.seq).unwrap_or(0);
+            self.counters.missed_reports += r.seq.saturating_sub(last + 1) as u64;
+        }
         if !self.queue.contains(r.vehicle) {
             return Err(Rejection::NotInQueue(r.vehicle));
+        }
+        if self
+            .last_report
+            .get(&r.vehicle)
+            .is_some_and(|l| l.tick > r.tick)
+        {
+            self.counters.superseded += 1;
+            return Ok(Vec::new());
         }
         self.reports.push((r.tick, r.vehicle));
         Ok(self.route(r, at))
@@ -610,17 +662,32 @@ impl Coordinator {
             if self.lost.contains(&to) {
                 continue;
             }
-            out.push(Message::NeighbourUpdate(NeighbourUpdate {
-                to,
-                about: r.vehicle,
-                neighbour,
-                tick: at,
-                t: r.t,
-                x: r.x,
-                v: r.v,
-            }));
+            out.push(self.update(to, neighbour, r, at));
         }
         out
+    }
+
+    /// The update telling `to` the state of `r.vehicle`, its `neighbour`, numbered in the
+    /// stream of updates about that vehicle to that follower.
+    fn update(
+        &mut self,
+        to: VehicleId,
+        neighbour: Neighbour,
+        r: &StateReport,
+        at: Tick,
+    ) -> Message {
+        let seq = self.update_seq.entry((to, r.vehicle)).or_default();
+        *seq += 1;
+        Message::NeighbourUpdate(NeighbourUpdate {
+            to,
+            about: r.vehicle,
+            neighbour,
+            tick: at,
+            seq: *seq,
+            t: r.t,
+            x: r.x,
+            v: r.v,
+        })
     }
 }
 
@@ -701,6 +768,7 @@ mod tests {
         Message::StateReport(StateReport {
             vehicle,
             tick,
+            seq: 0,
             t: 0.0,
             x: 1.0,
             v: 0.5,
@@ -814,6 +882,66 @@ mod tests {
         assert!(neighbour_updates(&c.handle(&at(1.1), None).unwrap()).is_empty());
         let out = c.handle(&at(1.3), None).unwrap();
         assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
+    }
+
+    #[test]
+    fn a_report_that_did_not_come_is_filled_in_from_localization() {
+        let at = |tick: Tick, x: f64| {
+            Message::Measurement(Measurement {
+                vehicle: 4,
+                road: Road::Merge,
+                tick,
+                t: tick as f64 / 60.0,
+                x,
+                v: 0.5,
+                departed: false,
+                stamp_us: 0,
+            })
+        };
+        let reported = |tick: Tick, x: f64| {
+            Message::StateReport(StateReport {
+                vehicle: 4,
+                tick,
+                seq: 0,
+                t: tick as f64 / 60.0,
+                x,
+                v: 0.5,
+            })
+        };
+        let mut c = lab();
+        c.handle(&reported(10, 1.0), None).unwrap();
+        // Measured outside the box of its report: it has a sensing period to report on it.
+        assert!(neighbour_updates(&c.handle(&at(20, 1.3), None).unwrap()).is_empty());
+        // Its report came in time: nothing to fill in.
+        c.handle(&reported(20, 1.3), None).unwrap();
+        assert!(neighbour_updates(&c.handle(&at(22, 1.35), None).unwrap()).is_empty());
+        // Outside again, and no report came: the next measurement fills it in.
+        assert!(neighbour_updates(&c.handle(&at(24, 1.6), None).unwrap()).is_empty());
+        let out = c.handle(&at(26, 1.65), None).unwrap();
+        assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
+        assert_eq!(c.figures().counters.filled_in, 1);
+        // The late report, older than what was forwarded, is not forwarded.
+        assert!(c.handle(&reported(24, 1.6), None).unwrap().is_empty());
+        assert_eq!(c.figures().counters.superseded, 1);
+
+        // Without `network.fill_in`, followers wait for the vehicle's own next report.
+        let mut m = model();
+        m.network.fill_in = false;
+        let roads = [(4, Road::Merge), (5, Road::Main)];
+        let mut c = Coordinator::new(
+            roads.into_iter().collect(),
+            1,
+            Clock::Realtime,
+            Mode::Event,
+            &m,
+        );
+        c.handle(&meas(4, Road::Merge, 1, false), None).unwrap();
+        c.handle(&meas(5, Road::Main, 2, false), None).unwrap();
+        c.handle(&reported(10, 1.0), None).unwrap();
+        for (tick, x) in [(20, 1.3), (22, 1.35), (24, 1.6), (26, 1.65)] {
+            assert!(neighbour_updates(&c.handle(&at(tick, x), None).unwrap()).is_empty());
+        }
+        assert_eq!(c.figures().counters.filled_in, 0);
     }
 
     #[test]
@@ -996,6 +1124,8 @@ mod tests {
     fn event_triggered_only_vehicles_with_something_to_decide_get_go() {
         use Road::Main;
         let mut c = lockstep(&[(1, Main), (2, Main)]);
+        // Vehicle 1 below skips a report it owes (to show who goes): no fill-in for it here.
+        c.fill_in = false;
         // Tick 0: both arrive (index updates: both go, in order) and report at x = 1 m.
         feed(
             &mut c,

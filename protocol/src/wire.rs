@@ -11,7 +11,7 @@ use crate::timebase::Tick;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 
 /// The plant's measurement of one vehicle (x~ = x + w).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -46,6 +46,8 @@ pub struct Command {
 pub struct StateReport {
     pub vehicle: VehicleId,
     pub tick: Tick,
+    /// The vehicle's report count, from 1: a gap tells the coordinator that reports were lost.
+    pub seq: u32,
     pub t: f64,
     pub x: f64,
     pub v: f64,
@@ -61,6 +63,9 @@ pub struct NeighbourUpdate {
     /// Which of the follower's neighbours `about` is.
     pub neighbour: Neighbour,
     pub tick: Tick,
+    /// The count of updates about `about` sent to `to`, from 1: a gap tells the follower that
+    /// updates were lost on the way (it then re-solves on the new one).
+    pub seq: u32,
     pub t: f64,
     pub x: f64,
     pub v: f64,
@@ -258,6 +263,7 @@ mod tests {
             Message::StateReport(StateReport {
                 vehicle: 3,
                 tick: 120,
+                seq: 9,
                 t: 2.0,
                 x: 1.25,
                 v: 0.5,
@@ -267,6 +273,7 @@ mod tests {
                 about: 3,
                 neighbour: Neighbour::Merge,
                 tick: 120,
+                seq: 4,
                 t: 2.0,
                 x: 1.25,
                 v: 0.5,
@@ -304,7 +311,7 @@ mod tests {
         }));
         // version u16, kind u32 = 1, vehicle u32, tick u64, u f64, stamp u64.
         assert_eq!(bytes.len(), 2 + 4 + 4 + 8 + 8 + 8);
-        assert_eq!(&bytes[0..2], &1u16.to_le_bytes());
+        assert_eq!(&bytes[0..2], &PROTOCOL_VERSION.to_le_bytes());
         assert_eq!(&bytes[2..6], &1u32.to_le_bytes());
         assert_eq!(&bytes[6..10], &3u32.to_le_bytes());
         assert_eq!(&bytes[10..18], &120u64.to_le_bytes());
@@ -314,6 +321,12 @@ mod tests {
         // departed u8, stamp u64.
         assert_eq!(m.len(), 6 + 4 + 4 + 8 + 24 + 1 + 8);
         assert_eq!(&m[10..14], &1u32.to_le_bytes());
+        // StateReport: vehicle u32, tick u64, seq u32, t, x, v f64 (46 bytes); NeighbourUpdate:
+        // to, about, neighbour u32, tick u64, seq u32, t, x, v f64 (54 bytes).
+        let (report, update) = (encode(&samples()[2]), encode(&samples()[3]));
+        assert_eq!((report.len(), update.len()), (46, 54));
+        assert_eq!(&report[18..22], &9u32.to_le_bytes());
+        assert_eq!(&update[26..30], &4u32.to_le_bytes());
     }
 
     #[test]
@@ -416,32 +429,41 @@ mod tests {
                     })
                 }
             ),
-            (any::<u32>(), any::<u64>(), finite(), finite(), finite()).prop_map(
-                |(vehicle, tick, t, x, v)| {
+            (
+                any::<u32>(),
+                any::<u64>(),
+                any::<u32>(),
+                finite(),
+                finite(),
+                finite()
+            )
+                .prop_map(|(vehicle, tick, seq, t, x, v)| {
                     Message::StateReport(StateReport {
                         vehicle,
                         tick,
+                        seq,
                         t,
                         x,
                         v,
                     })
-                }
-            ),
+                }),
             (
                 any::<u32>(),
                 any::<u32>(),
                 neighbour,
                 any::<u64>(),
+                any::<u32>(),
                 finite(),
                 finite(),
                 finite()
             )
-                .prop_map(|(to, about, neighbour, tick, t, x, v)| {
+                .prop_map(|(to, about, neighbour, tick, seq, t, x, v)| {
                     Message::NeighbourUpdate(NeighbourUpdate {
                         to,
                         about,
                         neighbour,
                         tick,
+                        seq,
                         t,
                         x,
                         v,
@@ -530,7 +552,7 @@ mod tests {
             m in any_message(),
             cut in 1usize..40,
             extra in 1usize..5,
-            version in 2u16..,
+            version in any::<u16>().prop_filter("another version", |v| *v != PROTOCOL_VERSION),
             kind in KINDS..,
         ) {
             let bytes = encode(&m);

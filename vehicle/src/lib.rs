@@ -69,6 +69,18 @@ pub struct VehicleCounters {
     /// coordinator breaks the protocol.
     #[serde(default)]
     pub missed_events: u64,
+    /// Neighbour updates the network lost on the way here, as the gaps in their sequence
+    /// numbers show (each gap makes the next update an event, whatever the cascade rule).
+    #[serde(default)]
+    pub missed_updates: u64,
+    /// Relations taken from a neighbour update because the index update that set them was lost
+    /// or late (see `Vehicle::adopt_relation`).
+    #[serde(default)]
+    pub relations_adopted: u64,
+    /// Decisions taken knowing a neighbour but not its state (its update late or lost): the
+    /// vehicle brakes instead of solving a QP blind to it.
+    #[serde(default)]
+    pub unheard_neighbour: u64,
 }
 
 /// What a vehicle measured, handed over at the end of the run.
@@ -146,6 +158,8 @@ pub struct Vehicle {
     clock: Tick,
     leader: Option<(VehicleId, State)>,
     merge: Option<(VehicleId, State)>,
+    /// The sequence number of the latest update taken about each vehicle.
+    update_seq: BTreeMap<VehicleId, u32>,
     /// The boxes the current QP guards for the leader and the merge neighbour (`None`: that
     /// neighbour was not guarded at the last solve).
     leader_guard: Option<StateBox>,
@@ -201,6 +215,7 @@ impl Vehicle {
             clock: 0,
             leader: None,
             merge: None,
+            update_seq: BTreeMap::new(),
             leader_guard: None,
             merge_guard: None,
             last_infeasible: false,
@@ -317,7 +332,8 @@ impl Vehicle {
                 self.note_pending(m.tick);
             }
             Message::NeighbourUpdate(n) => {
-                self.on_neighbour(n)?;
+                let missed = self.note_update_seq(n);
+                self.on_neighbour(n, missed)?;
                 // A decision is stamped with the instant of the own measurement it uses: the
                 // neighbour's report may come from another plant whose clock runs ahead, and a
                 // command stamped with that plant's tick would be refused by this one's.
@@ -404,7 +420,23 @@ impl Vehicle {
         }
     }
 
-    fn on_neighbour(&mut self, n: &NeighbourUpdate) -> Result<(), Rejection> {
+    /// Counts the updates about `n.about` lost before `n` (sequence 0: not numbered, as from a
+    /// bridge that does not number them); true if any was.
+    fn note_update_seq(&mut self, n: &NeighbourUpdate) -> bool {
+        if n.seq == 0 {
+            return false;
+        }
+        let last = self.update_seq.insert(n.about, n.seq).unwrap_or(0);
+        let missed = n.seq.saturating_sub(last + 1) as u64;
+        self.counters.missed_updates += missed;
+        missed > 0
+    }
+
+    /// A neighbour's new state. `missed`: updates about it were lost before this one, so the
+    /// current QP may guard a box that neighbour has long left: re-solve, whatever the cascade
+    /// rule says.
+    fn on_neighbour(&mut self, n: &NeighbourUpdate, missed: bool) -> Result<(), Rejection> {
+        self.adopt_relation(n);
         let place = self.place.ok_or(Rejection::NotANeighbour(n.about))?;
         let state = State::new(n.x, n.v);
         // Past the merging point nothing is controlled: a neighbour's news changes nothing
@@ -417,7 +449,7 @@ impl Vehicle {
         let needed = |guard: &Option<StateBox>, m: &Model, departed: bool| match m.cascade {
             Cascade::Paper => true,
             Cascade::Guarded => {
-                !departed && (held || guard.is_none_or(|g| m.needs_resolve(&g, state)))
+                !departed && (held || missed || guard.is_none_or(|g| m.needs_resolve(&g, state)))
             }
         };
         match n.neighbour {
@@ -432,6 +464,39 @@ impl Vehicle {
             _ => return Err(Rejection::NotANeighbour(n.about)),
         }
         Ok(())
+    }
+
+    /// The coordinator addresses updates by its queue table. An update naming a neighbour this
+    /// vehicle does not know, sent after the latest index update it took, means that the index
+    /// update telling it so was lost (or is late): it takes the relation from the update (a
+    /// relation change, so it re-solves) rather than ignore a vehicle it must guard. It never
+    /// forgets a neighbour this way: a lost update that removed one only leaves it guarding a
+    /// vehicle it no longer needs to.
+    fn adopt_relation(&mut self, n: &NeighbourUpdate) {
+        let newer = self.last_index_tick.is_none_or(|t| n.tick > t);
+        if !newer || self.leaving || self.finished {
+            return;
+        }
+        let mut place = self.place.unwrap_or(Place {
+            index: 0,
+            leader: None,
+            merge: None,
+        });
+        let slot = match n.neighbour {
+            Neighbour::Leader => &mut place.leader,
+            Neighbour::Merge => &mut place.merge,
+        };
+        if *slot == Some(n.about) {
+            return;
+        }
+        *slot = Some(n.about);
+        match n.neighbour {
+            Neighbour::Leader => (self.leader, self.leader_guard) = (None, None),
+            Neighbour::Merge => (self.merge, self.merge_guard) = (None, None),
+        }
+        self.triggers.relation = true;
+        self.counters.relations_adopted += 1;
+        self.place = Some(place);
     }
 
     fn on_index(&mut self, i: &IndexUpdate) -> Result<(), Rejection> {
@@ -506,6 +571,14 @@ impl Vehicle {
             reports: (self.counters.reports - before.0) as u32,
             commands: (self.counters.commands - before.1) as u32,
         }));
+    }
+
+    /// Its place names a leader or a merge neighbour it has no state of.
+    fn neighbour_unheard(&self) -> bool {
+        self.place.is_some_and(|p| {
+            (p.leader.is_some() && self.leader.is_none())
+                || (p.merge.is_some() && self.merge.is_none())
+        })
     }
 
     fn neighbours(&self) -> Neighbours {
@@ -595,6 +668,23 @@ impl Vehicle {
     }
 
     fn solve(&mut self, tick: Tick, m: Measurement, me: State, out: &mut Vec<Message>) {
+        if self.neighbour_unheard() {
+            // It knows it has this neighbour but not where it is (the update carrying its state
+            // is late or lost): no QP can guard it, so brake until it is heard of, as an
+            // infeasible QP's fallback would. The update, when it comes, is an event.
+            self.leader_guard = None;
+            self.merge_guard = None;
+            self.u = self.model.u_min;
+            self.counters.unheard_neighbour += 1;
+            self.counters.commands += 1;
+            out.push(Message::Command(Command {
+                vehicle: self.id,
+                tick,
+                u: self.u,
+                stamp_us: m.stamp_us,
+            }));
+            return;
+        }
         let reference = self.reference.expect("a measured vehicle has a reference");
         let model = &self.model;
         // What this QP guards for each neighbour, until the next solve.
@@ -658,6 +748,7 @@ impl Vehicle {
         out.push(Message::StateReport(StateReport {
             vehicle: self.id,
             tick,
+            seq: self.counters.reports as u32,
             t: m.t,
             x: m.x,
             v: m.v,
@@ -761,6 +852,7 @@ mod tests {
             about: 1,
             neighbour: Neighbour::Leader,
             tick,
+            seq: 0,
             t: tick as f64 / 60.0,
             x,
             v,
@@ -1015,6 +1107,71 @@ mod tests {
             // The first report of a neighbour always counts (nothing was guarded yet).
             assert_eq!(v.counters.events.leader, solves, "{cascade:?}");
         }
+    }
+
+    fn numbered(message: Message, seq: u32) -> Message {
+        match message {
+            Message::NeighbourUpdate(n) => Message::NeighbourUpdate(NeighbourUpdate { seq, ..n }),
+            other => other,
+        }
+    }
+
+    #[test]
+    fn a_gap_in_the_update_numbers_makes_the_next_update_an_event() {
+        // As in the cascade-free test above, the leader moving on needs no re-solve: unless
+        // updates about it were lost in between (then the QP guarded a box it may have left).
+        for (seq, solves, missed) in [(2, 1, 0), (5, 2, 3)] {
+            let mut v = vehicle(Mode::Event, Clock::Lockstep);
+            feed(
+                &mut v,
+                &[
+                    index(0, 2, Some(1)),
+                    numbered(leader_state(0, 2.0, 0.5), 1),
+                    meas(2, 0, 0.0, 0.5),
+                    go(0, 0, 1, 1),
+                ],
+            );
+            feed(
+                &mut v,
+                &[
+                    numbered(leader_state(2, 2.3, 0.5), seq),
+                    meas(2, 2, 0.01, 0.5),
+                    go(2, 2, 1, 0),
+                ],
+            );
+            assert_eq!(v.counters.qp_solved, solves, "seq {seq}");
+            assert_eq!(v.counters.missed_updates, missed, "seq {seq}");
+        }
+    }
+
+    #[test]
+    fn an_update_about_an_unknown_neighbour_after_a_lost_index_update_sets_the_relation() {
+        let mut v = vehicle(Mode::Event, Clock::Lockstep);
+        feed(
+            &mut v,
+            &[index(0, 2, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
+        );
+        assert_eq!(v.counters.qp_solved, 1);
+        // The index update of tick 2 naming leader 1 was lost; its state update came.
+        let out = feed(
+            &mut v,
+            &[
+                leader_state(2, 2.0, 0.5),
+                meas(2, 2, 0.01, 0.5),
+                go(2, 2, 1, 0),
+            ],
+        );
+        assert_eq!(v.counters.relations_adopted, 1);
+        assert_eq!(v.counters.qp_solved, 2, "{:?}", kinds(&out));
+        assert_eq!(v.leader.map(|(id, _)| id), Some(1));
+        // An update older than the latest index update taken changes no relation.
+        let mut w = vehicle(Mode::Event, Clock::Lockstep);
+        feed(
+            &mut w,
+            &[index(4, 2, None), meas(2, 4, 0.0, 0.5), go(4, 4, 0, 1)],
+        );
+        assert!(w.handle(&leader_state(2, 2.0, 0.5), None).is_err());
+        assert_eq!(w.counters.relations_adopted, 0);
     }
 
     #[test]

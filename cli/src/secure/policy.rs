@@ -501,6 +501,7 @@ mod tests {
             Message::StateReport(StateReport {
                 vehicle: v,
                 tick: 1,
+                seq: 1,
                 t: 0.0,
                 x: 0.0,
                 v: 0.0,
@@ -510,6 +511,7 @@ mod tests {
                 about: 1,
                 neighbour: Neighbour::Leader,
                 tick: 1,
+                seq: 1,
                 t: 0.0,
                 x: 0.0,
                 v: 0.0,
