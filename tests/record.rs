@@ -685,10 +685,19 @@ fn reports_and_figures_follow_their_json_schemas() {
         .arg(scenario_path("lab-2-robots.toml"))
         .args(["--no-record", "--mode", "time", "--out"])
         .arg(&out)
+        .args([
+            "--set",
+            "network.loss=0.1",
+            "--set",
+            "network.channels.command.delay_s=0.05",
+            "--set",
+            "network.partitions=[{vehicles=[2],from_s=1,to_s=3}]",
+        ])
         .output()
         .unwrap();
     assert!(sim.status.success());
     let r = report(&out);
+    assert_eq!(r["network"]["partitions"].as_array().unwrap().len(), 1);
     assert_eq!(violations(&report_schema, &r), Vec::<String>::new());
 }
 

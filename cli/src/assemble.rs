@@ -145,7 +145,15 @@ pub fn from_roles(
             let min = |f: &dyn Fn(&crate::truth::MarginWindow) -> Option<f64>| {
                 windows.iter().filter_map(|w| f(w)).reduce(f64::min)
             };
+            let cut = |(tick, v): &&(u64, VehicleId)| {
+                let t = model.timebase.time(*tick);
+                p.vehicles.contains(v) && t >= p.from_s && t <= p.to_s + 1e-9
+            };
+            let fill_ins: Vec<&(u64, VehicleId)> =
+                coordinator.fill_ins.iter().filter(cut).collect();
             PartitionFigures {
+                detected_s: fill_ins.first().map(|(tick, _)| model.timebase.time(*tick)),
+                filled_in: fill_ins.len() as u64,
                 vehicles: p.vehicles.clone(),
                 from_s: p.from_s,
                 to_s: p.to_s,

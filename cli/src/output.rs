@@ -364,12 +364,16 @@ pub fn run_summary(r: &Report) -> String {
         for p in &n.partitions {
             let _ = writeln!(
                 s,
-                "- partition of vehicles {:?} from {:.2} s to {:.2} s ({}): {} messages cut; their min true b1 / b2 {} / {} m, everyone else's min {} m",
+                "- partition of vehicles {:?} from {:.2} s to {:.2} s ({}): {} messages cut; {}; their min true b1 / b2 {} / {} m, everyone else's min {} m",
                 p.vehicles,
                 p.from_s,
                 p.to_s,
                 p.channels.join(", "),
                 p.dropped,
+                p.detected_s.map_or("no report was due".to_string(), |t| format!(
+                    "a missing report first noticed at {t:.2} s, {} filled in from localization",
+                    p.filled_in
+                )),
                 m(p.min_b_rear),
                 m(p.min_b_merge),
                 m(p.min_b_others)

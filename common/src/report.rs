@@ -92,6 +92,11 @@ pub struct PartitionFigures {
     pub channels: Vec<String>,
     /// Messages it cut.
     pub dropped: u64,
+    /// When the coordinator first noticed a report of a cut-off vehicle missing (and filled it
+    /// in from localization), s; none if no report was due during the cut.
+    pub detected_s: Option<f64>,
+    /// Reports the coordinator filled in for the cut-off vehicles during the cut.
+    pub filled_in: u64,
     /// The smallest true margins of the cut-off vehicles over [from_s, to_s], m.
     pub min_b_rear: Option<f64>,
     pub min_b_merge: Option<f64>,

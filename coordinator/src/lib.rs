@@ -55,6 +55,9 @@ pub struct CoordinatorCounters {
     /// [`Coordinator::report_from_localization`]).
     #[serde(default)]
     pub filled_in: u64,
+    /// (tick, vehicle) of each of them: when the coordinator noticed a missing report.
+    #[serde(default)]
+    pub fill_ins: Vec<(Tick, VehicleId)>,
     /// Reports that came after a newer state of their vehicle had been forwarded (delayed ones,
     /// overtaken by a fill-in): not forwarded.
     #[serde(default)]
@@ -601,6 +604,7 @@ impl Coordinator {
         }
         if !self.lost.contains(&m.vehicle) {
             self.counters.filled_in += 1;
+            self.counters.fill_ins.push((m.tick, m.vehicle));
         }
         self.route(
             &StateReport {
