@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use support::{
     comparable, endpoint, free_port, leftovers, load, mergebed_bin, report, scenario_path,
-    sim_report, temp_dir, text, wait,
+    sim_report, temp_dir, test_router, text, wait,
 };
 
 /// Runs `ip ARGS`; the error names the command and what it printed.
@@ -451,20 +451,6 @@ async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly(
     assert!(TwoHosts::settle(&net.b, &[], Duration::from_secs(10)).is_empty());
 }
 
-/// A Zenoh router of the test's own on `port`.
-async fn test_router(port: u16) -> zenoh::Session {
-    let mut config = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", r#""router""#.to_string()),
-        ("listen/endpoints", format!(r#"["{}"]"#, endpoint(port))),
-        ("scouting/multicast/enabled", "false".to_string()),
-        ("scouting/gossip/enabled", "false".to_string()),
-    ] {
-        config.insert_json5(key, &value).unwrap();
-    }
-    zenoh::open(config).await.unwrap()
-}
-
 /// Sends `payload` to host `name`'s request key; its reply.
 async fn ask(session: &zenoh::Session, name: &str, payload: Vec<u8>) -> HostReply {
     let replies = session
@@ -513,20 +499,16 @@ fn children_of(pid: u32) -> Vec<String> {
         .collect()
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
-    let port = free_port();
-    let session = test_router(port).await;
-    let dir = temp_dir("hosts-refuse");
-    let name = format!("refuse-{}", std::process::id());
-    let needle = dir.display().to_string();
+/// An agent named `name` on loopback (joining the router on `port`, working in `dir/work`),
+/// once it says it is ready, with its log.
+fn start_agent(port: u16, dir: &Path, name: &str) -> (Child, Lines) {
     let mut agent = Command::new(mergebed_bin())
         .args([
             "host",
             "--connect",
             &endpoint(port),
             "--name",
-            &name,
+            name,
             "--work",
         ])
         .arg(dir.join("work"))
@@ -536,6 +518,17 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
         .unwrap();
     let log = Lines::of(&mut agent);
     log.wait_for(&format!("host {name}: ready"), Duration::from_secs(30));
+    (agent, log)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
+    let port = free_port();
+    let session = test_router(port).await;
+    let dir = temp_dir("hosts-refuse");
+    let name = format!("refuse-{}", std::process::id());
+    let needle = dir.display().to_string();
+    let (agent, log) = start_agent(port, &dir, &name);
     let agent_pid = agent.id();
 
     // Malformed: not JSON, an unknown role, a field that is no part of a request, a vehicle
@@ -865,22 +858,7 @@ async fn a_launcher_killed_by_sigkill_has_its_hosts_stop_their_processes() {
     let dir = temp_dir("hosts-sigkill");
     let name = format!("orphan-{}", std::process::id());
     let needle = dir.display().to_string();
-    let mut agent = Command::new(mergebed_bin())
-        .args([
-            "host",
-            "--connect",
-            &endpoint(port),
-            "--name",
-            &name,
-            "--work",
-        ])
-        .arg(dir.join("work"))
-        .stdin(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let log = Lines::of(&mut agent);
-    log.wait_for(&format!("host {name}: ready"), Duration::from_secs(30));
+    let (agent, log) = start_agent(port, &dir, &name);
     let mut run = Command::new(mergebed_bin())
         .args(["run"])
         .arg(scenario_path("lab-5-robots.toml"))

@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use support::{
     comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, start_run,
-    temp_dir, wait,
+    temp_dir, test_router, wait,
 };
 
 #[test]
@@ -58,16 +58,7 @@ fn vehicles_hosted_three_per_process_decide_as_one_per_process() {
 async fn a_killed_multi_vehicle_process_loses_all_its_vehicles() {
     use mergebed_protocol::wire::Message;
     let port = free_port();
-    let mut config = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", r#""router""#.to_string()),
-        ("listen/endpoints", format!(r#"["{}"]"#, endpoint(port))),
-        ("scouting/multicast/enabled", "false".to_string()),
-        ("scouting/gossip/enabled", "false".to_string()),
-    ] {
-        config.insert_json5(key, &value).unwrap();
-    }
-    let session = zenoh::open(config).await.unwrap();
+    let session = test_router(port).await;
     // Two vehicles per process: {1, 2}, {3, 4}, {5}. Vehicles 3 (entered at 3 s) and 4 (at
     // 4.6 s) are both in the zone at t = 5 s: kill their process then.
     let seen: Arc<Mutex<bool>> = Arc::default();

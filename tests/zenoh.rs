@@ -10,22 +10,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use support::{
     comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, sim_report,
-    start_run, temp_dir, wait,
+    start_run, temp_dir, test_router, wait,
 };
-
-/// A Zenoh router of the test's own on `port` (scouting off), for runs to `--connect` to.
-async fn test_router(port: u16) -> zenoh::Session {
-    let mut config = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", r#""router""#.to_string()),
-        ("listen/endpoints", format!(r#"["{}"]"#, endpoint(port))),
-        ("scouting/multicast/enabled", "false".to_string()),
-        ("scouting/gossip/enabled", "false".to_string()),
-    ] {
-        config.insert_json5(key, &value).unwrap();
-    }
-    zenoh::open(config).await.unwrap()
-}
 
 /// The lab scenario in realtime at `speed`, joined to the network by `--listen` or `--connect`.
 fn start_realtime(dir: &Path, speed: u32, join: &str, endpoint: &str) -> Child {

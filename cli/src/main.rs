@@ -599,38 +599,34 @@ fn collect_cmd(
             net, run_id, &scenario, &figures, &wait,
         ))
         .map_err(Fail)?;
-    for w in &g.warnings {
-        eprintln!("{w}");
-    }
-    output::write_run(&out, &g.data)?;
-    println!(
-        "run {}: {} mode, {} clock, collected over Zenoh into {}",
-        g.run.run_id,
-        g.run.mode.name(),
-        g.run.clock.name(),
-        figures.display()
-    );
-    println!("{}", output::run_summary(&g.data.report));
-    println!("run folder: {}", out.display());
-    Ok(())
+    write_gathered(
+        &out,
+        &g,
+        &format!("collected over Zenoh into {}", figures.display()),
+    )
 }
 
 fn report_cmd(figures: &Path, path: &Path, args: &ScenarioArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
     let g = mergebed::collect::from_figures(figures, &scenario).map_err(Fail)?;
-    for w in &g.warnings {
-        eprintln!("{w}");
-    }
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-report-{}", scenario.name, g.run.run_id))
     });
-    output::write_run(&out, &g.data)?;
+    write_gathered(&out, &g, &format!("assembled from {}", figures.display()))
+}
+
+/// Writes the run folder of a run gathered from its processes' figures (`collect`, `report`):
+/// its warnings, the folder, the summary; `how` says where the figures came from.
+fn write_gathered(out: &Path, g: &mergebed::collect::Gathered, how: &str) -> Result<(), Fail> {
+    for w in &g.warnings {
+        eprintln!("{w}");
+    }
+    output::write_run(out, &g.data)?;
     println!(
-        "run {}: {} mode, {} clock, assembled from {}",
+        "run {}: {} mode, {} clock, {how}",
         g.run.run_id,
         g.run.mode.name(),
         g.run.clock.name(),
-        figures.display()
     );
     println!("{}", output::run_summary(&g.data.report));
     println!("run folder: {}", out.display());

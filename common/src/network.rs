@@ -61,6 +61,10 @@ pub const FAULTABLE: [Channel; 5] = [
     Channel::Index,
 ];
 
+/// The V2I channels: what `network.loss`, `delay_s` and `jitter_s` apply to, and what a
+/// partition cuts unless it names its channels (a vehicle keeps its localization and its drive).
+pub const V2I: [Channel; 3] = [Channel::State, Channel::Neighbour, Channel::Index];
+
 fn slot(channel: Channel) -> Option<usize> {
     FAULTABLE.iter().position(|c| *c == channel)
 }
@@ -82,10 +86,7 @@ impl NetworkModel {
         let ticks = |secs: f64| (secs / tb.dt).round() as u64;
         let mut channels = [ChannelFaults::default(); 5];
         for (i, channel) in FAULTABLE.iter().enumerate() {
-            let v2i = matches!(
-                channel,
-                Channel::State | Channel::Neighbour | Channel::Index
-            );
+            let v2i = V2I.contains(channel);
             let own = n.channels.get(*channel);
             let pick =
                 |own: Option<f64>, shared: f64| own.unwrap_or(if v2i { shared } else { 0.0 });
@@ -225,11 +226,10 @@ pub struct Edge {
     applies: Vec<Channel>,
     /// Messages seen per stream (channel slot, vehicle): the place of the next one.
     seen: BTreeMap<(usize, VehicleId), u64>,
-    /// Due instant of the last message held per stream (order within a stream is kept).
-    last_due: BTreeMap<(usize, VehicleId), Tick>,
     held: BTreeMap<(Tick, u64), ((usize, VehicleId), Message)>,
-    /// Messages held per stream.
-    held_in: BTreeMap<(usize, VehicleId), usize>,
+    /// Per stream with messages held: how many, and the due instant of the last one (a later
+    /// message of the stream is not due before it: order within a stream is kept).
+    held_in: BTreeMap<(usize, VehicleId), (usize, Tick)>,
     held_seq: u64,
     counts: NetworkCounts,
 }
@@ -246,7 +246,6 @@ impl Edge {
             model,
             applies,
             seen: BTreeMap::new(),
-            last_due: BTreeMap::new(),
             held: BTreeMap::new(),
             held_in: BTreeMap::new(),
             held_seq: 0,
@@ -256,6 +255,9 @@ impl Edge {
 
     /// Decides the fate of a message that reached the process; a held one is kept here.
     pub fn admit(&mut self, message: &Message) -> Admit {
+        if self.applies.is_empty() {
+            return Admit::Deliver;
+        }
         let channel = Channel::of(message);
         let (Some(slot), Some((vehicle, tick))) = (slot(channel), subject(message)) else {
             return Admit::Deliver;
@@ -269,7 +271,6 @@ impl Edge {
             *seen += 1;
             *seen - 1
         };
-        let name = channel.name().to_string();
         let cut = self.model.partitions.iter().position(|p| {
             p.channels.contains(&channel)
                 && p.vehicles.contains(&vehicle)
@@ -277,12 +278,12 @@ impl Edge {
         });
         if let Some(p) = cut {
             *self.counts.partitions.entry(p).or_default() += 1;
-            self.counts.channels.entry(name).or_default().dropped += 1;
+            self.count(channel).dropped += 1;
             return Admit::Dropped;
         }
         let f = self.model.channels[slot];
         if f.loss > 0.0 && self.model.draw(slot, vehicle, n, 0) < f.loss {
-            self.counts.channels.entry(name).or_default().dropped += 1;
+            self.count(channel).dropped += 1;
             return Admit::Dropped;
         }
         let jitter = if f.jitter > 0 {
@@ -291,18 +292,16 @@ impl Edge {
             0
         };
         let mut due = tick + f.delay + jitter;
-        let queued = self.held_in.get(&stream).copied().unwrap_or(0) > 0;
-        if queued {
-            due = due.max(self.last_due.get(&stream).copied().unwrap_or(0));
-        }
-        if due <= tick && !queued {
-            return Admit::Deliver;
+        match self.held_in.get(&stream) {
+            Some((_, last)) => due = due.max(*last),
+            None if due <= tick => return Admit::Deliver,
+            None => {}
         }
         if due > tick {
-            self.counts.channels.entry(name).or_default().delayed += 1;
+            self.count(channel).delayed += 1;
         }
-        self.last_due.insert(stream, due);
-        *self.held_in.entry(stream).or_default() += 1;
+        let entry = self.held_in.entry(stream).or_insert((0, due));
+        *entry = (entry.0 + 1, due);
         self.held
             .insert((due, self.held_seq), (stream, message.clone()));
         self.held_seq += 1;
@@ -315,17 +314,22 @@ impl Edge {
         let due = std::mem::replace(&mut self.held, later);
         due.into_values()
             .map(|(stream, m)| {
-                if let Some(n) = self.held_in.get_mut(&stream) {
+                if let Some((n, _)) = self.held_in.get_mut(&stream) {
                     *n -= 1;
+                    if *n == 0 {
+                        self.held_in.remove(&stream);
+                    }
                 }
                 m
             })
             .collect()
     }
 
-    /// Messages held and not yet due.
-    pub fn held(&self) -> usize {
-        self.held.len()
+    fn count(&mut self, channel: Channel) -> &mut FaultCount {
+        self.counts
+            .channels
+            .entry(channel.name().to_string())
+            .or_default()
     }
 
     pub fn counts(&self) -> &NetworkCounts {

@@ -354,7 +354,7 @@ impl PartitionSpec {
     /// The channels it cuts (names checked by validation).
     pub fn channels(&self) -> Vec<Channel> {
         match &self.channels {
-            None => vec![Channel::State, Channel::Neighbour, Channel::Index],
+            None => crate::network::V2I.to_vec(),
             Some(names) => names.iter().filter_map(|n| channel_named(n)).collect(),
         }
     }

@@ -73,6 +73,20 @@ pub fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
+/// A Zenoh router of the test's own on `port` (scouting off), for runs to `--connect` to.
+pub async fn test_router(port: u16) -> zenoh::Session {
+    let mut config = zenoh::Config::default();
+    for (key, value) in [
+        ("mode", r#""router""#.to_string()),
+        ("listen/endpoints", format!(r#"["{}"]"#, endpoint(port))),
+        ("scouting/multicast/enabled", "false".to_string()),
+        ("scouting/gossip/enabled", "false".to_string()),
+    ] {
+        config.insert_json5(key, &value).unwrap();
+    }
+    zenoh::open(config).await.unwrap()
+}
+
 /// `mergebed run SCENARIO --out OUT EXTRA...` (stdout discarded, stderr inherited).
 pub fn start_run(scenario: &Path, out: &Path, extra: &[&str]) -> Child {
     Command::new(mergebed_bin())

@@ -674,15 +674,8 @@ impl Vehicle {
             // infeasible QP's fallback would. The update, when it comes, is an event.
             self.leader_guard = None;
             self.merge_guard = None;
-            self.u = self.model.u_min;
             self.counters.unheard_neighbour += 1;
-            self.counters.commands += 1;
-            out.push(Message::Command(Command {
-                vehicle: self.id,
-                tick,
-                u: self.u,
-                stamp_us: m.stamp_us,
-            }));
+            self.command(tick, self.model.u_min, m.stamp_us, out);
             return;
         }
         let reference = self.reference.expect("a measured vehicle has a reference");
@@ -731,13 +724,18 @@ impl Vehicle {
                 });
             }
         }
-        self.u = decision.u;
+        self.command(tick, decision.u, m.stamp_us, out);
+    }
+
+    /// Holds `u` from now on and tells the plant, answering the measurement stamped `stamp_us`.
+    fn command(&mut self, tick: Tick, u: f64, stamp_us: u64, out: &mut Vec<Message>) {
+        self.u = u;
         self.counters.commands += 1;
         out.push(Message::Command(Command {
             vehicle: self.id,
             tick,
-            u: self.u,
-            stamp_us: m.stamp_us,
+            u,
+            stamp_us,
         }));
     }
 

@@ -20,7 +20,7 @@ use mergebed_protocol::keys::{HostKeys, Keys, Member};
 use mergebed_protocol::{Clock, Mode, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, VecDeque};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Duration;
 use tokio::process::{Child, Command};
@@ -206,8 +206,106 @@ impl Recording {
 }
 
 /// Where a member's recording is, in a recordings folder (as the launcher names them).
-pub fn recording_file(dir: &std::path::Path, member: Member) -> PathBuf {
+pub fn recording_file(dir: &Path, member: Member) -> PathBuf {
     dir.join(format!("{}-{}.mcap", member.role(), member.number()))
+}
+
+/// What every role process of a run is told on its command line, wherever it runs: the launcher
+/// starts its own processes and an agent those of its host from the same arguments.
+pub(crate) struct RoleArgs<'a> {
+    pub run_id: &'a str,
+    pub scenario_file: &'a Path,
+    pub mode: Mode,
+    pub clock: Clock,
+    pub speed: f64,
+    pub plants: u32,
+    pub figures_dir: &'a Path,
+    pub connect: &'a [String],
+    /// The run's certificates folder (`--secure`).
+    pub secure: Option<&'a Path>,
+    pub monitor: bool,
+}
+
+impl RoleArgs<'_> {
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args: Vec<String> = vec![
+            "--run-id".into(),
+            self.run_id.to_string(),
+            "--scenario".into(),
+            self.scenario_file.display().to_string(),
+            "--mode".into(),
+            self.mode.name().into(),
+            "--clock".into(),
+            self.clock.name().into(),
+            "--speed".into(),
+            self.speed.to_string(),
+            "--plants".into(),
+            self.plants.to_string(),
+            "--figures".into(),
+            self.figures_dir.display().to_string(),
+        ];
+        for e in self.connect {
+            args.push("--connect".into());
+            args.push(e.clone());
+        }
+        if let Some(dir) = self.secure {
+            args.push("--secure".into());
+            args.push(dir.display().to_string());
+        }
+        if self.monitor {
+            args.push("--monitor".into());
+        }
+        args
+    }
+}
+
+impl Process {
+    /// Where it records in the recordings folder `dir`: its member's file; a `vehicles` process
+    /// records each vehicle into its own through the {id} path.
+    pub fn recording(&self, dir: &Path) -> PathBuf {
+        match self {
+            Process::Vehicles { .. } => {
+                dir.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID))
+            }
+            other => recording_file(dir, other.members()[0]),
+        }
+    }
+
+    /// The command that starts it: `exe <subcommand> <args> <its own> [--record FILE
+    /// --record-bare]` (recording into `recordings` when given), stdin and stdout closed, and
+    /// told to stop (SIGTERM: it writes what it measured and exits) if its parent dies, even by
+    /// SIGKILL, instead of running on as an orphan.
+    pub(crate) fn start_command(
+        &self,
+        exe: &Path,
+        args: &[String],
+        recordings: Option<&Path>,
+        stderr: Stdio,
+    ) -> Command {
+        let (sub, own) = self.command();
+        let mut cmd = Command::new(exe);
+        cmd.arg(sub).args(args).args(own);
+        if let Some(dir) = recordings {
+            cmd.arg("--record")
+                .arg(self.recording(dir))
+                .arg("--record-bare");
+        }
+        cmd.stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(stderr)
+            .kill_on_drop(true);
+        // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
+        // lock is touched between fork and exec.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        cmd
+    }
 }
 
 impl ProcessExit {
@@ -586,67 +684,24 @@ impl Agent {
         // The text as received: it is what the hash was checked on.
         std::fs::write(&scenario_file, &req.scenario)
             .map_err(|e| format!("{}: {e}", scenario_file.display()))?;
-        let mut common: Vec<String> = vec![
-            "--run-id".into(),
-            req.run_id.clone(),
-            "--scenario".into(),
-            scenario_file.display().to_string(),
-            "--mode".into(),
-            req.mode.name().into(),
-            "--clock".into(),
-            req.clock.name().into(),
-            "--speed".into(),
-            req.speed.to_string(),
-            "--plants".into(),
-            req.plants.to_string(),
-            "--figures".into(),
-            figures_dir.display().to_string(),
-        ];
-        for e in &self.connect {
-            common.push("--connect".into());
-            common.push(e.clone());
+        let common = RoleArgs {
+            run_id: &req.run_id,
+            scenario_file: &scenario_file,
+            mode: req.mode,
+            clock: req.clock,
+            speed: req.speed,
+            plants: req.plants,
+            figures_dir: &figures_dir,
+            connect: &self.connect,
+            secure: None,
+            monitor: req.monitor,
         }
-        if req.monitor {
-            common.push("--monitor".into());
-        }
+        .to_args();
         let recordings = dir.join("recordings");
         let mut running = Vec::new();
         for p in &req.processes {
-            let (sub, extra) = p.command();
-            let record: Vec<String> = if req.record {
-                let file = match p {
-                    Process::Vehicles { .. } => {
-                        recordings.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID))
-                    }
-                    other => recording_file(&recordings, other.members()[0]),
-                };
-                vec![
-                    "--record".into(),
-                    file.display().to_string(),
-                    "--record-bare".into(),
-                ]
-            } else {
-                Vec::new()
-            };
-            let mut cmd = Command::new(&self.exe);
-            cmd.arg(sub)
-                .args(&common)
-                .args(extra)
-                .args(record)
-                .stdin(Stdio::null())
-                .stdout(Stdio::null())
-                .stderr(Stdio::inherit())
-                .kill_on_drop(true);
-            // If the agent dies, its processes are told to stop.
-            // SAFETY: prctl(2) only sets an attribute of the child being started.
-            unsafe {
-                cmd.pre_exec(|| {
-                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
-                        return Err(std::io::Error::last_os_error());
-                    }
-                    Ok(())
-                });
-            }
+            let record = req.record.then_some(recordings.as_path());
+            let mut cmd = p.start_command(&self.exe, &common, record, Stdio::inherit());
             match cmd.spawn() {
                 Ok(child) => running.push(Running {
                     process: p.clone(),

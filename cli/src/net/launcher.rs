@@ -32,7 +32,7 @@ use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::process::{Child, Command};
+use tokio::process::Child;
 
 /// Everything `mergebed run` needs for one mode.
 pub struct Launch {
@@ -500,74 +500,20 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
 
     let exe =
         std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
-    let mut common: Vec<String> = vec![
-        "--run-id".into(),
-        id.clone(),
-        "--scenario".into(),
-        scenario_file.display().to_string(),
-        "--mode".into(),
-        l.mode.name().into(),
-        "--clock".into(),
-        l.clock.name().into(),
-        "--speed".into(),
-        l.speed.to_string(),
-        "--plants".into(),
-        l.plants.to_string(),
-        "--figures".into(),
-        figures_dir.display().to_string(),
-    ];
-    for e in &children_connect {
-        common.push("--connect".into());
-        common.push(e.clone());
+    let common = host::RoleArgs {
+        run_id: &id,
+        scenario_file: &scenario_file,
+        mode: l.mode,
+        clock: l.clock,
+        speed: l.speed,
+        plants: l.plants,
+        figures_dir: &figures_dir,
+        connect: &children_connect,
+        secure: secure.as_ref().map(|s| s.dir()),
+        monitor: live.is_some(),
     }
-    if let Some(s) = &secure {
-        common.push("--secure".into());
-        common.push(s.dir().display().to_string());
-    }
-    if live.is_some() {
-        common.push("--monitor".into());
-    }
-    let recording_of = |m: Member| recordings_dir.join(format!("{}-{}.mcap", m.role(), m.number()));
-    // A process: its subcommand, its own arguments, and where it records (a `vehicles` process
-    // records each vehicle into the file `recording_of` names, through its {id} path).
-    let spawn =
-        |command: &str, extra: Vec<String>, record: Option<PathBuf>| -> Result<Child, String> {
-            let record: Vec<String> = match (&l.record, record) {
-                (Some(_), Some(file)) => vec![
-                    "--record".into(),
-                    file.display().to_string(),
-                    "--record-bare".into(),
-                ],
-                _ => Vec::new(),
-            };
-            let mut cmd = Command::new(&exe);
-            cmd.arg(command)
-                .args(&common)
-                .args(extra)
-                .args(record)
-                .stdin(Stdio::null())
-                .stdout(Stdio::null())
-                .stderr(if l.quiet {
-                    Stdio::null()
-                } else {
-                    Stdio::inherit()
-                })
-                .kill_on_drop(true);
-            // If the launcher itself dies (even by SIGKILL), its children are told to stop (SIGTERM:
-            // they write what they measured and exit) instead of running on as orphans.
-            // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
-            // lock is touched between fork and exec.
-            unsafe {
-                cmd.pre_exec(|| {
-                    if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
-                        return Err(std::io::Error::last_os_error());
-                    }
-                    Ok(())
-                });
-            }
-            cmd.spawn()
-                .map_err(|e| format!("cannot start the {command} process: {e}"))
-        };
+    .to_args();
+    let recording_of = |m: Member| host::recording_file(&recordings_dir, m);
     // Where each process runs; the hosts are asked first, so that a refusal stops the run
     // before anything starts here.
     let placed = placement(l, &vehicles)?;
@@ -641,14 +587,17 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         if *site != Site::Local {
             continue;
         }
-        let (command, extra) = p.command();
-        let record = match p {
-            Process::Vehicles { .. } => {
-                recordings_dir.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID))
-            }
-            other => recording_of(other.members()[0]),
+        let stderr = if l.quiet {
+            Stdio::null()
+        } else {
+            Stdio::inherit()
         };
-        children.push((p.name(), spawn(command, extra, Some(record))?));
+        let record = l.record.as_ref().map(|_| recordings_dir.as_path());
+        let child = p
+            .start_command(&exe, &common, record, stderr)
+            .spawn()
+            .map_err(|e| format!("cannot start the {} process: {e}", p.name()))?;
+        children.push((p.name(), child));
     }
     let mut members = vec![Member::Coordinator];
     members.extend((0..l.plants).map(Member::Plant));
