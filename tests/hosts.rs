@@ -364,6 +364,22 @@ async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly(
         })
         .await
         .unwrap();
+    // When each vehicle's liveliness token went away, on the wall clock: what the coordinator
+    // (a client of the same router) hears, measured without the run's own clocks, which the
+    // router's stalls would stretch too.
+    let gone: Arc<Mutex<Vec<(String, Instant)>>> = Arc::default();
+    let gone_sink = gone.clone();
+    let _tokens = session
+        .liveliness()
+        .declare_subscriber("mergebed/*/alive/vehicle/*")
+        .callback(move |s| {
+            if s.kind() == zenoh::sample::SampleKind::Delete {
+                let key = s.key_expr().as_str().to_string();
+                gone_sink.lock().unwrap().push((key, Instant::now()));
+            }
+        })
+        .await
+        .unwrap();
     // Mid-run (the lab run takes about 13 s): cut B off for 2 s.
     let t0 = Instant::now();
     while *t_now.lock().unwrap() < 4.0 {
@@ -374,6 +390,7 @@ async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly(
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     ip(&["-n", &net.b, "link", "set", &net.dev_b, "down"]).unwrap();
+    let wall_cut = Instant::now();
     let t_cut = *t_now.lock().unwrap();
     // The cut itself (not a wait for a condition): two leases long.
     tokio::time::sleep(Duration::from_secs(2)).await;
@@ -385,23 +402,35 @@ async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly(
     assert!(status.success(), "the run ends by itself");
     let r = report(&out);
     assert_eq!(r["interrupted"], false);
-    // The vehicles still in the run at the cut were behind it: each is lost once the lease
-    // (1 s) is over and Zenoh has closed the dead link: measured 0.8 to 2.0 s after the cut
-    // (see README, Roles on two machines).
+    // The vehicles still in the run at the cut were behind it. The router hears nothing from
+    // them after the cut, so each lease (1 s, the default `network.lease_s`) runs out at most
+    // 1 s after the cut: that is the bound. The slack is for scheduling on a loaded machine;
+    // measured 0.76 to 1.00 s over 20 runs. Before the TCP linger fix (.cargo/config.toml) some
+    // came at 2.05 s, when the link came back: the router's receive threads were blocked in
+    // close() on the first dead links.
+    const DETECTED_WITHIN_S: f64 = 1.0 + 0.25;
     let faults = r["faults"].as_array().unwrap();
     assert!(!faults.is_empty(), "no fault reported: {}", r["faults"]);
+    let gone = gone.lock().unwrap().clone();
     for f in faults {
         assert_eq!(f["kind"], "vehicle_lost", "{f}");
+        let v = f["vehicle"].as_u64().unwrap();
+        // On the wall clock, as the coordinator's router saw the token go.
+        let token = format!("/alive/vehicle/{v}");
+        let (_, at) = gone
+            .iter()
+            .find(|(key, _)| key.ends_with(&token))
+            .unwrap_or_else(|| panic!("vehicle {v} is reported lost but its token never went"));
+        let wall = at.saturating_duration_since(wall_cut).as_secs_f64();
+        // In the run's time, as the report says.
         let after = f["detected_t"].as_f64().unwrap() - t_cut;
-        eprintln!(
-            "vehicle {} lost {after:.2} s after the cut at t = {t_cut:.2}",
-            f["vehicle"]
-        );
-        assert!(
-            (0.0..=2.5).contains(&after),
-            "vehicle {} detected {after:.2} s after the cut at t = {t_cut:.2}: {f}",
-            f["vehicle"]
-        );
+        eprintln!("vehicle {v} lost {wall:.2} s after the cut (wall clock), {after:.2} s in the run's time at t = {t_cut:.2}");
+        for d in [wall, after] {
+            assert!(
+                (0.0..=DETECTED_WITHIN_S).contains(&d),
+                "vehicle {v} detected {d:.2} s after the cut (wall {wall:.2} s, run {after:.2} s): {f}"
+            );
+        }
     }
     let lost: Vec<u64> = faults
         .iter()

@@ -312,3 +312,16 @@ impl Link {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    /// zenoh's TCP and TLS links read their SO_LINGER at compile time; .cargo/config.toml sets
+    /// it to 0 for the whole build (this crate is compiled with the same environment as
+    /// zenoh's). Built without it, a router blocks its receive threads on a cut link and
+    /// detects the loss of the vehicles behind it one lease late.
+    #[test]
+    fn zenoh_links_are_built_to_close_without_lingering() {
+        assert_eq!(option_env!("TCP_LINGER_TIMEOUT"), Some("0"));
+        assert_eq!(option_env!("TLS_LINGER_TIMEOUT"), Some("0"));
+    }
+}
