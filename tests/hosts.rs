@@ -405,9 +405,9 @@ async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly(
     // The vehicles still in the run at the cut were behind it. The router hears nothing from
     // them after the cut, so each lease (1 s, the default `network.lease_s`) runs out at most
     // 1 s after the cut: that is the bound. The slack is for scheduling on a loaded machine;
-    // measured 0.75 to 1.00 s (30 vehicles, 6 runs). Before the TCP linger fix (.cargo/config.toml) some
-    // came at 2.05 s, when the link came back: the router's receive threads were blocked in
-    // close() on the first dead links.
+    // measured 0.75 to 1.00 s (30 vehicles, 6 runs). Before the TCP linger fix
+    // (.cargo/config.toml) some came at 2.05 s, when the link came back: the router's receive
+    // threads were blocked in close() on the first dead links.
     const DETECTED_WITHIN_S: f64 = 1.0 + 0.25;
     let faults = r["faults"].as_array().unwrap();
     assert!(!faults.is_empty(), "no fault reported: {}", r["faults"]);
