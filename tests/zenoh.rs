@@ -57,6 +57,91 @@ fn lockstep_run_equals_sim_in_both_modes() {
     }
 }
 
+/// `--place coordinator=launcher`: the coordinator as a task of the launcher, on its router
+/// session. The same decisions as `sim` in both modes, a recording that replays with every
+/// member in it, and, interrupted, the coordinator's figures kept like any process's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_coordinator_inside_the_launcher_decides_the_same_and_stops_when_told() {
+    for (mode, flag) in [(Mode::Event, "event"), (Mode::Time, "time")] {
+        let dir = temp_dir(&format!("in-launcher-{flag}"));
+        let child = start_run(
+            &scenario_path("lab-5-robots.toml"),
+            &dir,
+            &[
+                "--mode",
+                flag,
+                "--place",
+                "coordinator=launcher",
+                "--listen",
+                &endpoint(free_port()),
+            ],
+        );
+        let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(120)))
+            .await
+            .unwrap();
+        assert!(status.success(), "{flag}");
+        let got = report(&dir);
+        assert_eq!(
+            comparable(got),
+            comparable(sim_report("lab-5-robots.toml", mode)),
+            "{flag}"
+        );
+        assert!(dir.join("figures/coordinator-0.json").exists());
+        if mode == Mode::Event {
+            let out = Command::new(mergebed_bin())
+                .arg("replay")
+                .arg(dir.join("run.mcap"))
+                .output()
+                .unwrap();
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(out.status.success(), "{stdout}");
+            assert!(stdout.contains("no difference in 7 member(s)"), "{stdout}");
+        }
+    }
+    // Interrupted mid-run: the launcher stops its coordinator task as it stops its children.
+    let port = free_port();
+    let session = test_router(port).await;
+    let (decided, _sub) = first_sample(&session, "mergebed/*/command/**", |_, _| true).await;
+    let dir = temp_dir("in-launcher-int");
+    let needle = dir.display().to_string();
+    let child = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &dir,
+        &[
+            "--clock",
+            "realtime",
+            "--place",
+            "coordinator=launcher",
+            "--connect",
+            &endpoint(port),
+        ],
+    );
+    wait_until(&decided, Duration::from_secs(60), "a first command").await;
+    let pid = child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(60)))
+        .await
+        .unwrap();
+    assert!(!status.success(), "an interrupted run exits non-zero");
+    let r = report(&dir);
+    assert_eq!(r["interrupted"], true);
+    assert!(r["completed"].as_u64().unwrap() < 5);
+    let coordinator: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("figures/coordinator-0.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        coordinator["counts"]["measurement"]["received"].as_u64() > Some(0),
+        "the coordinator's figures hold what it counted: {coordinator}"
+    );
+    assert_nothing_left(&needle);
+    session.close().await.unwrap();
+}
+
 #[test]
 fn split_plants_give_the_same_lockstep_report() {
     let dir = temp_dir("split");

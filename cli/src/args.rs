@@ -167,16 +167,20 @@ pub fn host_name(s: &str) -> Result<String, String> {
             "host name `{s}`: use letters, digits, `-`, `_` and `.` (at most 63)"
         ));
     }
-    if s == LOCAL {
+    if s == LOCAL || s == LAUNCHER {
         return Err(format!(
-            "host name `{LOCAL}` is taken: it means the launcher's machine in --place"
+            "host name `{s}` is taken: in --place, `{LOCAL}` means a process on the launcher's \
+             machine and `{LAUNCHER}` the launcher's own process"
         ));
     }
     Ok(s.to_string())
 }
 
-/// `--place ROLE=local`: on the launcher's machine.
+/// `--place ROLE=local`: a process on the launcher's machine.
 pub const LOCAL: &str = "local";
+
+/// `--place coordinator=launcher`: inside the launcher's own process, on its router session.
+pub const LAUNCHER: &str = "launcher";
 
 /// What `--place` puts somewhere.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -211,6 +215,13 @@ pub fn place(s: &str) -> Result<(Placed, String), String> {
     };
     let host = if host == LOCAL {
         LOCAL.to_string()
+    } else if host == LAUNCHER {
+        if placed != Placed::Coordinator {
+            return Err(format!(
+                "`{s}`: only the coordinator can run inside the launcher (`coordinator={LAUNCHER}`)"
+            ));
+        }
+        LAUNCHER.to_string()
     } else {
         host_name(host).map_err(|e| format!("`{s}`: {e}"))?
     };

@@ -69,6 +69,8 @@ impl FromStr for Part {
 pub struct Bench {
     pub parts: Vec<Part>,
     pub per_process: u32,
+    /// Every run with `--place coordinator=launcher`.
+    pub coordinator_in_launcher: bool,
     /// Small settings (a check that the bench runs, not a measurement).
     pub quick: bool,
     pub out: PathBuf,
@@ -271,6 +273,11 @@ impl Bench {
                 &speed.to_string(),
             ])
             .args(["--per-process", &self.per_process.to_string()])
+            .args(if self.coordinator_in_launcher {
+                &["--place", "coordinator=launcher"][..]
+            } else {
+                &[]
+            })
             .args(["--timeout", &self.timeout.to_string(), "--no-record"])
             .args(["--listen", &format!("tcp/127.0.0.1:{}", free_port()?)])
             .stdin(Stdio::null())
@@ -340,6 +347,10 @@ pub fn run(b: &Bench) -> Result<Value, String> {
     let mut table = Table::new();
     let mut out = serde_json::Map::new();
     out.insert("per_process".into(), json!(b.per_process));
+    out.insert(
+        "coordinator_in_launcher".into(),
+        json!(b.coordinator_in_launcher),
+    );
     out.insert("quick".into(), json!(b.quick));
     let q = b.quick;
     if b.parts.contains(&Part::Lockstep) {

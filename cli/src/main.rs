@@ -131,9 +131,13 @@ enum Command {
         /// they reach.
         #[arg(long, value_delimiter = ',', value_parser = args::host_name)]
         hosts: Vec<String>,
-        /// Put other processes on a host too, e.g. --place plant=b,coordinator=a,vehicle-3=b
-        /// (ROLE: coordinator, plant, plant-P, vehicle-I; HOST: one of --hosts or `local`).
-        #[arg(long, value_delimiter = ',', value_parser = args::place, requires = "hosts")]
+        /// Put processes somewhere, e.g. --place plant=b,coordinator=a,vehicle-3=b (ROLE:
+        /// coordinator, plant, plant-P, vehicle-I; HOST: one of --hosts, or `local` for a
+        /// process on this machine). `coordinator=launcher` runs the coordinator inside the
+        /// launcher's own process, on its router session: every message to or from it crosses
+        /// one socket instead of two (lockstep runs about twice as fast), but it is no longer a
+        /// process of its own (it cannot be killed or placed apart from the router).
+        #[arg(long, value_delimiter = ',', value_parser = args::place)]
         place: Vec<(args::Placed, String)>,
         /// How long to wait for the --hosts agents, s.
         #[arg(long, default_value = "30", value_parser = args::seconds)]
@@ -298,6 +302,9 @@ enum Command {
         /// Vehicles per process in every run (as `run --per-process`).
         #[arg(long, default_value = "1", value_parser = args::per_process)]
         per_process: u32,
+        /// Run every coordinator inside its launcher (as `run --place coordinator=launcher`).
+        #[arg(long)]
+        coordinator_in_launcher: bool,
         /// Small settings: checks that the bench runs; the figures mean nothing.
         #[arg(long)]
         quick: bool,
@@ -752,6 +759,7 @@ fn main() -> ExitCode {
         Command::Bench {
             only,
             per_process,
+            coordinator_in_launcher,
             quick,
             out,
             timeout,
@@ -764,6 +772,7 @@ fn main() -> ExitCode {
             let b = mergebed::bench::Bench {
                 parts,
                 per_process,
+                coordinator_in_launcher,
                 quick,
                 out: out.unwrap_or_else(mergebed::bench::default_out),
                 timeout,

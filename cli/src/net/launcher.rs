@@ -15,7 +15,7 @@
 
 use super::host::{self, HostReply, HostRequest, Process, ProcessExit, SpawnRequest};
 use super::{open_session, NetArgs};
-use crate::args::{Placed, LOCAL};
+use crate::args::{Placed, LAUNCHER, LOCAL};
 use crate::assemble::{self, RunInfo};
 use crate::figures::{self, ProcessFigures};
 use crate::output::{self, CrossingProgress, RunData};
@@ -76,6 +76,57 @@ const REMOTE_GRACE: Duration = Duration::from_secs(10);
 enum Site {
     Local,
     Host(String),
+    /// The launcher's own process (only the coordinator: `--place coordinator=launcher`).
+    Launcher,
+}
+
+/// The coordinator running as a task of the launcher (`--place coordinator=launcher`).
+struct InLauncher {
+    task: tokio::task::JoinHandle<Result<(), String>>,
+    /// Dropping it stops the coordinator too, so it is kept until then.
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    done: bool,
+}
+
+impl InLauncher {
+    /// Starts it with the command line a coordinator process would get (`argv`).
+    fn start(argv: &[String], session: &zenoh::Session) -> Result<InLauncher, String> {
+        let args = super::roles::coordinator_args(argv)?;
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let stop: super::roles::Stop = Box::pin(async move {
+            let _ = rx.await;
+        });
+        let task = tokio::spawn(super::roles::coordinator_in_launcher(
+            args,
+            session.clone(),
+            stop,
+        ));
+        Ok(InLauncher {
+            task,
+            stop: Some(tx),
+            done: false,
+        })
+    }
+
+    /// Tells it to stop and write its figures, as SIGTERM tells a process.
+    fn interrupt(&mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+    }
+
+    /// Once it has finished: what went wrong, if anything.
+    async fn finished(&mut self) -> Option<Option<String>> {
+        if self.done || !self.task.is_finished() {
+            return None;
+        }
+        self.done = true;
+        Some(match (&mut self.task).await {
+            Ok(Ok(())) => None,
+            Ok(Err(e)) => Some(format!("coordinator ({e})")),
+            Err(e) => Some(format!("coordinator ({e})")),
+        })
+    }
 }
 
 /// A process on a host, and its exit once reported.
@@ -98,9 +149,9 @@ enum RemoteEvent {
 fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>, String> {
     let mut seen = std::collections::BTreeSet::new();
     for (what, h) in &l.place {
-        if h != LOCAL && !l.hosts.contains(h) {
+        if h != LOCAL && h != LAUNCHER && !l.hosts.contains(h) {
             return Err(format!(
-                "--place: host `{h}` is not one of --hosts ({}), nor `local`",
+                "--place: host `{h}` is not one of --hosts ({}), nor `{LOCAL}`",
                 l.hosts.join(",")
             ));
         }
@@ -133,6 +184,8 @@ fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>,
         l.place.iter().find(|(p, _)| what(p)).map(|(_, h)| {
             if h == LOCAL {
                 Site::Local
+            } else if h == LAUNCHER {
+                Site::Launcher
             } else {
                 Site::Host(h.clone())
             }
@@ -418,8 +471,12 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     {
         return Err(format!("--hosts: host `{h}` is listed twice"));
     }
-    if l.hosts.is_empty() && !l.place.is_empty() {
-        return Err("--place needs --hosts: the machines to place processes on".into());
+    if l.hosts.is_empty() {
+        if let Some((what, h)) = l.place.iter().find(|(_, h)| h != LAUNCHER && h != LOCAL) {
+            return Err(format!(
+                "--place {what:?}={h} needs --hosts: the machines to place processes on"
+            ));
+        }
     }
     let scheduled: Vec<VehicleId> = arrivals::schedule(&l.scenario)
         .iter()
@@ -522,7 +579,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             .iter()
             .filter_map(|(_, s)| match s {
                 Site::Host(h) => Some(h.clone()),
-                Site::Local => None,
+                Site::Local | Site::Launcher => None,
             })
             .collect();
         h.sort();
@@ -581,6 +638,19 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 exit: None,
             }));
         }
+    }
+    // The coordinator inside this process, when placed here: it subscribes before any process
+    // starts, as a coordinator process would be started first.
+    let mut in_launcher: Option<InLauncher> = None;
+    if placed.iter().any(|(_, s)| *s == Site::Launcher) {
+        let record = l.record.as_ref().map(|_| recordings_dir.as_path());
+        let argv = Process::Coordinator
+            .start_command(&exe, &common, record, Stdio::null())
+            .as_std()
+            .get_args()
+            .map(|a| a.to_string_lossy().into_owned())
+            .collect::<Vec<_>>();
+        in_launcher = Some(InLauncher::start(&argv, &session)?);
     }
     let mut children: Vec<(String, Child)> = Vec::new();
     for (p, site) in &placed {
@@ -684,10 +754,17 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             local_done[i] = true;
             coordinator_done |= name == "coordinator";
         }
+        if let Some(c) = &mut in_launcher {
+            if let Some(problem) = c.finished().await {
+                coordinator_done = true;
+                failed.extend(problem);
+            }
+        }
         for r in &remotes {
             coordinator_done |= r.exit.is_some() && r.process == Process::Coordinator;
         }
-        let local_pending = local_done.iter().any(|d| !d);
+        let local_pending =
+            local_done.iter().any(|d| !d) || in_launcher.as_ref().is_some_and(|c| !c.done);
         let remote_pending = remotes.iter().any(|r| r.exit.is_none());
         if !local_pending && !remote_pending {
             break;
@@ -701,6 +778,11 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                         failed.push(format!("{name} (killed after the grace period)"));
                         local_done[i] = true;
                     }
+                }
+                if let Some(c) = in_launcher.as_mut().filter(|c| !c.done) {
+                    c.task.abort();
+                    c.done = true;
+                    failed.push("coordinator (stopped after the grace period)".into());
                 }
                 grace = None;
             }
@@ -770,6 +852,9 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 if !local_done[i] {
                     interrupt(c);
                 }
+            }
+            if let Some(c) = &mut in_launcher {
+                c.interrupt();
             }
             ask_all(
                 pending_hosts(&remotes),

@@ -79,7 +79,15 @@ struct Ctx {
     link: Link,
     rx: mpsc::UnboundedReceiver<Incoming>,
     tx: mpsc::UnboundedSender<Incoming>,
+    /// What ends the role's loop early: the process's SIGINT or SIGTERM by default; for a
+    /// coordinator inside the launcher, the launcher.
+    stop: Option<Stop>,
+    /// Whether the session is this role's to close at the end (not the launcher's).
+    own_session: bool,
 }
+
+/// A future that tells a role to stop, write its figures and leave.
+pub type Stop = std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send>>;
 
 fn load(args: &RoleArgs) -> Result<Scenario, String> {
     let text = std::fs::read_to_string(&args.scenario)
@@ -119,21 +127,28 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
 }
 
 async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, String> {
+    let lease_s = prepared.scenario.network.lease_s;
+    let session = open_session(&args.net, prepared.secure.as_ref(), lease_s).await?;
+    Ok(attach(args, prepared, session, None))
+}
+
+/// A role's view of its run on `session`; with `stop`, the session is someone else's (the
+/// launcher's) and `stop` ends the role.
+fn attach(args: &RoleArgs, prepared: Prepared, session: zenoh::Session, stop: Option<Stop>) -> Ctx {
     let Prepared {
-        scenario,
-        schedule,
-        secure,
+        scenario, schedule, ..
     } = prepared;
-    let session = open_session(&args.net, secure.as_ref(), scenario.network.lease_s).await?;
     let (tx, rx) = mpsc::unbounded_channel();
-    Ok(Ctx {
+    Ctx {
         model: Model::from_scenario(&scenario),
         schedule,
         scenario,
         link: Link::new(session, Keys::new(&args.run_id)),
         rx,
         tx,
-    })
+        own_session: stop.is_none(),
+        stop,
+    }
 }
 
 /// How a role process joins its run.
@@ -246,8 +261,10 @@ where
     let tick_wall = Duration::from_secs_f64(ctx.model.timebase.dt / args.speed);
     let mut next_tick = tokio::time::Instant::now() + tick_wall;
     let mut lateness_ms = Vec::new();
-    let interrupt = super::shutdown_signal();
-    tokio::pin!(interrupt);
+    let mut interrupt = ctx
+        .stop
+        .take()
+        .unwrap_or_else(|| Box::pin(super::shutdown_signal()));
     while !role.is_done() {
         tokio::select! {
             incoming = ctx.rx.recv() => {
@@ -335,7 +352,9 @@ where
         }),
     };
     link.finish(&figures, args.figures.as_deref()).await?;
-    super::close(&link.session).await;
+    if ctx.own_session {
+        super::close(&link.session).await;
+    }
     // A secure process that listened was the run's router: say what it refused.
     let refused = crate::secure::denials::count();
     if refused > 0 {
@@ -421,6 +440,43 @@ pub async fn plant(
 /// `mergebed coordinator`.
 pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
     let ctx = connect(&args, prepare(&args, Member::Coordinator)?).await?;
+    serve_coordinator(args, ctx).await
+}
+
+/// The coordinator inside the launcher's process (`run --place coordinator=launcher`): the same
+/// role and loop as `mergebed coordinator` with the same arguments, on the launcher's session.
+/// That session is the run's router, so every message to or from the coordinator crosses one
+/// socket instead of two (the lockstep barrier's four legs all go through the coordinator).
+/// `stop` ends it as SIGTERM ends the process.
+pub async fn coordinator_in_launcher(
+    args: RoleArgs,
+    session: zenoh::Session,
+    stop: Stop,
+) -> Result<(), String> {
+    let ctx = attach(
+        &args,
+        prepare(&args, Member::Coordinator)?,
+        session,
+        Some(stop),
+    );
+    serve_coordinator(args, ctx).await
+}
+
+/// `mergebed coordinator ARGS` as the launcher would start it, parsed as that process would
+/// parse it (`argv[0]` is the subcommand).
+pub fn coordinator_args(argv: &[String]) -> Result<RoleArgs, String> {
+    #[derive(clap::Parser)]
+    struct CoordinatorCommand {
+        #[command(flatten)]
+        role: RoleArgs,
+    }
+    use clap::Parser;
+    CoordinatorCommand::try_parse_from(argv)
+        .map(|c| c.role)
+        .map_err(|e| format!("the coordinator's arguments: {e}"))
+}
+
+async fn serve_coordinator(args: RoleArgs, ctx: Ctx) -> Result<(), String> {
     let roads = ctx.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
     let coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
     let setup = Setup {
