@@ -265,7 +265,7 @@ mod tests {
     #[test]
     fn hosts_and_places_are_checked_where_they_are_parsed() {
         assert_eq!(host_name("lab-b.1"), Ok("lab-b.1".into()));
-        for bad in ["", "a/b", "a*", "local", &"x".repeat(64)] {
+        for bad in ["", "a/b", "a*", "local", "launcher", &"x".repeat(64)] {
             assert!(host_name(bad).is_err(), "{bad}");
         }
         assert_eq!(place("plant=b"), Ok((Placed::Plant(None), "b".into())));
@@ -286,8 +286,14 @@ mod tests {
             "robot-1=b",
             "plant-x=b",
             "plant=a/b",
+            "plant=launcher",
+            "vehicle-2=launcher",
         ] {
             assert!(place(bad).is_err(), "{bad}");
         }
+        assert_eq!(
+            place("coordinator=launcher"),
+            Ok((Placed::Coordinator, "launcher".into()))
+        );
     }
 }
