@@ -552,8 +552,7 @@ fn start_agent(port: u16, dir: &Path, name: &str) -> (Child, Lines) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     let dir = temp_dir("hosts-refuse");
     let name = format!("refuse-{}", std::process::id());
     let needle = dir.display().to_string();
@@ -882,8 +881,7 @@ fn run_hosts_names_the_agents_that_never_came() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_launcher_killed_by_sigkill_has_its_hosts_stop_their_processes() {
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     let dir = temp_dir("hosts-sigkill");
     let name = format!("orphan-{}", std::process::id());
     let needle = dir.display().to_string();

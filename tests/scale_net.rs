@@ -57,8 +57,7 @@ fn vehicles_hosted_three_per_process_decide_as_one_per_process() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_multi_vehicle_process_loses_all_its_vehicles() {
     use mergebed_protocol::wire::Message;
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     // Two vehicles per process: {1, 2}, {3, 4}, {5}. Vehicles 3 (entered at 3 s) and 4 (at
     // 4.6 s) are both in the zone at t = 5 s: kill their process then.
     let seen: Arc<Mutex<bool>> = Arc::default();

@@ -57,12 +57,15 @@ fn lockstep_run_equals_sim_in_both_modes() {
     }
 }
 
-/// `--place coordinator=launcher`: the coordinator as a task of the launcher, on its router
-/// session. The same decisions as `sim` in both modes, a recording that replays with every
-/// member in it, and, interrupted, the coordinator's figures kept like any process's.
+/// `--place coordinator=launcher` (and `plant=launcher`): roles as tasks of the launcher, on
+/// its router session. The same decisions as `sim` in both modes, a recording that replays with
+/// every member in it, and, interrupted, their figures kept like any process's.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_coordinator_inside_the_launcher_decides_the_same_and_stops_when_told() {
-    for (mode, flag) in [(Mode::Event, "event"), (Mode::Time, "time")] {
+async fn roles_inside_the_launcher_decide_the_same_and_stop_when_told() {
+    for (mode, flag, place) in [
+        (Mode::Event, "event", "coordinator=launcher,plant=launcher"),
+        (Mode::Time, "time", "coordinator=launcher"),
+    ] {
         let dir = temp_dir(&format!("in-launcher-{flag}"));
         let child = start_run(
             &scenario_path("lab-5-robots.toml"),
@@ -71,7 +74,7 @@ async fn the_coordinator_inside_the_launcher_decides_the_same_and_stops_when_tol
                 "--mode",
                 flag,
                 "--place",
-                "coordinator=launcher",
+                place,
                 "--listen",
                 &endpoint(free_port()),
             ],
@@ -98,9 +101,8 @@ async fn the_coordinator_inside_the_launcher_decides_the_same_and_stops_when_tol
             assert!(stdout.contains("no difference in 7 member(s)"), "{stdout}");
         }
     }
-    // Interrupted mid-run: the launcher stops its coordinator task as it stops its children.
-    let port = free_port();
-    let session = test_router(port).await;
+    // Interrupted mid-run: the launcher stops its own roles as it stops its children.
+    let (session, port) = test_router().await;
     let (decided, _sub) = first_sample(&session, "mergebed/*/command/**", |_, _| true).await;
     let dir = temp_dir("in-launcher-int");
     let needle = dir.display().to_string();
@@ -111,7 +113,7 @@ async fn the_coordinator_inside_the_launcher_decides_the_same_and_stops_when_tol
             "--clock",
             "realtime",
             "--place",
-            "coordinator=launcher",
+            "coordinator=launcher,plant=launcher",
             "--connect",
             &endpoint(port),
         ],
@@ -130,14 +132,19 @@ async fn the_coordinator_inside_the_launcher_decides_the_same_and_stops_when_tol
     let r = report(&dir);
     assert_eq!(r["interrupted"], true);
     assert!(r["completed"].as_u64().unwrap() < 5);
-    let coordinator: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("figures/coordinator-0.json")).unwrap(),
-    )
-    .unwrap();
-    assert!(
-        coordinator["counts"]["measurement"]["received"].as_u64() > Some(0),
-        "the coordinator's figures hold what it counted: {coordinator}"
-    );
+    for (file, channel, way) in [
+        ("coordinator-0", "measurement", "received"),
+        ("plant-0", "measurement", "sent"),
+    ] {
+        let figures: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(format!("figures/{file}.json"))).unwrap(),
+        )
+        .unwrap();
+        assert!(
+            figures["counts"][channel][way].as_u64() > Some(0),
+            "{file}'s figures hold what it counted: {figures}"
+        );
+    }
     assert_nothing_left(&needle);
     session.close().await.unwrap();
 }
@@ -160,8 +167,7 @@ fn split_plants_give_the_same_lockstep_report() {
 /// A router of the test's own, a subscriber on every run key, then two runs at once on it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_independent_subscriber_counts_what_the_runs_report_and_runs_do_not_mix() {
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     // (run id, channel) -> messages seen.
     let seen: Arc<Mutex<BTreeMap<(String, String), u64>>> = Arc::default();
     let sink = seen.clone();
@@ -320,8 +326,7 @@ async fn wait_until(flag: &Mutex<Option<String>>, limit: Duration, what: &str) -
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
     use mergebed_protocol::wire::Message;
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     // Kill vehicle 3 two seconds after its entry (t = 3 s). Its body's watchdog holds its speed
     // (`plant.lost_fallback = "hold-speed"`, the default), so it drives through and does not
     // stop the vehicles behind it, whatever it was commanding when it died.
@@ -367,8 +372,7 @@ async fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() {
     use mergebed_protocol::wire::Message;
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     let (entered, _sub) = first_sample(&session, "mergebed/*/measurement/3", |_, bytes| {
         matches!(mergebed_protocol::wire::decode(bytes), Ok(Message::Measurement(m)) if m.t >= 4.0)
     })
@@ -422,8 +426,7 @@ async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     // Interrupt once a vehicle has decided something (so there is something to keep).
     let (decided, _sub) = first_sample(&session, "mergebed/*/command/**", |_, _| true).await;
     let dir = temp_dir("ctrlc");
@@ -457,8 +460,7 @@ async fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_payloads_are_rejected_and_counted() {
     use mergebed_protocol::wire::{encode, Command as Cmd, Measurement, Message};
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     // The run has started, and vehicle 1 holds a measurement of its own, once a measurement of
     // vehicle 1 at tick 2 or later is on the network.
     let (seen, _sub) = first_sample(&session, "mergebed/*/measurement/1", |_, bytes| {
@@ -558,8 +560,7 @@ fn a_run_over_a_unix_socket_equals_sim_too() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_launcher_killed_by_sigkill_leaves_no_process_behind() {
-    let port = free_port();
-    let session = test_router(port).await;
+    let (session, port) = test_router().await;
     let (started, _sub) = first_sample(&session, "mergebed/*/measurement/**", |_, _| true).await;
     let dir = temp_dir("sigkill");
     let needle = dir.display().to_string();

@@ -179,7 +179,8 @@ pub fn host_name(s: &str) -> Result<String, String> {
 /// `--place ROLE=local`: a process on the launcher's machine.
 pub const LOCAL: &str = "local";
 
-/// `--place coordinator=launcher`: inside the launcher's own process, on its router session.
+/// `--place coordinator=launcher` (or a plant): inside the launcher's own process, on its router
+/// session.
 pub const LAUNCHER: &str = "launcher";
 
 /// What `--place` puts somewhere.
@@ -216,9 +217,10 @@ pub fn place(s: &str) -> Result<(Placed, String), String> {
     let host = if host == LOCAL {
         LOCAL.to_string()
     } else if host == LAUNCHER {
-        if placed != Placed::Coordinator {
+        if let Placed::Vehicle(_) = placed {
             return Err(format!(
-                "`{s}`: only the coordinator can run inside the launcher (`coordinator={LAUNCHER}`)"
+                "`{s}`: vehicles run in processes of their own; the coordinator and plants can \
+                 run inside the launcher (`coordinator={LAUNCHER}`, `plant={LAUNCHER}`)"
             ));
         }
         LAUNCHER.to_string()
@@ -226,6 +228,17 @@ pub fn place(s: &str) -> Result<(Placed, String), String> {
         host_name(host).map_err(|e| format!("`{s}`: {e}"))?
     };
     Ok((placed, host))
+}
+
+/// A `--place` item as `place` reads it.
+pub fn place_text(what: &Placed, host: &str) -> String {
+    let role = match what {
+        Placed::Coordinator => "coordinator".to_string(),
+        Placed::Plant(None) => "plant".to_string(),
+        Placed::Plant(Some(p)) => format!("plant-{p}"),
+        Placed::Vehicle(v) => format!("vehicle-{v}"),
+    };
+    format!("{role}={host}")
 }
 
 #[cfg(test)]
@@ -286,7 +299,6 @@ mod tests {
             "robot-1=b",
             "plant-x=b",
             "plant=a/b",
-            "plant=launcher",
             "vehicle-2=launcher",
         ] {
             assert!(place(bad).is_err(), "{bad}");
@@ -295,5 +307,18 @@ mod tests {
             place("coordinator=launcher"),
             Ok((Placed::Coordinator, "launcher".into()))
         );
+        assert_eq!(
+            place("plant=launcher"),
+            Ok((Placed::Plant(None), "launcher".into()))
+        );
+        for item in [
+            "coordinator=b",
+            "plant=launcher",
+            "plant-1=local",
+            "vehicle-3=c",
+        ] {
+            let (what, host) = place(item).unwrap();
+            assert_eq!(place_text(&what, &host), item);
+        }
     }
 }

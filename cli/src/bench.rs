@@ -69,8 +69,8 @@ impl FromStr for Part {
 pub struct Bench {
     pub parts: Vec<Part>,
     pub per_process: u32,
-    /// Every run with `--place coordinator=launcher`.
-    pub coordinator_in_launcher: bool,
+    /// Every run's `--place` items, e.g. `coordinator=launcher`.
+    pub place: Vec<String>,
     /// Small settings (a check that the bench runs, not a measurement).
     pub quick: bool,
     pub out: PathBuf,
@@ -222,13 +222,6 @@ fn sample(parent: u32, ticks: f64, seen: &mut BTreeMap<u32, Usage>) {
     }
 }
 
-fn free_port() -> Result<u16, String> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| format!("no free port: {e}"))?;
-    l.local_addr()
-        .map(|a| a.port())
-        .map_err(|e| format!("no free port: {e}"))
-}
-
 fn scenario(text: &str, origin: &str, set: &[String]) -> Result<Scenario, String> {
     Scenario::from_toml(text)
         .and_then(|s| s.with_overrides(set))
@@ -273,13 +266,12 @@ impl Bench {
                 &speed.to_string(),
             ])
             .args(["--per-process", &self.per_process.to_string()])
-            .args(if self.coordinator_in_launcher {
-                &["--place", "coordinator=launcher"][..]
-            } else {
-                &[]
-            })
+            .args(self.place.iter().flat_map(|p| ["--place", p.as_str()]))
             .args(["--timeout", &self.timeout.to_string(), "--no-record"])
-            .args(["--listen", &format!("tcp/127.0.0.1:{}", free_port()?)])
+            .args([
+                "--listen",
+                &format!("tcp/127.0.0.1:{}", crate::net::free_port()?),
+            ])
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(stderr)
@@ -347,10 +339,7 @@ pub fn run(b: &Bench) -> Result<Value, String> {
     let mut table = Table::new();
     let mut out = serde_json::Map::new();
     out.insert("per_process".into(), json!(b.per_process));
-    out.insert(
-        "coordinator_in_launcher".into(),
-        json!(b.coordinator_in_launcher),
-    );
+    out.insert("place".into(), json!(b.place));
     out.insert("quick".into(), json!(b.quick));
     let q = b.quick;
     if b.parts.contains(&Part::Lockstep) {

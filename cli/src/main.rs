@@ -133,10 +133,10 @@ enum Command {
         hosts: Vec<String>,
         /// Put processes somewhere, e.g. --place plant=b,coordinator=a,vehicle-3=b (ROLE:
         /// coordinator, plant, plant-P, vehicle-I; HOST: one of --hosts, or `local` for a
-        /// process on this machine). `coordinator=launcher` runs the coordinator inside the
-        /// launcher's own process, on its router session: every message to or from it crosses
-        /// one socket instead of two (lockstep runs about twice as fast), but it is no longer a
-        /// process of its own (it cannot be killed or placed apart from the router).
+        /// process on this machine). `coordinator=launcher` and `plant=launcher` run those roles
+        /// inside the launcher's own process, on its router session: their messages cross one
+        /// socket instead of two, none between them (lockstep runs about 2.5 times as fast with
+        /// both), but they are no longer processes of their own.
         #[arg(long, value_delimiter = ',', value_parser = args::place)]
         place: Vec<(args::Placed, String)>,
         /// How long to wait for the --hosts agents, s.
@@ -256,16 +256,7 @@ enum Command {
         days: u32,
     },
     /// Run one plant process of a run (it owns --vehicles, or its round-robin share).
-    Plant {
-        /// This plant's number, 0..plants.
-        #[arg(long, default_value_t = 0)]
-        id: u32,
-        /// The vehicles this plant owns, e.g. --vehicles 1,3 (a robot bridge owns one).
-        #[arg(long, value_delimiter = ',')]
-        vehicles: Option<Vec<u32>>,
-        #[command(flatten)]
-        role: RoleArgs,
-    },
+    Plant(roles::PlantArgs),
     /// Run the coordinator process of a run.
     Coordinator {
         #[command(flatten)]
@@ -302,9 +293,10 @@ enum Command {
         /// Vehicles per process in every run (as `run --per-process`).
         #[arg(long, default_value = "1", value_parser = args::per_process)]
         per_process: u32,
-        /// Run every coordinator inside its launcher (as `run --place coordinator=launcher`).
-        #[arg(long)]
-        coordinator_in_launcher: bool,
+        /// Place the processes of every run (as `run --place`), e.g.
+        /// --place coordinator=launcher,plant=launcher.
+        #[arg(long, value_delimiter = ',', value_parser = args::place)]
+        place: Vec<(args::Placed, String)>,
         /// Small settings: checks that the bench runs; the figures mean nothing.
         #[arg(long)]
         quick: bool,
@@ -759,7 +751,7 @@ fn main() -> ExitCode {
         Command::Bench {
             only,
             per_process,
-            coordinator_in_launcher,
+            place,
             quick,
             out,
             timeout,
@@ -772,7 +764,10 @@ fn main() -> ExitCode {
             let b = mergebed::bench::Bench {
                 parts,
                 per_process,
-                coordinator_in_launcher,
+                place: place
+                    .iter()
+                    .map(|(what, host)| args::place_text(what, host))
+                    .collect(),
                 quick,
                 out: out.unwrap_or_else(mergebed::bench::default_out),
                 timeout,
@@ -795,11 +790,7 @@ fn main() -> ExitCode {
             Ok(code) => return code,
             Err(e) => Err(e),
         },
-        Command::Plant {
-            id,
-            vehicles,
-            role: r,
-        } => role(roles::plant(r, id, vehicles)),
+        Command::Plant(p) => role(roles::plant(p.role, p.id, p.vehicles)),
         Command::Certs {
             run_id,
             out,

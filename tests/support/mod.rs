@@ -31,13 +31,9 @@ pub fn temp_dir(label: &str) -> PathBuf {
     dir
 }
 
-/// A TCP port free on loopback now.
+/// A TCP port free on loopback now (below the ephemeral range: see `net::free_port`).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    mergebed::net::free_port().unwrap()
 }
 
 /// A report without what a Zenoh run may differ in from `sim`: timing, the clock, the sync
@@ -73,18 +69,43 @@ pub fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
-/// A Zenoh router of the test's own on `port` (scouting off), for runs to `--connect` to.
-pub async fn test_router(port: u16) -> zenoh::Session {
-    let mut config = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", r#""router""#.to_string()),
-        ("listen/endpoints", format!(r#"["{}"]"#, endpoint(port))),
-        ("scouting/multicast/enabled", "false".to_string()),
-        ("scouting/gossip/enabled", "false".to_string()),
-    ] {
-        config.insert_json5(key, &value).unwrap();
+/// A Zenoh router of the test's own on a free loopback port (scouting off), for runs to
+/// `--connect` to, and that port. A port free when checked can still be taken before zenoh binds
+/// it (seen twice in full-suite runs): the router then says who holds it, on stderr, and tries
+/// another, at most five.
+pub async fn test_router() -> (zenoh::Session, u16) {
+    let mut last = String::new();
+    for _ in 0..5 {
+        let port = free_port();
+        let mut config = zenoh::Config::default();
+        for (key, value) in [
+            ("mode", r#""router""#.to_string()),
+            ("listen/endpoints", format!(r#"["{}"]"#, endpoint(port))),
+            ("scouting/multicast/enabled", "false".to_string()),
+            ("scouting/gossip/enabled", "false".to_string()),
+        ] {
+            config.insert_json5(key, &value).unwrap();
+        }
+        match zenoh::open(config).await {
+            Ok(session) => return (session, port),
+            Err(e) => {
+                let held = std::process::Command::new("ss")
+                    .args(["-tanp"])
+                    .output()
+                    .map(|o| {
+                        String::from_utf8_lossy(&o.stdout)
+                            .lines()
+                            .filter(|l| l.contains(&format!(":{port} ")))
+                            .collect::<Vec<_>>()
+                            .join("\n")
+                    })
+                    .unwrap_or_default();
+                eprintln!("test router: port {port} refused ({e}); sockets on it:\n{held}");
+                last = e.to_string();
+            }
+        }
     }
-    zenoh::open(config).await.unwrap()
+    panic!("no test router on five free ports: {last}");
 }
 
 /// `mergebed run SCENARIO --out OUT EXTRA...` (stdout discarded, stderr inherited).

@@ -80,29 +80,32 @@ enum Site {
     Launcher,
 }
 
-/// The coordinator running as a task of the launcher (`--place coordinator=launcher`).
-struct InLauncher {
+/// A role running as a task of the launcher (`--place coordinator=launcher`, `plant=launcher`).
+struct Hosted {
+    name: String,
+    is_coordinator: bool,
     task: tokio::task::JoinHandle<Result<(), String>>,
-    /// Dropping it stops the coordinator too, so it is kept until then.
+    /// Dropping it stops the role too, so it is kept until then.
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     done: bool,
 }
 
-impl InLauncher {
-    /// Starts it with the command line a coordinator process would get (`argv`).
-    fn start(argv: &[String], session: &zenoh::Session) -> Result<InLauncher, String> {
-        let args = super::roles::coordinator_args(argv)?;
+impl Hosted {
+    /// Starts `process` with the command line its process would get (`argv`).
+    fn start(
+        process: &Process,
+        argv: &[String],
+        session: &zenoh::Session,
+    ) -> Result<Hosted, String> {
+        let role = super::roles::InLauncher::parse(argv)?;
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let stop: super::roles::Stop = Box::pin(async move {
             let _ = rx.await;
         });
-        let task = tokio::spawn(super::roles::coordinator_in_launcher(
-            args,
-            session.clone(),
-            stop,
-        ));
-        Ok(InLauncher {
-            task,
+        Ok(Hosted {
+            name: process.name(),
+            is_coordinator: *process == Process::Coordinator,
+            task: tokio::spawn(role.run(session.clone(), stop)),
             stop: Some(tx),
             done: false,
         })
@@ -123,8 +126,8 @@ impl InLauncher {
         self.done = true;
         Some(match (&mut self.task).await {
             Ok(Ok(())) => None,
-            Ok(Err(e)) => Some(format!("coordinator ({e})")),
-            Err(e) => Some(format!("coordinator ({e})")),
+            Ok(Err(e)) => Some(format!("{} ({e})", self.name)),
+            Err(e) => Some(format!("{} ({e})", self.name)),
         })
     }
 }
@@ -387,13 +390,6 @@ pub struct Launched {
     pub interrupted: bool,
 }
 
-fn free_port() -> Result<u16, String> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| format!("no free port: {e}"))?;
-    l.local_addr()
-        .map(|a| a.port())
-        .map_err(|e| format!("no free port: {e}"))
-}
-
 /// Where the children connect: the launcher's listen endpoints, with wildcard hosts made local.
 pub(super) fn child_endpoints(listen: &[String]) -> Vec<String> {
     listen
@@ -509,7 +505,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     } else {
         if net.listen.is_empty() {
             let proto = if secure.is_some() { "tls" } else { "tcp" };
-            net.listen = vec![format!("{proto}/127.0.0.1:{}", free_port()?)];
+            net.listen = vec![format!("{proto}/127.0.0.1:{}", super::free_port()?)];
         }
         child_endpoints(&net.listen)
     };
@@ -639,18 +635,21 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             }));
         }
     }
-    // The coordinator inside this process, when placed here: it subscribes before any process
-    // starts, as a coordinator process would be started first.
-    let mut in_launcher: Option<InLauncher> = None;
-    if placed.iter().any(|(_, s)| *s == Site::Launcher) {
+    // The roles placed inside this process: they subscribe before any process starts, as the
+    // coordinator process is started first.
+    let mut hosted: Vec<Hosted> = Vec::new();
+    for (p, site) in &placed {
+        if *site != Site::Launcher {
+            continue;
+        }
         let record = l.record.as_ref().map(|_| recordings_dir.as_path());
-        let argv = Process::Coordinator
+        let argv: Vec<String> = p
             .start_command(&exe, &common, record, Stdio::null())
             .as_std()
             .get_args()
             .map(|a| a.to_string_lossy().into_owned())
-            .collect::<Vec<_>>();
-        in_launcher = Some(InLauncher::start(&argv, &session)?);
+            .collect();
+        hosted.push(Hosted::start(p, &argv, &session)?);
     }
     let mut children: Vec<(String, Child)> = Vec::new();
     for (p, site) in &placed {
@@ -754,17 +753,16 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             local_done[i] = true;
             coordinator_done |= name == "coordinator";
         }
-        if let Some(c) = &mut in_launcher {
-            if let Some(problem) = c.finished().await {
-                coordinator_done = true;
+        for h in &mut hosted {
+            if let Some(problem) = h.finished().await {
+                coordinator_done |= h.is_coordinator;
                 failed.extend(problem);
             }
         }
         for r in &remotes {
             coordinator_done |= r.exit.is_some() && r.process == Process::Coordinator;
         }
-        let local_pending =
-            local_done.iter().any(|d| !d) || in_launcher.as_ref().is_some_and(|c| !c.done);
+        let local_pending = local_done.iter().any(|d| !d) || hosted.iter().any(|h| !h.done);
         let remote_pending = remotes.iter().any(|r| r.exit.is_none());
         if !local_pending && !remote_pending {
             break;
@@ -779,10 +777,10 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                         local_done[i] = true;
                     }
                 }
-                if let Some(c) = in_launcher.as_mut().filter(|c| !c.done) {
-                    c.task.abort();
-                    c.done = true;
-                    failed.push("coordinator (stopped after the grace period)".into());
+                for h in hosted.iter_mut().filter(|h| !h.done) {
+                    h.task.abort();
+                    h.done = true;
+                    failed.push(format!("{} (stopped after the grace period)", h.name));
                 }
                 grace = None;
             }
@@ -853,8 +851,8 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                     interrupt(c);
                 }
             }
-            if let Some(c) = &mut in_launcher {
-                c.interrupt();
+            for h in &mut hosted {
+                h.interrupt();
             }
             ask_all(
                 pending_hosts(&remotes),

@@ -117,6 +117,31 @@ pub fn session_config(
     Ok(config)
 }
 
+/// A TCP port free on loopback now, taken below the kernel's ephemeral range (32768-60999 by
+/// default). A port from bind(0) comes from that range, so between the check and zenoh's own bind
+/// any outgoing connection on the machine could be given it: the tests, which open and close
+/// hundreds of connections a minute, saw "address already in use". Ports are handed out in turn
+/// from a start that depends on the process, so that processes started together do not try the
+/// same ones.
+pub fn free_port() -> Result<u16, String> {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    const FIRST: u32 = 20_000;
+    const COUNT: u32 = 12_000;
+    static NEXT: AtomicU32 = AtomicU32::new(0);
+    let start = std::process::id().wrapping_mul(7919) % COUNT;
+    for _ in 0..COUNT {
+        let n = NEXT.fetch_add(1, Ordering::Relaxed);
+        let port = (FIRST + (start + n) % COUNT) as u16;
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return Ok(port);
+        }
+    }
+    Err(format!(
+        "no free TCP port on loopback in {FIRST}-{}",
+        FIRST + COUNT - 1
+    ))
+}
+
 /// Resolves on Ctrl-C (SIGINT) or SIGTERM: every process then stops and writes what it has.
 pub async fn shutdown_signal() {
     match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {

@@ -369,16 +369,27 @@ pub async fn plant(
     id: u32,
     vehicles: Option<Vec<VehicleId>>,
 ) -> Result<(), String> {
+    let (prepared, owned) = prepare_plant(&args, id, &vehicles)?;
+    let ctx = connect(&args, prepared).await?;
+    serve_plant(args, id, owned, ctx).await
+}
+
+/// A plant's checks before it joins, and the vehicles it owns.
+fn prepare_plant(
+    args: &RoleArgs,
+    id: u32,
+    vehicles: &Option<Vec<VehicleId>>,
+) -> Result<(Prepared, Vec<Arrival>), String> {
     if id >= args.plants {
         return Err(format!("--id {id} must be below --plants {}", args.plants));
     }
-    let prepared = prepare(&args, Member::Plant(id))?;
+    let prepared = prepare(args, Member::Plant(id))?;
     prepared
         .scenario
         .check_plants(args.plants)
         .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
     let schedule = &prepared.schedule;
-    let owned: Vec<Arrival> = match (&vehicles, &prepared.secure) {
+    let owned: Vec<Arrival> = match (vehicles, &prepared.secure) {
         (Some(list), _) => {
             for v in list {
                 if !schedule.iter().any(|a| a.vehicle == *v) {
@@ -416,7 +427,10 @@ pub async fn plant(
             ));
         }
     }
-    let ctx = connect(&args, prepared).await?;
+    Ok((prepared, owned))
+}
+
+async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> Result<(), String> {
     let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
     let plant = Plant::new(
         id,
@@ -443,37 +457,56 @@ pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
     serve_coordinator(args, ctx).await
 }
 
-/// The coordinator inside the launcher's process (`run --place coordinator=launcher`): the same
-/// role and loop as `mergebed coordinator` with the same arguments, on the launcher's session.
-/// That session is the run's router, so every message to or from the coordinator crosses one
-/// socket instead of two (the lockstep barrier's four legs all go through the coordinator).
-/// `stop` ends it as SIGTERM ends the process.
-pub async fn coordinator_in_launcher(
-    args: RoleArgs,
-    session: zenoh::Session,
-    stop: Stop,
-) -> Result<(), String> {
-    let ctx = attach(
-        &args,
-        prepare(&args, Member::Coordinator)?,
-        session,
-        Some(stop),
-    );
-    serve_coordinator(args, ctx).await
+/// `mergebed plant`'s arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PlantArgs {
+    /// This plant's number, 0..plants.
+    #[arg(long, default_value_t = 0)]
+    pub id: u32,
+    /// The vehicles this plant owns, e.g. --vehicles 1,3 (a robot bridge owns one).
+    #[arg(long, value_delimiter = ',')]
+    pub vehicles: Option<Vec<u32>>,
+    #[command(flatten)]
+    pub role: RoleArgs,
 }
 
-/// `mergebed coordinator ARGS` as the launcher would start it, parsed as that process would
-/// parse it (`argv[0]` is the subcommand).
-pub fn coordinator_args(argv: &[String]) -> Result<RoleArgs, String> {
-    #[derive(clap::Parser)]
-    struct CoordinatorCommand {
+/// A role that can run inside the launcher's process (`run --place coordinator=launcher`,
+/// `plant=launcher`), from the command line its process would get.
+#[derive(Debug, clap::Parser)]
+#[command(no_binary_name = true)]
+pub enum InLauncher {
+    Coordinator {
         #[command(flatten)]
         role: RoleArgs,
+    },
+    Plant(PlantArgs),
+}
+
+impl InLauncher {
+    /// `argv` is `coordinator ARGS` or `plant ARGS`, parsed as that process would parse it.
+    pub fn parse(argv: &[String]) -> Result<InLauncher, String> {
+        use clap::Parser;
+        InLauncher::try_parse_from(argv).map_err(|e| format!("{}: {e}", argv.join(" ")))
     }
-    use clap::Parser;
-    CoordinatorCommand::try_parse_from(argv)
-        .map(|c| c.role)
-        .map_err(|e| format!("the coordinator's arguments: {e}"))
+
+    /// Runs the role on the launcher's session: the same role and loop as its process, with
+    /// the same checks. That session is the run's router, so every message to or from the role
+    /// crosses one socket instead of two (and none between two roles inside the launcher).
+    /// `stop` ends it as SIGTERM ends the process.
+    pub async fn run(self, session: zenoh::Session, stop: Stop) -> Result<(), String> {
+        match self {
+            InLauncher::Coordinator { role: args } => {
+                let prepared = prepare(&args, Member::Coordinator)?;
+                let ctx = attach(&args, prepared, session, Some(stop));
+                serve_coordinator(args, ctx).await
+            }
+            InLauncher::Plant(p) => {
+                let (prepared, owned) = prepare_plant(&p.role, p.id, &p.vehicles)?;
+                let ctx = attach(&p.role, prepared, session, Some(stop));
+                serve_plant(p.role, p.id, owned, ctx).await
+            }
+        }
+    }
 }
 
 async fn serve_coordinator(args: RoleArgs, ctx: Ctx) -> Result<(), String> {
