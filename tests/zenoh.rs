@@ -102,35 +102,10 @@ async fn roles_inside_the_launcher_decide_the_same_and_stop_when_told() {
         }
     }
     // Interrupted mid-run: the launcher stops its own roles as it stops its children.
-    let (session, port) = test_router().await;
-    let (decided, _sub) = first_sample(&session, "mergebed/*/command/**", |_, _| true).await;
     let dir = temp_dir("in-launcher-int");
     let needle = dir.display().to_string();
-    let child = start_run(
-        &scenario_path("lab-5-robots.toml"),
-        &dir,
-        &[
-            "--clock",
-            "realtime",
-            "--place",
-            "coordinator=launcher,plant=launcher",
-            "--connect",
-            &endpoint(port),
-        ],
-    );
-    wait_until(&decided, Duration::from_secs(60), "a first command").await;
-    let pid = child.id().to_string();
-    assert!(Command::new("kill")
-        .args(["-INT", &pid])
-        .status()
-        .unwrap()
-        .success());
-    let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(60)))
-        .await
-        .unwrap();
-    assert!(!status.success(), "an interrupted run exits non-zero");
-    let r = report(&dir);
-    assert_eq!(r["interrupted"], true);
+    let r =
+        interrupted_realtime_run(&dir, &["--place", "coordinator=launcher,plant=launcher"]).await;
     assert!(r["completed"].as_u64().unwrap() < 5);
     for (file, channel, way) in [
         ("coordinator-0", "measurement", "received"),
@@ -146,7 +121,6 @@ async fn roles_inside_the_launcher_decide_the_same_and_stop_when_told() {
         );
     }
     assert_nothing_left(&needle);
-    session.close().await.unwrap();
 }
 
 #[test]
@@ -424,14 +398,16 @@ async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() 
     session.close().await.unwrap();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
+/// The lab scenario in realtime, joined to a router of the test's own, interrupted (SIGINT)
+/// once a vehicle has decided something, so that there is something to keep. It must exit
+/// non-zero and say it was interrupted; its partial report is returned.
+async fn interrupted_realtime_run(dir: &Path, extra: &[&str]) -> serde_json::Value {
     let (session, port) = test_router().await;
-    // Interrupt once a vehicle has decided something (so there is something to keep).
     let (decided, _sub) = first_sample(&session, "mergebed/*/command/**", |_, _| true).await;
-    let dir = temp_dir("ctrlc");
-    let needle = dir.display().to_string();
-    let child = start_realtime(&dir, 1, "--connect", &endpoint(port));
+    let connect = endpoint(port);
+    let mut args = vec!["--clock", "realtime", "--connect", &connect];
+    args.extend_from_slice(extra);
+    let child = start_run(&scenario_path("lab-5-robots.toml"), dir, &args);
     wait_until(&decided, Duration::from_secs(60), "a first command").await;
     let pid = child.id().to_string();
     assert!(Command::new("kill")
@@ -443,8 +419,17 @@ async fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
         .await
         .unwrap();
     assert!(!status.success(), "an interrupted run exits non-zero");
-    let r = report(&dir);
+    session.close().await.unwrap();
+    let r = report(dir);
     assert_eq!(r["interrupted"], true);
+    r
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
+    let dir = temp_dir("ctrlc");
+    let needle = dir.display().to_string();
+    let r = interrupted_realtime_run(&dir, &[]).await;
     assert!(
         r["qp_solved"].as_u64().unwrap() > 0,
         "what was measured is kept"
@@ -453,7 +438,6 @@ async fn ctrl_c_stops_every_child_and_writes_the_partial_report() {
     assert!(r["completed"].as_u64().unwrap() < 5);
     // The launcher waited for its children: none is left once it has exited.
     assert_nothing_left(&needle);
-    session.close().await.unwrap();
 }
 
 /// Junk on a run's keys is dropped and counted, never a crash.
