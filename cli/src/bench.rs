@@ -419,6 +419,14 @@ pub fn run(b: &Bench) -> Result<Value, String> {
             us.map(|u| u.hwm_kib).max().unwrap_or(0) as f64 / 1024.0
         };
         let coord_cpu: f64 = m.of_role("coordinator").map(|u| u.cpu_s).sum();
+        // A role placed inside the launcher has no process of its own: its CPU is the launcher's.
+        let own_cpu = |role: &str, s: f64| {
+            if m.of_role(role).next().is_some() {
+                format!("{s:.1}")
+            } else {
+                "in the launcher".to_string()
+            }
+        };
         let late50 = percentile(&m.lateness_ms, 50.0);
         let late99 = percentile(&m.lateness_ms, 99.0);
         table.row(
@@ -457,8 +465,10 @@ pub fn run(b: &Bench) -> Result<Value, String> {
         table.row(
             "realtime crowd: CPU s launcher (router) / plant / coordinator / all vehicles / whole run",
             format!(
-                "{:.1} / {plant_cpu:.1} / {coord_cpu:.1} / {cpu:.1} / {:.1} (wall {:.0} s)",
+                "{:.1} / {} / {} / {cpu:.1} / {:.1} (wall {:.0} s)",
                 m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
+                own_cpu("plant", plant_cpu),
+                own_cpu("coordinator", coord_cpu),
                 m.cpu_total_s,
                 m.wall_s
             ),
