@@ -118,11 +118,11 @@ pub fn session_config(
 }
 
 /// A TCP port free on loopback now, taken below the kernel's ephemeral range (32768-60999 by
-/// default). A port from bind(0) comes from that range, so between the check and zenoh's own bind
-/// any outgoing connection on the machine could be given it: the tests, which open and close
-/// hundreds of connections a minute, saw "address already in use". Ports are handed out in turn
+/// default): a port from bind(0) comes from that range, so between the check and zenoh's own
+/// bind any outgoing connection on the machine could be given it. Ports are handed out in turn
 /// from a start that depends on the process, so that processes started together do not try the
-/// same ones.
+/// same ones. (The tests' rare "address already in use" came back with this too, so it had
+/// another cause: `test_router` retries and names the holder.)
 pub fn free_port() -> Result<u16, String> {
     use std::sync::atomic::{AtomicU32, Ordering};
     const FIRST: u32 = 20_000;
