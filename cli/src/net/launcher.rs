@@ -76,7 +76,7 @@ const REMOTE_GRACE: Duration = Duration::from_secs(10);
 enum Site {
     Local,
     Host(String),
-    /// The launcher's own process (only the coordinator: `--place coordinator=launcher`).
+    /// The launcher's own process (the coordinator and plants: `--place coordinator=launcher`).
     Launcher,
 }
 
@@ -470,7 +470,8 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     if l.hosts.is_empty() {
         if let Some((what, h)) = l.place.iter().find(|(_, h)| h != LAUNCHER && h != LOCAL) {
             return Err(format!(
-                "--place {what:?}={h} needs --hosts: the machines to place processes on"
+                "--place {} needs --hosts: the machines to place processes on",
+                crate::args::place_text(what, h)
             ));
         }
     }
