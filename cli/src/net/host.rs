@@ -271,8 +271,23 @@ impl Process {
         }
     }
 
-    /// The command that starts it: `exe <subcommand> <args> <its own> [--record FILE
-    /// --record-bare]` (recording into `recordings` when given), stdin and stdout closed, and
+    /// Its command line after the program: `<subcommand> <args> <its own> [--record FILE
+    /// --record-bare]` (recording into `recordings` when given). A role the launcher runs inside
+    /// itself is parsed from the same words.
+    pub(crate) fn argv(&self, args: &[String], recordings: Option<&Path>) -> Vec<String> {
+        let (sub, own) = self.command();
+        let mut argv = vec![sub.to_string()];
+        argv.extend(args.iter().cloned());
+        argv.extend(own);
+        if let Some(dir) = recordings {
+            argv.push("--record".into());
+            argv.push(self.recording(dir).display().to_string());
+            argv.push("--record-bare".into());
+        }
+        argv
+    }
+
+    /// The command that starts it: `exe` with [`Process::argv`], stdin and stdout closed, and
     /// told to stop (SIGTERM: it writes what it measured and exits) if its parent dies, even by
     /// SIGKILL, instead of running on as an orphan.
     pub(crate) fn start_command(
@@ -282,14 +297,8 @@ impl Process {
         recordings: Option<&Path>,
         stderr: Stdio,
     ) -> Command {
-        let (sub, own) = self.command();
         let mut cmd = Command::new(exe);
-        cmd.arg(sub).args(args).args(own);
-        if let Some(dir) = recordings {
-            cmd.arg("--record")
-                .arg(self.recording(dir))
-                .arg("--record-bare");
-        }
+        cmd.args(self.argv(args, recordings));
         cmd.stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(stderr)

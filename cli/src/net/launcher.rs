@@ -644,13 +644,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             continue;
         }
         let record = l.record.as_ref().map(|_| recordings_dir.as_path());
-        let argv: Vec<String> = p
-            .start_command(&exe, &common, record, Stdio::null())
-            .as_std()
-            .get_args()
-            .map(|a| a.to_string_lossy().into_owned())
-            .collect();
-        hosted.push(Hosted::start(p, &argv, &session)?);
+        hosted.push(Hosted::start(p, &p.argv(&common, record), &session)?);
     }
     let mut children: Vec<(String, Child)> = Vec::new();
     for (p, site) in &placed {

@@ -79,11 +79,10 @@ struct Ctx {
     link: Link,
     rx: mpsc::UnboundedReceiver<Incoming>,
     tx: mpsc::UnboundedSender<Incoming>,
-    /// What ends the role's loop early: the process's SIGINT or SIGTERM by default; for a
-    /// coordinator inside the launcher, the launcher.
+    /// What ends the role's loop early: `None`, the process's SIGINT or SIGTERM, and the
+    /// session is the role's own to close at the end; for a role inside the launcher, the
+    /// launcher, whose session it only borrows.
     stop: Option<Stop>,
-    /// Whether the session is this role's to close at the end (not the launcher's).
-    own_session: bool,
 }
 
 /// A future that tells a role to stop, write its figures and leave.
@@ -146,7 +145,6 @@ fn attach(args: &RoleArgs, prepared: Prepared, session: zenoh::Session, stop: Op
         link: Link::new(session, Keys::new(&args.run_id)),
         rx,
         tx,
-        own_session: stop.is_none(),
         stop,
     }
 }
@@ -261,6 +259,7 @@ where
     let tick_wall = Duration::from_secs_f64(ctx.model.timebase.dt / args.speed);
     let mut next_tick = tokio::time::Instant::now() + tick_wall;
     let mut lateness_ms = Vec::new();
+    let own_session = ctx.stop.is_none();
     let mut interrupt = ctx
         .stop
         .take()
@@ -352,7 +351,7 @@ where
         }),
     };
     link.finish(&figures, args.figures.as_deref()).await?;
-    if ctx.own_session {
+    if own_session {
         super::close(&link.session).await;
     }
     // A secure process that listened was the run's router: say what it refused.
