@@ -16,9 +16,11 @@ use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::keys::{Channel, Keys, Member};
 use mergebed_protocol::wire::{self, Message};
 use mergebed_protocol::Rejection;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use tokio::sync::mpsc;
+use zenoh::key_expr::KeyExpr;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::Session;
@@ -186,6 +188,8 @@ pub struct Link {
     pub session: Session,
     pub keys: Keys,
     counts: Arc<Mutex<MessageCounts>>,
+    /// The key expressions this link has published on, each declared once (see [`Link::publish`]).
+    declared: Mutex<HashMap<String, KeyExpr<'static>>>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
@@ -195,6 +199,7 @@ impl Link {
             session,
             keys,
             counts: Arc::new(Mutex::new(MessageCounts::default())),
+            declared: Mutex::new(HashMap::new()),
             _subscribers: Vec::new(),
         }
     }
@@ -250,9 +255,14 @@ impl Link {
     }
 
     /// Publishes one message on its key (reliable, never dropped under congestion).
+    ///
+    /// The key is declared to the network the first time it is used: the message then names it
+    /// by a number, and the router keeps its route. A key nobody declared is one the router
+    /// holds no route for (the receivers subscribe to `command/*`, say, not to `command/5`), so it
+    /// would match it against every subscription of the run again for each message.
     pub async fn publish(&self, message: &Message) -> Result<(), String> {
         let bytes = wire::encode(message);
-        let key = self.keys.of(message);
+        let key = self.declare(self.keys.of(message)).await?;
         self.counts
             .lock()
             .expect("counts lock")
@@ -263,6 +273,23 @@ impl Link {
             .congestion_control(CongestionControl::Block)
             .await
             .map_err(|e| format!("cannot publish on {key}: {e}"))
+    }
+
+    /// `key`, declared on this link's session (once; later calls find it).
+    async fn declare(&self, key: String) -> Result<KeyExpr<'static>, String> {
+        if let Some(k) = self.declared.lock().expect("declared lock").get(&key) {
+            return Ok(k.clone());
+        }
+        let k = self
+            .session
+            .declare_keyexpr(key.clone())
+            .await
+            .map_err(|e| format!("cannot declare {key}: {e}"))?;
+        self.declared
+            .lock()
+            .expect("declared lock")
+            .insert(key, k.clone());
+        Ok(k)
     }
 
     pub async fn publish_all(&self, messages: &[Message]) -> Result<(), String> {
@@ -290,7 +317,9 @@ impl Link {
     /// Publishes a monitor payload (see [`Keys::monitor`]); not counted, and a failure only
     /// costs the live view a sample.
     pub async fn publish_monitor(&self, member: Member, payload: Vec<u8>) {
-        let _ = self.session.put(self.keys.monitor(member), payload).await;
+        if let Ok(key) = self.declare(self.keys.monitor(member)).await {
+            let _ = self.session.put(key, payload).await;
+        }
     }
 
     /// Counts a message refused, by reason.
