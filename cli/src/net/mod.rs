@@ -188,7 +188,8 @@ pub struct Link {
     pub session: Session,
     pub keys: Keys,
     counts: Arc<Mutex<MessageCounts>>,
-    /// The key expressions this link has published on, each declared once (see [`Link::publish`]).
+    /// The keys of the messages (and monitor samples) this link has published, each declared
+    /// once (see [`Link::publish`]). Keys used once per process (figures) are not declared.
     declared: Mutex<HashMap<String, KeyExpr<'static>>>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
