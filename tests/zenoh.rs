@@ -565,3 +565,98 @@ async fn a_launcher_killed_by_sigkill_leaves_no_process_behind() {
     assert_nothing_left(&needle);
     session.close().await.unwrap();
 }
+
+/// The names of the threads of process `pid` that zenoh's runtimes run on (`rx-0`, `tx-0`,
+/// `app-0`, ...: zenoh names them after their runtime), sorted.
+fn zenoh_threads(pid: &str) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .map(|d| {
+            d.filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+                .map(|n| n.trim().to_string())
+                .filter(|n| {
+                    ["app-", "rx-", "tx-", "net-", "acc-"]
+                        .iter()
+                        .any(|p| n.starts_with(p))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    names
+}
+
+/// Runs lab-5 in realtime with `env` added to the launcher's environment and returns the zenoh
+/// threads of the launcher and of vehicle 1's process, read while both run.
+fn threads_of_a_run(label: &str, env: &[(&str, &str)]) -> (Vec<String>, Vec<String>) {
+    let dir = temp_dir(label);
+    let needle = dir.display().to_string();
+    let mut cmd = Command::new(mergebed_bin());
+    cmd.arg("run")
+        .arg(scenario_path("lab-5-robots.toml"))
+        .arg("--out")
+        .arg(&dir)
+        .args(["--clock", "realtime", "--speed", "2"])
+        .args(["--listen", &endpoint(free_port())])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null());
+    cmd.env_remove("ZENOH_RUNTIME");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let child = cmd.spawn().unwrap();
+    let launcher = child.id().to_string();
+    // The vehicle's zenoh threads start with its session; the launcher's transmit thread with
+    // its first link. Read both once the vehicle has its session (bounded).
+    let t0 = Instant::now();
+    let (mut of_launcher, mut of_vehicle) = (Vec::new(), Vec::new());
+    while t0.elapsed() < Duration::from_secs(30) {
+        if let Some(pid) = pids_of(&needle, "--id 1").first() {
+            of_vehicle = zenoh_threads(pid);
+            of_launcher = zenoh_threads(&launcher);
+            if of_vehicle.iter().any(|n| n.starts_with("app-"))
+                && of_launcher.iter().any(|n| n.starts_with("tx-"))
+            {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(wait(child, Duration::from_secs(120)).success());
+    assert_eq!(report(&dir)["completed"], 5);
+    (of_launcher, of_vehicle)
+}
+
+/// A client process (here a vehicle) runs all of zenoh on one thread, so a message wakes one
+/// zenoh thread of it; the launcher, the run's router, keeps a transmit thread of its own (its receive
+/// task may wait for room in a transmit queue, which only that thread makes). The launcher's
+/// layout is not passed on to its children. A layout the user sets in ZENOH_RUNTIME is kept,
+/// in the launcher and in every child.
+#[test]
+fn each_process_runs_zenoh_on_the_threads_its_part_needs() {
+    let (launcher, vehicle) = threads_of_a_run("threads", &[]);
+    // Every runtime is handed over to app. (An app-1 and on may be there too: zenoh names the
+    // threads of a runtime's blocking pool, e.g. of an address lookup, as it names its workers.)
+    assert!(
+        vehicle.iter().all(|n| n.starts_with("app-")) && !vehicle.is_empty(),
+        "vehicle 1's zenoh threads: {vehicle:?}"
+    );
+    assert!(
+        launcher.contains(&"tx-0".to_string()),
+        "launcher: {launcher:?}"
+    );
+    assert!(
+        launcher.contains(&"app-0".to_string()),
+        "launcher: {launcher:?}"
+    );
+    assert!(
+        !launcher.iter().any(|n| n.starts_with("rx-")),
+        "launcher: {launcher:?}"
+    );
+
+    let user = "(rx: (worker_threads: 3))";
+    let (launcher, vehicle) = threads_of_a_run("threads-user", &[("ZENOH_RUNTIME", user)]);
+    for (who, names) in [("launcher", &launcher), ("vehicle 1", &vehicle)] {
+        let rx = names.iter().filter(|n| n.starts_with("rx-")).count();
+        assert_eq!(rx, 3, "{who} keeps the user's layout: {names:?}");
+    }
+}

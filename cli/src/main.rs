@@ -6,7 +6,7 @@ use mergebed::args::{self, Modes};
 use mergebed::bus::{self, SimOptions};
 use mergebed::net::launcher::{self, Launch, SecureRun};
 use mergebed::net::roles::{self, RoleArgs};
-use mergebed::net::NetArgs;
+use mergebed::net::{threads, NetArgs};
 use mergebed::record::replay::Rebatch;
 use mergebed::secure::{certs, Policy};
 use mergebed::{compare, margins, output};
@@ -710,8 +710,29 @@ fn role(f: impl std::future::Future<Output = Result<(), String>>) -> Result<(), 
     runtime()?.block_on(f).map_err(Fail)
 }
 
+/// How the command's process uses zenoh, if it opens sessions (see [`threads`]).
+fn zenoh_use(command: &Command) -> Option<threads::Use> {
+    match command {
+        Command::Run { .. } => Some(threads::Use::Router),
+        Command::Host { net, .. } | Command::Collect { net, .. } => Some(net.threads()),
+        Command::Plant(p) => Some(p.role.net.threads()),
+        Command::Coordinator { role }
+        | Command::Vehicle { role, .. }
+        | Command::Vehicles { role, .. } => Some(role.net.threads()),
+        Command::Sim { .. }
+        | Command::Bench { .. }
+        | Command::Compare { .. }
+        | Command::Report { .. }
+        | Command::Replay { .. }
+        | Command::Certs { .. } => None,
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Some(how) = zenoh_use(&cli.command) {
+        threads::configure(how);
+    }
     let result = match cli.command {
         Command::Run {
             scenario,

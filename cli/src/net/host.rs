@@ -299,6 +299,7 @@ impl Process {
     ) -> Command {
         let mut cmd = Command::new(exe);
         cmd.args(self.argv(args, recordings));
+        super::threads::for_child(&mut cmd);
         cmd.stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(stderr)

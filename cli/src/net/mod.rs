@@ -9,6 +9,7 @@
 pub mod host;
 pub mod launcher;
 pub mod roles;
+pub mod threads;
 
 use crate::figures::ProcessFigures;
 use crate::secure::Secure;
@@ -41,6 +42,18 @@ pub struct NetArgs {
     /// Enable multicast scouting (off by default, so that runs never join by accident).
     #[arg(long)]
     pub scouting: bool,
+}
+
+impl NetArgs {
+    /// How a process with these arguments uses zenoh: as a client only when it neither listens
+    /// nor takes its mode from a configuration file.
+    pub fn threads(&self) -> threads::Use {
+        if self.listen.is_empty() && self.zenoh_config.is_none() {
+            threads::Use::Client
+        } else {
+            threads::Use::Router
+        }
+    }
 }
 
 fn json_list(items: &[String]) -> String {
@@ -205,7 +218,9 @@ impl Link {
         }
     }
 
-    /// Subscribes to `keys`; every sample goes, in arrival order, to `tx`.
+    /// Subscribes to `keys`; every sample goes, in arrival order, to `tx`. The callback only
+    /// hands the sample over: it runs on zenoh's thread, which must never wait in a publication
+    /// (see [`threads`]).
     pub async fn subscribe(
         &mut self,
         keys: &[String],

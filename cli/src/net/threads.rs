@@ -1,0 +1,86 @@
+//! Zenoh's threads in a mergebed process.
+//!
+//! By default zenoh runs its work on five tokio runtimes of its own (rx with two threads, tx,
+//! app, acceptor, net), so one message crossing a client process wakes several threads: the
+//! receive thread reads it and calls the subscriber, the role's task takes it and publishes, the
+//! transmit thread writes the answer. On a small machine running a hundred processes those
+//! wake-ups, not the control math, are what a lockstep instant costs (README, Benchmarks). A
+//! client session never forwards messages for others, so its zenoh work can share one thread:
+//! the reading, the callbacks and the writing then run one after the other on it, and a
+//! message costs that thread one wake-up.
+//!
+//! A process that routes must not do the same. A router's receive task pushes each message it
+//! forwards into the destination link's transmit queue (two 64 KB batches by default) and, for
+//! reliable messages, waits there for room; room is made by the transmit task. On one shared
+//! thread that task could not run while the receive task waits, and a burst larger than the
+//! queue (a plant's figures, about 1 MB) would stall the router until zenoh gives up on the link
+//! (5 s). So a router keeps zenoh's transmit runtime on a thread of its own.
+//!
+//! In a client the same holds for our own publications: they are made from the role's task on
+//! mergebed's runtime, never from a zenoh callback, so a full queue blocks the role's task and
+//! not the thread that drains the queue (see [`super::Link::subscribe`]).
+//!
+//! zenoh reads its layout from the environment variable `ZENOH_RUNTIME` once, when it first
+//! starts a runtime, so [`configure`] runs at the top of `main`, before any thread exists. A
+//! layout the user sets in `ZENOH_RUNTIME` is kept as is, and is the one every child process
+//! gets ([`for_child`]).
+
+use std::ffi::OsString;
+use std::sync::OnceLock;
+
+/// The environment variable zenoh reads its runtime layout from.
+const VAR: &str = "ZENOH_RUNTIME";
+
+/// How a process uses zenoh.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Use {
+    /// Only client sessions (a role or host agent that connects and does not listen): every
+    /// zenoh runtime is handed over to one thread.
+    Client,
+    /// A router, or a session whose mode comes from a configuration file: everything on one
+    /// thread except the transmit runtime.
+    Router,
+}
+
+impl Use {
+    /// The layout, in zenoh's RON syntax.
+    fn layout(self) -> &'static str {
+        match self {
+            Use::Client => {
+                "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), \
+                 acc: (handover: app), net: (handover: app))"
+            }
+            Use::Router => {
+                "(app: (worker_threads: 1), rx: (handover: app), acc: (handover: app), \
+                 net: (handover: app), tx: (worker_threads: 1))"
+            }
+        }
+    }
+}
+
+/// The user's own `ZENOH_RUNTIME`, as found at start (`None`: unset), once [`configure`] ran.
+static USER: OnceLock<Option<OsString>> = OnceLock::new();
+
+/// Sets zenoh's runtime layout for this process, unless the user set one. Call it at the top of
+/// `main`, while the process has one thread.
+pub fn configure(how: Use) {
+    let user = std::env::var_os(VAR);
+    if user.is_none() {
+        std::env::set_var(VAR, how.layout());
+    }
+    let _ = USER.set(user);
+}
+
+/// Gives a child mergebed process the environment it would have had from the user, so that it
+/// picks its own layout (or keeps the user's).
+pub fn for_child(cmd: &mut tokio::process::Command) {
+    match USER.get() {
+        Some(Some(user)) => {
+            cmd.env(VAR, user);
+        }
+        Some(None) => {
+            cmd.env_remove(VAR);
+        }
+        None => {}
+    }
+}
