@@ -285,7 +285,7 @@ enum Command {
     /// (lab-5 with road.length=60, table1-sparse), realtime crowd.toml at speed 1 (tick
     /// lateness, latency, CPU and memory per vehicle, QP solve times), event-triggered against
     /// time-driven on dense traffic. Prints a table and writes bench.json (a measurement, not a
-    /// test: the full bench takes about 15 minutes).
+    /// test: the full bench takes 15 to 20 minutes).
     Bench {
         /// Only these parts (repeatable): lockstep, realtime, dense. Default: all.
         #[arg(long, value_delimiter = ',', value_parser = mergebed::bench::Part::from_str)]
