@@ -9,18 +9,25 @@ use std::process::{Child, Command};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use support::{
-    comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, sim_report,
-    start_run, temp_dir, test_router, wait,
+    comparable, endpoint, free_port, leftovers, mergebed_bin, report, run_command, scenario_path,
+    sim_report, start_run, temp_dir, test_router, wait,
 };
 
 /// The lab scenario in realtime at `speed`, joined to the network by `--listen` or `--connect`.
-fn start_realtime(dir: &Path, speed: u32, join: &str, endpoint: &str) -> Child {
+fn realtime_command(dir: &Path, speed: u32, join: &str, endpoint: &str) -> Command {
     let speed = speed.to_string();
-    start_run(
+    run_command(
         &scenario_path("lab-5-robots.toml"),
         dir,
         &["--clock", "realtime", "--speed", &speed, join, endpoint],
     )
+}
+
+/// Starts [`realtime_command`].
+fn start_realtime(dir: &Path, speed: u32, join: &str, endpoint: &str) -> Child {
+    realtime_command(dir, speed, join, endpoint)
+        .spawn()
+        .expect("start mergebed run")
 }
 
 fn assert_nothing_left(needle: &str) {
@@ -590,15 +597,7 @@ fn zenoh_threads(pid: &str) -> Vec<String> {
 fn threads_of_a_run(label: &str, env: &[(&str, &str)]) -> (Vec<String>, Vec<String>) {
     let dir = temp_dir(label);
     let needle = dir.display().to_string();
-    let mut cmd = Command::new(mergebed_bin());
-    cmd.arg("run")
-        .arg(scenario_path("lab-5-robots.toml"))
-        .arg("--out")
-        .arg(&dir)
-        .args(["--clock", "realtime", "--speed", "2"])
-        .args(["--listen", &endpoint(free_port())])
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null());
+    let mut cmd = realtime_command(&dir, 2, "--listen", &endpoint(free_port()));
     cmd.env_remove("ZENOH_RUNTIME");
     for (k, v) in env {
         cmd.env(k, v);

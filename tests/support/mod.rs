@@ -108,16 +108,23 @@ pub async fn test_router() -> (zenoh::Session, u16) {
     panic!("no test router on five free ports: {last}");
 }
 
-/// `mergebed run SCENARIO --out OUT EXTRA...` (stdout discarded, stderr inherited).
-pub fn start_run(scenario: &Path, out: &Path, extra: &[&str]) -> Child {
-    Command::new(mergebed_bin())
-        .arg("run")
+/// The command `mergebed run SCENARIO --out OUT EXTRA...` (stdout discarded, stderr inherited),
+/// for a test to add to (its environment, say) before it starts it.
+pub fn run_command(scenario: &Path, out: &Path, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(mergebed_bin());
+    cmd.arg("run")
         .arg(scenario)
         .arg("--out")
         .arg(out)
         .args(extra)
         .stdin(Stdio::null())
-        .stdout(Stdio::null())
+        .stdout(Stdio::null());
+    cmd
+}
+
+/// Starts [`run_command`].
+pub fn start_run(scenario: &Path, out: &Path, extra: &[&str]) -> Child {
+    run_command(scenario, out, extra)
         .spawn()
         .expect("start mergebed run")
 }

@@ -34,8 +34,8 @@ const VAR: &str = "ZENOH_RUNTIME";
 /// How a process uses zenoh.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Use {
-    /// Only client sessions (a role or host agent that connects and does not listen): every
-    /// zenoh runtime is handed over to one thread.
+    /// Only client sessions (a role, host agent or `collect` that connects and neither listens
+    /// nor reads a zenoh configuration file): every zenoh runtime is handed over to one thread.
     Client,
     /// A router, or a session whose mode comes from a configuration file: everything on one
     /// thread except the transmit runtime.
