@@ -1,13 +1,13 @@
 //! The coordinator role: the FIFO queue table and V2I routing, as a deterministic state machine.
 //!
-//! It listens to the localization stream (measurements), indexes CAVs on arrival, re-indexes on
-//! each crossing of the merging point, and forwards each state report to the followers it affects
-//! (at most two), and to no one else. When a CAV's leader or merge neighbour changes it sends the
+//! It listens to the localization stream (measurements; in lockstep they come inside the plants'
+//! `Instant`s), indexes CAVs on arrival, re-indexes on each crossing of the merging point, and
+//! forwards each state report to the followers it affects (at most two), and to no one else. When a CAV's leader or merge neighbour changes it sends the
 //! new neighbour's last known state along with the new index, so that a follower never guards a
 //! vehicle it knows nothing about.
 //!
 //! Lockstep: the coordinator also sequences each instant. When every plant has announced the
-//! instant and its measurements are in, it applies arrivals and crossings (in vehicle-id order,
+//! instant (its `Instant` carries its measurements), it applies arrivals and crossings (in vehicle-id order,
 //! so that delivery order never matters), then releases vehicles in dependency order: a vehicle
 //! gets `Go` once its leader and merge neighbour have decided and their reports have been
 //! forwarded. When all have decided, the plants get `Done` with the number of commands to wait
@@ -92,7 +92,6 @@ pub struct CoordinatorFigures {
 struct InstantState {
     tick: Tick,
     plants: BTreeSet<PlantId>,
-    expected: BTreeSet<VehicleId>,
     started: bool,
     participants: Vec<VehicleId>,
     released: BTreeSet<VehicleId>,
@@ -127,8 +126,9 @@ pub struct Coordinator {
     seen: BTreeSet<VehicleId>,
     crossed: BTreeSet<VehicleId>,
     last_report: BTreeMap<VehicleId, StateReport>,
-    /// Measurements received, by tick, not yet applied (lockstep).
-    pending: BTreeMap<Tick, BTreeMap<VehicleId, Measurement>>,
+    /// The measurements of the lockstep instant in progress, from the plants' `Instant`s that
+    /// are in, not yet applied.
+    pending: BTreeMap<VehicleId, Measurement>,
     /// The lockstep instant in progress; `None` between `Done` and the next `Instant`.
     instant: Option<InstantState>,
     finished_plants: BTreeSet<PlantId>,
@@ -243,15 +243,13 @@ impl Coordinator {
                 if !self.roads.contains_key(&m.vehicle) {
                     return Err(Rejection::UnknownVehicle(m.vehicle));
                 }
+                // Lockstep: the measurements come inside the plants' `Instant`s (the coordinator
+                // does not subscribe to the localization stream).
                 if self.lockstep {
-                    self.pending
-                        .entry(m.tick)
-                        .or_default()
-                        .insert(m.vehicle, *m);
-                } else {
-                    out.extend(self.take_measurements(&[*m], m.tick));
-                    out.extend(self.release_reports(self.latest_tick()));
+                    return Err(Rejection::Unexpected);
                 }
+                out.extend(self.take_measurements(&[*m], m.tick));
+                out.extend(self.release_reports(self.latest_tick()));
             }
             Message::StateReport(r) => {
                 if !self.roads.contains_key(&r.vehicle) {
@@ -285,10 +283,16 @@ impl Coordinator {
                 if *plant >= self.plants {
                     return Err(Rejection::UnknownPlant(*plant));
                 }
-                // An instant that names a vehicle outside the run would hold the barrier until
-                // the run's timeout: refuse it whole.
-                if let Some(v) = measured.iter().find(|v| !self.roads.contains_key(v)) {
-                    return Err(Rejection::UnknownVehicle(*v));
+                // An instant that measures a vehicle outside the run, or at another instant,
+                // cannot be right: refuse it whole.
+                if let Some(m) = measured
+                    .iter()
+                    .find(|m| !self.roads.contains_key(&m.vehicle))
+                {
+                    return Err(Rejection::UnknownVehicle(m.vehicle));
+                }
+                if measured.iter().any(|m| m.tick != *tick) {
+                    return Err(Rejection::WrongInstant);
                 }
                 if !self.lockstep {
                     // Realtime: plants only announce that they finished.
@@ -309,7 +313,9 @@ impl Coordinator {
                     return Err(Rejection::WrongInstant);
                 }
                 instant.plants.insert(*plant);
-                instant.expected.extend(measured.iter().copied());
+                for m in measured {
+                    self.pending.insert(m.vehicle, *m);
+                }
                 if *finished {
                     self.finished_plants.insert(*plant);
                 }
@@ -375,22 +381,14 @@ impl Coordinator {
             // A plant that said it finished announces no more instants.
             let all_plants = (0..self.plants)
                 .all(|p| st.plants.contains(&p) || self.finished_plants.contains(&p));
-            let have = self.pending.get(&st.tick);
-            let all_measured = st
-                .expected
-                .iter()
-                .all(|v| have.is_some_and(|h| h.contains_key(v)));
-            if !(all_plants && all_measured) {
+            if !all_plants {
                 self.instant = Some(st);
                 return;
             }
             let tick = st.tick;
-            let measurements: Vec<Measurement> = self
-                .pending
-                .remove(&tick)
-                .map(|m| m.into_values().collect())
-                .unwrap_or_default();
-            self.pending.retain(|t, _| *t > tick);
+            // In vehicle-id order, whichever plant's `Instant` came first.
+            let measurements: Vec<Measurement> =
+                std::mem::take(&mut self.pending).into_values().collect();
             st.started = true;
             let mut sent = self.take_measurements(&measurements, tick);
             sent.extend(self.release_reports(tick));
@@ -984,11 +982,23 @@ mod tests {
         lockstep_in(Mode::Event, roads)
     }
 
-    fn instant(tick: Tick, measured: &[VehicleId], finished: bool) -> Message {
+    /// Plant 0's `Instant`, carrying these measurements (`meas` / `meas_at` messages).
+    fn instant(tick: Tick, measured: &[Message], finished: bool) -> Message {
+        instant_of(0, tick, measured, finished)
+    }
+
+    fn instant_of(plant: PlantId, tick: Tick, measured: &[Message], finished: bool) -> Message {
+        let measured = measured
+            .iter()
+            .map(|m| match m {
+                Message::Measurement(m) => *m,
+                other => panic!("not a measurement: {other:?}"),
+            })
+            .collect();
         Message::Sync(Sync::Instant {
-            plant: 0,
+            plant,
             tick,
-            measured: measured.to_vec(),
+            measured,
             finished,
         })
     }
@@ -1031,14 +1041,17 @@ mod tests {
     }
 
     #[test]
-    fn an_instant_starts_once_every_measurement_is_in_and_releases_leaders_first() {
-        let mut c = lockstep(&[(1, Road::Main), (2, Main)]);
+    fn an_instant_starts_once_every_plant_is_in_and_releases_leaders_first() {
         use Road::Main;
-        assert!(feed(&mut c, &[instant(0, &[1, 2], false)]).is_empty());
-        assert!(feed(&mut c, &[meas(1, Main, 0, false)]).is_empty());
-        // Both measured: arrivals get their places; 1 has no leader and may decide; 2 waits.
+        // Two plants: 1 is plant 0's, 2 plant 1's.
+        let roads = [(1, Main), (2, Main)].into_iter().collect();
+        let mut c = Coordinator::new(roads, 2, Clock::Lockstep, Mode::Event, &model());
+        let plant_1 = instant_of(1, 0, &[meas(2, Main, 0, false)], false);
+        assert!(feed(&mut c, &[plant_1]).is_empty());
+        // Both plants in: arrivals get their places (in id order, whichever plant came
+        // first); 1 has no leader and may decide; 2 waits.
         assert_eq!(
-            feed(&mut c, &[meas(2, Main, 0, false)]),
+            feed(&mut c, &[instant(0, &[meas(1, Main, 0, false)], false)]),
             ["I1:1", "I2:2", "G1:0/1"]
         );
         // 1 reports (forwarded to its follower 2) and decides: now 2 may go, expecting that
@@ -1057,11 +1070,11 @@ mod tests {
         let mut c = lockstep(&[(1, Main), (2, Main)]);
         feed(
             &mut c,
-            &[
-                instant(0, &[1, 2], false),
-                meas(1, Main, 0, false),
-                meas(2, Main, 0, false),
-            ],
+            &[instant(
+                0,
+                &[meas(1, Main, 0, false), meas(2, Main, 0, false)],
+                false,
+            )],
         );
         // Decided arrives before the report it announces: 2 must not be released yet.
         assert!(feed(&mut c, &[decided(1, 0, 1, 1)]).is_empty());
@@ -1072,13 +1085,13 @@ mod tests {
     fn the_last_instant_of_the_last_plant_ends_the_run() {
         use Road::Main;
         let mut c = lockstep(&[(1, Main)]);
-        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
+        feed(&mut c, &[instant(0, &[meas(1, Main, 0, false)], false)]);
         // 1 reports at x = 1 m: a measurement at x = 0 is outside its box (an own event).
         assert_eq!(
             feed(&mut c, &[report(1, 0), decided(1, 0, 1, 1)]),
             ["Done[(1, 1)]"]
         );
-        feed(&mut c, &[instant(2, &[1], true), meas(1, Main, 2, false)]);
+        feed(&mut c, &[instant(2, &[meas(1, Main, 2, false)], true)]);
         assert_eq!(feed(&mut c, &[decided(1, 2, 0, 0)]), ["End2"]);
         assert!(c.is_done());
     }
@@ -1087,11 +1100,11 @@ mod tests {
     fn everyone_acknowledges_the_last_instant_even_with_nothing_to_decide() {
         use Road::Main;
         let mut c = lockstep(&[(1, Main)]);
-        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
+        feed(&mut c, &[instant(0, &[meas(1, Main, 0, false)], false)]);
         assert_eq!(feed(&mut c, &[decided(1, 0, 0, 0)]), ["Done[]"]);
         // 1 never reported (no box): nothing to decide at tick 2, no Go.
         assert_eq!(
-            feed(&mut c, &[instant(2, &[1], false), meas(1, Main, 2, false)]),
+            feed(&mut c, &[instant(2, &[meas(1, Main, 2, false)], false)]),
             ["Done[]"]
         );
         // The last instant (not measuring 1): 1 goes, on its measurement of tick 2, so that it
@@ -1133,11 +1146,7 @@ mod tests {
         // Tick 0: both arrive (index updates: both go, in order) and report at x = 1 m.
         feed(
             &mut c,
-            &[
-                instant(0, &[1, 2], false),
-                meas_at(1, 0, 1.0),
-                meas_at(2, 0, 1.0),
-            ],
+            &[instant(0, &[meas_at(1, 0, 1.0), meas_at(2, 0, 1.0)], false)],
         );
         feed(&mut c, &[report(1, 0), decided(1, 0, 1, 1)]);
         assert_eq!(
@@ -1145,16 +1154,35 @@ mod tests {
             ["Done[(1, 1), (2, 1)]"]
         );
         // Tick 2: both inside their boxes (|x - 1| < 0.25): no Go, the instant is done at once.
-        feed(&mut c, &[instant(2, &[1, 2], false), meas_at(1, 2, 1.2)]);
-        assert_eq!(feed(&mut c, &[meas_at(2, 2, 0.9)]), ["Done[]"]);
+        assert_eq!(
+            feed(
+                &mut c,
+                &[instant(2, &[meas_at(1, 2, 1.2), meas_at(2, 2, 0.9)], false)]
+            ),
+            ["Done[]"]
+        );
         // Tick 4: 1 leaves its box (own event), 2 does not: only 1 goes.
-        feed(&mut c, &[instant(4, &[1, 2], false), meas_at(1, 4, 1.25)]);
-        assert_eq!(feed(&mut c, &[meas_at(2, 4, 1.0)]), ["G1:0/0"]);
+        assert_eq!(
+            feed(
+                &mut c,
+                &[instant(
+                    4,
+                    &[meas_at(1, 4, 1.25), meas_at(2, 4, 1.0)],
+                    false
+                )]
+            ),
+            ["G1:0/0"]
+        );
         // 1 decides without reporting: 2 still has nothing to decide.
         assert_eq!(feed(&mut c, &[decided(1, 4, 0, 1)]), ["Done[(1, 1)]"]);
         // Tick 6: 1 (still outside) reports; its follower 2 hears of it, so 2 goes too.
-        feed(&mut c, &[instant(6, &[1, 2], false), meas_at(1, 6, 1.3)]);
-        assert_eq!(feed(&mut c, &[meas_at(2, 6, 1.0)]), ["G1:0/0"]);
+        assert_eq!(
+            feed(
+                &mut c,
+                &[instant(6, &[meas_at(1, 6, 1.3), meas_at(2, 6, 1.0)], false)]
+            ),
+            ["G1:0/0"]
+        );
         assert_eq!(feed(&mut c, &[report(1, 6)]), ["N2<1"]);
         assert_eq!(feed(&mut c, &[decided(1, 6, 1, 1)]), ["G2:1/0"]);
         assert_eq!(feed(&mut c, &[decided(2, 6, 0, 0)]), ["Done[(1, 1)]"]);
@@ -1166,17 +1194,18 @@ mod tests {
         let mut c = lockstep_in(Mode::Time, &[(1, Main), (2, Main)]);
         feed(
             &mut c,
-            &[
-                instant(0, &[1, 2], false),
-                meas_at(1, 0, 1.0),
-                meas_at(2, 0, 1.0),
-            ],
+            &[instant(0, &[meas_at(1, 0, 1.0), meas_at(2, 0, 1.0)], false)],
         );
         feed(&mut c, &[decided(1, 0, 0, 0)]);
         assert_eq!(feed(&mut c, &[decided(2, 0, 0, 0)]), ["Done[]"]);
         // Tick 2: a sensing instant off the Delta grid (every 3 ticks).
-        feed(&mut c, &[instant(2, &[1, 2], false), meas_at(1, 2, 1.0)]);
-        assert_eq!(feed(&mut c, &[meas_at(2, 2, 1.0)]), ["Done[]"]);
+        assert_eq!(
+            feed(
+                &mut c,
+                &[instant(2, &[meas_at(1, 2, 1.0), meas_at(2, 2, 1.0)], false)]
+            ),
+            ["Done[]"]
+        );
         // Tick 3: on the grid, not a sensing instant: both go, leader first.
         assert_eq!(feed(&mut c, &[instant(3, &[], false)]), ["G1:0/0"]);
         assert_eq!(feed(&mut c, &[decided(1, 3, 0, 1)]), ["G2:0/0"]);
@@ -1187,10 +1216,10 @@ mod tests {
         use Road::Main;
         let mut c = lockstep(&[(1, Main)]);
         c.go_to_everyone(true);
-        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
+        feed(&mut c, &[instant(0, &[meas(1, Main, 0, false)], false)]);
         feed(&mut c, &[decided(1, 0, 0, 0)]);
         assert_eq!(
-            feed(&mut c, &[instant(2, &[1], false), meas(1, Main, 2, false)]),
+            feed(&mut c, &[instant(2, &[meas(1, Main, 2, false)], false)]),
             ["G1:0/0"]
         );
     }
@@ -1201,11 +1230,11 @@ mod tests {
         let mut c = lockstep(&[(1, Main), (2, Main)]);
         feed(
             &mut c,
-            &[
-                instant(0, &[1, 2], false),
-                meas(1, Main, 0, false),
-                meas(2, Main, 0, false),
-            ],
+            &[instant(
+                0,
+                &[meas(1, Main, 0, false), meas(2, Main, 0, false)],
+                false,
+            )],
         );
         // 1's process dies before deciding: it counts as decided, so its follower goes.
         assert_eq!(said(&c.peer_lost(1)), ["G2:0/1"]);
@@ -1219,25 +1248,31 @@ mod tests {
         let mut c = lockstep(&[(1, Main), (2, Main)]);
         feed(
             &mut c,
-            &[
-                instant(0, &[1, 2], false),
-                meas(1, Main, 0, false),
-                meas(2, Main, 0, false),
-            ],
+            &[instant(
+                0,
+                &[meas(1, Main, 0, false), meas(2, Main, 0, false)],
+                false,
+            )],
         );
         feed(&mut c, &[decided(1, 0, 0, 0), decided(2, 0, 0, 0)]);
         // 1 crosses at tick 2, 2 at tick 4: 1 (then at index 0) is dropped at tick 4.
         feed(
             &mut c,
-            &[instant(2, &[1, 2], false), meas(1, Main, 2, true)],
+            &[instant(
+                2,
+                &[meas(1, Main, 2, true), meas(2, Main, 2, false)],
+                false,
+            )],
         );
-        feed(&mut c, &[meas(2, Main, 2, false)]);
         feed(&mut c, &[decided(1, 2, 0, 0), decided(2, 2, 0, 0)]);
-        feed(
+        let out = feed(
             &mut c,
-            &[instant(4, &[1, 2], false), meas(1, Main, 4, true)],
+            &[instant(
+                4,
+                &[meas(1, Main, 4, true), meas(2, Main, 4, true)],
+                false,
+            )],
         );
-        let out = feed(&mut c, &[meas(2, Main, 4, true)]);
         assert_eq!(out, ["I1:-1", "I2:0", "G1:0/1", "G2:0/1"]);
         // The instant waits for the dropped vehicle too.
         assert!(feed(&mut c, &[decided(2, 4, 0, 0)]).is_empty());
@@ -1252,18 +1287,25 @@ mod tests {
         let from_plant_5 = Message::Sync(Sync::Instant {
             plant: 5,
             tick: 0,
-            measured: vec![1],
+            measured: vec![],
             finished: false,
         });
         assert_eq!(refuse(&mut c, from_plant_5), Rejection::UnknownPlant(5));
-        // An instant naming a vehicle outside the run would stall the barrier: refused whole.
+        // An instant measuring a vehicle outside the run, or at another tick: refused whole.
+        let (one, nine) = (meas(1, Main, 0, false), meas(9, Main, 0, false));
         assert_eq!(
-            refuse(&mut c, instant(0, &[1, 9], false)),
+            refuse(&mut c, instant(0, &[one.clone(), nine], false)),
             Rejection::UnknownVehicle(9)
         );
-        feed(&mut c, &[instant(0, &[1], false), meas(1, Main, 0, false)]);
         assert_eq!(
-            refuse(&mut c, instant(0, &[1], false)),
+            refuse(&mut c, instant(0, &[meas(1, Main, 2, false)], false)),
+            Rejection::WrongInstant
+        );
+        // Lockstep takes the measurements from the instants, not from the localization stream.
+        assert_eq!(refuse(&mut c, one.clone()), Rejection::Unexpected);
+        feed(&mut c, &[instant(0, &[meas(1, Main, 0, false)], false)]);
+        assert_eq!(
+            refuse(&mut c, instant(0, &[one], false)),
             Rejection::WrongInstant
         );
         assert_eq!(refuse(&mut c, decided(1, 7, 0, 0)), Rejection::WrongInstant);

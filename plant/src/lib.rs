@@ -361,7 +361,7 @@ impl Plant {
     }
 
     /// Measures every body (on sensing ticks); `now` stamps them for latency figures.
-    fn measurements(&mut self, now: Now, out: &mut Vec<Message>) -> Vec<VehicleId> {
+    fn measurements(&mut self, now: Now, out: &mut Vec<Message>) -> Vec<Measurement> {
         let tick = self.tick;
         let t = self.model.timebase.time(tick);
         let mut measured = Vec::new();
@@ -370,7 +370,7 @@ impl Plant {
         }
         for (id, body) in self.bodies.iter_mut().filter(|(_, b)| !b.retired) {
             let m = body.noise.measure(body.state);
-            out.push(Message::Measurement(Measurement {
+            let m = Measurement {
                 vehicle: *id,
                 road: body.road,
                 tick,
@@ -379,8 +379,9 @@ impl Plant {
                 v: m.v,
                 departed: body.t_cross.is_some(),
                 stamp_us: now.unwrap_or(0),
-            }));
-            measured.push(*id);
+            };
+            out.push(Message::Measurement(m));
+            measured.push(m);
         }
         measured
     }
@@ -714,7 +715,8 @@ mod tests {
                     finished,
                     ..
                 }) => format!(
-                    "Instant{tick}:{measured:?}{}",
+                    "Instant{tick}:{:?}{}",
+                    measured.iter().map(|m| m.vehicle).collect::<Vec<_>>(),
                     if *finished { "!" } else { "" }
                 ),
                 other => format!("{other:?}"),
@@ -727,7 +729,15 @@ mod tests {
         let s = scenario(&[]);
         let mut p = lockstep_plant(&s, Mode::Event);
         // Robot 1 arrives at t = 0: measured, announced.
-        assert_eq!(said(&p.start(None)), ["M1@0", "Instant0:[1]"]);
+        let out = p.start(None);
+        assert_eq!(said(&out), ["M1@0", "Instant0:[1]"]);
+        // The instant carries the very measurement the vehicle gets (the coordinator's copy).
+        match (&out[0], &out[1]) {
+            (Message::Measurement(m), Message::Sync(Sync::Instant { measured, .. })) => {
+                assert_eq!(measured, &vec![*m]);
+            }
+            other => panic!("{other:?}"),
+        }
         // Done for tick 0 with no command to wait for: run to the next sensing tick (2).
         assert_eq!(
             said(&p.handle(&done(0, &[]), None).unwrap()),

@@ -2,7 +2,7 @@
 //!
 //! Every key lives under `mergebed/<run-id>/`, so that several runs can share one network.
 
-use crate::ids::{PlantId, VehicleId};
+use crate::ids::{Clock, PlantId, VehicleId};
 use crate::wire::{Message, Sync};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -169,16 +169,22 @@ impl Keys {
         keys
     }
 
-    /// What the coordinator subscribes to: the localization stream, the state reports, and the
-    /// plants' and vehicles' barrier messages.
-    pub fn coordinator_inputs(&self) -> Vec<String> {
+    /// What the coordinator subscribes to: the state reports and the plants' and vehicles'
+    /// barrier messages, and in realtime the localization stream. In lockstep each plant's
+    /// `Instant` carries the measurements of the instant, so the coordinator takes them there
+    /// and the router forwards each measurement only to its vehicle.
+    pub fn coordinator_inputs(&self, clock: Clock) -> Vec<String> {
         let r = &self.root;
-        vec![
-            self.channel(Channel::Measurement),
+        let mut keys = Vec::new();
+        if !clock.is_lockstep() {
+            keys.push(self.channel(Channel::Measurement));
+        }
+        keys.extend([
             self.channel(Channel::State),
             format!("{r}/sync/instant/**"),
             format!("{r}/sync/decided/**"),
-        ]
+        ]);
+        keys
     }
 
     /// What a vehicle process publishes (besides its figures and its liveliness token): its

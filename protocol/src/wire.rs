@@ -88,11 +88,13 @@ pub struct IndexUpdate {
 /// different senders never matters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Sync {
-    /// Plant -> coordinator: instant `tick` is ready; these vehicles were measured at it.
+    /// Plant -> coordinator: instant `tick` is ready, with the measurements the plant took at
+    /// it (the coordinator's localization stream in lockstep, one message per plant and
+    /// instant instead of one per vehicle).
     Instant {
         plant: PlantId,
         tick: Tick,
-        measured: Vec<VehicleId>,
+        measured: Vec<Measurement>,
         /// The plant has no body left and no arrival to come.
         finished: bool,
     },
@@ -288,7 +290,16 @@ mod tests {
             Message::Sync(Sync::Instant {
                 plant: 0,
                 tick: 4,
-                measured: vec![1, 2],
+                measured: vec![Measurement {
+                    vehicle: 1,
+                    road: Road::Main,
+                    tick: 4,
+                    t: 0.0667,
+                    x: 0.2,
+                    v: 0.6,
+                    departed: false,
+                    stamp_us: 0,
+                }],
                 finished: false,
             }),
         ]
@@ -332,15 +343,18 @@ mod tests {
     #[test]
     fn sync_sizes_are_the_documented_ones() {
         let size = |s: Sync| encode(&Message::Sync(s)).len();
+        let Message::Measurement(m) = samples()[0] else {
+            unreachable!()
+        };
         for n in [0usize, 3] {
-            let measured: Vec<VehicleId> = (1..=n as u32).collect();
             let instant = Sync::Instant {
                 plant: 1,
                 tick: 9,
-                measured,
+                measured: vec![m; n],
                 finished: n == 0,
             };
-            assert_eq!(size(instant), 31 + 4 * n);
+            // A measurement inside is its 49 bytes of fields, without the envelope.
+            assert_eq!(size(instant), 31 + 49 * n);
             let done = Sync::Done {
                 tick: 9,
                 commands: (1..=n as u32).map(|v| (v, 1)).collect(),
@@ -393,32 +407,36 @@ mod tests {
         -1e6f64..1e6
     }
 
-    fn any_message() -> impl Strategy<Value = Message> {
+    fn any_measurement() -> impl Strategy<Value = Measurement> {
         let road = prop_oneof![Just(Road::Main), Just(Road::Merge)];
+        (
+            any::<u32>(),
+            road,
+            any::<u64>(),
+            finite(),
+            finite(),
+            finite(),
+            any::<bool>(),
+            any::<u64>(),
+        )
+            .prop_map(
+                |(vehicle, road, tick, t, x, v, departed, stamp_us)| Measurement {
+                    vehicle,
+                    road,
+                    tick,
+                    t,
+                    x,
+                    v,
+                    departed,
+                    stamp_us,
+                },
+            )
+    }
+
+    fn any_message() -> impl Strategy<Value = Message> {
         let neighbour = prop_oneof![Just(Neighbour::Leader), Just(Neighbour::Merge)];
         prop_oneof![
-            (
-                any::<u32>(),
-                road,
-                any::<u64>(),
-                finite(),
-                finite(),
-                finite(),
-                any::<bool>(),
-                any::<u64>()
-            )
-                .prop_map(|(vehicle, road, tick, t, x, v, departed, stamp_us)| {
-                    Message::Measurement(Measurement {
-                        vehicle,
-                        road,
-                        tick,
-                        t,
-                        x,
-                        v,
-                        departed,
-                        stamp_us,
-                    })
-                }),
+            any_measurement().prop_map(Message::Measurement),
             (any::<u32>(), any::<u64>(), finite(), any::<u64>()).prop_map(
                 |(vehicle, tick, u, stamp_us)| {
                     Message::Command(Command {
@@ -488,7 +506,7 @@ mod tests {
             (
                 any::<u32>(),
                 any::<u64>(),
-                proptest::collection::vec(any::<u32>(), 0..8),
+                proptest::collection::vec(any_measurement(), 0..8),
                 any::<bool>()
             )
                 .prop_map(|(plant, tick, measured, finished)| {

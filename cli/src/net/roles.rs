@@ -513,7 +513,7 @@ async fn serve_coordinator(args: RoleArgs, ctx: Ctx) -> Result<(), String> {
     let coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
     let setup = Setup {
         member: Member::Coordinator,
-        inputs: ctx.link.keys.coordinator_inputs(),
+        inputs: ctx.link.keys.coordinator_inputs(args.clock),
         watch_peers: true,
         wait_for_everyone: false,
         ticks: false,

@@ -176,27 +176,27 @@ fn wire_schema(c: Channel) -> (&'static str, &'static str) {
     match c {
         Channel::Measurement => (
             "mergebed.Measurement",
-            "u16 version=1, u32 kind=0, vehicle u32, road u32 (0 main, 1 merge), tick u64, t f64, x f64, v f64, departed u8, stamp_us u64 (PROTOCOL.md)",
+            "u16 version, u32 kind=0, vehicle u32, road u32 (0 main, 1 merge), tick u64, t f64, x f64, v f64, departed u8, stamp_us u64 (PROTOCOL.md)",
         ),
         Channel::Command => (
             "mergebed.Command",
-            "u16 version=1, u32 kind=1, vehicle u32, tick u64, u f64, stamp_us u64 (PROTOCOL.md)",
+            "u16 version, u32 kind=1, vehicle u32, tick u64, u f64, stamp_us u64 (PROTOCOL.md)",
         ),
         Channel::State => (
             "mergebed.StateReport",
-            "u16 version=1, u32 kind=2, vehicle u32, tick u64, t f64, x f64, v f64 (PROTOCOL.md)",
+            "u16 version, u32 kind=2, vehicle u32, tick u64, seq u32, t f64, x f64, v f64 (PROTOCOL.md)",
         ),
         Channel::Neighbour => (
             "mergebed.NeighbourUpdate",
-            "u16 version=1, u32 kind=3, to u32, about u32, relation u32 (0 leader, 1 merge), tick u64, t f64, x f64, v f64 (PROTOCOL.md)",
+            "u16 version, u32 kind=3, to u32, about u32, relation u32 (0 leader, 1 merge), tick u64, seq u32, t f64, x f64, v f64 (PROTOCOL.md)",
         ),
         Channel::Index => (
             "mergebed.IndexUpdate",
-            "u16 version=1, u32 kind=4, vehicle u32, tick u64, index i32, leader Option<u32>, merge Option<u32> (PROTOCOL.md)",
+            "u16 version, u32 kind=4, vehicle u32, tick u64, index i32, leader Option<u32>, merge Option<u32> (PROTOCOL.md)",
         ),
         Channel::Sync => (
             "mergebed.Sync",
-            "u16 version=1, u32 kind=5, u32 sub-kind (0 Instant, 1 Go, 2 Decided, 3 Done, 4 End), then its fields (PROTOCOL.md)",
+            "u16 version, u32 kind=5, u32 sub-kind (0 Instant, 1 Go, 2 Decided, 3 Done, 4 End), then its fields (PROTOCOL.md)",
         ),
     }
 }

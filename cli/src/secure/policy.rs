@@ -15,7 +15,7 @@
 
 use mergebed_common::arrivals::owner;
 use mergebed_protocol::keys::{Channel, Keys, Member};
-use mergebed_protocol::{PlantId, VehicleId};
+use mergebed_protocol::{Clock, PlantId, VehicleId};
 use serde_json::{json, Value};
 use std::collections::BTreeSet;
 use std::fmt;
@@ -368,9 +368,11 @@ impl Policy {
             Identity::Coordinator => {
                 let mut publish = k.coordinator_outputs();
                 publish.push(k.figures(Member::Coordinator));
+                // A certificate set serves runs of either clock: realtime's inputs are the
+                // larger set (lockstep's and the localization stream).
                 Rights {
                     publish,
-                    subscribe: k.coordinator_inputs(),
+                    subscribe: k.coordinator_inputs(Clock::Realtime),
                     token: Some(k.liveliness(Member::Coordinator)),
                     watch: true,
                 }
@@ -652,7 +654,8 @@ mod tests {
                 );
             }
         };
-        within(Identity::Coordinator, k.coordinator_inputs());
+        within(Identity::Coordinator, k.coordinator_inputs(Clock::Realtime));
+        within(Identity::Coordinator, k.coordinator_inputs(Clock::Lockstep));
         within(Identity::Plant(1), k.plant_inputs(&[3]));
         within(Identity::Vehicle(4), k.vehicle_inputs(4));
         within(Identity::Launcher, vec![k.channel(Channel::Index)]);
