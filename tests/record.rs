@@ -3,6 +3,7 @@
 
 mod support;
 use futures_util::{SinkExt, StreamExt};
+use mergebed_protocol::wire::{decode, Message as Wire, Sync};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
@@ -66,6 +67,8 @@ fn a_recorded_lockstep_run_holds_every_channel_and_the_reports_counts() {
     let mut feeds = BTreeSet::new();
     let mut truth_with_margin = 0;
     let mut fields: HashMap<String, BTreeSet<String>> = HashMap::new();
+    // Lockstep: the measurements travel inside the plants' Instants (per vehicle).
+    let mut in_instants: HashMap<u32, u64> = HashMap::new();
     let mut n = 0u64;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
@@ -86,8 +89,13 @@ fn a_recorded_lockstep_run_holds_every_channel_and_the_reports_counts() {
                 ];
                 assert_eq!(expected[kind as usize], channel, "{}", m.channel.topic);
                 assert!(m.channel.topic.contains(&format!("/{channel}/")));
-                *sent.entry(channel).or_default() += 1;
                 assert_eq!(m.channel.message_encoding, "mergebed-wire-v1");
+                if let Ok(Wire::Sync(Sync::Instant { measured, .. })) = decode(&m.data) {
+                    for x in measured {
+                        *in_instants.entry(x.vehicle).or_default() += 1;
+                    }
+                }
+                *sent.entry(channel).or_default() += 1;
             }
             Some("feed") => {
                 feeds.insert(meta["member"].clone());
@@ -118,7 +126,9 @@ fn a_recorded_lockstep_run_holds_every_channel_and_the_reports_counts() {
             "{channel}"
         );
     }
-    assert_eq!(sent.len(), 6, "every wire channel is recorded: {sent:?}");
+    // Every wire channel but the measurements, which travel inside the barrier in lockstep.
+    assert_eq!(sent.len(), 5, "every wire channel is recorded: {sent:?}");
+    assert!(!sent.contains_key("measurement"), "{sent:?}");
     let vehicles = r["vehicles"].as_u64().unwrap();
     let mut expected_feeds: BTreeSet<String> =
         (1..=vehicles).map(|v| format!("vehicle/{v}")).collect();
@@ -128,7 +138,7 @@ fn a_recorded_lockstep_run_holds_every_channel_and_the_reports_counts() {
     let run_id = summary
         .channels
         .values()
-        .find(|c| c.topic.contains("/measurement/"))
+        .find(|c| c.topic.contains("/state/"))
         .map(|c| c.topic.split('/').nth(1).unwrap().to_string())
         .unwrap();
     for v in 1..=vehicles {
@@ -136,8 +146,9 @@ fn a_recorded_lockstep_run_holds_every_channel_and_the_reports_counts() {
             let topic = format!("/vehicle/{v}/{view}");
             assert!(per_topic.get(&topic).copied().unwrap_or(0) > 0, "{topic}");
         }
-        // Each measurement sent has its decoded view, each state report its event.
-        let measurements = per_topic[&format!("mergebed/{run_id}/measurement/{v}")];
+        // Each measurement taken has its decoded view, each state report its event.
+        let measurements = in_instants[&(v as u32)];
+        assert!(measurements > 0);
         assert_eq!(per_topic[&format!("/vehicle/{v}/measured")], measurements);
         let reports = per_topic[&format!("mergebed/{run_id}/state/{v}")];
         assert_eq!(per_topic[&format!("/vehicle/{v}/event")], reports);

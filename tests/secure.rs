@@ -413,12 +413,13 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
     let rogue = client(&set, Identity::Vehicle(2), port).await;
     let keys = Keys::new(&run_id);
     let root = keys.root().to_string();
-    // Its own inputs (vehicle 2's measurements, the end) are delivered; vehicle 3's are not.
+    // Its own inputs (vehicle 2's `Go`s, which carry its measurements in lockstep, and the end)
+    // are delivered; vehicle 3's are not.
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
     let mut subs = Vec::new();
     for key in [
-        format!("{root}/measurement/2"),
-        format!("{root}/measurement/3"),
+        format!("{root}/sync/go/2"),
+        format!("{root}/sync/go/3"),
         format!("{root}/sync/end"),
     ] {
         let tx = tx.clone();
@@ -440,11 +441,12 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
         &dir.join("attacked"),
         &[&set_arg, "--plants", "2", "--connect", &tls(port)],
     );
-    // On each of vehicle 2's measurements (up to 30), forge vehicle 3's command and state
-    // report, a neighbour update for it, and the coordinator's end of the run.
+    // On each of vehicle 2's `Go`s (up to 30), forge vehicle 3's command and state report, a
+    // neighbour update for it, and the coordinator's end of the run.
     let mut seen_2 = 0;
     let mut seen_3 = 0;
     let mut attacks = 0;
+    let mut last = None;
     let t0 = Instant::now();
     loop {
         let next = tokio::time::timeout(Duration::from_secs(60), rx.recv()).await;
@@ -453,17 +455,19 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
         if key.ends_with("/sync/end") {
             break;
         }
-        if key.ends_with("/measurement/3") {
+        if key.ends_with("/sync/go/3") {
             seen_3 += 1;
             continue;
         }
         seen_2 += 1;
+        let Ok(Message::Sync(Sync::Go { own, .. })) = wire::decode(&bytes) else {
+            panic!("vehicle 2's Go does not decode");
+        };
+        last = own.or(last);
+        let Some(m) = last else { continue };
         if attacks >= 30 {
             continue;
         }
-        let Ok(Message::Measurement(m)) = wire::decode(&bytes) else {
-            panic!("vehicle 2's measurement does not decode");
-        };
         let forged = [
             Message::Command(Command {
                 vehicle: 3,
@@ -504,7 +508,7 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
     let (status, stderr) = run.wait(Duration::from_secs(120));
     assert!(status.success(), "{stderr}");
     assert!(attacks >= 5, "the rogue attacked {attacks} times only");
-    assert_eq!(seen_3, 0, "the rogue read vehicle 3's measurements");
+    assert_eq!(seen_3, 0, "the rogue read vehicle 3's Go");
     assert!(seen_2 > 0);
 
     // Nothing it forged reached anyone: the attacked run is the clean run.
@@ -537,7 +541,7 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
         format!("Put (ingress) on {root}/state/3"),
         format!("Put (ingress) on {root}/neighbour/3"),
         format!("Put (ingress) on {root}/sync/end"),
-        format!("Subscriber (ingress) on {root}/measurement/3"),
+        format!("Subscriber (ingress) on {root}/sync/go/3"),
     ] {
         let lines = refusals_about(&what);
         assert!(

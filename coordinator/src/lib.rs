@@ -142,6 +142,9 @@ pub struct Coordinator {
     timebase: Timebase,
     /// Each vehicle's latest measurement: its tick and the measured state (what it decides on).
     measured: BTreeMap<VehicleId, (Tick, State)>,
+    /// Lockstep: each vehicle's latest measurement that no `Go` has carried to it yet (its next
+    /// `Go` does).
+    undelivered: BTreeMap<VehicleId, Measurement>,
     /// The state each vehicle announced in its latest report (the centre of its event box),
     /// refused or not: the vehicle re-centred its box either way.
     anchors: BTreeMap<VehicleId, State>,
@@ -192,6 +195,7 @@ impl Coordinator {
             mode,
             timebase: model.timebase,
             measured: BTreeMap::new(),
+            undelivered: BTreeMap::new(),
             anchors: BTreeMap::new(),
             go_to_everyone: false,
             edge: Edge::new(model.network.clone(), &[Channel::State]),
@@ -390,6 +394,9 @@ impl Coordinator {
             let measurements: Vec<Measurement> =
                 std::mem::take(&mut self.pending).into_values().collect();
             st.started = true;
+            for m in &measurements {
+                self.undelivered.insert(m.vehicle, *m);
+            }
             let mut sent = self.take_measurements(&measurements, tick);
             sent.extend(self.release_reports(tick));
             st.count_sent(&sent);
@@ -449,7 +456,7 @@ impl Coordinator {
     /// Sends `Go` to every participant whose leader and merge neighbour have decided, if it has
     /// something to decide ([`Coordinator::has_work`]); one that has not counts as decided at
     /// once, which may release its followers in turn.
-    fn release(&self, st: &mut InstantState, out: &mut Vec<Message>) {
+    fn release(&mut self, st: &mut InstantState, out: &mut Vec<Message>) {
         loop {
             let mut skipped = false;
             let candidates: Vec<VehicleId> = st
@@ -482,6 +489,7 @@ impl Coordinator {
                     measurement: self.measured.get(&v).map_or(st.tick, |(t, _)| *t),
                     neighbour_updates: st.neighbour_sent.get(&v).copied().unwrap_or(0),
                     index_updates: st.index_sent.get(&v).copied().unwrap_or(0),
+                    own: self.undelivered.remove(&v),
                 }));
             }
             if !skipped {
@@ -1103,6 +1111,9 @@ mod tests {
         feed(&mut c, &[instant(0, &[meas(1, Main, 0, false)], false)]);
         assert_eq!(feed(&mut c, &[decided(1, 0, 0, 0)]), ["Done[]"]);
         // 1 never reported (no box): nothing to decide at tick 2, no Go.
+        let Message::Measurement(measurement_2) = meas(1, Main, 2, false) else {
+            unreachable!()
+        };
         assert_eq!(
             feed(&mut c, &[instant(2, &[meas(1, Main, 2, false)], false)]),
             ["Done[]"]
@@ -1118,6 +1129,8 @@ mod tests {
                 measurement: 2,
                 neighbour_updates: 0,
                 index_updates: 0,
+                // Tick 2 had no Go for 1: this one carries the measurement it names.
+                own: Some(measurement_2),
             })]
         );
         assert_eq!(feed(&mut c, &[decided(1, 4, 0, 0)]), ["End4"]);

@@ -380,7 +380,11 @@ impl Plant {
                 departed: body.t_cross.is_some(),
                 stamp_us: now.unwrap_or(0),
             };
-            out.push(Message::Measurement(m));
+            // Lockstep: the measurement travels in the instant's `Instant` only, and the
+            // coordinator hands it on in the vehicle's next `Go` (PROTOCOL.md, Clocks).
+            if !self.lockstep {
+                out.push(Message::Measurement(m));
+            }
             measured.push(m);
         }
         measured
@@ -728,20 +732,18 @@ mod tests {
     fn lockstep_announces_an_instant_and_advances_only_on_done() {
         let s = scenario(&[]);
         let mut p = lockstep_plant(&s, Mode::Event);
-        // Robot 1 arrives at t = 0: measured, announced.
+        // Robot 1 arrives at t = 0: measured, announced. The measurement travels inside the
+        // Instant only (the coordinator hands it on in the vehicle's Go).
         let out = p.start(None);
-        assert_eq!(said(&out), ["M1@0", "Instant0:[1]"]);
-        // The instant carries the very measurement the vehicle gets (the coordinator's copy).
-        match (&out[0], &out[1]) {
-            (Message::Measurement(m), Message::Sync(Sync::Instant { measured, .. })) => {
-                assert_eq!(measured, &vec![*m]);
-            }
-            other => panic!("{other:?}"),
-        }
+        assert_eq!(said(&out), ["Instant0:[1]"]);
+        let Message::Sync(Sync::Instant { measured, .. }) = &out[0] else {
+            unreachable!()
+        };
+        assert_eq!((measured[0].vehicle, measured[0].tick), (1, 0));
         // Done for tick 0 with no command to wait for: run to the next sensing tick (2).
         assert_eq!(
             said(&p.handle(&done(0, &[]), None).unwrap()),
-            ["M1@2", "Instant2:[1]"]
+            ["Instant2:[1]"]
         );
         assert_eq!(p.tick(), 2);
     }
@@ -755,7 +757,7 @@ mod tests {
         assert!(p.handle(&done(0, &[(1, 1)]), None).unwrap().is_empty());
         assert_eq!(p.tick(), 0);
         let out = p.handle(&command(1, 0, 0.5), None).unwrap();
-        assert_eq!(said(&out), ["M1@2", "Instant2:[1]"]);
+        assert_eq!(said(&out), ["Instant2:[1]"]);
         // The command was applied over the two ticks: exact ZOH integration.
         let dt = 1.0 / 60.0;
         let v = p.bodies[&1].state.v;
@@ -777,10 +779,10 @@ mod tests {
         assert_eq!(
             ticks,
             [
-                "M1@2 Instant2:[1]",
+                "Instant2:[1]",
                 "Instant3:[]",
-                "M1@4 Instant4:[1]",
-                "M1@6 Instant6:[1]"
+                "Instant4:[1]",
+                "Instant6:[1]"
             ]
         );
     }

@@ -101,13 +101,16 @@ pub enum Sync {
     /// Coordinator -> vehicle: decide at `tick` once you hold these inputs: your own
     /// measurement of tick `measurement` (your latest: `tick` itself when you are measured at
     /// this instant, an earlier one at an instant that does not measure you), and this many
-    /// neighbour and index updates of this instant.
+    /// neighbour and index updates of this instant. `own` carries that measurement when the
+    /// vehicle does not hold it yet: in lockstep a vehicle's measurements reach it inside its
+    /// `Go`s, from the plants' `Instant`s, not on `measurement/<vid>`.
     Go {
         vehicle: VehicleId,
         tick: Tick,
         measurement: Tick,
         neighbour_updates: u32,
         index_updates: u32,
+        own: Option<Measurement>,
     },
     /// Vehicle -> coordinator: decided at `tick`, having sent this many reports and commands.
     Decided {
@@ -361,14 +364,16 @@ mod tests {
             };
             assert_eq!(size(done), 26 + 8 * n);
         }
-        let go = Sync::Go {
+        let go = |own| Sync::Go {
             vehicle: 2,
             tick: 9,
             measurement: 8,
             neighbour_updates: 1,
             index_updates: 0,
+            own,
         };
-        assert_eq!(size(go), 38);
+        assert_eq!(size(go(None)), 39);
+        assert_eq!(size(go(Some(m))), 39 + 49);
         let decided = Sync::Decided {
             vehicle: 2,
             tick: 9,
@@ -522,6 +527,22 @@ mod tests {
                 proptest::collection::vec((any::<u32>(), any::<u32>()), 0..8)
             )
                 .prop_map(|(tick, commands)| Message::Sync(Sync::Done { tick, commands })),
+            (
+                any::<(u32, u64, u64, u32, u32)>(),
+                proptest::option::of(any_measurement())
+            )
+                .prop_map(
+                    |((vehicle, tick, measurement, neighbour_updates, index_updates), own)| {
+                        Message::Sync(Sync::Go {
+                            vehicle,
+                            tick,
+                            measurement,
+                            neighbour_updates,
+                            index_updates,
+                            own,
+                        })
+                    }
+                ),
             any::<u64>().prop_map(|tick| Message::Sync(Sync::End { tick })),
         ]
     }

@@ -270,12 +270,32 @@ impl Vehicle {
                 measurement,
                 neighbour_updates,
                 index_updates,
+                own,
             }) => {
                 if *vehicle != self.id {
                     return Err(Rejection::NotMine(*vehicle));
                 }
                 if self.barrier.is_some_and(|b| b.tick >= *tick) {
                     return Err(Rejection::Stale);
+                }
+                if let Some(m) = own {
+                    if m.vehicle != self.id {
+                        return Err(Rejection::NotMine(m.vehicle));
+                    }
+                    if m.tick != *measurement || m.tick > *tick {
+                        return Err(Rejection::WrongInstant);
+                    }
+                    // The measurement the Go carries (lockstep) is taken as if it had come on
+                    // its own, emulated network included; a copy of one that already reached
+                    // the vehicle on `measurement/<vid>` changes nothing.
+                    if self.arrived_own.is_none_or(|t| t < m.tick) {
+                        let m = Message::Measurement(*m);
+                        self.arrive(&m)?;
+                        self.clock = self.clock.max(*measurement);
+                        if self.edge.admit(&m) == Admit::Deliver {
+                            self.take(&m)?;
+                        }
+                    }
                 }
                 self.barrier = Some(Barrier {
                     tick: *tick,
@@ -864,6 +884,22 @@ mod tests {
             measurement,
             neighbour_updates,
             index_updates,
+            own: None,
+        })
+    }
+
+    /// A `Go` that carries the measurement it names (`meas` message), as the coordinator sends.
+    fn go_with(tick: Tick, own: Message, neighbour_updates: u32, index_updates: u32) -> Message {
+        let Message::Measurement(m) = own else {
+            unreachable!()
+        };
+        Message::Sync(Sync::Go {
+            vehicle: 2,
+            tick,
+            measurement: m.tick,
+            neighbour_updates,
+            index_updates,
+            own: Some(m),
         })
     }
 
@@ -912,6 +948,49 @@ mod tests {
             };
             assert_eq!((c.vehicle, c.tick), (2, 0));
         }
+    }
+
+    #[test]
+    fn a_go_that_carries_the_measurement_decides_on_it_as_if_it_had_come_alone() {
+        // The same instants, the measurement once on its own and once inside the Go.
+        let alone = [
+            vec![index(0, 1, None), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)],
+            vec![meas(2, 2, 0.3, 0.5), go(2, 2, 0, 0)],
+        ];
+        let inside = [
+            vec![index(0, 1, None), go_with(0, meas(2, 0, 0.0, 0.5), 0, 1)],
+            vec![go_with(2, meas(2, 2, 0.3, 0.5), 0, 0)],
+        ];
+        let mut a = vehicle(Mode::Event, Clock::Lockstep);
+        let mut b = vehicle(Mode::Event, Clock::Lockstep);
+        for (x, y) in alone.iter().zip(&inside) {
+            let (x, y) = (feed(&mut a, x), feed(&mut b, y));
+            assert_eq!(x, y);
+            assert!(kinds(&x).contains(&"C".to_string()), "{x:?}");
+        }
+        // A copy of a measurement already in changes nothing; one of another instant than the
+        // Go names, or of another vehicle, is refused with the Go.
+        let mut c = vehicle(Mode::Event, Clock::Lockstep);
+        feed(&mut c, &[index(0, 1, None), meas(2, 0, 0.0, 0.5)]);
+        let out = feed(&mut c, &[go_with(0, meas(2, 0, 0.0, 0.5), 0, 1)]);
+        assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
+        let Message::Sync(Sync::Go { own, .. }) = go_with(2, meas(2, 2, 0.3, 0.5), 0, 0) else {
+            unreachable!()
+        };
+        let wrong = |measurement, vehicle| {
+            let mut m = own.unwrap();
+            m.vehicle = vehicle;
+            Message::Sync(Sync::Go {
+                vehicle: 2,
+                tick: 2,
+                measurement,
+                neighbour_updates: 0,
+                index_updates: 0,
+                own: Some(m),
+            })
+        };
+        assert_eq!(c.handle(&wrong(1, 2), None), Err(Rejection::WrongInstant));
+        assert_eq!(c.handle(&wrong(2, 3), None), Err(Rejection::NotMine(3)));
     }
 
     #[test]

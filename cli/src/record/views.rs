@@ -16,7 +16,7 @@ use super::scene::Scene;
 use mergebed_common::model::Model;
 use mergebed_common::qp::QpStatus;
 use mergebed_protocol::timebase::Timebase;
-use mergebed_protocol::wire::Message;
+use mergebed_protocol::wire::{Message, Sync};
 use mergebed_protocol::{Road, VehicleId};
 use serde::Serialize;
 use std::borrow::Cow;
@@ -144,9 +144,16 @@ impl Views {
         sink.put(&topic(vehicle, view), &self.schemas[view], ns(t), data);
     }
 
-    /// A wire message: measurements, commands and state reports have views.
+    /// A wire message: measurements, commands and state reports have views. In lockstep the
+    /// measurements travel inside the plants' `Instant`s (PROTOCOL.md, Clocks): each has its
+    /// view as if it had come alone.
     pub fn wire(&mut self, message: &Message, sink: &mut dyn Sink) {
         match message {
+            Message::Sync(Sync::Instant { measured, .. }) => {
+                for m in measured {
+                    self.wire(&Message::Measurement(*m), sink);
+                }
+            }
             Message::Measurement(m) => {
                 #[derive(Serialize)]
                 struct V {

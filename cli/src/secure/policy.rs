@@ -537,6 +537,7 @@ mod tests {
                 measurement: 1,
                 neighbour_updates: 0,
                 index_updates: 0,
+                own: None,
             }),
             Message::Sync(Sync::Decided {
                 vehicle: v,
