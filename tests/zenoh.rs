@@ -261,10 +261,16 @@ fn a_realtime_run_completes_safely_with_latency_figures() {
     assert!(p50 > 0.0 && p50 <= p99, "{p50} {p99}");
 }
 
-fn pids_of(needle: &str, role_and_id: &str) -> Vec<String> {
+/// The pids of the run's `role` processes (`plant`, `vehicle`) with `--id id`.
+fn pids_of(needle: &str, role: &str, id: u32) -> Vec<String> {
+    let id = id.to_string();
     leftovers(needle)
         .into_iter()
-        .filter(|l| l.contains(role_and_id))
+        .filter(|l| {
+            let words: Vec<&str> = l.split_whitespace().collect();
+            let is_role = words.get(2) == Some(&role);
+            is_role && words.windows(2).any(|w| w[0] == "--id" && w[1] == id)
+        })
         .filter_map(|l| l.split_whitespace().next().map(str::to_string))
         .collect()
 }
@@ -319,7 +325,7 @@ async fn a_killed_vehicle_is_reported_lost_and_the_run_still_finishes() {
     let needle = dir.display().to_string();
     let child = start_realtime(&dir, 2, "--connect", &endpoint(port));
     wait_until(&entered, Duration::from_secs(60), "vehicle 3 at t = 5 s").await;
-    let pids = pids_of(&needle, "--id 3");
+    let pids = pids_of(&needle, "vehicle", 3);
     assert_eq!(pids.len(), 1, "vehicle 3's process: {pids:?}");
     assert!(Command::new("kill")
         .args(["-9", &pids[0]])
@@ -362,7 +368,7 @@ async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() 
     let needle = dir.display().to_string();
     let child = start_realtime(&dir, 1, "--connect", &endpoint(port));
     wait_until(&entered, Duration::from_secs(60), "vehicle 3 at t = 4 s").await;
-    let pids = pids_of(&needle, "--id 3");
+    let pids = pids_of(&needle, "vehicle", 3);
     assert_eq!(pids.len(), 1, "vehicle 3's process: {pids:?}");
     let signal = |sig: &str| {
         assert!(Command::new("kill")
@@ -592,6 +598,65 @@ fn zenoh_threads(pid: &str) -> Vec<String> {
     names
 }
 
+/// CPU time (clock ticks, user + system) of each thread of `pid`, by thread name.
+fn cpu_by_thread(pid: &str) -> Vec<(String, u64)> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return Vec::new();
+    };
+    tasks
+        .filter_map(|t| {
+            let stat = std::fs::read_to_string(t.ok()?.path().join("stat")).ok()?;
+            // pid (comm) state ppid ... utime stime: the 12th and 13th fields after the name.
+            let (name, rest) = stat.split_once(" (")?.1.rsplit_once(") ")?;
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+            Some((name.to_string(), ticks))
+        })
+        .collect()
+}
+
+/// A client role process runs its role's task on zenoh's thread, so a message it takes and the
+/// answer it publishes wake no other thread: in a lockstep run the vehicles' work, reading,
+/// deciding and writing, is all on zenoh's app threads (its worker, and the threads tokio hands
+/// the worker to when zenoh blocks in place), and mergebed's own threads (the main one, the
+/// runtime's workers) stay idle. (Before, the role's task on mergebed's main thread took about
+/// two fifths of each vehicle's CPU.)
+#[test]
+fn the_vehicles_work_runs_on_zenohs_thread() {
+    let dir = temp_dir("on-zenoh");
+    let needle = dir.display().to_string();
+    let lab = scenario_path("lab-5-robots.toml");
+    let mut cmd = run_command(&lab, &dir, &["--set", "road.length=60"]);
+    cmd.env_remove("ZENOH_RUNTIME");
+    let mut child = cmd.spawn().unwrap();
+    // The latest reading of each vehicle process's threads before it exits (bounded in time).
+    let t0 = Instant::now();
+    let mut last: BTreeMap<String, Vec<(String, u64)>> = BTreeMap::new();
+    while t0.elapsed() < Duration::from_secs(60) && child.try_wait().unwrap().is_none() {
+        for v in 1..=5 {
+            for pid in pids_of(&needle, "vehicle", v) {
+                let now = cpu_by_thread(&pid);
+                if !now.is_empty() {
+                    last.insert(pid, now);
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(wait(child, Duration::from_secs(120)).success());
+    let threads: Vec<&(String, u64)> = last.values().flatten().collect();
+    let on = |zenoh: bool| -> u64 {
+        threads
+            .iter()
+            .filter(|(n, _)| n.starts_with("app-") == zenoh)
+            .map(|(_, t)| t)
+            .sum()
+    };
+    let (zenoh, ours) = (on(true), on(false));
+    assert!(zenoh >= 10, "too little CPU seen to tell: {last:?}");
+    assert!(ours * 4 <= zenoh, "the vehicles' CPU by thread: {last:?}");
+}
+
 /// Runs lab-5 in realtime with `env` added to the launcher's environment and returns the zenoh
 /// threads of the launcher and of vehicle 1's process, read while both run.
 fn threads_of_a_run(label: &str, env: &[(&str, &str)]) -> (Vec<String>, Vec<String>) {
@@ -609,7 +674,7 @@ fn threads_of_a_run(label: &str, env: &[(&str, &str)]) -> (Vec<String>, Vec<Stri
     let t0 = Instant::now();
     let (mut of_launcher, mut of_vehicle) = (Vec::new(), Vec::new());
     while t0.elapsed() < Duration::from_secs(30) {
-        if let Some(pid) = pids_of(&needle, "--id 1").first() {
+        if let Some(pid) = pids_of(&needle, "vehicle", 1).first() {
             of_vehicle = zenoh_threads(pid);
             of_launcher = zenoh_threads(&launcher);
             if of_vehicle.iter().any(|n| n.starts_with("app-"))

@@ -706,8 +706,23 @@ fn certs_cmd(
     Ok(())
 }
 
-fn role(f: impl std::future::Future<Output = Result<(), String>>) -> Result<(), Fail> {
-    runtime()?.block_on(f).map_err(Fail)
+/// Runs a role process's task: on zenoh's own thread when [`threads::role_on_zenoh`] says so,
+/// else on mergebed's runtime.
+fn role(
+    on_zenoh: bool,
+    f: impl std::future::Future<Output = Result<(), String>> + Send + 'static,
+) -> Result<(), Fail> {
+    let rt = runtime()?;
+    let f = rt.block_on(async move {
+        match threads::role_on_zenoh(on_zenoh) {
+            Some(zenoh) => zenoh
+                .spawn(f)
+                .await
+                .unwrap_or_else(|e| Err(format!("the role's task failed: {e}"))),
+            None => f.await,
+        }
+    });
+    f.map_err(Fail)
 }
 
 /// How the command's process uses zenoh, if it opens sessions (see [`threads`]).
@@ -730,9 +745,12 @@ fn zenoh_use(command: &Command) -> Option<threads::Use> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if let Some(how) = zenoh_use(&cli.command) {
+    let zenoh = zenoh_use(&cli.command);
+    if let Some(how) = zenoh {
         threads::configure(how);
     }
+    // A client process: all of zenoh's work is on one thread, which the role's task may share.
+    let client = zenoh == Some(threads::Use::Client);
     let result = match cli.command {
         Command::Run {
             scenario,
@@ -811,7 +829,12 @@ fn main() -> ExitCode {
             Ok(code) => return code,
             Err(e) => Err(e),
         },
-        Command::Plant(p) => role(roles::plant(p.role, p.id, p.vehicles)),
+        Command::Plant(p) => {
+            // A realtime plant publishes every measurement of its vehicles at 30 Hz: it keeps
+            // a thread of its own (threads::role_on_zenoh).
+            let on_zenoh = client && p.role.clock.is_lockstep();
+            role(on_zenoh, roles::plant(p.role, p.id, p.vehicles))
+        }
         Command::Certs {
             run_id,
             out,
@@ -849,9 +872,9 @@ fn main() -> ExitCode {
             args,
             net,
         } => collect_cmd(&run_id, &scenario, timeout, grace, &args, &net),
-        Command::Coordinator { role: r } => role(roles::coordinator(r)),
-        Command::Vehicle { id, role: r } => role(roles::vehicle(r, id)),
-        Command::Vehicles { ids, role: r } => role(roles::vehicles(r, ids)),
+        Command::Coordinator { role: r } => role(client, roles::coordinator(r)),
+        Command::Vehicle { id, role: r } => role(client, roles::vehicle(r, id)),
+        Command::Vehicles { ids, role: r } => role(client, roles::vehicles(r, ids)),
         Command::Sim {
             scenario,
             mode,

@@ -362,7 +362,9 @@ impl Link {
             .map_err(|e| format!("cannot declare liveliness: {e}"))
     }
 
-    /// Writes the figures to `dir` (if given) and publishes them on the run's figures key.
+    /// Writes the figures to `dir` (if given) and publishes them on the run's figures key, from
+    /// a blocking-pool thread: figures can be larger than zenoh's transmit queue, and the role's
+    /// task may run on the thread that drains it (see [`threads`]).
     pub async fn finish(&self, figures: &ProcessFigures, dir: Option<&Path>) -> Result<(), String> {
         let json = serde_json::to_vec(figures).expect("figures serialize");
         if let Some(dir) = dir {
@@ -374,11 +376,15 @@ impl Link {
                 .map_err(|e| format!("{}: {e}", file.display()))?;
         }
         let key = self.keys.figures(figures.member);
-        let _ = self
-            .session
-            .put(key, json)
-            .congestion_control(CongestionControl::Block)
-            .await;
+        let session = self.session.clone();
+        let _ = tokio::task::spawn_blocking(move || {
+            use zenoh::Wait;
+            session
+                .put(key, json)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+        })
+        .await;
         Ok(())
     }
 }

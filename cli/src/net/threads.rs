@@ -24,6 +24,20 @@
 //! starts a runtime, so [`configure`] runs at the top of `main`, before any thread exists. A
 //! layout the user sets in `ZENOH_RUNTIME` is kept as is, and is the one every child process
 //! gets ([`for_child`]).
+//!
+//! A client role process goes one step further ([`role_on_zenoh`]): its role's task runs on
+//! that same zenoh thread, so a message that reaches the process, the role's decision and its
+//! answer all happen on one thread, without waking mergebed's. That is safe only while the
+//! role's publications fit in the transmit queue: a publication that finds the queue full waits
+//! on the thread, and the thread is also the one that drains the queue, so it would wait until
+//! zenoh gives up on the link (5 s). The queue holds two 64 KB batches. A vehicle publishes a
+//! few hundred bytes per decision, the coordinator a few updates per report, and in lockstep
+//! every instant waits for the previous one to be delivered; what does not fit goes elsewhere:
+//! a process's figures (up to megabytes) are published from a blocking-pool thread
+//! ([`super::Link::finish`]), and a realtime plant, which publishes every measurement of its
+//! vehicles 30 times a second (about 10 KB per tick for 130 vehicles, so half a second of a
+//! stalled router would fill the queue), keeps its task on mergebed's runtime, where a full
+//! queue only holds the plant until the router reads again.
 
 use std::ffi::OsString;
 use std::sync::OnceLock;
@@ -69,6 +83,13 @@ pub fn configure(how: Use) {
         std::env::set_var(VAR, how.layout());
     }
     let _ = USER.set(user);
+}
+
+/// zenoh's runtime for a role process's task, when `wanted` (a client process whose role
+/// publishes little, see the module's text): the one its own work runs on. `None`: run the
+/// task on mergebed's runtime.
+pub fn role_on_zenoh(wanted: bool) -> Option<tokio::runtime::Handle> {
+    wanted.then(|| (*zenoh::internal::runtime::ZRuntime::Application).clone())
 }
 
 /// Gives a child mergebed process the environment it would have had from the user, so that it
