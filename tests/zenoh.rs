@@ -626,7 +626,7 @@ fn the_vehicles_work_runs_on_zenohs_thread() {
     let dir = temp_dir("on-zenoh");
     let needle = dir.display().to_string();
     let lab = scenario_path("lab-5-robots.toml");
-    let mut cmd = run_command(&lab, &dir, &["--set", "road.length=60"]);
+    let mut cmd = run_command(&lab, &dir, &["--set", "road.length=60", "--no-record"]);
     cmd.env_remove("ZENOH_RUNTIME");
     let mut child = cmd.spawn().unwrap();
     // The latest reading of each vehicle process's threads before it exits (bounded in time).
