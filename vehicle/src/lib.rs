@@ -66,7 +66,9 @@ pub struct VehicleCounters {
     /// Lockstep, event-triggered: measurements that showed an own event (outside the box of the
     /// last report) and were replaced by a newer one without a `Go` to decide on them. The
     /// coordinator sends `Go` to every vehicle with an own event, so this is 0 unless the
-    /// coordinator breaks the protocol.
+    /// coordinator breaks the protocol; and it can only count when the vehicle also gets its
+    /// measurements on `measurement/<vid>` (a plant of the user's own): a mergebed plant sends
+    /// them only inside `Go` in lockstep, and a skipped `Go` then skips its measurement too.
     #[serde(default)]
     pub missed_events: u64,
     /// Neighbour updates the network lost on the way here, as the gaps in their sequence
