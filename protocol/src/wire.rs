@@ -227,16 +227,24 @@ pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
     Ok(message)
 }
 
-/// Non-finite numbers decode fine as bytes but would poison the math; refuse them here.
+/// Non-finite numbers decode fine as bytes but would poison the math; refuse them here, the
+/// measurements a lockstep `Instant` or `Go` carries included.
 fn check_numbers(message: &Message) -> Result<(), DecodeError> {
-    let values: &[f64] = match message {
-        Message::Measurement(m) => &[m.t, m.x, m.v],
-        Message::Command(c) => &[c.u],
-        Message::StateReport(s) => &[s.t, s.x, s.v],
-        Message::NeighbourUpdate(n) => &[n.t, n.x, n.v],
-        Message::Index(_) | Message::Sync(_) => &[],
+    let measurement = |m: &Measurement| [m.t, m.x, m.v];
+    let finite = match message {
+        Message::Measurement(m) => measurement(m).iter().all(|v| v.is_finite()),
+        Message::Command(c) => c.u.is_finite(),
+        Message::StateReport(s) => [s.t, s.x, s.v].iter().all(|v| v.is_finite()),
+        Message::NeighbourUpdate(n) => [n.t, n.x, n.v].iter().all(|v| v.is_finite()),
+        Message::Sync(Sync::Instant { measured, .. }) => measured
+            .iter()
+            .all(|m| measurement(m).iter().all(|v| v.is_finite())),
+        Message::Sync(Sync::Go { own: Some(m), .. }) => {
+            measurement(m).iter().all(|v| v.is_finite())
+        }
+        Message::Index(_) | Message::Sync(_) => true,
     };
-    if values.iter().all(|v| v.is_finite()) {
+    if finite {
         Ok(())
     } else {
         Err(DecodeError::Malformed("non-finite number".into()))
@@ -404,6 +412,59 @@ mod tests {
         let mut b = encode(&samples()[1]);
         b[18..26].copy_from_slice(&f64::NAN.to_le_bytes());
         assert!(matches!(decode(&b), Err(DecodeError::Malformed(_))));
+    }
+
+    #[test]
+    fn a_non_finite_number_inside_an_instant_or_a_go_is_refused() {
+        let Message::Measurement(good) = samples()[0].clone() else {
+            panic!("samples()[0] is a measurement")
+        };
+        for bad in [
+            Measurement {
+                x: f64::NAN,
+                ..good
+            },
+            Measurement {
+                v: f64::INFINITY,
+                ..good
+            },
+            Measurement {
+                t: f64::NEG_INFINITY,
+                ..good
+            },
+        ] {
+            let instant = |measured| {
+                Message::Sync(Sync::Instant {
+                    plant: 1,
+                    tick: good.tick,
+                    measured,
+                    finished: false,
+                })
+            };
+            let go = |own| {
+                Message::Sync(Sync::Go {
+                    vehicle: good.vehicle,
+                    tick: good.tick,
+                    measurement: good.tick,
+                    neighbour_updates: 0,
+                    index_updates: 0,
+                    own,
+                })
+            };
+            assert_eq!(
+                decode(&encode(&instant(vec![good]))),
+                Ok(instant(vec![good]))
+            );
+            assert_eq!(decode(&encode(&go(Some(good)))), Ok(go(Some(good))));
+            assert!(matches!(
+                decode(&encode(&instant(vec![good, bad]))),
+                Err(DecodeError::Malformed(_))
+            ));
+            assert!(matches!(
+                decode(&encode(&go(Some(bad)))),
+                Err(DecodeError::Malformed(_))
+            ));
+        }
     }
 
     use proptest::prelude::*;
