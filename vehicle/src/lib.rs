@@ -109,19 +109,27 @@ pub struct QpTraceLine {
     pub record: QpRecord,
 }
 
-/// What triggered a decision.
+/// What may trigger the next decision.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 struct Triggers {
     entry: bool,
     relation: bool,
-    leader: bool,
-    merge: bool,
+    leader: News,
+    merge: News,
 }
 
-impl Triggers {
-    fn any(&self) -> bool {
-        self.entry || self.relation || self.leader || self.merge
-    }
+/// What a neighbour's updates since the last decision said. Whether they call for a re-solve
+/// also depends on the vehicle's own state (past the merging point, held by its last decision),
+/// and that is judged at the decision, on the measurement it decides on: so the order in which
+/// an update and the own measurement came in (in lockstep the measurement comes inside the
+/// `Go`, after the instant's updates; in realtime both may be in one batch) changes nothing.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct News {
+    /// An update came.
+    heard: bool,
+    /// One of them left the box the current QP guards (or no QP guards the neighbour yet, or
+    /// updates about it were lost).
+    unguarded: bool,
 }
 
 /// A lockstep barrier: decide at `tick` once the own measurement of tick `measurement` and
@@ -461,31 +469,41 @@ impl Vehicle {
         self.adopt_relation(n);
         let place = self.place.ok_or(Rejection::NotANeighbour(n.about))?;
         let state = State::new(n.x, n.v);
-        // Past the merging point nothing is controlled: a neighbour's news changes nothing
-        // under cascade-free triggering (the paper's rule still re-reports).
-        // A vehicle held by its last decision (an infeasible QP's braking fallback, or standing
-        // still) has no own events to look forward to: it must hear about every move of its
-        // neighbours, or it would wait for ever behind one that has long gone (cascade-free
-        // triggering keeps safety, and this keeps progress).
-        let held = self.held();
-        let needed = |guard: &Option<StateBox>, m: &Model, departed: bool| match m.cascade {
-            Cascade::Paper => true,
-            Cascade::Guarded => {
-                !departed && (held || missed || guard.is_none_or(|g| m.needs_resolve(&g, state)))
-            }
+        let model = &self.model;
+        let unguarded = |guard: &Option<StateBox>| {
+            missed || guard.is_none_or(|g| model.needs_resolve(&g, state))
         };
-        match n.neighbour {
+        let (news, u) = match n.neighbour {
             Neighbour::Leader if place.leader == Some(n.about) => {
+                let u = unguarded(&self.leader_guard);
                 self.leader = Some((n.about, state));
-                self.triggers.leader |= needed(&self.leader_guard, &self.model, self.departed);
+                (&mut self.triggers.leader, u)
             }
             Neighbour::Merge if place.merge == Some(n.about) => {
+                let u = unguarded(&self.merge_guard);
                 self.merge = Some((n.about, state));
-                self.triggers.merge |= needed(&self.merge_guard, &self.model, self.departed);
+                (&mut self.triggers.merge, u)
             }
             _ => return Err(Rejection::NotANeighbour(n.about)),
-        }
+        };
+        news.heard = true;
+        news.unguarded |= u;
         Ok(())
+    }
+
+    /// Whether a neighbour's news since the last decision calls for a re-solve now. Past the
+    /// merging point nothing is controlled: a neighbour's news changes nothing under
+    /// cascade-free triggering (the paper's rule still re-reports). A vehicle held by its last
+    /// decision (an infeasible QP's braking fallback, or standing still) has no own events to
+    /// look forward to: it must hear about every move of its neighbours, or it would wait for
+    /// ever behind one that has long gone (cascade-free triggering keeps safety, and this keeps
+    /// progress).
+    fn re_solve_for(&self, news: News) -> bool {
+        news.heard
+            && match self.model.cascade {
+                Cascade::Paper => true,
+                Cascade::Guarded => !self.departed && (self.held() || news.unguarded),
+            }
     }
 
     /// The coordinator addresses updates by its queue table. An update naming a neighbour this
@@ -649,13 +667,14 @@ impl Vehicle {
         }
         let own_event = self.anchor.is_some_and(|a| left_box(a, me, self.model.s));
         let t = std::mem::take(&mut self.triggers);
-        if !(own_event || t.any()) {
+        let (leader, merge) = (self.re_solve_for(t.leader), self.re_solve_for(t.merge));
+        if !(own_event || t.entry || t.relation || leader || merge) {
             return;
         }
         let e = &mut self.counters.events;
         e.own += own_event as u64;
-        e.leader += t.leader as u64;
-        e.merge += t.merge as u64;
+        e.leader += leader as u64;
+        e.merge += merge as u64;
         e.entry += t.entry as u64;
         e.relation += t.relation as u64;
         if !self.departed {
@@ -1185,6 +1204,79 @@ mod tests {
             );
             // The first report of a neighbour always counts (nothing was guarded yet).
             assert_eq!(v.counters.events.leader, solves, "{cascade:?}");
+        }
+    }
+
+    #[test]
+    fn a_neighbours_update_is_judged_on_the_measurement_decided_on_whatever_came_first() {
+        // Past the merging point (cascade-free rule) a leader's news calls for nothing. The
+        // instant's measurement that says so may come before the update or after it (in
+        // lockstep it comes inside the Go, after the instant's updates): the same decision.
+        let own = |departed: bool| {
+            let Message::Measurement(mut m) = meas(2, 2, 0.01, 0.5) else {
+                unreachable!()
+            };
+            m.departed = departed;
+            Message::Measurement(m)
+        };
+        let update = leader_state(2, 2.6, 0.1);
+        for departed in [false, true] {
+            let mut decisions = Vec::new();
+            for lockstep_order in [
+                vec![own(departed), update.clone(), go(2, 2, 1, 0)],
+                vec![update.clone(), go_with(2, own(departed), 1, 0)],
+            ] {
+                let mut v = vehicle(Mode::Event, Clock::Lockstep);
+                feed(
+                    &mut v,
+                    &[
+                        index(0, 2, Some(1)),
+                        leader_state(0, 2.0, 0.5),
+                        meas(2, 0, 0.0, 0.5),
+                        go(0, 0, 1, 1),
+                    ],
+                );
+                let out = feed(&mut v, &lockstep_order);
+                decisions.push((kinds(&out), v.counters.events.leader));
+            }
+            for realtime_batch in [
+                [own(departed), update.clone()],
+                [update.clone(), own(departed)],
+            ] {
+                let mut v = vehicle(Mode::Event, Clock::Realtime);
+                feed(
+                    &mut v,
+                    &[
+                        index(0, 2, Some(1)),
+                        leader_state(0, 2.0, 0.5),
+                        meas(2, 0, 0.0, 0.5),
+                    ],
+                );
+                v.on_idle();
+                feed(&mut v, &realtime_batch);
+                let out = v.on_idle();
+                decisions.push((kinds(&out), v.counters.events.leader));
+            }
+            let (lockstep, realtime) = decisions.split_at(2);
+            assert_eq!(
+                lockstep[0], lockstep[1],
+                "departed {departed}: {decisions:?}"
+            );
+            assert_eq!(
+                realtime[0], realtime[1],
+                "departed {departed}: {decisions:?}"
+            );
+            // The update left what the QP guards: before the merging point it is an event
+            // (a QP and its report), past it nothing.
+            let expected = if departed { 1 } else { 2 };
+            assert_eq!(
+                lockstep[0].1, expected,
+                "departed {departed}: {decisions:?}"
+            );
+            assert_eq!(
+                realtime[0].1, expected,
+                "departed {departed}: {decisions:?}"
+            );
         }
     }
 
