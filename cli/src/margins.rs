@@ -4,7 +4,8 @@
 //! The measured margin is rebuilt exactly, not estimated: the plant draws each vehicle's noise
 //! from a stream seeded by the run seed and the vehicle id, one draw per sensing sample, and the
 //! run folder's samples are those sensing samples of the true state. Replaying the stream over
-//! them gives back the very measurements the vehicles received.
+//! them gives back the very measurements the plant took (in realtime sent on `measurement/<vid>`,
+//! in lockstep inside the barrier's `Instant` and `Go`).
 
 use crate::output::{RunData, SampleRow};
 use crate::plots::{self, Series};

@@ -129,6 +129,9 @@ pub struct Coordinator {
     /// The measurements of the lockstep instant in progress, from the plants' `Instant`s that
     /// are in, not yet applied.
     pending: BTreeMap<VehicleId, Measurement>,
+    /// Which plant measures which vehicle, when the run says so (a secure run's certificate
+    /// set): a lockstep `Instant` may carry only its own plant's vehicles.
+    owners: Option<BTreeMap<VehicleId, PlantId>>,
     /// The lockstep instant in progress; `None` between `Done` and the next `Instant`.
     instant: Option<InstantState>,
     finished_plants: BTreeSet<PlantId>,
@@ -186,6 +189,7 @@ impl Coordinator {
             crossed: BTreeSet::new(),
             last_report: BTreeMap::new(),
             pending: BTreeMap::new(),
+            owners: None,
             instant: None,
             finished_plants: BTreeSet::new(),
             lost: BTreeSet::new(),
@@ -204,6 +208,14 @@ impl Coordinator {
             update_seq: BTreeMap::new(),
             faulty: !model.network.is_perfect(),
         }
+    }
+
+    /// Which plant owns which vehicle (a secure run's certificate set, `mergebed certs
+    /// --owner`). In lockstep the measurements come inside the plants' `Instant`s, which the
+    /// router's access rules cannot look into: an `Instant` that measures a vehicle of another
+    /// plant is refused whole. Without it, any plant may measure any vehicle, once per instant.
+    pub fn set_owners(&mut self, owners: BTreeMap<VehicleId, PlantId>) {
+        self.owners = Some(owners);
     }
 
     /// Lockstep: send `Go` to every vehicle of the queue at every instant, as earlier builds
@@ -297,6 +309,19 @@ impl Coordinator {
                 }
                 if measured.iter().any(|m| m.tick != *tick) {
                     return Err(Rejection::WrongInstant);
+                }
+                // A vehicle is measured by its own plant only, and once per instant: a second
+                // measurement (another plant's, or a copy) would make the instant depend on
+                // which `Instant` came last.
+                let mut once = BTreeSet::new();
+                if let Some(m) = measured.iter().find(|m| {
+                    let owned = self
+                        .owners
+                        .as_ref()
+                        .is_none_or(|o| o.get(&m.vehicle) == Some(plant));
+                    !owned || !once.insert(m.vehicle) || self.pending.contains_key(&m.vehicle)
+                }) {
+                    return Err(Rejection::NotMine(m.vehicle));
                 }
                 if !self.lockstep {
                     // Realtime: plants only announce that they finished.
@@ -1070,6 +1095,57 @@ mod tests {
             feed(&mut c, &[report(2, 0), decided(2, 0, 1, 1)]),
             ["Done[(1, 1), (2, 1)]"]
         );
+    }
+
+    #[test]
+    fn an_instant_may_measure_only_its_own_plants_vehicles_each_once() {
+        use Road::Main;
+        let roads: BTreeMap<VehicleId, Road> = [(1, Main), (2, Main)].into_iter().collect();
+        let two_plants =
+            || Coordinator::new(roads.clone(), 2, Clock::Lockstep, Mode::Event, &model());
+        // With the owners known (a secure run), plant 0 cannot measure plant 1's vehicle 2.
+        let mut c = two_plants();
+        c.set_owners([(1, 0), (2, 1)].into_iter().collect());
+        let forged = instant_of(
+            0,
+            0,
+            &[meas(1, Main, 0, false), meas(2, Main, 0, false)],
+            false,
+        );
+        assert_eq!(c.handle(&forged, None), Err(Rejection::NotMine(2)));
+        // Refused whole: plant 0's instant is still to come, and then the instant runs.
+        assert!(feed(
+            &mut c,
+            &[instant_of(1, 0, &[meas(2, Main, 0, false)], false)]
+        )
+        .is_empty());
+        assert_eq!(
+            feed(
+                &mut c,
+                &[instant_of(0, 0, &[meas(1, Main, 0, false)], false)]
+            ),
+            ["I1:1", "I2:2", "G1:0/1"]
+        );
+        // Without owners any plant may measure any vehicle, but only once per instant.
+        let mut c = two_plants();
+        feed(
+            &mut c,
+            &[instant_of(1, 0, &[meas(2, Main, 0, false)], false)],
+        );
+        let twice = instant_of(
+            0,
+            0,
+            &[meas(1, Main, 0, false), meas(2, Main, 0, false)],
+            false,
+        );
+        assert_eq!(c.handle(&twice, None), Err(Rejection::NotMine(2)));
+        let copy = instant_of(
+            0,
+            0,
+            &[meas(1, Main, 0, false), meas(1, Main, 0, false)],
+            false,
+        );
+        assert_eq!(c.handle(&copy, None), Err(Rejection::NotMine(1)));
     }
 
     #[test]

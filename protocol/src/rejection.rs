@@ -13,7 +13,8 @@ pub enum Rejection {
     WrongChannel,
     /// A message kind this role never receives.
     Unexpected,
-    /// Addressed to a vehicle this process does not serve.
+    /// Addressed to a vehicle this process does not serve; from a plant, a measurement of a
+    /// vehicle it does not own (or measured twice at one instant).
     NotMine(VehicleId),
     /// Names a vehicle that is not in this run's schedule.
     UnknownVehicle(VehicleId),

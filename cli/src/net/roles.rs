@@ -15,9 +15,9 @@ use mergebed_common::scenario::Scenario;
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
-use mergebed_protocol::{Clock, Mode, VehicleId};
+use mergebed_protocol::{Clock, Mode, PlantId, VehicleId};
 use mergebed_vehicle::Vehicle;
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
@@ -452,8 +452,22 @@ async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> 
 
 /// `mergebed coordinator`.
 pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
-    let ctx = connect(&args, prepare(&args, Member::Coordinator)?).await?;
-    serve_coordinator(args, ctx).await
+    let prepared = prepare(&args, Member::Coordinator)?;
+    let owners = plant_owners(&prepared);
+    let ctx = connect(&args, prepared).await?;
+    serve_coordinator(args, ctx, owners).await
+}
+
+/// Which plant owns which vehicle, when the run fixes it: a secure run's certificate set.
+fn plant_owners(prepared: &Prepared) -> Option<BTreeMap<VehicleId, PlantId>> {
+    let secure = prepared.secure.as_ref()?;
+    let lists = secure.policy().plant_lists();
+    Some(
+        (0..)
+            .zip(lists)
+            .flat_map(|(p, vs)| vs.iter().map(move |v| (*v, p)))
+            .collect(),
+    )
 }
 
 /// `mergebed plant`'s arguments.
@@ -496,8 +510,9 @@ impl InLauncher {
         match self {
             InLauncher::Coordinator { role: args } => {
                 let prepared = prepare(&args, Member::Coordinator)?;
+                let owners = plant_owners(&prepared);
                 let ctx = attach(&args, prepared, session, Some(stop));
-                serve_coordinator(args, ctx).await
+                serve_coordinator(args, ctx, owners).await
             }
             InLauncher::Plant(p) => {
                 let (prepared, owned) = prepare_plant(&p.role, p.id, &p.vehicles)?;
@@ -508,9 +523,16 @@ impl InLauncher {
     }
 }
 
-async fn serve_coordinator(args: RoleArgs, ctx: Ctx) -> Result<(), String> {
+async fn serve_coordinator(
+    args: RoleArgs,
+    ctx: Ctx,
+    owners: Option<BTreeMap<VehicleId, PlantId>>,
+) -> Result<(), String> {
     let roads = ctx.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-    let coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
+    let mut coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
+    if let Some(owners) = owners {
+        coordinator.set_owners(owners);
+    }
     let setup = Setup {
         member: Member::Coordinator,
         inputs: ctx.link.keys.coordinator_inputs(args.clock),
