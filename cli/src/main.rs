@@ -872,7 +872,12 @@ fn main() -> ExitCode {
             args,
             net,
         } => collect_cmd(&run_id, &scenario, timeout, grace, &args, &net),
-        Command::Coordinator { role: r } => role(client, roles::coordinator(r)),
+        Command::Coordinator { role: r } => {
+            // In realtime the coordinator forwards reports as they come, for 100 vehicles and
+            // more: like a realtime plant, it keeps a thread of its own.
+            let on_zenoh = client && r.clock.is_lockstep();
+            role(on_zenoh, roles::coordinator(r))
+        }
         Command::Vehicle { id, role: r } => role(client, roles::vehicle(r, id)),
         Command::Vehicles { ids, role: r } => role(client, roles::vehicles(r, ids)),
         Command::Sim {

@@ -16,9 +16,10 @@
 //! queue (a plant's figures, about 1 MB) would stall the router until zenoh gives up on the link
 //! (5 s). So a router keeps zenoh's transmit runtime on a thread of its own.
 //!
-//! In a client the same holds for our own publications: they are made from the role's task on
-//! mergebed's runtime, never from a zenoh callback, so a full queue blocks the role's task and
-//! not the thread that drains the queue (see [`super::Link::subscribe`]).
+//! In a client the same holds for our own publications: they are never made from a zenoh
+//! callback (see [`super::Link::subscribe`]), and they are made from zenoh's thread only by the
+//! roles whose publications cannot fill the queue (below); the others publish from mergebed's
+//! runtime, where a full queue blocks the role's task and not the thread that drains it.
 //!
 //! zenoh reads its layout from the environment variable `ZENOH_RUNTIME` once, when it first
 //! starts a runtime, so [`configure`] runs at the top of `main`, before any thread exists. A
@@ -31,13 +32,13 @@
 //! role's publications fit in the transmit queue: a publication that finds the queue full waits
 //! on the thread, and the thread is also the one that drains the queue, so it would wait until
 //! zenoh gives up on the link (5 s). The queue holds two 64 KB batches. A vehicle publishes a
-//! few hundred bytes per decision, the coordinator a few updates per report, and in lockstep
-//! every instant waits for the previous one to be delivered; what does not fit goes elsewhere:
-//! a process's figures (up to megabytes) are published from a blocking-pool thread
-//! ([`super::Link::finish`]), and a realtime plant, which publishes every measurement of its
-//! vehicles 30 times a second (about 10 KB per tick for 130 vehicles, so half a second of a
-//! stalled router would fill the queue), keeps its task on mergebed's runtime, where a full
-//! queue only holds the plant until the router reads again.
+//! few hundred bytes per decision, and in lockstep every instant waits for the previous one to
+//! be delivered; what does not fit goes elsewhere: a process's figures (up to megabytes) are
+//! published from a blocking-pool thread ([`super::Link::finish`]), and a realtime plant, which
+//! publishes every measurement of its vehicles 30 times a second (about 10 KB per tick for 130
+//! vehicles, so half a second of a stalled router would fill the queue), and a realtime
+//! coordinator, which forwards every report to its followers as it comes, keep their tasks on
+//! mergebed's runtime, where a full queue only holds the role until the router reads again.
 
 use std::ffi::OsString;
 use std::sync::OnceLock;
