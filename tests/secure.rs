@@ -10,8 +10,10 @@ use mergebed::net::{open_session, NetArgs};
 use mergebed::secure::{denials, Identity, Secure};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::{Channel, Keys};
-use mergebed_protocol::wire::{self, Command, Message, NeighbourUpdate, StateReport, Sync};
-use mergebed_protocol::{Mode, Neighbour};
+use mergebed_protocol::wire::{
+    self, Command, Measurement, Message, NeighbourUpdate, StateReport, Sync,
+};
+use mergebed_protocol::{Mode, Neighbour, Road};
 mod support;
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -557,6 +559,105 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
         );
     }
     assert!(refusals_about(&format!("Put (ingress) on {root}/command/3")).len() >= attacks);
+    drop(subs);
+    rogue.close().await.unwrap();
+    router.close().await.unwrap();
+}
+
+/// In lockstep the measurements travel inside the plants' `Instant`s, which the router's rules
+/// cannot look into: a session holding plant 1's certificate may publish on
+/// `sync/instant/1`, but the coordinator refuses an `Instant` there that measures plant 0's
+/// vehicle 1. Without that check a forged `Instant` would count as plant 1's and start (or
+/// misplace) an instant, and the run would differ or stall.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rogue_plant_cannot_measure_another_plants_vehicle() {
+    let dir = temp_dir("secure-rogue-plant");
+    let run_id = format!("rogue-plant-{}", std::process::id());
+    let lab = scenario_path("lab-5-robots.toml").display().to_string();
+    let set = certs(
+        &dir,
+        "certs",
+        &["--run-id", &run_id, "--scenario", &lab, "--plants", "2"],
+    );
+    let set_arg = format!("--secure={}", set.display());
+    let port = free_port();
+    let router = router(&set, port).await;
+    // Round robin over two plants: vehicle 1 is plant 0's.
+    let rogue = client(&set, Identity::Plant(1), port).await;
+    let keys = Keys::new(&run_id);
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
+    let mut subs = Vec::new();
+    for key in ["sync/done", "sync/end"] {
+        let tx = tx.clone();
+        subs.push(
+            rogue
+                .declare_subscriber(format!("{}/{key}", keys.root()))
+                .callback(move |s| {
+                    let _ = tx.send((
+                        s.key_expr().as_str().to_string(),
+                        s.payload().to_bytes().into_owned(),
+                    ));
+                })
+                .await
+                .unwrap(),
+        );
+    }
+    let run = start_run(
+        "lab-5-robots.toml",
+        &dir.join("attacked"),
+        &[&set_arg, "--plants", "2", "--connect", &tls(port)],
+    );
+    // After each `Done` (up to 30), an `Instant` of plant 1 for each of the next two ticks (the
+    // next instant is one of them), measuring vehicle 1.
+    let mut attacks = 0;
+    let t0 = Instant::now();
+    loop {
+        let next = tokio::time::timeout(Duration::from_secs(60), rx.recv()).await;
+        let (key, bytes) = next.expect("the run went quiet").unwrap();
+        assert!(t0.elapsed() < Duration::from_secs(120));
+        if key.ends_with("/sync/end") {
+            break;
+        }
+        let Ok(Message::Sync(Sync::Done { tick, .. })) = wire::decode(&bytes) else {
+            panic!("a Done does not decode");
+        };
+        if attacks >= 30 {
+            continue;
+        }
+        for tick in [tick + 1, tick + 2] {
+            let forged = Message::Sync(Sync::Instant {
+                plant: 1,
+                tick,
+                measured: vec![Measurement {
+                    vehicle: 1,
+                    road: Road::Main,
+                    tick,
+                    t: tick as f64 / 60.0,
+                    x: 0.0,
+                    v: 0.0,
+                    departed: false,
+                    stamp_us: 0,
+                }],
+                finished: false,
+            });
+            rogue
+                .put(keys.of(&forged), wire::encode(&forged))
+                .allowed_destination(zenoh::sample::Locality::Remote)
+                .await
+                .unwrap();
+            attacks += 1;
+        }
+    }
+    let (status, stderr) = run.wait(Duration::from_secs(120));
+    assert!(status.success(), "{stderr}");
+    assert!(attacks >= 10, "the rogue attacked {attacks} times only");
+    let attacked = report(&dir.join("attacked"));
+    // Every forgery reached the coordinator and was refused as not plant 1's to measure ...
+    let sync = &attacked["messages"]["sync"];
+    assert_eq!(sync["rejected"], attacks, "{sync}");
+    assert_eq!(sync["rejected_by_reason"]["not_mine"], attacks, "{sync}");
+    // ... and changed nothing: the run is the simulator's.
+    assert_eq!(comparable(attacked), sim_comparable("lab-5-robots.toml", 2));
     drop(subs);
     rogue.close().await.unwrap();
     router.close().await.unwrap();
