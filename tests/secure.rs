@@ -658,6 +658,18 @@ async fn a_rogue_plant_cannot_measure_another_plants_vehicle() {
     assert_eq!(sync["rejected_by_reason"]["not_mine"], attacks, "{sync}");
     // ... and changed nothing: the run is the simulator's.
     assert_eq!(comparable(attacked), sim_comparable("lab-5-robots.toml", 2));
+    // Its recording replays: the replayed coordinator refuses the forgeries too (the header
+    // keeps the plant owners).
+    let replay = Process::new(mergebed_bin())
+        .arg("replay")
+        .arg(dir.join("attacked").join("run.mcap"))
+        .output()
+        .unwrap();
+    assert!(
+        replay.status.success(),
+        "{}",
+        String::from_utf8_lossy(&replay.stdout)
+    );
     drop(subs);
     rogue.close().await.unwrap();
     router.close().await.unwrap();

@@ -882,7 +882,8 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let data = assemble::from_processes(&info, read_figures(&figures_dir));
     output::write_run(&l.out, &data).map_err(|e| format!("{}: {e}", l.out.display()))?;
     if let Some(path) = &l.record {
-        let header = RunHeader::new(&id, &l.scenario, l.mode, l.clock, l.plants, l.speed);
+        let header = RunHeader::new(&id, &l.scenario, l.mode, l.clock, l.plants, l.speed)
+            .with_owners(secure.as_ref().map(|s| s.policy().plant_owners()));
         let mut inputs: Vec<PathBuf> = members.iter().copied().map(recording_of).collect();
         inputs.retain(|p| p.exists());
         let warnings = merge::merge(path, &inputs, &header, &model, &data)?;

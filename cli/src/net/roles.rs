@@ -163,6 +163,9 @@ struct Setup {
     ticks: bool,
     /// A plant's vehicles (its recording names them, for replay).
     vehicles: Option<Vec<VehicleId>>,
+    /// The plant owners the coordinator enforces (its recording's header keeps them, for
+    /// replay).
+    owners: Option<BTreeMap<VehicleId, PlantId>>,
 }
 
 /// Every process of the run, by liveliness token.
@@ -222,7 +225,8 @@ where
         args.clock,
         args.plants,
         args.speed,
-    );
+    )
+    .with_owners(setup.owners.clone());
     let mut tap = Tap::new(
         setup.member,
         setup.vehicles.as_deref(),
@@ -446,6 +450,7 @@ async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> 
         wait_for_everyone: true,
         ticks: true,
         vehicles: Some(ids),
+        owners: None,
     };
     serve(&args, ctx, plant, setup).await
 }
@@ -460,14 +465,7 @@ pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
 
 /// Which plant owns which vehicle, when the run fixes it: a secure run's certificate set.
 fn plant_owners(prepared: &Prepared) -> Option<BTreeMap<VehicleId, PlantId>> {
-    let secure = prepared.secure.as_ref()?;
-    let lists = secure.policy().plant_lists();
-    Some(
-        (0..)
-            .zip(lists)
-            .flat_map(|(p, vs)| vs.iter().map(move |v| (*v, p)))
-            .collect(),
-    )
+    Some(prepared.secure.as_ref()?.policy().plant_owners())
 }
 
 /// `mergebed plant`'s arguments.
@@ -530,8 +528,8 @@ async fn serve_coordinator(
 ) -> Result<(), String> {
     let roads = ctx.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
     let mut coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
-    if let Some(owners) = owners {
-        coordinator.set_owners(owners);
+    if let Some(owners) = &owners {
+        coordinator.set_owners(owners.clone());
     }
     let setup = Setup {
         member: Member::Coordinator,
@@ -540,6 +538,7 @@ async fn serve_coordinator(
         wait_for_everyone: false,
         ticks: false,
         vehicles: None,
+        owners,
     };
     serve(&args, ctx, coordinator, setup).await
 }
@@ -573,6 +572,7 @@ async fn serve_vehicle(args: RoleArgs, id: VehicleId, prepared: Prepared) -> Res
         wait_for_everyone: false,
         ticks: false,
         vehicles: None,
+        owners: None,
     };
     serve(&args, ctx, vehicle, setup).await
 }

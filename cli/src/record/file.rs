@@ -22,7 +22,7 @@ use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::{Channel, Keys, Member};
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{self, Message, Sync};
-use mergebed_protocol::{Clock, Mode, VehicleId};
+use mergebed_protocol::{Clock, Mode, PlantId, VehicleId};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -55,6 +55,9 @@ pub struct RunHeader {
     pub speed: f64,
     /// The mergebed version that wrote it.
     pub version: String,
+    /// Which plant owns which vehicle, when the run enforced it (a secure run): the
+    /// coordinator's replay refuses what the run's coordinator refused.
+    pub owners: Option<BTreeMap<VehicleId, PlantId>>,
 }
 
 impl RunHeader {
@@ -75,7 +78,14 @@ impl RunHeader {
             plants,
             speed,
             version: env!("CARGO_PKG_VERSION").to_string(),
+            owners: None,
         }
+    }
+
+    /// The same, recording the plant owners the run enforces.
+    pub fn with_owners(mut self, owners: Option<BTreeMap<VehicleId, PlantId>>) -> RunHeader {
+        self.owners = owners;
+        self
     }
 
     fn to_map(&self) -> BTreeMap<String, String> {
@@ -91,6 +101,10 @@ impl RunHeader {
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
+        .chain(self.owners.as_ref().map(|o| {
+            let pairs: Vec<String> = o.iter().map(|(v, p)| format!("{v}={p}")).collect();
+            ("owners".to_string(), pairs.join(","))
+        }))
         .collect()
     }
 
@@ -114,6 +128,12 @@ impl RunHeader {
                 .parse()
                 .map_err(|e: std::num::ParseFloatError| bad("speed", e.to_string()))?,
             version: get("version")?,
+            owners: match map.get("owners") {
+                None => None,
+                Some(text) => Some(parse_owners(text).ok_or_else(|| {
+                    bad("owners", format!("`{text}` is not a list of vehicle=plant"))
+                })?),
+            },
         })
     }
 
@@ -130,6 +150,19 @@ impl RunHeader {
         }
         Ok(s)
     }
+}
+
+/// `1=0,2=1`: vehicle 1 is plant 0's, vehicle 2 plant 1's (empty: no vehicle).
+fn parse_owners(text: &str) -> Option<BTreeMap<VehicleId, PlantId>> {
+    if text.is_empty() {
+        return Some(BTreeMap::new());
+    }
+    text.split(',')
+        .map(|pair| {
+            let (v, p) = pair.split_once('=')?;
+            Some((v.parse().ok()?, p.parse().ok()?))
+        })
+        .collect()
 }
 
 /// `vehicle/3`, `plant/0`, `coordinator/0`: a member as recordings name it (as its keys do).
@@ -647,4 +680,25 @@ pub fn read(path: &Path) -> Result<Recording, String> {
         return Err(format!("{name}: {member} has outputs but no feed"));
     }
     Ok(Recording { header, members })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_header_keeps_the_plant_owners() {
+        let s = Scenario::from_toml(include_str!("../../../scenarios/lab-5-robots.toml")).unwrap();
+        let plain = RunHeader::new("r", &s, Mode::Event, Clock::Lockstep, 2, 1.0);
+        assert_eq!(RunHeader::from_map(&plain.to_map()), Ok(plain.clone()));
+        assert!(!plain.to_map().contains_key("owners"));
+        let owners: BTreeMap<VehicleId, PlantId> = [(1, 0), (2, 1), (3, 0)].into();
+        let secure = plain.clone().with_owners(Some(owners));
+        assert_eq!(secure.to_map()["owners"], "1=0,2=1,3=0");
+        assert_eq!(RunHeader::from_map(&secure.to_map()), Ok(secure.clone()));
+        let mut bad = secure.to_map();
+        bad.insert("owners".into(), "1=0,2".into());
+        let err = RunHeader::from_map(&bad).unwrap_err();
+        assert!(err.contains("owners"), "{err}");
+    }
 }

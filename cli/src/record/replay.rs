@@ -317,7 +317,10 @@ impl Cast {
             }
             Member::Coordinator => {
                 let roads = self.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-                let c = Coordinator::new(roads, h.plants, h.clock, h.mode, &self.model);
+                let mut c = Coordinator::new(roads, h.plants, h.clock, h.mode, &self.model);
+                if let Some(owners) = &h.owners {
+                    c.set_owners(owners.clone());
+                }
                 replay_member(c, member, rec, &keys)
             }
             Member::Vehicle(v) => {

@@ -17,7 +17,7 @@ use mergebed_common::arrivals::owner;
 use mergebed_protocol::keys::{Channel, Keys, Member};
 use mergebed_protocol::{Clock, PlantId, VehicleId};
 use serde_json::{json, Value};
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 
 /// A participant of a secure run, as its certificate's common name spells it.
@@ -273,6 +273,14 @@ impl Policy {
 
     pub fn plant_lists(&self) -> &[Vec<VehicleId>] {
         &self.plants
+    }
+
+    /// Which plant owns each vehicle.
+    pub fn plant_owners(&self) -> BTreeMap<VehicleId, PlantId> {
+        (0..)
+            .zip(&self.plants)
+            .flat_map(|(p, vs)| vs.iter().map(move |v| (*v, p)))
+            .collect()
     }
 
     pub fn hosts(&self) -> &[String] {
