@@ -658,8 +658,13 @@ fn the_vehicles_work_runs_on_zenohs_thread() {
 }
 
 /// Runs lab-5 in realtime with `env` added to the launcher's environment and returns the zenoh
-/// threads of the launcher and of vehicle 1's process, read while both run.
-fn threads_of_a_run(label: &str, env: &[(&str, &str)]) -> (Vec<String>, Vec<String>) {
+/// threads of the launcher and of vehicle 1's process, read while both run, once `ready` holds
+/// for them (zenoh starts a runtime's threads when it first uses it) or after 30 s.
+fn threads_of_a_run(
+    label: &str,
+    env: &[(&str, &str)],
+    ready: impl Fn(&[String], &[String]) -> bool,
+) -> (Vec<String>, Vec<String>) {
     let dir = temp_dir(label);
     let needle = dir.display().to_string();
     let mut cmd = realtime_command(&dir, 2, "--listen", &endpoint(free_port()));
@@ -679,6 +684,7 @@ fn threads_of_a_run(label: &str, env: &[(&str, &str)]) -> (Vec<String>, Vec<Stri
             of_launcher = zenoh_threads(&launcher);
             if of_vehicle.iter().any(|n| n.starts_with("app-"))
                 && of_launcher.iter().any(|n| n.starts_with("tx-"))
+                && ready(&of_launcher, &of_vehicle)
             {
                 break;
             }
@@ -697,7 +703,7 @@ fn threads_of_a_run(label: &str, env: &[(&str, &str)]) -> (Vec<String>, Vec<Stri
 /// in the launcher and in every child.
 #[test]
 fn each_process_runs_zenoh_on_the_threads_its_part_needs() {
-    let (launcher, vehicle) = threads_of_a_run("threads", &[]);
+    let (launcher, vehicle) = threads_of_a_run("threads", &[], |_, _| true);
     // Every runtime is handed over to app. (An app-1 and on may be there too: zenoh names the
     // threads of a runtime's blocking pool, e.g. of an address lookup, as it names its workers.)
     assert!(
@@ -718,9 +724,12 @@ fn each_process_runs_zenoh_on_the_threads_its_part_needs() {
     );
 
     let user = "(rx: (worker_threads: 3))";
-    let (launcher, vehicle) = threads_of_a_run("threads-user", &[("ZENOH_RUNTIME", user)]);
+    let rx = |names: &[String]| names.iter().filter(|n| n.starts_with("rx-")).count();
+    let (launcher, vehicle) =
+        threads_of_a_run("threads-user", &[("ZENOH_RUNTIME", user)], |l, v| {
+            rx(l) >= 3 && rx(v) >= 3
+        });
     for (who, names) in [("launcher", &launcher), ("vehicle 1", &vehicle)] {
-        let rx = names.iter().filter(|n| n.starts_with("rx-")).count();
-        assert_eq!(rx, 3, "{who} keeps the user's layout: {names:?}");
+        assert_eq!(rx(names), 3, "{who} keeps the user's layout: {names:?}");
     }
 }

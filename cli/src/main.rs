@@ -830,10 +830,11 @@ fn main() -> ExitCode {
             Err(e) => Err(e),
         },
         Command::Plant(p) => {
-            // A realtime plant publishes every measurement of its vehicles at 30 Hz: it keeps
-            // a thread of its own (threads::role_on_zenoh).
-            let on_zenoh = client && p.role.clock.is_lockstep();
-            role(on_zenoh, roles::plant(p.role, p.id, p.vehicles))
+            // A plant keeps a thread of its own (threads::role_on_zenoh): in realtime it
+            // publishes every measurement of its vehicles at 30 Hz, and in either clock its
+            // figures (about 1 MB) were lost at its exit in some runs when its task shared
+            // zenoh's thread.
+            role(false, roles::plant(p.role, p.id, p.vehicles))
         }
         Command::Certs {
             run_id,
