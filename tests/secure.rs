@@ -388,6 +388,35 @@ where
     out
 }
 
+/// Subscribes `session` to `keys`; every sample delivered comes out of the receiver as (key,
+/// payload), for as long as the subscribers are kept.
+async fn samples_of(
+    session: &zenoh::Session,
+    keys: impl IntoIterator<Item = String>,
+) -> (
+    tokio::sync::mpsc::UnboundedReceiver<(String, Vec<u8>)>,
+    Vec<zenoh::pubsub::Subscriber<()>>,
+) {
+    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+    let mut subs = Vec::new();
+    for key in keys {
+        let tx = tx.clone();
+        subs.push(
+            session
+                .declare_subscriber(key)
+                .callback(move |s| {
+                    let _ = tx.send((
+                        s.key_expr().as_str().to_string(),
+                        s.payload().to_bytes().into_owned(),
+                    ));
+                })
+                .await
+                .unwrap(),
+        );
+    }
+    (rx, subs)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
     let dir = temp_dir("secure-rogue");
@@ -417,27 +446,15 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
     let root = keys.root().to_string();
     // Its own inputs (vehicle 2's `Go`s, which carry its measurements in lockstep, and the end)
     // are delivered; vehicle 3's are not.
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
-    let mut subs = Vec::new();
-    for key in [
-        format!("{root}/sync/go/2"),
-        format!("{root}/sync/go/3"),
-        format!("{root}/sync/end"),
-    ] {
-        let tx = tx.clone();
-        subs.push(
-            rogue
-                .declare_subscriber(key)
-                .callback(move |s| {
-                    let _ = tx.send((
-                        s.key_expr().as_str().to_string(),
-                        s.payload().to_bytes().into_owned(),
-                    ));
-                })
-                .await
-                .unwrap(),
-        );
-    }
+    let (mut rx, subs) = samples_of(
+        &rogue,
+        [
+            format!("{root}/sync/go/2"),
+            format!("{root}/sync/go/3"),
+            format!("{root}/sync/end"),
+        ],
+    )
+    .await;
     let run = start_run(
         "lab-5-robots.toml",
         &dir.join("attacked"),
@@ -585,23 +602,12 @@ async fn a_rogue_plant_cannot_measure_another_plants_vehicle() {
     // Round robin over two plants: vehicle 1 is plant 0's.
     let rogue = client(&set, Identity::Plant(1), port).await;
     let keys = Keys::new(&run_id);
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
-    let mut subs = Vec::new();
-    for key in ["sync/done", "sync/end"] {
-        let tx = tx.clone();
-        subs.push(
-            rogue
-                .declare_subscriber(format!("{}/{key}", keys.root()))
-                .callback(move |s| {
-                    let _ = tx.send((
-                        s.key_expr().as_str().to_string(),
-                        s.payload().to_bytes().into_owned(),
-                    ));
-                })
-                .await
-                .unwrap(),
-        );
-    }
+    let root = keys.root();
+    let (mut rx, subs) = samples_of(
+        &rogue,
+        [format!("{root}/sync/done"), format!("{root}/sync/end")],
+    )
+    .await;
     let run = start_run(
         "lab-5-robots.toml",
         &dir.join("attacked"),

@@ -230,18 +230,15 @@ pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
 /// Non-finite numbers decode fine as bytes but would poison the math; refuse them here, the
 /// measurements a lockstep `Instant` or `Go` carries included.
 fn check_numbers(message: &Message) -> Result<(), DecodeError> {
-    let measurement = |m: &Measurement| [m.t, m.x, m.v];
+    let all = |values: [f64; 3]| values.iter().all(|v| v.is_finite());
+    let measurement = |m: &Measurement| all([m.t, m.x, m.v]);
     let finite = match message {
-        Message::Measurement(m) => measurement(m).iter().all(|v| v.is_finite()),
+        Message::Measurement(m) => measurement(m),
         Message::Command(c) => c.u.is_finite(),
-        Message::StateReport(s) => [s.t, s.x, s.v].iter().all(|v| v.is_finite()),
-        Message::NeighbourUpdate(n) => [n.t, n.x, n.v].iter().all(|v| v.is_finite()),
-        Message::Sync(Sync::Instant { measured, .. }) => measured
-            .iter()
-            .all(|m| measurement(m).iter().all(|v| v.is_finite())),
-        Message::Sync(Sync::Go { own: Some(m), .. }) => {
-            measurement(m).iter().all(|v| v.is_finite())
-        }
+        Message::StateReport(s) => all([s.t, s.x, s.v]),
+        Message::NeighbourUpdate(n) => all([n.t, n.x, n.v]),
+        Message::Sync(Sync::Instant { measured, .. }) => measured.iter().all(measurement),
+        Message::Sync(Sync::Go { own: Some(m), .. }) => measurement(m),
         Message::Index(_) | Message::Sync(_) => true,
     };
     if finite {

@@ -265,11 +265,7 @@ impl Vehicle {
         let mut out = Vec::new();
         match message {
             Message::Measurement(_) | Message::NeighbourUpdate(_) | Message::Index(_) => {
-                let tick = self.arrive(message)?;
-                self.clock = self.clock.max(tick);
-                if self.edge.admit(message) == Admit::Deliver {
-                    self.take(message)?;
-                }
+                self.receive(message)?;
                 if !self.lockstep {
                     self.take_released(self.clock);
                 }
@@ -299,12 +295,7 @@ impl Vehicle {
                     // its own, emulated network included; a copy of one that already reached
                     // the vehicle on `measurement/<vid>` changes nothing.
                     if self.arrived_own.is_none_or(|t| t < m.tick) {
-                        let m = Message::Measurement(*m);
-                        self.arrive(&m)?;
-                        self.clock = self.clock.max(*measurement);
-                        if self.edge.admit(&m) == Admit::Deliver {
-                            self.take(&m)?;
-                        }
+                        self.receive(&Message::Measurement(*m))?;
                     }
                 }
                 self.barrier = Some(Barrier {
@@ -323,6 +314,17 @@ impl Vehicle {
             self.try_release(&mut out);
         }
         Ok(out)
+    }
+
+    /// An input reached the process: count it, advance the clock to its instant and hand it to
+    /// the emulated network, which delivers it now or later (or never).
+    fn receive(&mut self, message: &Message) -> Result<(), Rejection> {
+        let tick = self.arrive(message)?;
+        self.clock = self.clock.max(tick);
+        if self.edge.admit(message) == Admit::Deliver {
+            self.take(message)?;
+        }
+        Ok(())
     }
 
     /// An input reached the process: check it is addressed here and count it for the lockstep
@@ -924,6 +926,17 @@ mod tests {
         })
     }
 
+    /// Lockstep tick 0: vehicle 2 enters behind leader 1 (2 m ahead, both at 0.5 m/s) and may
+    /// decide.
+    fn entry_behind_leader() -> [Message; 4] {
+        [
+            index(0, 2, Some(1)),
+            leader_state(0, 2.0, 0.5),
+            meas(2, 0, 0.0, 0.5),
+            go(0, 0, 1, 1),
+        ]
+    }
+
     /// The kinds of what came out, in order: C(ommand), R(eport), D(ecided r/c).
     fn kinds(out: &[Message]) -> Vec<String> {
         out.iter()
@@ -1178,15 +1191,7 @@ mod tests {
                 Cascade::Guarded => m.guard_margin,
             };
             let mut v = Vehicle::new(2, Mode::Event, Clock::Lockstep, m);
-            feed(
-                &mut v,
-                &[
-                    index(0, 2, Some(1)),
-                    leader_state(0, 2.0, 0.5),
-                    meas(2, 0, 0.0, 0.5),
-                    go(0, 0, 1, 1),
-                ],
-            );
+            feed(&mut v, &entry_behind_leader());
             // The leader re-centred its box further on, at the same speed.
             let out = feed(
                 &mut v,
@@ -1227,15 +1232,7 @@ mod tests {
                 vec![update.clone(), go_with(2, own(departed), 1, 0)],
             ] {
                 let mut v = vehicle(Mode::Event, Clock::Lockstep);
-                feed(
-                    &mut v,
-                    &[
-                        index(0, 2, Some(1)),
-                        leader_state(0, 2.0, 0.5),
-                        meas(2, 0, 0.0, 0.5),
-                        go(0, 0, 1, 1),
-                    ],
-                );
+                feed(&mut v, &entry_behind_leader());
                 let out = feed(&mut v, &lockstep_order);
                 decisions.push((kinds(&out), v.counters.events.leader));
             }
@@ -1244,14 +1241,8 @@ mod tests {
                 [update.clone(), own(departed)],
             ] {
                 let mut v = vehicle(Mode::Event, Clock::Realtime);
-                feed(
-                    &mut v,
-                    &[
-                        index(0, 2, Some(1)),
-                        leader_state(0, 2.0, 0.5),
-                        meas(2, 0, 0.0, 0.5),
-                    ],
-                );
+                // Realtime: the same inputs without the Go.
+                feed(&mut v, &entry_behind_leader()[..3]);
                 v.on_idle();
                 feed(&mut v, &realtime_batch);
                 let out = v.on_idle();
