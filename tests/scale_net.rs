@@ -249,3 +249,45 @@ fn the_bench_runs_on_a_tiny_setting_and_prints_its_figures() {
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("lockstep, realtime or dense"));
 }
+
+/// The bench's realtime part measures the crowd in both deployments: one process per vehicle,
+/// and hosted (`--crowd-hosted`), each a run of its own with that many vehicle processes.
+#[test]
+fn the_bench_measures_the_realtime_crowd_per_process_and_hosted() {
+    let dir = temp_dir("bench-realtime");
+    let out = Command::new(mergebed_bin())
+        .args([
+            "bench",
+            "--only",
+            "realtime",
+            "--quick",
+            "--crowd-hosted",
+            "4",
+        ])
+        .arg("--out")
+        .arg(&dir)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for label in ["one process per vehicle", "4 vehicles per process"] {
+        assert!(
+            stdout.contains(&format!("realtime crowd ({label}): latency")),
+            "{stdout}"
+        );
+    }
+    let v: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("bench.json")).unwrap()).unwrap();
+    for (case, per_process, processes) in [("realtime", 1, 8), ("realtime_hosted", 4, 2)] {
+        let x = &v[case];
+        assert_eq!(x["per_process"], per_process, "{case}: {x}");
+        assert_eq!(x["vehicle_processes"], processes, "{case}: {x}");
+        assert_eq!(x["completed"], 8, "{case}: {x}");
+        assert!(x["latency_ms_p99"].as_f64().unwrap() > 0.0, "{case}: {x}");
+    }
+}

@@ -8,7 +8,10 @@
 //! - `lockstep`: simulated seconds per wall second on lab-5 with road.length = 60 and on
 //!   table1-sparse (102 processes).
 //! - `realtime`: crowd.toml at speed 1: vehicles in the zone, tick lateness, latency measurement
-//!   -> command, QP solve times, CPU and memory per vehicle.
+//!   -> command, QP solve times, CPU and memory per vehicle; once as `--per-process` says (one
+//!   process per vehicle by default) and once hosted (`--crowd-hosted`, 13 vehicles per process
+//!   by default: ten processes for 130 vehicles), the two deployments of issue 11 item 4. On a
+//!   2-core machine the two differ most in the latency (README, Benchmarks).
 //! - `dense`: the issue's dense slice (table1-sparse, 40 vehicles, 0.5 veh/s per road, 1.5 s
 //!   headway, 100 m exit) event-triggered against time-driven, in lockstep and in realtime; and
 //!   lab-5 realtime event-triggered QPs against lockstep's.
@@ -69,6 +72,8 @@ impl FromStr for Part {
 pub struct Bench {
     pub parts: Vec<Part>,
     pub per_process: u32,
+    /// Also run the realtime crowd with this many vehicles per process (0 or 1: not again).
+    pub crowd_hosted: u32,
     /// Every run's `--place` items, e.g. `coordinator=launcher`.
     pub place: Vec<String>,
     /// Small settings (a check that the bench runs, not a measurement).
@@ -237,6 +242,7 @@ impl Bench {
         mode: &str,
         clock: &str,
         speed: f64,
+        per_process: u32,
     ) -> Result<Measured, String> {
         let dir = self.out.join(name);
         let _ = std::fs::remove_dir_all(&dir);
@@ -265,7 +271,7 @@ impl Bench {
                 "--speed",
                 &speed.to_string(),
             ])
-            .args(["--per-process", &self.per_process.to_string()])
+            .args(["--per-process", &per_process.to_string()])
             .args(self.place.iter().flat_map(|p| ["--place", p.as_str()]))
             .args(["--timeout", &self.timeout.to_string(), "--no-record"])
             .args([
@@ -355,8 +361,22 @@ pub fn run(b: &Bench) -> Result<Value, String> {
             vec![]
         };
         let t1 = scenario(TABLE1, "table1-sparse", &t1_set)?;
-        let a = b.run("lockstep-lab5", &lab, "event", "lockstep", 1.0)?;
-        let t = b.run("lockstep-table1", &t1, "event", "lockstep", 1.0)?;
+        let a = b.run(
+            "lockstep-lab5",
+            &lab,
+            "event",
+            "lockstep",
+            1.0,
+            b.per_process,
+        )?;
+        let t = b.run(
+            "lockstep-table1",
+            &t1,
+            "event",
+            "lockstep",
+            1.0,
+            b.per_process,
+        )?;
         let lab_name = if q { "lab-5" } else { "lab-5 road.length=60" };
         table.row(
             &format!("lockstep {lab_name}: simulated s per wall s"),
@@ -408,103 +428,16 @@ pub fn run(b: &Bench) -> Result<Value, String> {
             vec![]
         };
         let crowd = scenario(CROWD, "crowd", &set)?;
-        let m = b.run("realtime-crowd", &crowd, "event", "realtime", 1.0)?;
-        let r = &m.report;
-        let (n, cpu, kib) = m.vehicle_usage();
-        let per = |x: f64| (n > 0).then(|| x / n as f64);
-        let cpu_pct = per(cpu).map(|c| 100.0 * c / m.wall_s);
-        let rss_mib = per(kib as f64 / 1024.0);
-        let plant_cpu: f64 = m.of_role("plant").map(|u| u.cpu_s).sum();
-        let mib = |us: &mut dyn Iterator<Item = &Usage>| {
-            us.map(|u| u.hwm_kib).max().unwrap_or(0) as f64 / 1024.0
-        };
-        let coord_cpu: f64 = m.of_role("coordinator").map(|u| u.cpu_s).sum();
-        // A role placed inside the launcher has no process of its own: its CPU is the launcher's.
-        let own_cpu = |role: &str, s: f64| {
-            if m.of_role(role).next().is_some() {
-                format!("{s:.1}")
-            } else {
-                "in the launcher".to_string()
-            }
-        };
-        let late50 = percentile(&m.lateness_ms, 50.0);
-        let late99 = percentile(&m.lateness_ms, 99.0);
-        table.row(
-            "realtime crowd: vehicles in the zone at once / completed",
-            format!("{} / {} of {}", r.max_in_zone, r.completed, r.vehicles),
-            ">= 100, all",
-        );
-        table.row(
-            "realtime crowd: tick lateness p50 / p99 (ms)",
-            format!("{} / {}", f(late50, 2), f(late99, 2)),
-            "p99 <= 5",
-        );
-        table.row(
-            "realtime crowd: latency measurement -> command p50 / p99 (ms)",
-            format!(
-                "{} / {}",
-                f(r.timing.latency_ms_p50, 2),
-                f(r.timing.latency_ms_p99, 2)
-            ),
-            "p99 <= 10",
-        );
-        table.row(
-            "realtime crowd: QP solve p50 / p99 (us)",
-            format!(
-                "{} / {}",
-                f(r.timing.qp_us_p50, 0),
-                f(r.timing.qp_us_p99, 0)
-            ),
-            "",
-        );
-        table.row(
-            "realtime crowd: CPU per vehicle (% of a core) / peak RSS per vehicle (MiB)",
-            format!("{} / {}", f(cpu_pct, 2), f(rss_mib, 1)),
-            "",
-        );
-        table.row(
-            "realtime crowd: CPU s launcher (router) / plant / coordinator / all vehicles / whole run",
-            format!(
-                "{:.1} / {} / {} / {cpu:.1} / {:.1} (wall {:.0} s)",
-                m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
-                own_cpu("plant", plant_cpu),
-                own_cpu("coordinator", coord_cpu),
-                m.cpu_total_s,
-                m.wall_s
-            ),
-            "",
-        );
         out.insert(
             "realtime".into(),
-            json!({
-                "scenario": r.scenario,
-                "vehicles": r.vehicles,
-                "completed": r.completed,
-                "max_in_zone": r.max_in_zone,
-                "controller_violations": r.safety.violations_controller,
-                "tick_lateness_ms_p50": late50,
-                "tick_lateness_ms_p99": late99,
-                "latency_ms_p50": r.timing.latency_ms_p50,
-                "latency_ms_p99": r.timing.latency_ms_p99,
-                "qp_us_p50": r.timing.qp_us_p50,
-                "qp_us_p99": r.timing.qp_us_p99,
-                "cpu_pct_per_vehicle": cpu_pct,
-                "cpu_s_per_vehicle": per(cpu),
-                "peak_rss_mib_per_vehicle": rss_mib,
-                "peak_rss_mib_plant": mib(&mut m.of_role("plant")),
-                "peak_rss_mib_coordinator": mib(&mut m.of_role("coordinator")),
-                "peak_rss_mib_launcher": mib(&mut m.of_role("launcher")),
-                "cpu_s_launcher": m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
-                "cpu_s_plant": plant_cpu,
-                "cpu_s_coordinator": coord_cpu,
-                "cpu_s_vehicles": cpu,
-                "cpu_s_total": m.cpu_total_s,
-                "vehicle_processes": m.of_role("vehicle").chain(m.of_role("vehicles")).count(),
-                "wall_s": m.wall_s,
-                "sim_s": r.sim_time,
-                "interrupted": r.interrupted,
-            }),
+            crowd_case(b, &mut table, &crowd, b.per_process)?,
         );
+        if b.crowd_hosted > 1 && b.crowd_hosted != b.per_process {
+            out.insert(
+                "realtime_hosted".into(),
+                crowd_case(b, &mut table, &crowd, b.crowd_hosted)?,
+            );
+        }
     }
     if b.parts.contains(&Part::Dense) {
         let mut set: Vec<String> = DENSE.iter().map(|s| s.to_string()).collect();
@@ -514,8 +447,22 @@ pub fn run(b: &Bench) -> Result<Value, String> {
         let dense = scenario(TABLE1, "table1-sparse (dense slice)", &set)?;
         let mut dense_json = serde_json::Map::new();
         for clock in ["lockstep", "realtime"] {
-            let e = b.run(&format!("dense-{clock}-event"), &dense, "event", clock, 1.0)?;
-            let t = b.run(&format!("dense-{clock}-time"), &dense, "time", clock, 1.0)?;
+            let e = b.run(
+                &format!("dense-{clock}-event"),
+                &dense,
+                "event",
+                clock,
+                1.0,
+                b.per_process,
+            )?;
+            let t = b.run(
+                &format!("dense-{clock}-time"),
+                &dense,
+                "time",
+                clock,
+                1.0,
+                b.per_process,
+            )?;
             let (er, tr) = (&e.report, &t.report);
             let qp = ratio(er.qp_solved, tr.qp_solved);
             let v2i = ratio(er.messages.v2i_sent(), tr.messages.v2i_sent());
@@ -557,8 +504,22 @@ pub fn run(b: &Bench) -> Result<Value, String> {
             );
         }
         let lab = scenario(LAB5, "lab-5-robots", &[])?;
-        let l = b.run("lab5-lockstep-event", &lab, "event", "lockstep", 1.0)?;
-        let r = b.run("lab5-realtime-event", &lab, "event", "realtime", 1.0)?;
+        let l = b.run(
+            "lab5-lockstep-event",
+            &lab,
+            "event",
+            "lockstep",
+            1.0,
+            b.per_process,
+        )?;
+        let r = b.run(
+            "lab5-realtime-event",
+            &lab,
+            "event",
+            "realtime",
+            1.0,
+            b.per_process,
+        )?;
         let x = ratio(r.report.qp_solved, l.report.qp_solved);
         table.row(
             "lab-5 event-triggered QPs, realtime / lockstep",
@@ -593,6 +554,128 @@ pub fn run(b: &Bench) -> Result<Value, String> {
     println!("{}", table.text);
     println!("bench.json: {}", file.display());
     Ok(value)
+}
+
+/// How a run hosts its vehicles, for the bench's row titles.
+fn deployment(per_process: u32) -> String {
+    if per_process > 1 {
+        format!("{per_process} vehicles per process")
+    } else {
+        "one process per vehicle".to_string()
+    }
+}
+
+/// The realtime crowd at speed 1 with `per_process` vehicles per process: its rows of the
+/// table, and its figures for bench.json.
+fn crowd_case(
+    b: &Bench,
+    table: &mut Table,
+    crowd: &Scenario,
+    per_process: u32,
+) -> Result<Value, String> {
+    let name = if per_process > 1 {
+        format!("realtime-crowd-{per_process}-per-process")
+    } else {
+        "realtime-crowd".to_string()
+    };
+    let m = b.run(&name, crowd, "event", "realtime", 1.0, per_process)?;
+    let label = deployment(per_process);
+    let r = &m.report;
+    let (n, cpu, kib) = m.vehicle_usage();
+    let per = |x: f64| (n > 0).then(|| x / n as f64);
+    let cpu_pct = per(cpu).map(|c| 100.0 * c / m.wall_s);
+    let rss_mib = per(kib as f64 / 1024.0);
+    let plant_cpu: f64 = m.of_role("plant").map(|u| u.cpu_s).sum();
+    let mib = |us: &mut dyn Iterator<Item = &Usage>| {
+        us.map(|u| u.hwm_kib).max().unwrap_or(0) as f64 / 1024.0
+    };
+    let coord_cpu: f64 = m.of_role("coordinator").map(|u| u.cpu_s).sum();
+    // A role placed inside the launcher has no process of its own: its CPU is the launcher's.
+    let own_cpu = |role: &str, s: f64| {
+        if m.of_role(role).next().is_some() {
+            format!("{s:.1}")
+        } else {
+            "in the launcher".to_string()
+        }
+    };
+    let late50 = percentile(&m.lateness_ms, 50.0);
+    let late99 = percentile(&m.lateness_ms, 99.0);
+    table.row(
+        &format!("realtime crowd ({label}): vehicles in the zone at once / completed"),
+        format!("{} / {} of {}", r.max_in_zone, r.completed, r.vehicles),
+        ">= 100, all",
+    );
+    table.row(
+        &format!("realtime crowd ({label}): tick lateness p50 / p99 (ms)"),
+        format!("{} / {}", f(late50, 2), f(late99, 2)),
+        "p99 <= 5",
+    );
+    table.row(
+        &format!("realtime crowd ({label}): latency measurement -> command p50 / p99 (ms)"),
+        format!(
+            "{} / {}",
+            f(r.timing.latency_ms_p50, 2),
+            f(r.timing.latency_ms_p99, 2)
+        ),
+        "p99 <= 10",
+    );
+    table.row(
+        &format!("realtime crowd ({label}): QP solve p50 / p99 (us)"),
+        format!(
+            "{} / {}",
+            f(r.timing.qp_us_p50, 0),
+            f(r.timing.qp_us_p99, 0)
+        ),
+        "",
+    );
+    table.row(
+        &format!(
+            "realtime crowd ({label}): CPU per vehicle (% of a core) / peak RSS per vehicle (MiB)"
+        ),
+        format!("{} / {}", f(cpu_pct, 2), f(rss_mib, 1)),
+        "",
+    );
+    table.row(
+        &format!("realtime crowd ({label}): CPU s launcher (router) / plant / coordinator / all vehicles / whole run"),
+        format!(
+            "{:.1} / {} / {} / {cpu:.1} / {:.1} (wall {:.0} s)",
+            m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
+            own_cpu("plant", plant_cpu),
+            own_cpu("coordinator", coord_cpu),
+            m.cpu_total_s,
+            m.wall_s
+        ),
+        "",
+    );
+    Ok(json!({
+    "per_process": per_process,
+        "scenario": r.scenario,
+        "vehicles": r.vehicles,
+        "completed": r.completed,
+        "max_in_zone": r.max_in_zone,
+        "controller_violations": r.safety.violations_controller,
+        "tick_lateness_ms_p50": late50,
+        "tick_lateness_ms_p99": late99,
+        "latency_ms_p50": r.timing.latency_ms_p50,
+        "latency_ms_p99": r.timing.latency_ms_p99,
+        "qp_us_p50": r.timing.qp_us_p50,
+        "qp_us_p99": r.timing.qp_us_p99,
+        "cpu_pct_per_vehicle": cpu_pct,
+        "cpu_s_per_vehicle": per(cpu),
+        "peak_rss_mib_per_vehicle": rss_mib,
+        "peak_rss_mib_plant": mib(&mut m.of_role("plant")),
+        "peak_rss_mib_coordinator": mib(&mut m.of_role("coordinator")),
+        "peak_rss_mib_launcher": mib(&mut m.of_role("launcher")),
+        "cpu_s_launcher": m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
+        "cpu_s_plant": plant_cpu,
+        "cpu_s_coordinator": coord_cpu,
+        "cpu_s_vehicles": cpu,
+        "cpu_s_total": m.cpu_total_s,
+        "vehicle_processes": m.of_role("vehicle").chain(m.of_role("vehicles")).count(),
+        "wall_s": m.wall_s,
+        "sim_s": r.sim_time,
+        "interrupted": r.interrupted,
+    }))
 }
 
 /// Where the bench writes by default.

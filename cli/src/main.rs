@@ -293,6 +293,11 @@ enum Command {
         /// Vehicles per process in every run (as `run --per-process`).
         #[arg(long, default_value = "1", value_parser = args::per_process)]
         per_process: u32,
+        /// Run the realtime crowd a second time with this many vehicles per process (the
+        /// issue's way of holding hundreds of vehicles on one machine; 1: only once, as
+        /// --per-process says).
+        #[arg(long, default_value = "13", value_parser = args::per_process)]
+        crowd_hosted: u32,
         /// Place the processes of every run (as `run --place`), e.g.
         /// --place coordinator=launcher,plant=launcher.
         #[arg(long, value_delimiter = ',', value_parser = args::place)]
@@ -790,6 +795,7 @@ fn main() -> ExitCode {
         Command::Bench {
             only,
             per_process,
+            crowd_hosted,
             place,
             quick,
             out,
@@ -803,6 +809,7 @@ fn main() -> ExitCode {
             let b = mergebed::bench::Bench {
                 parts,
                 per_process,
+                crowd_hosted,
                 place: place
                     .iter()
                     .map(|(what, host)| args::place_text(what, host))
