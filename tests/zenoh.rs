@@ -115,7 +115,7 @@ async fn roles_inside_the_launcher_decide_the_same_and_stop_when_told() {
         interrupted_realtime_run(&dir, &["--place", "coordinator=launcher,plant=launcher"]).await;
     assert!(r["completed"].as_u64().unwrap() < 5);
     for (file, channel, way) in [
-        ("coordinator-0", "measurement", "received"),
+        ("coordinator-0", "sync", "received"),
         ("plant-0", "measurement", "sent"),
     ] {
         let figures: serde_json::Value = serde_json::from_str(

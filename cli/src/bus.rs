@@ -291,7 +291,7 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
         members.push((Member::Plant(p), Some(ids)));
     }
     let roads = schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-    subscriptions.add(nodes.len(), keys.coordinator_inputs(clock));
+    subscriptions.add(nodes.len(), keys.coordinator_inputs());
     let mut coordinator = Coordinator::new(roads, plants, clock, opts.mode, &model);
     coordinator.go_to_everyone(opts.go_to_everyone);
     nodes.push(Node::Coordinator(coordinator));

@@ -255,17 +255,13 @@ impl Coordinator {
     fn on_message(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
         let mut out = Vec::new();
         match message {
+            // The measurements come inside the plants' `Instant`s, in either clock (the
+            // coordinator does not subscribe to `measurement/<vid>`).
             Message::Measurement(m) => {
                 if !self.roads.contains_key(&m.vehicle) {
                     return Err(Rejection::UnknownVehicle(m.vehicle));
                 }
-                // Lockstep: the measurements come inside the plants' `Instant`s (the coordinator
-                // does not subscribe to the localization stream).
-                if self.lockstep {
-                    return Err(Rejection::Unexpected);
-                }
-                out.extend(self.take_measurements(&[*m], m.tick));
-                out.extend(self.release_reports(self.latest_tick()));
+                return Err(Rejection::Unexpected);
             }
             Message::StateReport(r) => {
                 if !self.roads.contains_key(&r.vehicle) {
@@ -324,15 +320,22 @@ impl Coordinator {
                     return Err(Rejection::NotMine(m.vehicle));
                 }
                 if !self.lockstep {
-                    // Realtime: plants only announce that they finished.
-                    if *finished && self.finished_plants.insert(*plant) {
+                    // Realtime: a localization frame (the plant's measurements of one sensing
+                    // tick), or the plant's announcement that it finished (once), or both.
+                    let again = *finished && self.finished_plants.contains(plant);
+                    if again || (measured.is_empty() && !*finished) {
+                        return Err(Rejection::WrongInstant);
+                    }
+                    out.extend(self.take_measurements(measured, *tick));
+                    out.extend(self.release_reports(self.latest_tick()));
+                    if *finished {
+                        self.finished_plants.insert(*plant);
                         if self.finished_plants.len() as u32 == self.plants && !self.ended {
                             self.ended = true;
                             out.push(Message::Sync(Sync::End { tick: *tick }));
                         }
-                        return Ok(out);
                     }
-                    return Err(Rejection::WrongInstant);
+                    return Ok(out);
                 }
                 let instant = self.instant.get_or_insert_with(|| InstantState {
                     tick: *tick,
@@ -836,7 +839,8 @@ mod tests {
             &model(),
         );
         for (id, road) in roads {
-            c.handle(&meas(id, road, id as Tick, false), None).unwrap();
+            c.handle(&frame(meas(id, road, id as Tick, false)), None)
+                .unwrap();
         }
         c
     }
@@ -869,7 +873,9 @@ mod tests {
         c.handle(&report(1, 10), None).unwrap();
         c.handle(&report(2, 10), None).unwrap();
         // 1 crosses: everyone moves up; 3's merge neighbour stays 2, 2 keeps its leader 1 (now index 0).
-        let out = c.handle(&meas(1, Road::Main, 20, true), None).unwrap();
+        let out = c
+            .handle(&frame(meas(1, Road::Main, 20, true)), None)
+            .unwrap();
         let places: Vec<(VehicleId, i32)> = out
             .iter()
             .filter_map(|m| match m {
@@ -882,7 +888,9 @@ mod tests {
         assert!(neighbour_updates(&out).contains(&(2, 1, Neighbour::Leader)));
         assert!(neighbour_updates(&out).contains(&(3, 2, Neighbour::Merge)));
         // 2 crosses: 1 is dropped (index -1).
-        let out = c.handle(&meas(2, Road::Main, 30, true), None).unwrap();
+        let out = c
+            .handle(&frame(meas(2, Road::Main, 30, true)), None)
+            .unwrap();
         assert!(out
             .iter()
             .any(|m| matches!(m, Message::Index(i) if i.vehicle == 1 && i.index == -1)));
@@ -891,8 +899,13 @@ mod tests {
             Err(Rejection::NotInQueue(1))
         ));
         assert!(matches!(
-            c.handle(&meas(99, Road::Main, 31, false), None),
+            c.handle(&frame(meas(99, Road::Main, 31, false)), None),
             Err(Rejection::UnknownVehicle(99))
+        ));
+        // The localization comes in frames only: a measurement on its own is not for it.
+        assert!(matches!(
+            c.handle(&meas(1, Road::Main, 32, false), None),
+            Err(Rejection::Unexpected)
         ));
     }
 
@@ -914,8 +927,8 @@ mod tests {
                 stamp_us: 0,
             })
         };
-        assert!(neighbour_updates(&c.handle(&at(1.1), None).unwrap()).is_empty());
-        let out = c.handle(&at(1.3), None).unwrap();
+        assert!(neighbour_updates(&c.handle(&frame(at(1.1)), None).unwrap()).is_empty());
+        let out = c.handle(&frame(at(1.3)), None).unwrap();
         assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
     }
 
@@ -946,13 +959,13 @@ mod tests {
         let mut c = lab();
         c.handle(&reported(10, 1.0), None).unwrap();
         // Measured outside the box of its report: it has a sensing period to report on it.
-        assert!(neighbour_updates(&c.handle(&at(20, 1.3), None).unwrap()).is_empty());
+        assert!(neighbour_updates(&c.handle(&frame(at(20, 1.3)), None).unwrap()).is_empty());
         // Its report came in time: nothing to fill in.
         c.handle(&reported(20, 1.3), None).unwrap();
-        assert!(neighbour_updates(&c.handle(&at(22, 1.35), None).unwrap()).is_empty());
+        assert!(neighbour_updates(&c.handle(&frame(at(22, 1.35)), None).unwrap()).is_empty());
         // Outside again, and no report came: the next measurement fills it in.
-        assert!(neighbour_updates(&c.handle(&at(24, 1.6), None).unwrap()).is_empty());
-        let out = c.handle(&at(26, 1.65), None).unwrap();
+        assert!(neighbour_updates(&c.handle(&frame(at(24, 1.6)), None).unwrap()).is_empty());
+        let out = c.handle(&frame(at(26, 1.65)), None).unwrap();
         assert_eq!(neighbour_updates(&out), vec![(5, 4, Neighbour::Merge)]);
         assert_eq!(c.figures().counters.filled_in, 1);
         // The late report, older than what was forwarded, is not forwarded.
@@ -970,13 +983,61 @@ mod tests {
             Mode::Event,
             &m,
         );
-        c.handle(&meas(4, Road::Merge, 1, false), None).unwrap();
-        c.handle(&meas(5, Road::Main, 2, false), None).unwrap();
+        c.handle(&frame(meas(4, Road::Merge, 1, false)), None)
+            .unwrap();
+        c.handle(&frame(meas(5, Road::Main, 2, false)), None)
+            .unwrap();
         c.handle(&reported(10, 1.0), None).unwrap();
         for (tick, x) in [(20, 1.3), (22, 1.35), (24, 1.6), (26, 1.65)] {
-            assert!(neighbour_updates(&c.handle(&at(tick, x), None).unwrap()).is_empty());
+            assert!(neighbour_updates(&c.handle(&frame(at(tick, x)), None).unwrap()).is_empty());
         }
         assert_eq!(c.figures().counters.filled_in, 0);
+    }
+
+    #[test]
+    fn realtime_frames_are_checked_like_lockstep_instants() {
+        use Road::{Main, Merge};
+        let mut c = lab();
+        // Two measurements of one vehicle in one frame, one of another tick, an empty frame
+        // that does not finish: refused whole.
+        let twice = instant(
+            40,
+            &[meas(1, Main, 40, false), meas(1, Main, 40, false)],
+            false,
+        );
+        assert!(matches!(c.handle(&twice, None), Err(Rejection::NotMine(1))));
+        let mixed = instant(
+            40,
+            &[meas(1, Main, 40, false), meas(2, Main, 38, false)],
+            false,
+        );
+        assert!(matches!(
+            c.handle(&mixed, None),
+            Err(Rejection::WrongInstant)
+        ));
+        assert!(matches!(
+            c.handle(&instant(40, &[], false), None),
+            Err(Rejection::WrongInstant)
+        ));
+        // With the plant owners of a secure run, a frame measuring another plant's vehicle.
+        c.set_owners(
+            [(1, 0), (2, 0), (3, 1), (4, 1), (5, 0)]
+                .into_iter()
+                .collect(),
+        );
+        let forged = instant_of(0, 40, &[meas(3, Merge, 40, false)], false);
+        assert!(matches!(
+            c.handle(&forged, None),
+            Err(Rejection::NotMine(3))
+        ));
+        // A frame may also finish; a second `finished` from the same plant is refused.
+        assert!(c
+            .handle(&instant(50, &[meas(1, Main, 50, true)], true), None)
+            .is_ok());
+        assert!(matches!(
+            c.handle(&instant(52, &[], true), None),
+            Err(Rejection::WrongInstant)
+        ));
     }
 
     #[test]
@@ -1013,6 +1074,14 @@ mod tests {
 
     fn lockstep(roads: &[(VehicleId, Road)]) -> Coordinator {
         lockstep_in(Mode::Event, roads)
+    }
+
+    /// Realtime: plant 0's localization frame of one measurement (`meas` / `at`).
+    fn frame(m: Message) -> Message {
+        let Message::Measurement(x) = m else {
+            panic!("not a measurement: {m:?}")
+        };
+        instant(x.tick, &[m], false)
     }
 
     /// Plant 0's `Instant`, carrying these measurements (`meas` / `meas_at` messages).

@@ -401,9 +401,25 @@ impl Plant {
         }));
     }
 
-    /// Realtime: advance one tick on the driver's clock; returns the measurements of the new
-    /// tick, if it is a sensing tick, and a final `Instant` saying `finished` once every body is
-    /// retired and none is to come (the coordinator ends the run when every plant has said so).
+    /// Realtime, on a sensing tick: each measurement for its vehicle, then the same measurements
+    /// in one `Instant` (the localization frame) for the coordinator. The vehicles' messages go
+    /// first: they are the ones a decision waits for.
+    fn localize(&mut self, now: Now, out: &mut Vec<Message>) {
+        let measured = self.measurements(now, out);
+        if !measured.is_empty() {
+            out.push(Message::Sync(Sync::Instant {
+                plant: self.id,
+                tick: self.tick,
+                measured,
+                finished: false,
+            }));
+        }
+    }
+
+    /// Realtime: advance one tick on the driver's clock; returns, on a sensing tick, the
+    /// measurements and the localization frame ([`Plant::localize`]), and a final `Instant`
+    /// saying `finished` once every body is retired and none is to come (the coordinator ends
+    /// the run when every plant has said so).
     fn step(&mut self, now: Now) -> Vec<Message> {
         let mut out = Vec::new();
         if self.finished || self.lockstep {
@@ -411,7 +427,7 @@ impl Plant {
         }
         self.apply_released(now);
         self.integrate();
-        self.measurements(now, &mut out);
+        self.localize(now, &mut out);
         if self.all_done() {
             self.finished = true;
             out.push(Message::Sync(Sync::Instant {
@@ -568,7 +584,7 @@ impl Role for Plant {
         if self.lockstep {
             self.emit_instant(&mut out);
         } else {
-            self.measurements(now, &mut out);
+            self.localize(now, &mut out);
         }
         out
     }
@@ -833,7 +849,8 @@ mod tests {
     fn realtime_measures_on_sensing_ticks_with_the_wall_clock_stamp() {
         let s = scenario(&[]);
         let mut p = realtime_plant(&s);
-        assert_eq!(said(&p.start(Some(7))), ["M1@0"]);
+        // Each measurement for its vehicle, then all of them in the frame for the coordinator.
+        assert_eq!(said(&p.start(Some(7))), ["M1@0", "Instant0:[1]"]);
         assert!(p.on_tick(Some(20)).is_empty(), "tick 1 is no sensing tick");
         let out = p.on_tick(Some(40));
         let Message::Measurement(m) = &out[0] else {

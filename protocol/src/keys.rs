@@ -2,7 +2,7 @@
 //!
 //! Every key lives under `mergebed/<run-id>/`, so that several runs can share one network.
 
-use crate::ids::{Clock, PlantId, VehicleId};
+use crate::ids::{PlantId, VehicleId};
 use crate::wire::{Message, Sync};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -170,21 +170,16 @@ impl Keys {
     }
 
     /// What the coordinator subscribes to: the state reports and the plants' and vehicles'
-    /// barrier messages, and in realtime the localization stream. In lockstep each plant's
-    /// `Instant` carries the measurements of the instant, so the coordinator takes them there
-    /// and the router forwards each measurement only to its vehicle.
-    pub fn coordinator_inputs(&self, clock: Clock) -> Vec<String> {
+    /// barrier messages. Each plant's `Instant`s carry its measurements (in lockstep one per
+    /// instant, in realtime one per sensing tick: the localization frame), so the coordinator
+    /// takes them there and the router forwards each `measurement/<vid>` only to its vehicle.
+    pub fn coordinator_inputs(&self) -> Vec<String> {
         let r = &self.root;
-        let mut keys = Vec::new();
-        if !clock.is_lockstep() {
-            keys.push(self.channel(Channel::Measurement));
-        }
-        keys.extend([
+        vec![
             self.channel(Channel::State),
             format!("{r}/sync/instant/**"),
             format!("{r}/sync/decided/**"),
-        ]);
-        keys
+        ]
     }
 
     /// What a vehicle process publishes (besides its figures and its liveliness token): its

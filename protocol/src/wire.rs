@@ -11,7 +11,7 @@ use crate::timebase::Tick;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;
 
 /// The plant's measurement of one vehicle (x~ = x + w).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

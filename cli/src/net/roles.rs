@@ -533,7 +533,7 @@ async fn serve_coordinator(
     }
     let setup = Setup {
         member: Member::Coordinator,
-        inputs: ctx.link.keys.coordinator_inputs(args.clock),
+        inputs: ctx.link.keys.coordinator_inputs(),
         watch_peers: true,
         wait_for_everyone: false,
         ticks: false,

@@ -114,6 +114,9 @@ fn json(value: &impl Serialize) -> Vec<u8> {
 pub struct Views {
     timebase: Timebase,
     events: BTreeMap<VehicleId, u64>,
+    /// The latest measured tick given a view, per vehicle: a realtime measurement travels
+    /// twice (on `measurement/<vid>` and in its plant's frame) and has its view once.
+    measured: BTreeMap<VehicleId, u64>,
     scene: Scene,
     last_scene: Option<f64>,
     schemas: BTreeMap<&'static str, ViewSchema>,
@@ -127,6 +130,7 @@ impl Views {
         Views {
             timebase: model.timebase,
             events: BTreeMap::new(),
+            measured: BTreeMap::new(),
             scene: Scene::new(model),
             last_scene: None,
             schemas,
@@ -144,9 +148,9 @@ impl Views {
         sink.put(&topic(vehicle, view), &self.schemas[view], ns(t), data);
     }
 
-    /// A wire message: measurements, commands and state reports have views. In lockstep the
-    /// measurements travel inside the plants' `Instant`s (PROTOCOL.md, Clocks): each has its
-    /// view as if it had come alone.
+    /// A wire message: measurements, commands and state reports have views. The measurements
+    /// also travel inside the plants' `Instant`s (PROTOCOL.md, Clocks; in lockstep only there):
+    /// each has its view once, as if it had come alone, from whichever copy comes first.
     pub fn wire(&mut self, message: &Message, sink: &mut dyn Sink) {
         match message {
             Message::Sync(Sync::Instant { measured, .. }) => {
@@ -155,6 +159,10 @@ impl Views {
                 }
             }
             Message::Measurement(m) => {
+                if self.measured.get(&m.vehicle).is_some_and(|t| *t >= m.tick) {
+                    return;
+                }
+                self.measured.insert(m.vehicle, m.tick);
                 #[derive(Serialize)]
                 struct V {
                     t: f64,

@@ -15,7 +15,7 @@
 
 use mergebed_common::arrivals::owner;
 use mergebed_protocol::keys::{Channel, Keys, Member};
-use mergebed_protocol::{Clock, PlantId, VehicleId};
+use mergebed_protocol::{PlantId, VehicleId};
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
@@ -376,11 +376,9 @@ impl Policy {
             Identity::Coordinator => {
                 let mut publish = k.coordinator_outputs();
                 publish.push(k.figures(Member::Coordinator));
-                // A certificate set serves runs of either clock: realtime's inputs are the
-                // larger set (lockstep's and the localization stream).
                 Rights {
                     publish,
-                    subscribe: k.coordinator_inputs(Clock::Realtime),
+                    subscribe: k.coordinator_inputs(),
                     token: Some(k.liveliness(Member::Coordinator)),
                     watch: true,
                 }
@@ -612,7 +610,8 @@ mod tests {
         };
         let plants = (0..p.plants()).map(Identity::Plant);
         let mut r: BTreeSet<Identity> = match m {
-            Message::Measurement(x) => [Identity::Vehicle(x.vehicle), Identity::Coordinator].into(),
+            // The coordinator takes the localization from the plants' `Instant`s.
+            Message::Measurement(x) => [Identity::Vehicle(x.vehicle)].into(),
             Message::Command(c) => [owner_of(c.vehicle)].into(),
             Message::StateReport(_) => [Identity::Coordinator].into(),
             Message::NeighbourUpdate(n) => [Identity::Vehicle(n.to)].into(),
@@ -663,8 +662,7 @@ mod tests {
                 );
             }
         };
-        within(Identity::Coordinator, k.coordinator_inputs(Clock::Realtime));
-        within(Identity::Coordinator, k.coordinator_inputs(Clock::Lockstep));
+        within(Identity::Coordinator, k.coordinator_inputs());
         within(Identity::Plant(1), k.plant_inputs(&[3]));
         within(Identity::Vehicle(4), k.vehicle_inputs(4));
         within(Identity::Launcher, vec![k.channel(Channel::Index)]);
