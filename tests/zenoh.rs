@@ -259,6 +259,20 @@ fn a_realtime_run_completes_safely_with_latency_figures() {
     let p50 = r["timing"]["latency_ms_p50"].as_f64().unwrap();
     let p99 = r["timing"]["latency_ms_p99"].as_f64().unwrap();
     assert!(p50 > 0.0 && p50 <= p99, "{p50} {p99}");
+    // Each measurement reaches its vehicle only (not all of them: a vehicle that crossed has
+    // left, and its body is measured until it exits); the coordinator takes the localization
+    // from the plant's frames (one `Instant` per sensing tick), never from `measurement/<vid>`.
+    let m = &r["messages"]["measurement"];
+    let (sent, received) = (m["sent"].as_u64(), m["received"].as_u64());
+    assert!(received > Some(0) && received <= sent, "{m}");
+    let coordinator: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("figures/coordinator-0.json")).unwrap(),
+    )
+    .unwrap();
+    let counts = &coordinator["counts"];
+    assert_eq!(counts["measurement"]["received"], 0, "{counts}");
+    // lab-5: about 13 s at 30 Hz, a frame on every tick that measured someone.
+    assert!(counts["sync"]["received"].as_u64() > Some(200), "{counts}");
 }
 
 /// The pids of the run's `role` processes (`plant`, `vehicle`) with `--id id`.
