@@ -503,6 +503,7 @@ fn spawn_request(run_id: &str, processes: Vec<Process>) -> SpawnRequest {
     let s = load("lab-5-robots.toml");
     SpawnRequest {
         protocol: HOST_PROTOCOL,
+        wire_protocol: mergebed_protocol::wire::PROTOCOL_VERSION,
         run_id: run_id.into(),
         scenario: s.to_toml(),
         scenario_hash: s.hash(),

@@ -72,7 +72,8 @@ impl FromStr for Part {
 pub struct Bench {
     pub parts: Vec<Part>,
     pub per_process: u32,
-    /// Also run the realtime crowd with this many vehicles per process (0 or 1: not again).
+    /// Also run the realtime crowd with this many vehicles per process (not when it is 1 or
+    /// equals `per_process`: that run is the first one).
     pub crowd_hosted: u32,
     /// Every run's `--place` items, e.g. `coordinator=launcher`.
     pub place: Vec<String>,

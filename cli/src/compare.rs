@@ -211,7 +211,7 @@ pub fn table(key: &str, pairs: &[Pair]) -> String {
     }
     let _ = writeln!(
         s,
-        "\nV2I messages: commands + state reports + neighbour updates + index updates (measurements and lockstep sync not counted). A violation is `unavoidable` when even braking at u_min from entry breaks it, given what the neighbour actually did; otherwise it is the controller's.\nAuxiliary sign-of-u QPs (event-triggered only, not in \"QPs solved\"): {}.",
+        "\nV2I messages: commands + state reports + neighbour updates + index updates (measurements and sync not counted). A violation is `unavoidable` when even braking at u_min from entry breaks it, given what the neighbour actually did; otherwise it is the controller's.\nAuxiliary sign-of-u QPs (event-triggered only, not in \"QPs solved\"): {}.",
         pairs
             .iter()
             .map(|p| format!("{key} {}: {}", p.value, p.event.report.qp_aux))

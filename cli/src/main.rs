@@ -294,8 +294,8 @@ enum Command {
         #[arg(long, default_value = "1", value_parser = args::per_process)]
         per_process: u32,
         /// Run the realtime crowd a second time with this many vehicles per process (the
-        /// issue's way of holding hundreds of vehicles on one machine; 1: only once, as
-        /// --per-process says).
+        /// issue's way of holding hundreds of vehicles on one machine; 1, or the value of
+        /// --per-process: only once).
         #[arg(long, default_value = "13", value_parser = args::per_process)]
         crowd_hosted: u32,
         /// Place the processes of every run (as `run --place`), e.g.

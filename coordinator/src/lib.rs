@@ -1,7 +1,7 @@
 //! The coordinator role: the FIFO queue table and V2I routing, as a deterministic state machine.
 //!
-//! It listens to the localization stream (measurements; in lockstep they come inside the plants'
-//! `Instant`s), indexes CAVs on arrival, re-indexes on each crossing of the merging point, and
+//! It listens to the localization stream (the measurements inside the plants' `Instant`s: one per
+//! lockstep instant, or per realtime sensing tick, the localization frame), indexes CAVs on arrival, re-indexes on each crossing of the merging point, and
 //! forwards each state report to the followers it affects (at most two), and to no one else. When a CAV's leader or merge neighbour changes it sends the
 //! new neighbour's last known state along with the new index, so that a follower never guards a
 //! vehicle it knows nothing about.
@@ -211,9 +211,10 @@ impl Coordinator {
     }
 
     /// Which plant owns which vehicle (a secure run's certificate set, `mergebed certs
-    /// --owner`). In lockstep the measurements come inside the plants' `Instant`s, which the
-    /// router's access rules cannot look into: an `Instant` that measures a vehicle of another
-    /// plant is refused whole. Without it, any plant may measure any vehicle, once per instant.
+    /// --owner`). The measurements come inside the plants' `Instant`s (in either clock), which
+    /// the router's access rules cannot look into: an `Instant` that measures a vehicle of
+    /// another plant is refused whole, the plant's other vehicles with it. Without it, any plant
+    /// may measure any vehicle, once per instant.
     pub fn set_owners(&mut self, owners: BTreeMap<VehicleId, PlantId>) {
         self.owners = Some(owners);
     }

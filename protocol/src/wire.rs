@@ -83,14 +83,16 @@ pub struct IndexUpdate {
     pub merge: Option<VehicleId>,
 }
 
-/// Lockstep barrier messages (reported apart from the V2I figures). Each barrier says how many
-/// messages of each kind the receiver must have before it acts, so delivery order between
-/// different senders never matters.
+/// Lockstep barrier messages, and in realtime the plants' localization frames and the run's end
+/// (reported apart from the V2I figures). Each barrier says how many messages of each kind the
+/// receiver must have before it acts, so delivery order between different senders never
+/// matters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Sync {
     /// Plant -> coordinator: instant `tick` is ready, with the measurements the plant took at
-    /// it (the coordinator's localization stream in lockstep, one message per plant and
-    /// instant instead of one per vehicle).
+    /// it (the coordinator's localization stream, one message per plant and instant instead of
+    /// one per vehicle; in realtime one per sensing tick, the same measurements as on
+    /// `measurement/<vid>`, and a last one saying `finished`).
     Instant {
         plant: PlantId,
         tick: Tick,

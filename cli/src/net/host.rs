@@ -17,6 +17,7 @@ use crate::figures::{self, ProcessFigures};
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::{HostKeys, Keys, Member};
+use mergebed_protocol::wire::PROTOCOL_VERSION;
 use mergebed_protocol::{Clock, Mode, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, VecDeque};
@@ -29,7 +30,11 @@ use zenoh::sample::SampleKind;
 use zenoh::Session;
 
 /// The version of the host requests and replies; a request of another version is refused.
-pub const HOST_PROTOCOL: u32 = 1;
+/// 2: requests carry the wire protocol of the launcher's processes (`wire_protocol`), so that an
+/// agent of another build refuses a run whose messages its processes could not read (1 had no
+/// such field, and an agent of wire version 2 started processes that a version 3 run refused
+/// message by message).
+pub const HOST_PROTOCOL: u32 = 2;
 
 /// How long a stopped process has, after SIGTERM, to write its figures before SIGKILL.
 pub const STOP_GRACE: Duration = Duration::from_secs(5);
@@ -55,6 +60,8 @@ pub enum HostRequest {
 pub struct SpawnRequest {
     /// [`HOST_PROTOCOL`].
     pub protocol: u32,
+    /// [`PROTOCOL_VERSION`]: what the run's processes speak on the wire.
+    pub wire_protocol: u16,
     pub run_id: String,
     /// The run's scenario, as TOML text (overrides applied).
     pub scenario: String,
@@ -360,6 +367,12 @@ impl SpawnRequest {
             return Err(format!(
                 "host protocol {} is not spoken here (this agent speaks {HOST_PROTOCOL}): use launcher and agent of one mergebed version",
                 self.protocol
+            ));
+        }
+        if self.wire_protocol != PROTOCOL_VERSION {
+            return Err(format!(
+                "the run speaks wire protocol {}, this agent's processes speak {PROTOCOL_VERSION}: use launcher and agent of one mergebed version",
+                self.wire_protocol
             ));
         }
         check_run_id(&self.run_id)?;
@@ -945,6 +958,7 @@ mod tests {
         let s = Scenario::from_toml(include_str!("../../../scenarios/lab-5-robots.toml")).unwrap();
         SpawnRequest {
             protocol: HOST_PROTOCOL,
+            wire_protocol: PROTOCOL_VERSION,
             run_id: "r1".into(),
             scenario: s.to_toml(),
             scenario_hash: s.hash(),
@@ -967,6 +981,7 @@ mod tests {
         type Change = Box<dyn Fn(&mut SpawnRequest)>;
         let bad: Vec<(Change, &str)> = vec![
             (Box::new(|r| r.protocol = 9), "protocol 9"),
+            (Box::new(|r| r.wire_protocol = 2), "wire protocol 2"),
             (Box::new(|r| r.run_id = "a/b".into()), "run id"),
             (Box::new(|r| r.clock = Clock::Sim), "clock"),
             (Box::new(|r| r.speed = -1.0), "speed"),

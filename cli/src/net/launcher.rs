@@ -592,6 +592,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         let request = |processes: Vec<Process>| {
             HostRequest::Spawn(SpawnRequest {
                 protocol: host::HOST_PROTOCOL,
+                wire_protocol: mergebed_protocol::wire::PROTOCOL_VERSION,
                 run_id: id.clone(),
                 scenario: l.scenario.to_toml(),
                 scenario_hash: l.scenario.hash(),

@@ -38,8 +38,8 @@
 //! coordinator, which forwards every report to its followers as it comes, and the plants keep
 //! their tasks on mergebed's runtime, where a full queue only holds the role until the router
 //! reads again. A realtime plant publishes every measurement of its vehicles 30 times a second
-//! (about 10 KB per tick for 130 vehicles, so half a second of a stalled router would fill the
-//! queue). A lockstep plant on zenoh's thread made lockstep faster, but `mergebed collect`
+//! and its frame (about 17 KB per tick for 130 vehicles, so half a second of a stalled router
+//! would fill the queue). A lockstep plant on zenoh's thread made lockstep faster, but `mergebed collect`
 //! then missed the plant's figures (about 1 MB, published just before the session closes) in
 //! 2 or 3 of 12 runs of tests/hosts.rs's collect test, against none of 12 on mergebed's
 //! runtime: what zenoh had not yet written when the session closed (SO_LINGER 0,
