@@ -197,30 +197,34 @@ fn a_multi_vehicle_process_refuses_bad_ids_and_a_shared_recording() {
     assert!(err.contains("{id}"), "{err}");
 }
 
+/// Runs `mergebed bench ARGS --out DIR`, which must succeed: what it printed and its bench.json.
+fn bench(args: &[&str], dir: &std::path::Path) -> (String, Value) {
+    let out = Command::new(mergebed_bin())
+        .arg("bench")
+        .args(args)
+        .arg("--out")
+        .arg(dir)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json = std::fs::read_to_string(dir.join("bench.json")).unwrap();
+    (stdout, serde_json::from_str(&json).unwrap())
+}
+
 /// `mergebed bench` is a measuring tool: here only that it runs on a tiny setting and says what
 /// it measured.
 #[test]
 fn the_bench_runs_on_a_tiny_setting_and_prints_its_figures() {
     let dir = temp_dir("bench");
-    let out = Command::new(mergebed_bin())
-        .args([
-            "bench",
-            "--only",
-            "lockstep",
-            "--quick",
-            "--per-process",
-            "2",
-        ])
-        .arg("--out")
-        .arg(&dir)
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}{}",
-        String::from_utf8_lossy(&out.stderr)
+    let (stdout, v) = bench(
+        &["--only", "lockstep", "--quick", "--per-process", "2"],
+        &dir,
     );
     assert!(
         stdout.contains("lockstep lab-5: simulated s per wall s"),
@@ -230,8 +234,6 @@ fn the_bench_runs_on_a_tiny_setting_and_prints_its_figures() {
         stdout.contains("lockstep table1-sparse (6 vehicles)"),
         "{stdout}"
     );
-    let v: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("bench.json")).unwrap()).unwrap();
     assert_eq!(v["per_process"], 2);
     for case in ["lab5", "table1"] {
         let x = &v["lockstep"][case];
@@ -255,25 +257,9 @@ fn the_bench_runs_on_a_tiny_setting_and_prints_its_figures() {
 #[test]
 fn the_bench_measures_the_realtime_crowd_per_process_and_hosted() {
     let dir = temp_dir("bench-realtime");
-    let out = Command::new(mergebed_bin())
-        .args([
-            "bench",
-            "--only",
-            "realtime",
-            "--quick",
-            "--crowd-hosted",
-            "4",
-        ])
-        .arg("--out")
-        .arg(&dir)
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}{}",
-        String::from_utf8_lossy(&out.stderr)
+    let (stdout, v) = bench(
+        &["--only", "realtime", "--quick", "--crowd-hosted", "4"],
+        &dir,
     );
     for label in ["one process per vehicle", "4 vehicles per process"] {
         assert!(
@@ -281,8 +267,6 @@ fn the_bench_measures_the_realtime_crowd_per_process_and_hosted() {
             "{stdout}"
         );
     }
-    let v: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("bench.json")).unwrap()).unwrap();
     for (case, per_process, processes) in [("realtime", 1, 8), ("realtime_hosted", 4, 2)] {
         let x = &v[case];
         assert_eq!(x["per_process"], per_process, "{case}: {x}");

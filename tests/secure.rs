@@ -417,17 +417,45 @@ async fn samples_of(
     (rx, subs)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
-    let dir = temp_dir("secure-rogue");
-    let run_id = format!("rogue-{}", std::process::id());
+/// A certificate set for a two-plant lab-5 run with a fresh run id: (run id, set, `--secure=`).
+fn two_plant_set(dir: &Path, name: &str) -> (String, PathBuf, String) {
+    let run_id = format!("{name}-{}", std::process::id());
     let lab = scenario_path("lab-5-robots.toml").display().to_string();
     let set = certs(
-        &dir,
+        dir,
         "certs",
         &["--run-id", &run_id, "--scenario", &lab, "--plants", "2"],
     );
     let set_arg = format!("--secure={}", set.display());
+    (run_id, set, set_arg)
+}
+
+/// The rogue's next sample, `None` once the run ends; bounded: 60 s of silence or 120 s since
+/// `t0` fail the test.
+async fn next_before_end(
+    rx: &mut tokio::sync::mpsc::UnboundedReceiver<(String, Vec<u8>)>,
+    t0: Instant,
+) -> Option<(String, Vec<u8>)> {
+    let next = tokio::time::timeout(Duration::from_secs(60), rx.recv()).await;
+    let (key, bytes) = next.expect("the run went quiet").unwrap();
+    assert!(t0.elapsed() < Duration::from_secs(120));
+    (!key.ends_with("/sync/end")).then_some((key, bytes))
+}
+
+/// Publishes a forged message on its key, to remote subscribers only (a forged end must not end
+/// the rogue's own loop).
+async fn forge(rogue: &zenoh::Session, keys: &Keys, message: &Message) {
+    rogue
+        .put(keys.of(message), wire::encode(message))
+        .allowed_destination(zenoh::sample::Locality::Remote)
+        .await
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
+    let dir = temp_dir("secure-rogue");
+    let (run_id, set, set_arg) = two_plant_set(&dir, "rogue");
 
     // The unattacked run: the launcher is the router.
     let clean = start_run(
@@ -468,12 +496,9 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
     let mut last = None;
     let t0 = Instant::now();
     loop {
-        let next = tokio::time::timeout(Duration::from_secs(60), rx.recv()).await;
-        let (key, bytes) = next.expect("the run went quiet").unwrap();
-        assert!(t0.elapsed() < Duration::from_secs(120));
-        if key.ends_with("/sync/end") {
+        let Some((key, bytes)) = next_before_end(&mut rx, t0).await else {
             break;
-        }
+        };
         if key.ends_with("/sync/go/3") {
             seen_3 += 1;
             continue;
@@ -515,12 +540,7 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
             Message::Sync(Sync::End { tick: m.tick }),
         ];
         for f in &forged {
-            // Remote only: its own forged end must not end its own loop.
-            rogue
-                .put(keys.of(f), wire::encode(f))
-                .allowed_destination(zenoh::sample::Locality::Remote)
-                .await
-                .unwrap();
+            forge(&rogue, &keys, f).await;
         }
         attacks += 1;
     }
@@ -589,14 +609,7 @@ async fn a_rogue_holding_vehicle_2s_certificate_changes_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rogue_plant_cannot_measure_another_plants_vehicle() {
     let dir = temp_dir("secure-rogue-plant");
-    let run_id = format!("rogue-plant-{}", std::process::id());
-    let lab = scenario_path("lab-5-robots.toml").display().to_string();
-    let set = certs(
-        &dir,
-        "certs",
-        &["--run-id", &run_id, "--scenario", &lab, "--plants", "2"],
-    );
-    let set_arg = format!("--secure={}", set.display());
+    let (run_id, set, set_arg) = two_plant_set(&dir, "rogue-plant");
     let port = free_port();
     let router = router(&set, port).await;
     // Round robin over two plants: vehicle 1 is plant 0's.
@@ -618,12 +631,9 @@ async fn a_rogue_plant_cannot_measure_another_plants_vehicle() {
     let mut attacks = 0;
     let t0 = Instant::now();
     loop {
-        let next = tokio::time::timeout(Duration::from_secs(60), rx.recv()).await;
-        let (key, bytes) = next.expect("the run went quiet").unwrap();
-        assert!(t0.elapsed() < Duration::from_secs(120));
-        if key.ends_with("/sync/end") {
+        let Some((_, bytes)) = next_before_end(&mut rx, t0).await else {
             break;
-        }
+        };
         let Ok(Message::Sync(Sync::Done { tick, .. })) = wire::decode(&bytes) else {
             panic!("a Done does not decode");
         };
@@ -646,11 +656,7 @@ async fn a_rogue_plant_cannot_measure_another_plants_vehicle() {
                 }],
                 finished: false,
             });
-            rogue
-                .put(keys.of(&forged), wire::encode(&forged))
-                .allowed_destination(zenoh::sample::Locality::Remote)
-                .await
-                .unwrap();
+            forge(&rogue, &keys, &forged).await;
             attacks += 1;
         }
     }

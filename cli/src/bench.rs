@@ -235,14 +235,19 @@ fn scenario(text: &str, origin: &str, set: &[String]) -> Result<Scenario, String
 }
 
 impl Bench {
-    /// Runs one case: `mergebed run` of `s` in a child process, sampled until it ends.
-    fn run(
+    /// Runs one case with `--per-process` vehicles per process: [`Bench::run_hosted`].
+    fn run(&self, name: &str, s: &Scenario, mode: &str, clock: &str) -> Result<Measured, String> {
+        self.run_hosted(name, s, mode, clock, self.per_process)
+    }
+
+    /// Runs one case: `mergebed run` of `s` at speed 1 in a child process, `per_process`
+    /// vehicles per process, sampled until it ends.
+    fn run_hosted(
         &self,
         name: &str,
         s: &Scenario,
         mode: &str,
         clock: &str,
-        speed: f64,
         per_process: u32,
     ) -> Result<Measured, String> {
         let dir = self.out.join(name);
@@ -264,14 +269,7 @@ impl Bench {
             .arg(&file)
             .arg("--out")
             .arg(dir.join("run"))
-            .args([
-                "--mode",
-                mode,
-                "--clock",
-                clock,
-                "--speed",
-                &speed.to_string(),
-            ])
+            .args(["--mode", mode, "--clock", clock, "--speed", "1"])
             .args(["--per-process", &per_process.to_string()])
             .args(self.place.iter().flat_map(|p| ["--place", p.as_str()]))
             .args(["--timeout", &self.timeout.to_string(), "--no-record"])
@@ -362,22 +360,8 @@ pub fn run(b: &Bench) -> Result<Value, String> {
             vec![]
         };
         let t1 = scenario(TABLE1, "table1-sparse", &t1_set)?;
-        let a = b.run(
-            "lockstep-lab5",
-            &lab,
-            "event",
-            "lockstep",
-            1.0,
-            b.per_process,
-        )?;
-        let t = b.run(
-            "lockstep-table1",
-            &t1,
-            "event",
-            "lockstep",
-            1.0,
-            b.per_process,
-        )?;
+        let a = b.run("lockstep-lab5", &lab, "event", "lockstep")?;
+        let t = b.run("lockstep-table1", &t1, "event", "lockstep")?;
         let lab_name = if q { "lab-5" } else { "lab-5 road.length=60" };
         table.row(
             &format!("lockstep {lab_name}: simulated s per wall s"),
@@ -448,22 +432,8 @@ pub fn run(b: &Bench) -> Result<Value, String> {
         let dense = scenario(TABLE1, "table1-sparse (dense slice)", &set)?;
         let mut dense_json = serde_json::Map::new();
         for clock in ["lockstep", "realtime"] {
-            let e = b.run(
-                &format!("dense-{clock}-event"),
-                &dense,
-                "event",
-                clock,
-                1.0,
-                b.per_process,
-            )?;
-            let t = b.run(
-                &format!("dense-{clock}-time"),
-                &dense,
-                "time",
-                clock,
-                1.0,
-                b.per_process,
-            )?;
+            let e = b.run(&format!("dense-{clock}-event"), &dense, "event", clock)?;
+            let t = b.run(&format!("dense-{clock}-time"), &dense, "time", clock)?;
             let (er, tr) = (&e.report, &t.report);
             let qp = ratio(er.qp_solved, tr.qp_solved);
             let v2i = ratio(er.messages.v2i_sent(), tr.messages.v2i_sent());
@@ -505,22 +475,8 @@ pub fn run(b: &Bench) -> Result<Value, String> {
             );
         }
         let lab = scenario(LAB5, "lab-5-robots", &[])?;
-        let l = b.run(
-            "lab5-lockstep-event",
-            &lab,
-            "event",
-            "lockstep",
-            1.0,
-            b.per_process,
-        )?;
-        let r = b.run(
-            "lab5-realtime-event",
-            &lab,
-            "event",
-            "realtime",
-            1.0,
-            b.per_process,
-        )?;
+        let l = b.run("lab5-lockstep-event", &lab, "event", "lockstep")?;
+        let r = b.run("lab5-realtime-event", &lab, "event", "realtime")?;
         let x = ratio(r.report.qp_solved, l.report.qp_solved);
         table.row(
             "lab-5 event-triggered QPs, realtime / lockstep",
@@ -579,8 +535,9 @@ fn crowd_case(
     } else {
         "realtime-crowd".to_string()
     };
-    let m = b.run(&name, crowd, "event", "realtime", 1.0, per_process)?;
+    let m = b.run_hosted(&name, crowd, "event", "realtime", per_process)?;
     let label = deployment(per_process);
+    let title = |what: &str| format!("realtime crowd ({label}): {what}");
     let r = &m.report;
     let (n, cpu, kib) = m.vehicle_usage();
     let per = |x: f64| (n > 0).then(|| x / n as f64);
@@ -602,17 +559,17 @@ fn crowd_case(
     let late50 = percentile(&m.lateness_ms, 50.0);
     let late99 = percentile(&m.lateness_ms, 99.0);
     table.row(
-        &format!("realtime crowd ({label}): vehicles in the zone at once / completed"),
+        &title("vehicles in the zone at once / completed"),
         format!("{} / {} of {}", r.max_in_zone, r.completed, r.vehicles),
         ">= 100, all",
     );
     table.row(
-        &format!("realtime crowd ({label}): tick lateness p50 / p99 (ms)"),
+        &title("tick lateness p50 / p99 (ms)"),
         format!("{} / {}", f(late50, 2), f(late99, 2)),
         "p99 <= 5",
     );
     table.row(
-        &format!("realtime crowd ({label}): latency measurement -> command p50 / p99 (ms)"),
+        &title("latency measurement -> command p50 / p99 (ms)"),
         format!(
             "{} / {}",
             f(r.timing.latency_ms_p50, 2),
@@ -621,7 +578,7 @@ fn crowd_case(
         "p99 <= 10",
     );
     table.row(
-        &format!("realtime crowd ({label}): QP solve p50 / p99 (us)"),
+        &title("QP solve p50 / p99 (us)"),
         format!(
             "{} / {}",
             f(r.timing.qp_us_p50, 0),
@@ -630,14 +587,12 @@ fn crowd_case(
         "",
     );
     table.row(
-        &format!(
-            "realtime crowd ({label}): CPU per vehicle (% of a core) / peak RSS per vehicle (MiB)"
-        ),
+        &title("CPU per vehicle (% of a core) / peak RSS per vehicle (MiB)"),
         format!("{} / {}", f(cpu_pct, 2), f(rss_mib, 1)),
         "",
     );
     table.row(
-        &format!("realtime crowd ({label}): CPU s launcher (router) / plant / coordinator / all vehicles / whole run"),
+        &title("CPU s launcher (router) / plant / coordinator / all vehicles / whole run"),
         format!(
             "{:.1} / {} / {} / {cpu:.1} / {:.1} (wall {:.0} s)",
             m.of_role("launcher").map(|u| u.cpu_s).sum::<f64>(),
@@ -649,7 +604,7 @@ fn crowd_case(
         "",
     );
     Ok(json!({
-    "per_process": per_process,
+        "per_process": per_process,
         "scenario": r.scenario,
         "vehicles": r.vehicles,
         "completed": r.completed,

@@ -215,8 +215,8 @@ impl Coordinator {
     /// the router's access rules cannot look into: an `Instant` that measures a vehicle of
     /// another plant is refused whole, the plant's other vehicles with it. Without it, any plant
     /// may measure any vehicle, once per instant.
-    pub fn set_owners(&mut self, owners: BTreeMap<VehicleId, PlantId>) {
-        self.owners = Some(owners);
+    pub fn set_owners(&mut self, owners: Option<BTreeMap<VehicleId, PlantId>>) {
+        self.owners = owners;
     }
 
     /// Lockstep: send `Go` to every vehicle of the queue at every instant, as earlier builds
@@ -256,14 +256,6 @@ impl Coordinator {
     fn on_message(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
         let mut out = Vec::new();
         match message {
-            // The measurements come inside the plants' `Instant`s, in either clock (the
-            // coordinator does not subscribe to `measurement/<vid>`).
-            Message::Measurement(m) => {
-                if !self.roads.contains_key(&m.vehicle) {
-                    return Err(Rejection::UnknownVehicle(m.vehicle));
-                }
-                return Err(Rejection::Unexpected);
-            }
             Message::StateReport(r) => {
                 if !self.roads.contains_key(&r.vehicle) {
                     return Err(Rejection::UnknownVehicle(r.vehicle));
@@ -364,6 +356,8 @@ impl Coordinator {
                 }
                 _ => return Err(Rejection::WrongInstant),
             },
+            // A `Measurement` included: the measurements come inside the plants' `Instant`s, in
+            // either clock (the coordinator does not subscribe to `measurement/<vid>`).
             _ => return Err(Rejection::Unexpected),
         }
         if self.lockstep {
@@ -1021,11 +1015,11 @@ mod tests {
             Err(Rejection::WrongInstant)
         ));
         // With the plant owners of a secure run, a frame measuring another plant's vehicle.
-        c.set_owners(
+        c.set_owners(Some(
             [(1, 0), (2, 0), (3, 1), (4, 1), (5, 0)]
                 .into_iter()
                 .collect(),
-        );
+        ));
         let forged = instant_of(0, 40, &[meas(3, Merge, 40, false)], false);
         assert!(matches!(
             c.handle(&forged, None),
@@ -1175,7 +1169,7 @@ mod tests {
             || Coordinator::new(roads.clone(), 2, Clock::Lockstep, Mode::Event, &model());
         // With the owners known (a secure run), plant 0 cannot measure plant 1's vehicle 2.
         let mut c = two_plants();
-        c.set_owners([(1, 0), (2, 1)].into_iter().collect());
+        c.set_owners(Some([(1, 0), (2, 1)].into_iter().collect()));
         let forged = instant_of(
             0,
             0,

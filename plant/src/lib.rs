@@ -393,12 +393,17 @@ impl Plant {
     fn emit_instant(&mut self, out: &mut Vec<Message>) {
         let measured = self.measurements(None, out);
         self.finished = self.all_done();
-        out.push(Message::Sync(Sync::Instant {
+        out.push(self.instant(measured, self.finished));
+    }
+
+    /// This plant's `Instant` at its current tick.
+    fn instant(&self, measured: Vec<Measurement>, finished: bool) -> Message {
+        Message::Sync(Sync::Instant {
             plant: self.id,
             tick: self.tick,
             measured,
-            finished: self.finished,
-        }));
+            finished,
+        })
     }
 
     /// Realtime, on a sensing tick: each measurement for its vehicle, then the same measurements
@@ -407,12 +412,7 @@ impl Plant {
     fn localize(&mut self, now: Now, out: &mut Vec<Message>) {
         let measured = self.measurements(now, out);
         if !measured.is_empty() {
-            out.push(Message::Sync(Sync::Instant {
-                plant: self.id,
-                tick: self.tick,
-                measured,
-                finished: false,
-            }));
+            out.push(self.instant(measured, false));
         }
     }
 
@@ -430,12 +430,7 @@ impl Plant {
         self.localize(now, &mut out);
         if self.all_done() {
             self.finished = true;
-            out.push(Message::Sync(Sync::Instant {
-                plant: self.id,
-                tick: self.tick,
-                measured: Vec::new(),
-                finished: true,
-            }));
+            out.push(self.instant(Vec::new(), true));
         }
         out
     }

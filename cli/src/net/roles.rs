@@ -528,9 +528,7 @@ async fn serve_coordinator(
 ) -> Result<(), String> {
     let roads = ctx.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
     let mut coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
-    if let Some(owners) = &owners {
-        coordinator.set_owners(owners.clone());
-    }
+    coordinator.set_owners(owners.clone());
     let setup = Setup {
         member: Member::Coordinator,
         inputs: ctx.link.keys.coordinator_inputs(),

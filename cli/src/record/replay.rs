@@ -318,9 +318,7 @@ impl Cast {
             Member::Coordinator => {
                 let roads = self.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
                 let mut c = Coordinator::new(roads, h.plants, h.clock, h.mode, &self.model);
-                if let Some(owners) = &h.owners {
-                    c.set_owners(owners.clone());
-                }
+                c.set_owners(h.owners.clone());
                 replay_member(c, member, rec, &keys)
             }
             Member::Vehicle(v) => {
