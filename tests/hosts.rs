@@ -11,7 +11,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 use support::{
     comparable, endpoint, free_port, leftovers, load, mergebed_bin, report, scenario_path,
     sim_report, temp_dir, test_router, text, wait,
@@ -285,104 +285,259 @@ fn a_lockstep_run_over_two_hosts_equals_sim_in_both_modes() {
     assert!(left.is_empty(), "left in B: {left:?}");
 }
 
+/// What a cut test watches of a run from outside it: the latest simulated time the plant
+/// measured, and when (wall clock) each vehicle's liveliness token went away.
+#[derive(Clone, Default)]
+struct Watched {
+    t: Arc<Mutex<f64>>,
+    gone: Arc<Mutex<Vec<(String, SystemTime)>>>,
+}
+
+impl Watched {
+    fn saw_time(&self, t: f64) {
+        let mut now = self.t.lock().unwrap();
+        *now = now.max(t);
+    }
+
+    fn saw_gone(&self, key: String, at: SystemTime) {
+        self.gone.lock().unwrap().push((key, at));
+    }
+
+    fn now(&self) -> f64 {
+        *self.t.lock().unwrap()
+    }
+}
+
+/// A zenoh session watching run `run` (`*`: any): measurements for the time, vehicle tokens for
+/// the losses.
+async fn watch(
+    session: &zenoh::Session,
+    run: &str,
+    watched: &Watched,
+) -> Vec<Box<dyn std::any::Any>> {
+    use mergebed_protocol::wire::{decode, Message};
+    let w = watched.clone();
+    let sub = session
+        .declare_subscriber(format!("mergebed/{run}/measurement/*"))
+        .callback(move |s| {
+            if let Ok(Message::Measurement(m)) = decode(&s.payload().to_bytes()) {
+                w.saw_time(m.t);
+            }
+        })
+        .await
+        .unwrap();
+    let w = watched.clone();
+    let tokens = session
+        .liveliness()
+        .declare_subscriber(format!("mergebed/{run}/alive/vehicle/*"))
+        .callback(move |s| {
+            if s.kind() == zenoh::sample::SampleKind::Delete {
+                w.saw_gone(s.key_expr().as_str().to_string(), SystemTime::now());
+            }
+        })
+        .await
+        .unwrap();
+    vec![Box::new(sub), Box::new(tokens)]
+}
+
+/// Not a test: the watcher of a secure cut test, run inside namespace A (the only place the
+/// run's TLS router can be reached) as its own process by [`watch_from_a`], with the run's
+/// `monitor` certificate. It prints `t <s>` as the simulated time moves on and `gone <key> <unix
+/// ns>` when a vehicle's token goes, for at most 120 s.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "a helper process of the secure cut test, started inside a network namespace"]
+async fn watcher_inside_namespace_a() {
+    let (Ok(connect), Ok(certs)) = (
+        std::env::var("MERGEBED_WATCH_CONNECT"),
+        std::env::var("MERGEBED_WATCH_CERTS"),
+    ) else {
+        return;
+    };
+    use mergebed::secure::{Identity, Secure};
+    let monitor = Secure::load(Path::new(&certs), Identity::Monitor).unwrap();
+    let net = mergebed::net::NetArgs {
+        connect: vec![connect],
+        ..Default::default()
+    };
+    let config = mergebed::net::session_config(&net, Some(&monitor), 1.0).unwrap();
+    let session = zenoh::open(config).await.unwrap();
+    let watched = Watched::default();
+    let _subs = watch(&session, monitor.policy().run_id(), &watched).await;
+    println!("watching");
+    let (mut shown_t, mut shown_gone) = (0.0, 0);
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(120) {
+        let t = watched.now();
+        if t > shown_t {
+            println!("t {t}");
+            shown_t = t;
+        }
+        let gone = watched.gone.lock().unwrap().clone();
+        for (key, at) in &gone[shown_gone..] {
+            let ns = at
+                .duration_since(SystemTime::UNIX_EPOCH)
+                .unwrap()
+                .as_nanos();
+            println!("gone {key} {ns}");
+        }
+        shown_gone = gone.len();
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+/// Starts [`watcher_inside_namespace_a`] in namespace `ns` (this test binary, run again), and
+/// feeds what it prints into `watched`.
+fn watch_from_a(ns: &str, connect: &str, certs: &Path, watched: &Watched) -> Child {
+    let mut child = Command::new("ip")
+        .args(["netns", "exec", ns])
+        .arg(std::env::current_exe().unwrap())
+        .args([
+            "--ignored",
+            "--exact",
+            "watcher_inside_namespace_a",
+            "--nocapture",
+        ])
+        .env("MERGEBED_WATCH_CONNECT", connect)
+        .env("MERGEBED_WATCH_CERTS", certs)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start the watcher in A");
+    let out = child.stdout.take().unwrap();
+    let w = watched.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(out).lines().map_while(Result::ok) {
+            let words: Vec<&str> = line.split_whitespace().collect();
+            match words.as_slice() {
+                ["watching"] => {
+                    let _ = ready_tx.send(());
+                }
+                ["t", t] => w.saw_time(t.parse().unwrap()),
+                ["gone", key, ns] => w.saw_gone(
+                    key.to_string(),
+                    SystemTime::UNIX_EPOCH + Duration::from_nanos(ns.parse().unwrap()),
+                ),
+                _ => {}
+            }
+        }
+    });
+    ready_rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("the watcher in A did not join the run");
+    child
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly() {
-    use mergebed_protocol::wire::{decode, Message};
-    let net = TwoHosts::new("ct", 2);
-    let dir = temp_dir("hosts-cut");
-    let listen = format!("tcp/{}:7447", net.addr_a);
-    // The test watches the run through a unix socket of the launcher's router: a file, so
-    // reachable from outside the namespaces.
+    cut_link(false).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cut_link_is_detected_within_the_lease_in_a_secure_run_too() {
+    cut_link(true).await;
+}
+
+/// Cuts host B off for 2 s in the middle of a realtime run of lab-5 with B's vehicles, and
+/// checks that each vehicle behind the cut is reported lost within the lease, on the wall clock
+/// and in the run's time, and that the run ends cleanly. `secure`: mutual TLS and the access
+/// rules, with the agent and the watcher under their own identities.
+async fn cut_link(secure: bool) {
+    let net = TwoHosts::new(if secure { "cs" } else { "ct" }, if secure { 4 } else { 2 });
+    let dir = temp_dir(if secure {
+        "hosts-cut-secure"
+    } else {
+        "hosts-cut"
+    });
+    let run_id = format!("cut-{}", std::process::id());
+    let set = secure.then(|| secure_set(&dir, &run_id, "lab-5-robots.toml", &net.addr_a));
+    let proto = if secure { "tls" } else { "tcp" };
+    let listen = format!("{proto}/{}:7447", net.addr_a);
+    // Without TLS the test watches the run through a unix socket of the launcher's router: a
+    // file, so reachable from outside the namespaces. A secure router speaks TLS only, so then
+    // the watcher is a process in A with the run's monitor certificate.
     let sock = dir.join("zenoh.sock");
-    let watch = format!("unixsock-stream/{}", sock.display());
+    let watch_ep = format!("unixsock-stream/{}", sock.display());
     let work = dir.join("work");
+    let mut agent_args = vec![
+        "host".to_string(),
+        "--connect".into(),
+        listen.clone(),
+        "--name".into(),
+        "b".into(),
+        "--work".into(),
+        work.display().to_string(),
+    ];
+    if let Some((_, b_certs)) = &set {
+        agent_args.extend(["--secure".into(), b_certs.display().to_string()]);
+    }
+    let agent_args: Vec<&str> = agent_args.iter().map(String::as_str).collect();
     let mut agent = net
-        .mergebed(
-            &net.b,
-            &[
-                "host",
-                "--connect",
-                &listen,
-                "--name",
-                "b",
-                "--work",
-                work.to_str().unwrap(),
-            ],
-        )
+        .mergebed(&net.b, &agent_args)
         .stderr(Stdio::piped())
         .spawn()
         .expect("start the agent in B");
     let agent_log = Lines::of(&mut agent);
     agent_log.wait_for("host b: joining", Duration::from_secs(30));
     let out = dir.join("run");
+    let mut run_args = vec![
+        "run".to_string(),
+        scenario_path("lab-5-robots.toml").display().to_string(),
+        "--clock".into(),
+        "realtime".into(),
+        "--listen".into(),
+        listen.clone(),
+        "--hosts".into(),
+        "b".into(),
+        "--no-record".into(),
+        "--out".into(),
+        out.display().to_string(),
+    ];
+    match &set {
+        Some((certs, _)) => run_args.push(format!("--secure={}", certs.display())),
+        None => run_args.extend(["--listen".into(), watch_ep.clone()]),
+    }
+    let run_args: Vec<&str> = run_args.iter().map(String::as_str).collect();
     let run = net
-        .mergebed(
-            &net.a,
-            &[
-                "run",
-                scenario_path("lab-5-robots.toml").to_str().unwrap(),
-                "--clock",
-                "realtime",
-                "--listen",
-                &listen,
-                "--listen",
-                &watch,
-                "--hosts",
-                "b",
-                "--no-record",
-                "--out",
-                out.to_str().unwrap(),
-            ],
-        )
+        .mergebed(&net.a, &run_args)
         .spawn()
         .expect("start the launcher in A");
-    // The latest simulated time the plant published.
-    let t_now: Arc<Mutex<f64>> = Arc::default();
-    let t0 = Instant::now();
-    while !sock.exists() {
-        assert!(t0.elapsed() < Duration::from_secs(30), "no router socket");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    let mut config = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", r#""client""#.to_string()),
-        ("connect/endpoints", format!(r#"["{watch}"]"#)),
-        ("scouting/multicast/enabled", "false".into()),
-        ("scouting/gossip/enabled", "false".into()),
-    ] {
-        config.insert_json5(k, &v).unwrap();
-    }
-    let session = zenoh::open(config).await.unwrap();
-    let sink = t_now.clone();
-    let _sub = session
-        .declare_subscriber("mergebed/*/measurement/*")
-        .callback(move |s| {
-            if let Ok(Message::Measurement(m)) = decode(&s.payload().to_bytes()) {
-                let mut t = sink.lock().unwrap();
-                *t = t.max(m.t);
+    let watched = Watched::default();
+    let mut watcher = None;
+    let mut session = None;
+    let mut _subs = Vec::new();
+    match &set {
+        Some((certs, _)) => {
+            agent_log.wait_for("host b: ready", Duration::from_secs(30));
+            let connect = format!("tls/{}:7447", net.addr_a);
+            watcher = Some(watch_from_a(&net.a, &connect, certs, &watched));
+        }
+        None => {
+            let t0 = Instant::now();
+            while !sock.exists() {
+                assert!(t0.elapsed() < Duration::from_secs(30), "no router socket");
+                tokio::time::sleep(Duration::from_millis(20)).await;
             }
-        })
-        .await
-        .unwrap();
-    // When each vehicle's liveliness token went away, on the wall clock: what the coordinator
-    // (a client of the same router) hears, measured without the run's own clocks, which the
-    // router's stalls would stretch too.
-    let gone: Arc<Mutex<Vec<(String, Instant)>>> = Arc::default();
-    let gone_sink = gone.clone();
-    let _tokens = session
-        .liveliness()
-        .declare_subscriber("mergebed/*/alive/vehicle/*")
-        .callback(move |s| {
-            if s.kind() == zenoh::sample::SampleKind::Delete {
-                let key = s.key_expr().as_str().to_string();
-                gone_sink.lock().unwrap().push((key, Instant::now()));
+            let mut config = zenoh::Config::default();
+            for (k, v) in [
+                ("mode", r#""client""#.to_string()),
+                ("connect/endpoints", format!(r#"["{watch_ep}"]"#)),
+                ("scouting/multicast/enabled", "false".into()),
+                ("scouting/gossip/enabled", "false".into()),
+            ] {
+                config.insert_json5(k, &v).unwrap();
             }
-        })
-        .await
-        .unwrap();
+            let s = zenoh::open(config).await.unwrap();
+            // When each vehicle's liveliness token went away, on the wall clock: what the
+            // coordinator (a client of the same router) hears, measured without the run's own
+            // clocks, which the router's stalls would stretch too.
+            _subs = watch(&s, "*", &watched).await;
+            session = Some(s);
+        }
+    }
     // Mid-run (the lab run takes about 13 s): cut B off for 2 s.
     let t0 = Instant::now();
-    while *t_now.lock().unwrap() < 4.0 {
+    while watched.now() < 4.0 {
         assert!(
             t0.elapsed() < Duration::from_secs(40),
             "the run did not reach t = 4 s"
@@ -390,28 +545,35 @@ async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly(
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     ip(&["-n", &net.b, "link", "set", &net.dev_b, "down"]).unwrap();
-    let wall_cut = Instant::now();
-    let t_cut = *t_now.lock().unwrap();
+    let wall_cut = SystemTime::now();
+    let t_cut = watched.now();
     // The cut itself (not a wait for a condition): two leases long.
     tokio::time::sleep(Duration::from_secs(2)).await;
     ip(&["-n", &net.b, "link", "set", &net.dev_b, "up"]).unwrap();
     let status = tokio::task::spawn_blocking(move || wait(run, Duration::from_secs(60)))
         .await
         .unwrap();
-    session.close().await.unwrap();
+    drop(_subs);
+    if let Some(s) = session {
+        s.close().await.unwrap();
+    }
+    if let Some(mut w) = watcher {
+        let _ = w.kill();
+        let _ = w.wait();
+    }
     assert!(status.success(), "the run ends by itself");
     let r = report(&out);
     assert_eq!(r["interrupted"], false);
     // The vehicles still in the run at the cut were behind it. The router hears nothing from
     // them after the cut, so each lease (1 s, the default `network.lease_s`) runs out at most
     // 1 s after the cut: that is the bound. The slack is for scheduling on a loaded machine;
-    // measured 0.75 to 1.00 s (30 vehicles, 6 runs). Before the TCP linger fix
-    // (.cargo/config.toml) some came at 2.05 s, when the link came back: the router's receive
+    // measured 0.75 to 1.00 s (30 vehicles, 6 runs). With zenoh's default linger (10 s; see
+    // vendor/LINGER.md) some came at 2.05 s, when the link came back: the router's receive
     // threads were blocked in close() on the first dead links.
     const DETECTED_WITHIN_S: f64 = 1.0 + 0.25;
     let faults = r["faults"].as_array().unwrap();
     assert!(!faults.is_empty(), "no fault reported: {}", r["faults"]);
-    let gone = gone.lock().unwrap().clone();
+    let gone = watched.gone.lock().unwrap().clone();
     for f in faults {
         assert_eq!(f["kind"], "vehicle_lost", "{f}");
         let v = f["vehicle"].as_u64().unwrap();
@@ -421,7 +583,10 @@ async fn a_cut_link_is_detected_within_the_lease_and_the_run_still_ends_cleanly(
             .iter()
             .find(|(key, _)| key.ends_with(&token))
             .unwrap_or_else(|| panic!("vehicle {v} is reported lost but its token never went"));
-        let wall = at.saturating_duration_since(wall_cut).as_secs_f64();
+        let wall = at
+            .duration_since(wall_cut)
+            .unwrap_or_default()
+            .as_secs_f64();
         // In the run's time, as the report says.
         let after = f["detected_t"].as_f64().unwrap() - t_cut;
         eprintln!("vehicle {v} lost {wall:.2} s after the cut (wall clock), {after:.2} s in the run's time at t = {t_cut:.2}");
@@ -514,6 +679,7 @@ fn spawn_request(run_id: &str, processes: Vec<Process>) -> SpawnRequest {
         processes,
         monitor: false,
         record: false,
+        credentials: vec![],
     }
 }
 
@@ -559,6 +725,61 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
     let needle = dir.display().to_string();
     let (agent, log) = start_agent(port, &dir, &name);
     let agent_pid = agent.id();
+    // Without --secure it says who can use it, and it listens on nothing (it was given only
+    // --connect).
+    assert!(
+        log.all().contains("NOT SECURE: anyone who reaches"),
+        "{}",
+        log.all()
+    );
+    assert_eq!(listening_ports(agent_pid), Vec::<u16>::new());
+    let sentinels = [dir.join("sentinel"), dir.join("work/sentinel")];
+    for f in &sentinels {
+        std::fs::write(f, "keep me").unwrap();
+    }
+
+    // The request that once wiped the work folder's parent: a launcher token for run `..`, then
+    // a spawn request of run `..` with the scenario's right hash. Refused by name, and nothing
+    // is removed.
+    let _dotdot = session
+        .liveliness()
+        .declare_token("mergebed/../launcher")
+        .await
+        .unwrap();
+    let traversal = spawn_request("..", vec![Process::Vehicle { id: 1 }]);
+    let reason = refused(
+        ask(
+            &session,
+            &name,
+            serde_json::to_vec(&HostRequest::Spawn(traversal)).unwrap(),
+        )
+        .await,
+    );
+    assert!(reason.contains("run id `..`"), "{reason}");
+    for f in &sentinels {
+        assert!(f.exists(), "{} was removed", f.display());
+    }
+    // A launcher token alone is not a launcher: nobody confirms the request.
+    let _rogue_token = session
+        .liveliness()
+        .declare_token("mergebed/rogue-run/launcher")
+        .await
+        .unwrap();
+    let rogue = spawn_request("rogue-run", vec![Process::Vehicle { id: 1 }]);
+    let reason = refused(
+        ask(
+            &session,
+            &name,
+            serde_json::to_vec(&HostRequest::Spawn(rogue)).unwrap(),
+        )
+        .await,
+    );
+    assert!(
+        reason.contains(
+            "no launcher of run rogue-run answered on mergebed/rogue-run/launcher/confirm"
+        ),
+        "{reason}"
+    );
 
     // Malformed: not JSON, an unknown role, a field that is no part of a request, a vehicle
     // the scenario lacks, a scenario that does not parse, a run id that is no key chunk.
@@ -659,6 +880,15 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
     };
     let reason = refused(ask(&session, &name, serde_json::to_vec(&stop).unwrap()).await);
     assert!(reason.contains("another run is refused"), "{reason}");
+    // Nor can a session that is not the run's launcher stop it: the launcher does not confirm.
+    let stop = HostRequest::Stop {
+        run_id: run_id.clone(),
+    };
+    let reason = refused(ask(&session, &name, serde_json::to_vec(&stop).unwrap()).await);
+    assert!(
+        reason.contains(&format!("the launcher of run {run_id} did not confirm")),
+        "{reason}"
+    );
     // Nor can a second real launcher: it fails, naming the host and why, and starts nothing.
     let second = Command::new(mergebed_bin())
         .args(["run"])
@@ -734,9 +964,40 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
         other => panic!("{other:?}"),
     }
     assert!(terminate(agent, Duration::from_secs(15)).success());
+    for f in &sentinels {
+        assert!(f.exists(), "{} was removed", f.display());
+        std::fs::remove_file(f).unwrap();
+    }
     let left = leftovers(&needle);
     assert!(left.is_empty(), "left behind: {left:?}");
     session.close().await.unwrap();
+}
+
+/// The TCP ports process `pid` listens on (its sockets in LISTEN state, in its namespace).
+fn listening_ports(pid: u32) -> Vec<u16> {
+    let inodes: Vec<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .unwrap()
+        .flatten()
+        .filter_map(|e| std::fs::read_link(e.path()).ok())
+        .filter_map(|t| {
+            let t = t.to_string_lossy().into_owned();
+            t.strip_prefix("socket:[")
+                .and_then(|r| r.strip_suffix(']'))
+                .map(String::from)
+        })
+        .collect();
+    let mut ports = Vec::new();
+    for table in ["tcp", "tcp6"] {
+        let text = std::fs::read_to_string(format!("/proc/{pid}/net/{table}")).unwrap_or_default();
+        for row in text.lines().skip(1) {
+            let cols: Vec<&str> = row.split_whitespace().collect();
+            if cols.len() > 9 && cols[3] == "0A" && inodes.iter().any(|i| i == cols[9]) {
+                let port = cols[1].rsplit(':').next().unwrap();
+                ports.push(u16::from_str_radix(port, 16).unwrap());
+            }
+        }
+    }
+    ports
 }
 
 /// Spawns `mergebed ARGS` with stdout discarded and stderr piped.
@@ -921,4 +1182,277 @@ async fn a_launcher_killed_by_sigkill_has_its_hosts_stop_their_processes() {
     let left = leftovers(&needle);
     assert!(left.is_empty(), "left behind: {left:?}");
     session.close().await.unwrap();
+}
+
+/// `mergebed certs --run-id RUN --scenario lab-2-robots.toml --hosts b --san SAN` into
+/// `dir/certs`, and the files machine b needs (the CA, the manifest, host-b's certificate and
+/// key, nothing else) in `dir/b-certs`: the two folders.
+fn secure_set(dir: &Path, run_id: &str, scenario: &str, san: &str) -> (PathBuf, PathBuf) {
+    let set = dir.join("certs");
+    let out = Command::new(mergebed_bin())
+        .args(["certs", "--run-id", run_id, "--hosts", "b", "--san", san])
+        .arg("--scenario")
+        .arg(scenario_path(scenario))
+        .arg("--out")
+        .arg(&set)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let b = dir.join("b-certs");
+    std::fs::create_dir_all(&b).unwrap();
+    for f in ["ca.pem", "manifest.json", "host-b.pem", "host-b.key"] {
+        std::fs::copy(set.join(f), b.join(f)).unwrap();
+    }
+    (set, b)
+}
+
+/// Whether host `name` answers a request (any reply at all) from `session` within 3 s.
+async fn answers(session: &zenoh::Session, name: &str, request: &HostRequest) -> bool {
+    let Ok(replies) = session
+        .get(HostKeys::new(name).request())
+        .payload(serde_json::to_vec(request).unwrap())
+        .timeout(Duration::from_secs(3))
+        .await
+    else {
+        return false;
+    };
+    let mut any = false;
+    while let Ok(r) = replies.recv_async().await {
+        any |= r.result().is_ok();
+    }
+    any
+}
+
+/// A secure agent on loopback, behind a router of the run's access rules (a `zenohd`-like
+/// router this test holds, with the launcher's identity). Sessions without a certificate, and
+/// with a vehicle's, cannot make the agent start or remove anything, nor pose as the run's
+/// launcher; then a secure `run --hosts b` through that router (launcher and processes its
+/// clients, each under its own identity) equals the simulator.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_secure_agent_obeys_only_the_launcher() {
+    use mergebed::net::{session_config, NetArgs};
+    use mergebed::secure::{Identity, Secure};
+    let dir = temp_dir("hosts-secure");
+    let needle = dir.display().to_string();
+    let run_id = format!("secure-hosts-{}", std::process::id());
+    let (set, b_certs) = secure_set(&dir, &run_id, "lab-2-robots.toml", "127.0.0.1");
+    let port = free_port();
+    let ep = format!("tls/127.0.0.1:{port}");
+    let router_args = NetArgs {
+        listen: vec![ep.clone()],
+        ..Default::default()
+    };
+    let launcher = Secure::load(&set, Identity::Launcher).unwrap();
+    let router = zenoh::open(session_config(&router_args, Some(&launcher), 1.0).unwrap())
+        .await
+        .unwrap();
+    let sentinels = [dir.join("sentinel"), dir.join("work/sentinel")];
+    std::fs::create_dir_all(dir.join("work")).unwrap();
+    for f in &sentinels {
+        std::fs::write(f, "keep me").unwrap();
+    }
+    let mut agent = Command::new(mergebed_bin())
+        .args(["host", "--connect", &ep, "--name", "b", "--secure"])
+        .arg(&b_certs)
+        .arg("--work")
+        .arg(dir.join("work"))
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = Lines::of(&mut agent);
+    log.wait_for("host b: ready", Duration::from_secs(30));
+    assert!(
+        log.all().contains("secure: mutual TLS as host-b"),
+        "{}",
+        log.all()
+    );
+    let agent_pid = agent.id();
+
+    let s = load("lab-2-robots.toml");
+    let spawn = |run: &str| {
+        HostRequest::Spawn(SpawnRequest {
+            scenario: s.to_toml(),
+            scenario_hash: s.hash(),
+            ..spawn_request(run, vec![Process::Vehicle { id: 1 }])
+        })
+    };
+    // No certificate: the router's TLS refuses the session (or, were it let in, nothing it asks
+    // is answered).
+    let mut bare = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", r#""client""#.to_string()),
+        ("connect/endpoints", format!(r#"["{ep}"]"#)),
+        ("connect/timeout_ms", "2000".into()),
+        ("scouting/multicast/enabled", "false".into()),
+        ("transport/link/protocols", r#"["tls"]"#.into()),
+        (
+            "transport/link/tls/root_ca_certificate",
+            format!("{:?}", set.join("ca.pem").display().to_string()),
+        ),
+    ] {
+        bare.insert_json5(k, &v).unwrap();
+    }
+    if let Ok(rogue) = zenoh::open(bare).await {
+        assert!(!answers(&rogue, "b", &spawn(&run_id)).await);
+        rogue.close().await.unwrap();
+    }
+    // A vehicle's certificate: in, but it may not ask an agent anything, hold the launcher's
+    // token or answer for the launcher.
+    let vehicle = Secure::load(&set, Identity::Vehicle(1)).unwrap();
+    let client = NetArgs {
+        connect: vec![ep.clone()],
+        ..Default::default()
+    };
+    let rogue = zenoh::open(session_config(&client, Some(&vehicle), 1.0).unwrap())
+        .await
+        .unwrap();
+    let keys = mergebed_protocol::keys::Keys::new(&run_id);
+    let _token = rogue.liveliness().declare_token(keys.launcher()).await;
+    let _confirm = rogue
+        .declare_queryable(keys.launcher_confirm())
+        .callback(|q| {
+            use zenoh::Wait;
+            let _ = q.reply(q.key_expr().clone(), "sent").wait();
+        })
+        .await;
+    for request in [
+        spawn(&run_id),
+        spawn(".."),
+        HostRequest::Stop {
+            run_id: run_id.clone(),
+        },
+        HostRequest::Status {
+            run_id: run_id.clone(),
+        },
+    ] {
+        assert!(!answers(&rogue, "b", &request).await, "{request:?}");
+    }
+    assert!(children_of(agent_pid).is_empty(), "{}", log.all());
+    assert!(!log.all().contains("refused a request"), "{}", log.all());
+    // The router refused each: the TLS session without a certificate, then the vehicle's
+    // launcher token, its confirmation queryable and its four requests.
+    let seen = mergebed::secure::denials::seen().join("\n");
+    for what in [
+        "peer sent no certificates",
+        "Liveliness Token (ingress) on mergebed/",
+        "Declare Queryable (ingress) on mergebed/",
+        "vehicle-1)+Transport(Tls)",
+        "Query (ingress) on mergebed-host/b/request",
+    ] {
+        assert!(seen.contains(what), "{what} not in:\n{seen}");
+    }
+    for f in &sentinels {
+        assert!(f.exists(), "{} was removed", f.display());
+    }
+    rogue.close().await.unwrap();
+
+    // The real launcher, a client of the same router: the run goes through, every process
+    // under its own identity.
+    let out = dir.join("run");
+    let run = Command::new(mergebed_bin())
+        .arg("run")
+        .arg(scenario_path("lab-2-robots.toml"))
+        .args(["--connect", &ep, "--hosts", "b", "--no-record"])
+        .arg(format!("--secure={}", set.display()))
+        .arg("--out")
+        .arg(&out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    assert!(
+        wait(run, Duration::from_secs(60)).success(),
+        "{}",
+        log.all()
+    );
+    assert_eq!(
+        comparable(report(&out)),
+        comparable(sim_report("lab-2-robots.toml", Mode::Event))
+    );
+    let all = log.all();
+    assert!(
+        all.contains("secure): started vehicle 1, vehicle 2"),
+        "{all}"
+    );
+    for f in &sentinels {
+        assert!(f.exists(), "{} was removed", f.display());
+        std::fs::remove_file(f).unwrap();
+    }
+    assert!(terminate(agent, Duration::from_secs(15)).success());
+    router.close().await.unwrap();
+    let left = leftovers(&needle);
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+#[test]
+fn a_secure_lockstep_run_over_two_hosts_equals_sim() {
+    let net = TwoHosts::new("sl", 3);
+    let dir = temp_dir("hosts-secure-lockstep");
+    let run_id = format!("secure-two-{}", std::process::id());
+    let (set, b_certs) = secure_set(&dir, &run_id, "lab-5-robots.toml", &net.addr_a);
+    let listen = format!("tls/{}:7447", net.addr_a);
+    let mut agent = net
+        .mergebed(
+            &net.b,
+            &[
+                "host",
+                "--connect",
+                &listen,
+                "--name",
+                "b",
+                "--secure",
+                b_certs.to_str().unwrap(),
+                "--work",
+                dir.join("work").to_str().unwrap(),
+            ],
+        )
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start the agent in B");
+    let agent_log = Lines::of(&mut agent);
+    let out = dir.join("run");
+    let run = net
+        .mergebed(
+            &net.a,
+            &[
+                "run",
+                scenario_path("lab-5-robots.toml").to_str().unwrap(),
+                "--listen",
+                &listen,
+                "--hosts",
+                "b",
+                &format!("--secure={}", set.display()),
+                "--out",
+                out.to_str().unwrap(),
+            ],
+        )
+        .spawn()
+        .expect("start the launcher in A");
+    assert!(
+        wait(run, Duration::from_secs(60)).success(),
+        "{}",
+        agent_log.all()
+    );
+    assert_eq!(
+        comparable(report(&out)),
+        comparable(sim_report("lab-5-robots.toml", Mode::Event))
+    );
+    let log = agent_log.all();
+    assert!(
+        log.contains("secure): started vehicle 1, vehicle 2, vehicle 3, vehicle 4, vehicle 5"),
+        "{log}"
+    );
+    // The recording holds B's processes too, and replays.
+    let replay = Command::new(mergebed_bin())
+        .arg("replay")
+        .arg(out.join("run.mcap"))
+        .output()
+        .unwrap();
+    let said = text(&replay.stdout);
+    assert!(replay.status.success(), "{said}");
+    assert!(said.contains("no difference in 7 member(s)"), "{said}");
+    let agent_pid = agent.id();
+    assert!(TwoHosts::settle(&net.b, &[agent_pid], Duration::from_secs(10)).is_empty());
+    assert!(terminate(agent, Duration::from_secs(15)).success());
 }

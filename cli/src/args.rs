@@ -158,15 +158,7 @@ pub fn ids_text(ids: &[u32]) -> String {
 /// and `.`, at most 63, so that it is one chunk of a key expression and a certificate name.
 /// `local` is taken: `--place ROLE=local` means the launcher's own machine.
 pub fn host_name(s: &str) -> Result<String, String> {
-    let ok = !s.is_empty()
-        && s.len() <= 63
-        && s.chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
-    if !ok {
-        return Err(format!(
-            "host name `{s}`: use letters, digits, `-`, `_` and `.` (at most 63)"
-        ));
-    }
+    mergebed_protocol::names::check_host(s)?;
     if s == LOCAL || s == LAUNCHER {
         return Err(format!(
             "host name `{s}` is taken: in --place, `{LOCAL}` means a process on the launcher's \

@@ -164,6 +164,11 @@ enum Command {
         /// Link lease, s: how long a silent launcher is waited for before its run is stopped.
         #[arg(long, default_value = "1", value_parser = args::seconds)]
         lease: f64,
+        /// Join over mutual TLS as `host-<name>` of this certificate set (`mergebed certs
+        /// --hosts`), and serve that set's run only. Without it, anyone who reaches the agent
+        /// can make it start mergebed processes.
+        #[arg(long, value_name = "DIR")]
+        secure: Option<PathBuf>,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -567,13 +572,20 @@ struct HostsArgs {
     timeout: f64,
 }
 
-fn host_cmd(name: String, work: Option<PathBuf>, lease: f64, net: NetArgs) -> Result<(), Fail> {
+fn host_cmd(
+    name: String,
+    work: Option<PathBuf>,
+    lease: f64,
+    secure: Option<PathBuf>,
+    net: NetArgs,
+) -> Result<(), Fail> {
     let work = work.unwrap_or_else(|| std::env::temp_dir().join(format!("mergebed-host-{name}")));
     let args = mergebed::net::host::HostArgs {
         name,
         net,
         work,
         lease_s: lease,
+        secure,
     };
     runtime()?
         .block_on(mergebed::net::host::agent(args))
@@ -588,7 +600,7 @@ fn collect_cmd(
     args: &ScenarioArgs,
     net: &NetArgs,
 ) -> Result<(), Fail> {
-    mergebed::net::host::check_run_id(run_id).map_err(|e| Fail(format!("--run-id: {e}")))?;
+    mergebed_protocol::names::check_run_id(run_id).map_err(|e| Fail(format!("--run-id: {e}")))?;
     let scenario = load_scenario(Some(path), args)?;
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-collect-{run_id}", scenario.name))
@@ -870,8 +882,9 @@ fn main() -> ExitCode {
             name,
             work,
             lease,
+            secure,
             net,
-        } => host_cmd(name, work, lease, net),
+        } => host_cmd(name, work, lease, secure, net),
         Command::Collect {
             run_id,
             scenario,

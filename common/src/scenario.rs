@@ -642,9 +642,13 @@ impl ScenarioSpec {
     }
 
     fn check(&self) -> Result<(), ScenarioError> {
-        if self.name.trim().is_empty() {
-            return Err(err("name", "must not be empty"));
-        }
+        // The name becomes part of run folders' and run ids' names: never a path.
+        mergebed_protocol::names::check(
+            "the name",
+            &self.name,
+            mergebed_protocol::names::SCENARIO_MAX,
+        )
+        .map_err(|e| err("name", e))?;
         positive("road.length", self.road.length)?;
         if let Some(exit) = self.road.exit_length {
             non_negative("road.exit_length", exit)?;

@@ -270,6 +270,30 @@ impl Keys {
         format!("{}/figures/**", self.root)
     }
 
+    /// Where a process asks, after it published its figures, whether they arrived: the query
+    /// follows the publication on its link, so once it is answered the publication was read.
+    /// `mergebed collect` answers `received` or `missing`; with nobody on the key the router
+    /// answers with no reply.
+    pub fn delivered(&self, member: Member) -> String {
+        format!(
+            "{}/delivered/{}/{}",
+            self.root,
+            member.role(),
+            member.number()
+        )
+    }
+
+    /// Every delivery key of this run.
+    pub fn delivered_all(&self) -> String {
+        format!("{}/delivered/**", self.root)
+    }
+
+    /// The figures key a delivery key asks about.
+    pub fn figures_of_delivered(&self, key: &str) -> Option<String> {
+        let rest = key.strip_prefix(&self.root)?.strip_prefix("/delivered/")?;
+        Some(format!("{}/figures/{rest}", self.root))
+    }
+
     /// Where a process started with `--monitor` publishes what its role observed (JSON, for a
     /// live view; not part of the V2I protocol and never counted).
     pub fn monitor(&self, member: Member) -> String {
@@ -290,6 +314,12 @@ impl Keys {
     /// run stop its processes when it goes away.
     pub fn launcher(&self) -> String {
         format!("{}/launcher", self.root)
+    }
+
+    /// The launcher's queryable that confirms a host request: an agent asks it with the
+    /// request's digest before it acts, and acts only if the launcher says it sent it.
+    pub fn launcher_confirm(&self) -> String {
+        format!("{}/launcher/confirm", self.root)
     }
 }
 
@@ -371,6 +401,14 @@ mod tests {
         assert_eq!(Keys::new("r2").vehicle_of_token(&v7), None);
         assert_eq!(k.member_of_token("mergebed/r1/alive/robot/1"), None);
         assert_eq!(k.launcher(), "mergebed/r1/launcher");
+        assert_eq!(k.launcher_confirm(), "mergebed/r1/launcher/confirm");
+        let d = k.delivered(Member::Vehicle(3));
+        assert_eq!(d, "mergebed/r1/delivered/vehicle/3");
+        assert_eq!(
+            k.figures_of_delivered(&d),
+            Some(k.figures(Member::Vehicle(3)))
+        );
+        assert_eq!(k.channel_of(&d), None);
         assert_eq!(k.member_of_token(&k.launcher()), None);
         assert_eq!(k.channel_of(&k.launcher()), None);
     }

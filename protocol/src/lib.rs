@@ -5,11 +5,13 @@
 //! - [`timebase`]: the integer instant grid every clock shares.
 //! - [`wire`]: the messages and their one encoding (bincode 2, fixed-width little endian).
 //! - [`keys`]: the key expressions of a run and the channel of each message.
+//! - [`names`]: run ids and host names, which become key chunks and file names.
 //! - [`rejection`]: why a process refuses an input; [`counts`]: per-channel message accounting.
 
 pub mod counts;
 pub mod ids;
 pub mod keys;
+pub mod names;
 pub mod rejection;
 pub mod timebase;
 pub mod wire;

@@ -11,18 +11,34 @@
 //! sent. It serves one run at a time: while it does, a request of another run is refused with
 //! the reason, so a second launcher cannot take it over. Requests and replies are JSON
 //! (PROTOCOL.md, "Hosts").
+//!
+//! Before it starts or stops anything, an agent asks the run's launcher to confirm the request
+//! (`mergebed/<run>/launcher/confirm`, with the request's digest): a request is acted on only
+//! if the session answering as the run's launcher says it sent it. No name in a request ever
+//! becomes a path outside the agent's work folder ([`RunFiles`]).
+//!
+//! With `--secure DIR` the agent joins over mutual TLS as `host-<name>`, serves only the run of
+//! its certificate set, and each process it starts connects with its own identity's certificate,
+//! which the launcher sends in the request over the authenticated, encrypted link (the router
+//! lets only `launcher` ask an agent, and only `host-<name>` receive what is asked of it). Without
+//! `--secure`, anyone who reaches the agent's network can start mergebed processes on its
+//! machine, and it says so when it starts.
 
 use super::{session_config, NetArgs};
 use crate::figures::{self, ProcessFigures};
+use crate::secure::{certs, Identity, Secure};
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::{HostKeys, Keys, Member};
+use mergebed_protocol::names;
 use mergebed_protocol::wire::PROTOCOL_VERSION;
 use mergebed_protocol::{Clock, Mode, VehicleId};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 use std::collections::{BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::process::{Child, Command};
 use tokio::sync::mpsc;
@@ -30,11 +46,17 @@ use zenoh::sample::SampleKind;
 use zenoh::Session;
 
 /// The version of the host requests and replies; a request of another version is refused.
-/// 2: requests carry the wire protocol of the launcher's processes (`wire_protocol`), so that an
-/// agent of another build refuses a run whose messages its processes could not read (1 had no
-/// such field, and an agent of wire version 2 started processes that a version 3 run refused
-/// message by message).
-pub const HOST_PROTOCOL: u32 = 2;
+/// 3: spawn and stop requests are confirmed with the run's launcher, and a secure run's spawn
+/// request carries each process's certificate (`credentials`). 2 added `wire_protocol`.
+pub const HOST_PROTOCOL: u32 = 3;
+
+/// How long an agent waits for the launcher to confirm a request.
+const CONFIRM_WAIT: Duration = Duration::from_secs(3);
+
+/// What the launcher answers a confirmation query with the digest of a request it sent.
+pub const CONFIRMED: &str = "sent";
+/// ... and of one it did not send.
+pub const NOT_CONFIRMED: &str = "not sent";
 
 /// How long a stopped process has, after SIGTERM, to write its figures before SIGKILL.
 pub const STOP_GRACE: Duration = Duration::from_secs(5);
@@ -78,6 +100,30 @@ pub struct SpawnRequest {
     /// Record each process (`--record`, bare) and send the recordings back with the exits.
     #[serde(default)]
     pub record: bool,
+    /// A secure run: the certificate and key of each identity the processes are, one each.
+    #[serde(default)]
+    pub credentials: Vec<Credential>,
+}
+
+/// One identity's certificate and private key (PEM), for a process an agent starts in a secure
+/// run. It travels only over the run's mutual-TLS link, inside a request only the agent's
+/// identity may receive.
+#[derive(Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Credential {
+    /// The identity's name (`vehicle-3`, `plant-0`, ...).
+    pub identity: String,
+    pub cert_pem: String,
+    pub key_pem: String,
+}
+
+impl std::fmt::Debug for Credential {
+    // Never print a private key.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Credential")
+            .field("identity", &self.identity)
+            .finish_non_exhaustive()
+    }
 }
 
 /// One process an agent may start: a role of a run, never anything else.
@@ -217,6 +263,57 @@ pub fn recording_file(dir: &Path, member: Member) -> PathBuf {
     dir.join(format!("{}-{}.mcap", member.role(), member.number()))
 }
 
+/// Every path an agent touches for one run: one folder in its work folder, named by the run
+/// id, and what is inside it. Only [`RunFiles::new`] makes one, after the run id was checked
+/// to be a name and the joined folder was checked to be directly inside the work folder, so no
+/// request can make the agent write or remove anything elsewhere (a run id `..` once made it
+/// remove the work folder's parent).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunFiles {
+    /// `<work>/<run id>`: removed when the run is over.
+    pub dir: PathBuf,
+    pub scenario: PathBuf,
+    pub figures: PathBuf,
+    pub recordings: PathBuf,
+    /// A secure run's certificates for the processes (the agent's CA and manifest, each
+    /// process's certificate and key).
+    pub certs: PathBuf,
+}
+
+impl RunFiles {
+    pub fn new(work: &Path, run_id: &str) -> Result<RunFiles, String> {
+        names::check_run_id(run_id)?;
+        let dir = names::join(work, run_id)?;
+        Ok(RunFiles {
+            scenario: dir.join("scenario.toml"),
+            figures: dir.join("figures"),
+            recordings: dir.join("recordings"),
+            certs: dir.join("certs"),
+            dir,
+        })
+    }
+
+    /// Where member `m`'s figures are.
+    pub fn figures_of(&self, m: Member) -> PathBuf {
+        self.figures.join(ProcessFigures::file_name_of(m))
+    }
+
+    /// Every file the agent may write or read for process `p`: its figures and recordings, and
+    /// in a secure run its certificate and key (named as the manifest names them).
+    pub fn of_process(&self, p: &Process, manifest: Option<&certs::Manifest>) -> Vec<PathBuf> {
+        let mut files = vec![p.recording(&self.recordings)];
+        for m in p.members() {
+            files.push(self.figures_of(m));
+            files.push(recording_file(&self.recordings, m));
+            if let Some(f) = manifest.and_then(|man| man.files(&Identity::of(m))) {
+                files.extend(names::join(&self.certs, &f.cert));
+                files.extend(names::join(&self.certs, &f.key));
+            }
+        }
+        files
+    }
+}
+
 /// What every role process of a run is told on its command line, wherever it runs: the launcher
 /// starts its own processes and an agent those of its host from the same arguments.
 pub(crate) struct RoleArgs<'a> {
@@ -344,22 +441,6 @@ impl ProcessExit {
     }
 }
 
-/// A run id as agents accept it: one key chunk of letters, digits, `-`, `_` and `.`.
-pub fn check_run_id(id: &str) -> Result<(), String> {
-    let ok = !id.is_empty()
-        && id.len() <= 128
-        && id
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
-    if ok {
-        Ok(())
-    } else {
-        Err(format!(
-            "run id `{id}`: use letters, digits, `-`, `_` and `.` (at most 128)"
-        ))
-    }
-}
-
 impl SpawnRequest {
     /// Every check an agent makes before it starts anything; the run's validated scenario.
     pub fn validate(&self) -> Result<Scenario, String> {
@@ -375,7 +456,7 @@ impl SpawnRequest {
                 self.wire_protocol
             ));
         }
-        check_run_id(&self.run_id)?;
+        names::check_run_id(&self.run_id)?;
         if self.clock == Clock::Sim {
             return Err("clock `sim` is the in-process clock: use lockstep or realtime".into());
         }
@@ -445,6 +526,8 @@ pub struct HostArgs {
     pub work: PathBuf,
     /// The link lease, s: how long a silent launcher keeps its token (and the agent its own).
     pub lease_s: f64,
+    /// A certificate set holding this host's identity (`host-<name>`): join over mutual TLS.
+    pub secure: Option<PathBuf>,
 }
 
 /// Something the agent's loop reacts to, besides requests.
@@ -462,7 +545,7 @@ struct Running {
 /// The run an agent serves.
 struct Serving {
     run_id: String,
-    dir: PathBuf,
+    files: RunFiles,
     running: Vec<Running>,
     exits: Vec<ProcessExit>,
     /// Why the run is being stopped, and when what still runs is killed.
@@ -480,9 +563,19 @@ struct Agent {
     work: PathBuf,
     exe: PathBuf,
     session: Session,
+    /// A secure agent's credentials (`host-<name>` of the run's set).
+    secure: Option<Secure>,
     events: mpsc::UnboundedSender<Event>,
     serving: Option<Serving>,
     history: VecDeque<(String, Vec<ProcessExit>)>,
+}
+
+/// The digest a launcher confirms a request by: SHA-256 of its JSON bytes, as sent, in hex.
+pub fn request_digest(json: &[u8]) -> String {
+    Sha256::digest(json)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// `mergebed host`: serves runs until told to stop (Ctrl-C or SIGTERM), then stops what it
@@ -492,10 +585,18 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
     if args.net.connect.is_empty() && args.net.listen.is_empty() {
         return Err("give --connect ENDPOINT (the launcher's --listen address)".into());
     }
+    let secure = match &args.secure {
+        Some(dir) => {
+            let s = Secure::load(dir, Identity::Host(args.name.clone()))
+                .map_err(|e| format!("--secure {}: {e}", dir.display()))?;
+            Some(s)
+        }
+        None => None,
+    };
     let exe =
         std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
     std::fs::create_dir_all(&args.work).map_err(|e| format!("{}: {e}", args.work.display()))?;
-    let mut config = session_config(&args.net, None, args.lease_s)?;
+    let mut config = session_config(&args.net, secure.as_ref(), args.lease_s)?;
     if !args.net.connect.is_empty() {
         // An agent waits for its launcher as long as it takes (it may start first), and comes
         // back by itself after a cut.
@@ -508,6 +609,20 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
     } else {
         args.net.connect.join(", ")
     };
+    match &secure {
+        Some(s) => eprintln!(
+            "host {}: secure: mutual TLS as {}, serving run {} only (certificates in {})",
+            args.name,
+            s.identity(),
+            s.policy().run_id(),
+            s.dir().display()
+        ),
+        None => eprintln!(
+            "host {}: NOT SECURE: anyone who reaches {shown} can make this agent start mergebed \
+             processes on this machine, as this user; use --secure DIR (README, \"Two machines\")",
+            args.name
+        ),
+    }
     eprintln!("host {}: joining {shown}", args.name);
     let shutdown = super::shutdown_signal();
     tokio::pin!(shutdown);
@@ -539,6 +654,7 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
         work: args.work.clone(),
         exe,
         session: session.clone(),
+        secure,
         events: tx,
         serving: None,
         history: VecDeque::new(),
@@ -594,7 +710,7 @@ impl Agent {
                 Err(e) => HostReply::Refused {
                     reason: format!("malformed request: {e}"),
                 },
-                Ok(request) => self.handle(request).await,
+                Ok(request) => self.handle(request, &request_digest(&bytes)).await,
             },
         };
         if let HostReply::Refused { reason } = &reply {
@@ -604,14 +720,17 @@ impl Agent {
         let _ = query.reply(query.key_expr().clone(), json).await;
     }
 
-    async fn handle(&mut self, request: HostRequest) -> HostReply {
+    async fn handle(&mut self, request: HostRequest, digest: &str) -> HostReply {
         match request {
-            HostRequest::Spawn(req) => match self.spawn(req).await {
+            HostRequest::Spawn(req) => match self.spawn(req, digest).await {
                 Ok(reply) => reply,
                 Err(reason) => HostReply::Refused { reason },
             },
             HostRequest::Stop { run_id } => match &self.serving {
                 Some(s) if s.run_id == run_id => {
+                    if let Err(reason) = self.confirmed(&run_id, digest).await {
+                        return HostReply::Refused { reason };
+                    }
                     self.stop(&run_id, "its launcher asked");
                     HostReply::Stopping { run_id }
                 }
@@ -628,6 +747,8 @@ impl Agent {
                     reason: format!("host {} has no run {run_id}", self.name),
                 },
             },
+            // Read-only: what a status reply says, the run's figures keys carry to anyone who
+            // may subscribe to them (in a secure run, only `launcher` may ask at all).
             HostRequest::Status { run_id } => {
                 if let Some(s) = self.serving.as_ref().filter(|s| s.run_id == run_id) {
                     return HostReply::Status {
@@ -650,7 +771,42 @@ impl Agent {
         }
     }
 
-    async fn spawn(&mut self, req: SpawnRequest) -> Result<HostReply, String> {
+    /// Whether the run's launcher sent the request of this digest: every session answering on
+    /// its confirmation key must say so, and at least one must answer.
+    async fn confirmed(&self, run_id: &str, digest: &str) -> Result<(), String> {
+        let key = Keys::new(run_id).launcher_confirm();
+        let replies = self
+            .session
+            .get(&key)
+            .payload(digest.to_string())
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .target(zenoh::query::QueryTarget::All)
+            .timeout(CONFIRM_WAIT)
+            .await
+            .map_err(|e| format!("cannot ask the launcher to confirm the request: {e}"))?;
+        let (mut yes, mut no) = (0, 0);
+        while let Ok(reply) = replies.recv_async().await {
+            match reply.result() {
+                Ok(sample) if sample.payload().to_bytes().as_ref() == CONFIRMED.as_bytes() => {
+                    yes += 1
+                }
+                _ => no += 1,
+            }
+        }
+        match (yes, no) {
+            (0, 0) => Err(format!(
+                "no launcher of run {run_id} answered on {key} to confirm the request"
+            )),
+            (_, 0) => Ok(()),
+            _ => Err(format!(
+                "the launcher of run {run_id} did not confirm this request ({no} answer(s) on \
+                 {key} said it was not sent): only the session that holds the run's launcher \
+                 token and sent the request may start or stop its processes"
+            )),
+        }
+    }
+
+    async fn spawn(&mut self, req: SpawnRequest, digest: &str) -> Result<HostReply, String> {
         if let Some(s) = &self.serving {
             return Err(if s.run_id == req.run_id {
                 format!(
@@ -665,6 +821,8 @@ impl Agent {
             });
         }
         let scenario = req.validate()?;
+        let files = RunFiles::new(&self.work, &req.run_id)?;
+        self.check_credentials(&req)?;
         // Only for a launcher that is there: its token is what stops the run if it goes.
         let run_keys = Keys::new(&req.run_id);
         let launcher = run_keys.launcher();
@@ -685,6 +843,7 @@ impl Agent {
                 req.run_id
             ));
         }
+        self.confirmed(&req.run_id, digest).await?;
         let events = self.events.clone();
         let run = req.run_id.clone();
         let watch = self
@@ -699,31 +858,32 @@ impl Agent {
             .await
             .map_err(|e| format!("cannot watch the launcher: {e}"))?;
 
-        let dir = self.work.join(&req.run_id);
-        let _ = std::fs::remove_dir_all(&dir);
-        let figures_dir = dir.join("figures");
-        std::fs::create_dir_all(&figures_dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        let scenario_file = dir.join("scenario.toml");
+        let _ = std::fs::remove_dir_all(&files.dir);
+        std::fs::create_dir_all(&files.figures)
+            .map_err(|e| format!("{}: {e}", files.dir.display()))?;
         // The text as received: it is what the hash was checked on.
-        std::fs::write(&scenario_file, &req.scenario)
-            .map_err(|e| format!("{}: {e}", scenario_file.display()))?;
+        std::fs::write(&files.scenario, &req.scenario)
+            .map_err(|e| format!("{}: {e}", files.scenario.display()))?;
+        if let Err(e) = self.write_credentials(&files, &req.credentials) {
+            let _ = std::fs::remove_dir_all(&files.dir);
+            return Err(e);
+        }
         let common = RoleArgs {
             run_id: &req.run_id,
-            scenario_file: &scenario_file,
+            scenario_file: &files.scenario,
             mode: req.mode,
             clock: req.clock,
             speed: req.speed,
             plants: req.plants,
-            figures_dir: &figures_dir,
+            figures_dir: &files.figures,
             connect: &self.connect,
-            secure: None,
+            secure: self.secure.as_ref().map(|_| files.certs.as_path()),
             monitor: req.monitor,
         }
         .to_args();
-        let recordings = dir.join("recordings");
         let mut running = Vec::new();
         for p in &req.processes {
-            let record = req.record.then_some(recordings.as_path());
+            let record = req.record.then_some(files.recordings.as_path());
             let mut cmd = p.start_command(&self.exe, &common, record, Stdio::inherit());
             match cmd.spawn() {
                 Ok(child) => running.push(Running {
@@ -734,24 +894,29 @@ impl Agent {
                     for mut r in running {
                         let _ = r.child.kill().await;
                     }
-                    let _ = std::fs::remove_dir_all(&dir);
+                    let _ = std::fs::remove_dir_all(&files.dir);
                     return Err(format!("cannot start the {} process: {e}", p.name()));
                 }
             }
         }
         let names: Vec<String> = req.processes.iter().map(Process::name).collect();
         eprintln!(
-            "host {}: run {} ({}, {} mode, {} clock): started {}",
+            "host {}: run {} ({}, {} mode, {} clock{}): started {}",
             self.name,
             req.run_id,
             scenario.name,
             req.mode.name(),
             req.clock.name(),
+            if self.secure.is_some() {
+                ", secure"
+            } else {
+                ""
+            },
             names.join(", ")
         );
         self.serving = Some(Serving {
             run_id: req.run_id.clone(),
-            dir,
+            files,
             running,
             exits: Vec::new(),
             stopping: None,
@@ -761,6 +926,99 @@ impl Agent {
             run_id: req.run_id,
             processes: names,
         })
+    }
+
+    /// A secure agent serves its set's run only, and needs exactly one certificate for each
+    /// identity its processes are; an agent without `--secure` takes no certificate.
+    fn check_credentials(&self, req: &SpawnRequest) -> Result<(), String> {
+        let Some(secure) = &self.secure else {
+            if !req.credentials.is_empty() {
+                return Err(format!(
+                    "host {} is not secure (no --secure DIR), but the run is: start the agent \
+                     with --secure and the run's certificate set",
+                    self.name
+                ));
+            }
+            return Ok(());
+        };
+        let set_run = secure.policy().run_id();
+        if req.run_id != set_run {
+            return Err(format!(
+                "host {}'s certificates are for run {set_run}, not {}",
+                self.name, req.run_id
+            ));
+        }
+        let wanted: BTreeSet<String> = req
+            .processes
+            .iter()
+            .flat_map(Process::members)
+            .map(|m| Identity::of(m).name())
+            .collect();
+        let mut given = BTreeSet::new();
+        for c in &req.credentials {
+            if !wanted.contains(&c.identity) {
+                return Err(format!(
+                    "a certificate for {}, which is none of the processes asked for",
+                    c.identity
+                ));
+            }
+            if !given.insert(c.identity.clone()) {
+                return Err(format!("two certificates for {}", c.identity));
+            }
+            if !c.cert_pem.contains("BEGIN CERTIFICATE") || !c.key_pem.contains("PRIVATE KEY") {
+                return Err(format!(
+                    "the certificate or key of {} is not PEM",
+                    c.identity
+                ));
+            }
+        }
+        if let Some(missing) = wanted.difference(&given).next() {
+            return Err(format!(
+                "host {} is secure: the request has no certificate for {missing}",
+                self.name
+            ));
+        }
+        Ok(())
+    }
+
+    /// Lays out a secure run's certificates folder for the processes: the CA and manifest of
+    /// the agent's own set (never ones from the request), and each process's certificate and
+    /// key (0600) under the manifest's names.
+    fn write_credentials(&self, files: &RunFiles, given: &[Credential]) -> Result<(), String> {
+        use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
+        let Some(secure) = &self.secure else {
+            return Ok(());
+        };
+        let shown = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
+        std::fs::DirBuilder::new()
+            .mode(0o700)
+            .create(&files.certs)
+            .map_err(|e| shown(&files.certs, e))?;
+        let manifest = secure.manifest();
+        for name in [certs::MANIFEST, manifest.ca.as_str()] {
+            let from = names::join(secure.dir(), name)?;
+            let to = names::join(&files.certs, name)?;
+            std::fs::copy(&from, &to).map_err(|e| shown(&from, e))?;
+        }
+        let write = |name: &str, text: &str, mode: u32| -> Result<(), String> {
+            let path = names::join(&files.certs, name)?;
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .mode(mode)
+                .open(&path)
+                .map_err(|e| shown(&path, e))?;
+            std::io::Write::write_all(&mut f, text.as_bytes()).map_err(|e| shown(&path, e))
+        };
+        for c in given {
+            let identity = Identity::parse(&c.identity)?;
+            let f = manifest
+                .files(&identity)
+                .ok_or_else(|| format!("host {}'s certificate set has no {identity}", self.name))?;
+            write(&f.cert, &c.cert_pem, 0o644)?;
+            write(&f.key, &c.key_pem, 0o600)?;
+        }
+        Ok(())
     }
 
     /// Whether the session has a router to talk to.
@@ -828,11 +1086,10 @@ impl Agent {
             let recordings: Vec<Recording> = process
                 .members()
                 .into_iter()
-                .filter_map(|m| Recording::read(m, &recording_file(&s.dir.join("recordings"), m)))
+                .filter_map(|m| Recording::read(m, &recording_file(&s.files.recordings, m)))
                 .collect();
             for m in process.members() {
-                let file = s.dir.join("figures").join(ProcessFigures::file_name_of(m));
-                match figures::read_file(&file)
+                match figures::read_file(&s.files.figures_of(m))
                     .and_then(|f| serde_json::to_value(f).map_err(|e| e.to_string()))
                 {
                     Ok(v) => figures.push(v),
@@ -867,7 +1124,7 @@ impl Agent {
         }
         if s.running.is_empty() {
             let s = self.serving.take().expect("serving");
-            let _ = std::fs::remove_dir_all(&s.dir);
+            let _ = std::fs::remove_dir_all(&s.files.dir);
             eprintln!("host {}: run {} is over", self.name, s.run_id);
             self.history.push_back((s.run_id, s.exits));
             while self.history.len() > HISTORY {
@@ -877,15 +1134,62 @@ impl Agent {
     }
 }
 
-/// Sends one request to host `name` and waits (at most `timeout`) for its reply.
+/// The host requests a launcher sent (their digests): what it confirms when an agent asks.
+#[derive(Clone, Default)]
+pub struct SentRequests(Arc<Mutex<BTreeSet<String>>>);
+
+impl SentRequests {
+    fn note(&self, json: &[u8]) {
+        self.0
+            .lock()
+            .expect("sent lock")
+            .insert(request_digest(json));
+    }
+
+    fn has(&self, digest: &str) -> bool {
+        self.0.lock().expect("sent lock").contains(digest)
+    }
+
+    /// Answers the agents' confirmation queries of run `run_keys` for as long as the returned
+    /// queryable lives.
+    pub async fn confirm(
+        &self,
+        session: &Session,
+        run_keys: &Keys,
+    ) -> Result<zenoh::query::Queryable<()>, String> {
+        let sent = self.clone();
+        let key = run_keys.launcher_confirm();
+        session
+            .declare_queryable(&key)
+            .callback(move |query| {
+                use zenoh::Wait;
+                let digest = query
+                    .payload()
+                    .map(|p| String::from_utf8_lossy(&p.to_bytes()).into_owned());
+                let answer = if digest.is_some_and(|d| sent.has(&d)) {
+                    CONFIRMED
+                } else {
+                    NOT_CONFIRMED
+                };
+                let _ = query.reply(query.key_expr().clone(), answer).wait();
+            })
+            .await
+            .map_err(|e| format!("cannot declare {key}: {e}"))
+    }
+}
+
+/// Sends one request to host `name` and waits (at most `timeout`) for its reply; `sent` keeps
+/// its digest, so that the launcher confirms it when the agent asks.
 pub async fn ask(
     session: &Session,
     name: &str,
     request: &HostRequest,
+    sent: &SentRequests,
     timeout: Duration,
 ) -> Result<HostReply, String> {
     let key = HostKeys::new(name).request();
     let json = serde_json::to_vec(request).expect("requests serialize");
+    sent.note(&json);
     let replies = session
         .get(&key)
         .payload(json)
@@ -915,17 +1219,24 @@ pub async fn wait_for_hosts(
     timeout: Duration,
 ) -> Result<(), String> {
     let (tx, mut rx) = mpsc::unbounded_channel();
-    let _sub = session
-        .liveliness()
-        .declare_subscriber(HostKeys::alive_all())
-        .history(true)
-        .callback(move |sample| {
-            if let Some(name) = HostKeys::name_of_token(sample.key_expr().as_str()) {
-                let _ = tx.send((name.to_string(), sample.kind() == SampleKind::Put));
-            }
-        })
-        .await
-        .map_err(|e| format!("cannot watch the hosts: {e}"))?;
+    // Each host's own token (in a secure run, the launcher may watch those only).
+    let mut _subs = Vec::new();
+    for name in names {
+        let tx = tx.clone();
+        let sub = session
+            .liveliness()
+            .declare_subscriber(HostKeys::new(name).alive())
+            .history(true)
+            .callback(move |sample| {
+                if let Some(name) = HostKeys::name_of_token(sample.key_expr().as_str()) {
+                    let _ = tx.send((name.to_string(), sample.kind() == SampleKind::Put));
+                }
+            })
+            .await
+            .map_err(|e| format!("cannot watch host {name}: {e}"))?;
+        _subs.push(sub);
+    }
+    drop(tx);
     let wanted: BTreeSet<String> = names.iter().cloned().collect();
     let mut up = BTreeSet::new();
     let deadline = tokio::time::Instant::now() + timeout;
@@ -972,6 +1283,7 @@ mod tests {
             ],
             monitor: false,
             record: false,
+            credentials: vec![],
         }
     }
 
@@ -983,6 +1295,8 @@ mod tests {
             (Box::new(|r| r.protocol = 9), "protocol 9"),
             (Box::new(|r| r.wire_protocol = 2), "wire protocol 2"),
             (Box::new(|r| r.run_id = "a/b".into()), "run id"),
+            (Box::new(|r| r.run_id = "..".into()), "run id `..`"),
+            (Box::new(|r| r.run_id = ".".into()), "run id `.`"),
             (Box::new(|r| r.clock = Clock::Sim), "clock"),
             (Box::new(|r| r.speed = -1.0), "speed"),
             (Box::new(|r| r.scenario = "nope = [".into()), "the scenario"),
@@ -1039,6 +1353,94 @@ mod tests {
                 run_id: "r1".into()
             }
         );
+    }
+
+    /// The request that once wiped an agent's temporary directory: run id `..` (with the right
+    /// hash) would have had the agent remove `<work>/..`.
+    #[test]
+    fn the_traversal_request_is_refused_by_name() {
+        let work = Path::new("/tmp/mergebed-host-b");
+        let mut r = request();
+        r.run_id = "..".into();
+        let e = r.validate().unwrap_err();
+        assert!(e.contains("run id `..`"), "{e}");
+        let e = RunFiles::new(work, "..").unwrap_err();
+        assert!(e.contains("run id `..`"), "{e}");
+        assert_eq!(
+            RunFiles::new(work, "r1").unwrap().dir,
+            work.join("r1"),
+            "a run's folder is one name inside the work folder"
+        );
+    }
+
+    fn any_process() -> impl proptest::strategy::Strategy<Value = Process> {
+        use proptest::prelude::*;
+        prop_oneof![
+            Just(Process::Coordinator),
+            any::<u32>().prop_map(|id| Process::Plant { id }),
+            any::<u32>().prop_map(|id| Process::Vehicle { id }),
+            proptest::collection::vec(any::<u32>(), 0..4).prop_map(|ids| Process::Vehicles { ids }),
+        ]
+    }
+
+    proptest::proptest! {
+        /// Whatever a request holds, every file the agent would touch for it lies strictly
+        /// inside its work folder (and the run's folder, which it removes, is never the work
+        /// folder itself); and a request the agent accepts always has such a folder.
+        #[test]
+        fn no_request_makes_the_agent_touch_a_file_outside_its_work_folder(
+            run_id in "\\PC{0,10}|[./a-z]{0,6}|\\.\\.(/\\.\\.){0,3}",
+            processes in proptest::collection::vec(any_process(), 0..4),
+        ) {
+            let work = Path::new("/srv/agent/work");
+            // A set that has a certificate for every member asked for, named as `certs` names
+            // them.
+            let manifest = certs::Manifest {
+                format: certs::FORMAT,
+                run_id: "r1".into(),
+                ca: certs::CA.into(),
+                vehicles: vec![],
+                plants: vec![],
+                hosts: vec![],
+                router_names: vec![],
+                not_before: String::new(),
+                not_after: String::new(),
+                identities: processes
+                    .iter()
+                    .flat_map(Process::members)
+                    .map(|m| {
+                        let name = Identity::of(m).name();
+                        certs::IdentityFiles {
+                            cert: format!("{name}.pem"),
+                            key: format!("{name}.key"),
+                            router: false,
+                            name,
+                        }
+                    })
+                    .collect(),
+            };
+            let mut r = request();
+            r.run_id = run_id.clone();
+            r.processes = processes.clone();
+            let files = RunFiles::new(work, &run_id);
+            if r.validate().is_ok() {
+                proptest::prop_assert!(files.is_ok());
+            }
+            if let Ok(f) = files {
+                proptest::prop_assert!(f.dir != work && names::is_within(work, &f.dir));
+                let mut all = vec![f.dir.clone(), f.scenario.clone(), f.figures.clone(),
+                    f.recordings.clone(), f.certs.clone()];
+                for p in &processes {
+                    all.extend(f.of_process(p, Some(&manifest)));
+                }
+                for path in all {
+                    proptest::prop_assert!(
+                        path != work && names::is_within(&f.dir, &path),
+                        "{} is outside {}", path.display(), f.dir.display()
+                    );
+                }
+            }
+        }
     }
 
     #[test]

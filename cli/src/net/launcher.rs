@@ -26,7 +26,7 @@ use crate::secure::{certs, denials, Identity, Policy, Secure};
 use mergebed_common::arrivals;
 use mergebed_common::model::Model;
 use mergebed_common::scenario::Scenario;
-use mergebed_protocol::keys::{Channel, Keys, Member};
+use mergebed_protocol::keys::{Channel, HostKeys, Keys, Member};
 use mergebed_protocol::{Clock, Mode, VehicleId};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -245,41 +245,45 @@ fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>,
     Ok(out)
 }
 
-/// Subscribes to the hosts' exit publications of run `id` and to their tokens coming and going.
+/// Subscribes to the exit publications of run `id` from each of `hosts`, and to their tokens
+/// coming and going (each host's own keys: in a secure run those are the launcher's rights).
 async fn watch_hosts(
     session: &zenoh::Session,
     id: &str,
+    hosts: &[String],
     tx: tokio::sync::mpsc::UnboundedSender<RemoteEvent>,
 ) -> Result<Vec<zenoh::pubsub::Subscriber<()>>, String> {
-    let exits_tx = tx.clone();
-    let run = id.to_string();
-    let exits = session
-        .declare_subscriber(format!(
-            "{}/*/exit",
-            mergebed_protocol::keys::HostKeys::PREFIX
-        ))
-        .callback(move |sample| {
-            if let Ok(e) = serde_json::from_slice::<ProcessExit>(&sample.payload().to_bytes()) {
-                if e.run_id == run {
-                    let _ = exits_tx.send(RemoteEvent::Exit(e));
+    let mut subscribers = Vec::new();
+    for name in hosts {
+        let keys = HostKeys::new(name);
+        let exits_tx = tx.clone();
+        let run = id.to_string();
+        let exits = session
+            .declare_subscriber(keys.exits())
+            .callback(move |sample| {
+                if let Ok(e) = serde_json::from_slice::<ProcessExit>(&sample.payload().to_bytes()) {
+                    if e.run_id == run {
+                        let _ = exits_tx.send(RemoteEvent::Exit(e));
+                    }
                 }
-            }
-        })
-        .await
-        .map_err(|e| format!("cannot watch the hosts' exits: {e}"))?;
-    let tokens = session
-        .liveliness()
-        .declare_subscriber(mergebed_protocol::keys::HostKeys::alive_all())
-        .callback(move |sample| {
-            let key = sample.key_expr().as_str();
-            if let Some(name) = mergebed_protocol::keys::HostKeys::name_of_token(key) {
-                let up = sample.kind() == zenoh::sample::SampleKind::Put;
-                let _ = tx.send(RemoteEvent::Host(name.to_string(), up));
-            }
-        })
-        .await
-        .map_err(|e| format!("cannot watch the hosts: {e}"))?;
-    Ok(vec![exits, tokens])
+            })
+            .await
+            .map_err(|e| format!("cannot watch host {name}'s exits: {e}"))?;
+        let tokens_tx = tx.clone();
+        let tokens = session
+            .liveliness()
+            .declare_subscriber(keys.alive())
+            .callback(move |sample| {
+                if let Some(name) = HostKeys::name_of_token(sample.key_expr().as_str()) {
+                    let up = sample.kind() == zenoh::sample::SampleKind::Put;
+                    let _ = tokens_tx.send(RemoteEvent::Host(name.to_string(), up));
+                }
+            })
+            .await
+            .map_err(|e| format!("cannot watch host {name}: {e}"))?;
+        subscribers.extend([exits, tokens]);
+    }
+    Ok(subscribers)
 }
 
 /// Takes a host's report of one of its processes' end (once; a repeat is ignored): its
@@ -437,17 +441,32 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                     .into(),
             );
         }
-        Some(_) if !l.hosts.is_empty() => {
+        Some(SecureRun::Fresh) if !l.hosts.is_empty() => {
             return Err(
-                "--hosts with --secure is not supported yet: the run's access rules give \
-                 host agents no keys; start the roles by hand with their certificates \
-                 (README, Secure runs)"
+                "--hosts with a fresh --secure: each agent needs its certificate before the \
+                 run, so make the set first with `mergebed certs --hosts NAMES --san ADDRESS`, \
+                 give each machine its files, and pass --secure=DIR (README, \"Two machines\")"
                     .into(),
             );
         }
-        // Refuse a set that cannot be read before anything is written.
+        // Refuse a set that cannot be read, or lacks a host, before anything is written.
         Some(SecureRun::Set(dir)) => {
-            certs::Manifest::read(&certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?)?;
+            let manifest = certs::Manifest::read(
+                &certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?,
+            )?;
+            if let Some(h) = l.hosts.iter().find(|h| !manifest.hosts.contains(h)) {
+                return Err(format!(
+                    "--secure={}: the set has no identity for host `{h}` (it has {}): make it \
+                     with `mergebed certs --hosts {}`",
+                    dir.display(),
+                    if manifest.hosts.is_empty() {
+                        "none".to_string()
+                    } else {
+                        manifest.hosts.join(", ")
+                    },
+                    l.hosts.join(",")
+                ));
+            }
         }
         _ => {}
     }
@@ -511,12 +530,19 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         child_endpoints(&net.listen)
     };
     let session = open_session(&net, secure.as_ref(), l.scenario.network.lease_s).await?;
-    // The hosts serving this run stop its processes when this token goes away.
+    // The hosts serving this run stop its processes when this token goes away, and act on a
+    // request only once this launcher confirms it sent it.
     let launcher_token = session
         .liveliness()
         .declare_token(Keys::new(&id).launcher())
         .await
         .map_err(|e| format!("cannot declare liveliness: {e}"))?;
+    let sent = host::SentRequests::default();
+    let _confirm = if l.hosts.is_empty() {
+        None
+    } else {
+        Some(sent.confirm(&session, &Keys::new(&id)).await?)
+    };
     // Progress: the launcher listens to the run's index channel.
     let progress = Arc::new(Mutex::new(CrossingProgress::new(!l.quiet, schedule.len())));
     let _progress_sub = if l.quiet {
@@ -587,10 +613,30 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let mut remotes: Vec<Remote> = Vec::new();
     let mut _remote_watch = Vec::new();
     if !l.hosts.is_empty() {
-        _remote_watch = watch_hosts(&session, &id, remote_tx.clone()).await?;
+        _remote_watch = watch_hosts(&session, &id, &l.hosts, remote_tx.clone()).await?;
         host::wait_for_hosts(&session, &l.hosts, Duration::from_secs_f64(l.hosts_timeout)).await?;
-        let request = |processes: Vec<Process>| {
-            HostRequest::Spawn(SpawnRequest {
+        // A secure run hands each process its own identity's certificate.
+        let credentials = |processes: &[Process]| -> Result<Vec<host::Credential>, String> {
+            let Some(secure) = &secure else {
+                return Ok(vec![]);
+            };
+            processes
+                .iter()
+                .flat_map(Process::members)
+                .map(|m| {
+                    let identity = Identity::of(m);
+                    let (cert_pem, key_pem) = secure.credential_of(&identity)?;
+                    Ok(host::Credential {
+                        identity: identity.name(),
+                        cert_pem,
+                        key_pem,
+                    })
+                })
+                .collect()
+        };
+        let request = |processes: Vec<Process>| -> Result<HostRequest, String> {
+            Ok(HostRequest::Spawn(SpawnRequest {
+                credentials: credentials(&processes)?,
                 protocol: host::HOST_PROTOCOL,
                 wire_protocol: mergebed_protocol::wire::PROTOCOL_VERSION,
                 run_id: id.clone(),
@@ -603,7 +649,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 processes,
                 monitor: live.is_some(),
                 record: l.record.is_some(),
-            })
+            }))
         };
         let mut accepted: Vec<String> = Vec::new();
         for h in &hosts_used {
@@ -612,20 +658,21 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 .filter(|(_, s)| *s == Site::Host(h.clone()))
                 .map(|(p, _)| p.clone())
                 .collect();
-            let refusal = match host::ask(&session, h, &request(mine.clone()), ASK_TIMEOUT).await {
-                Ok(HostReply::Accepted { .. }) => None,
-                Ok(HostReply::Refused { reason }) => {
-                    Some(format!("host {h} refused the run: {reason}"))
-                }
-                Ok(other) => Some(format!(
-                    "host {h} answered the spawn request with {other:?}"
-                )),
-                Err(e) => Some(e),
-            };
+            let refusal =
+                match host::ask(&session, h, &request(mine.clone())?, &sent, ASK_TIMEOUT).await {
+                    Ok(HostReply::Accepted { .. }) => None,
+                    Ok(HostReply::Refused { reason }) => {
+                        Some(format!("host {h} refused the run: {reason}"))
+                    }
+                    Ok(other) => Some(format!(
+                        "host {h} answered the spawn request with {other:?}"
+                    )),
+                    Err(e) => Some(e),
+                };
             if let Some(why) = refusal {
                 for done in &accepted {
                     let stop = HostRequest::Stop { run_id: id.clone() };
-                    let _ = host::ask(&session, done, &stop, ASK_TIMEOUT).await;
+                    let _ = host::ask(&session, done, &stop, &sent, ASK_TIMEOUT).await;
                 }
                 return Err(why);
             }
@@ -714,9 +761,10 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             let session = session.clone();
             let request = request.clone();
             let tx = remote_tx.clone();
+            let sent = sent.clone();
             tokio::spawn(async move {
                 if let Ok(HostReply::Status { exits, .. }) =
-                    host::ask(&session, &h, &request, ASK_TIMEOUT).await
+                    host::ask(&session, &h, &request, &sent, ASK_TIMEOUT).await
                 {
                     for e in exits {
                         let _ = tx.send(RemoteEvent::Exit(e));

@@ -8,6 +8,7 @@
 
 pub mod host;
 pub mod launcher;
+pub mod linger;
 pub mod roles;
 pub mod threads;
 
@@ -81,6 +82,7 @@ pub fn session_config(
     secure: Option<&Secure>,
     lease_s: f64,
 ) -> Result<zenoh::Config, String> {
+    linger::check()?;
     let mut config = match &net.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
             .map_err(|e| format!("--zenoh-config {}: {e}", path.display()))?,
@@ -362,9 +364,11 @@ impl Link {
             .map_err(|e| format!("cannot declare liveliness: {e}"))
     }
 
-    /// Writes the figures to `dir` (if given) and publishes them on the run's figures key, from
-    /// a blocking-pool thread: figures can be larger than zenoh's transmit queue, and the role's
-    /// task may run on the thread that drains it (see [`threads`]).
+    /// Writes the figures to `dir` (if given), publishes them on the run's figures key and
+    /// asks for their delivery before the process may close its session (see
+    /// [`deliver_figures`]), from a blocking-pool thread: figures can be larger than zenoh's
+    /// transmit queue, and the role's task may run on the thread that drains it (see
+    /// [`threads`]).
     pub async fn finish(&self, figures: &ProcessFigures, dir: Option<&Path>) -> Result<(), String> {
         let json = serde_json::to_vec(figures).expect("figures serialize");
         if let Some(dir) = dir {
@@ -375,29 +379,58 @@ impl Link {
                 .and_then(|_| std::fs::rename(&tmp, &file))
                 .map_err(|e| format!("{}: {e}", file.display()))?;
         }
-        let key = self.keys.figures(figures.member);
         let session = self.session.clone();
-        let _ = tokio::task::spawn_blocking(move || {
-            use zenoh::Wait;
-            session
-                .put(key, json)
-                .congestion_control(CongestionControl::Block)
-                .wait()
-        })
-        .await;
+        let keys = self.keys.clone();
+        let member = figures.member;
+        let _ = tokio::task::spawn_blocking(move || deliver_figures(&session, &keys, member, json))
+            .await;
         Ok(())
     }
 }
 
-#[cfg(test)]
-mod tests {
-    /// zenoh's TCP and TLS links read their SO_LINGER at compile time; .cargo/config.toml sets
-    /// it to 0 for the whole build (this crate is compiled with the same environment as
-    /// zenoh's). Built without it, a router blocks its receive threads on a cut link and
-    /// detects the loss of the vehicles behind it one lease late.
-    #[test]
-    fn zenoh_links_are_built_to_close_without_lingering() {
-        assert_eq!(option_env!("TCP_LINGER_TIMEOUT"), Some("0"));
-        assert_eq!(option_env!("TLS_LINGER_TIMEOUT"), Some("0"));
+/// How long a process waits for the answer to its delivery query.
+pub const DELIVERY_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+/// How often it publishes its figures again when a collector answers that they are missing.
+const DELIVERY_TRIES: usize = 3;
+
+/// What a collector answers a delivery query (`delivered/<role>/<n>`): whether it holds the
+/// figures of that member.
+pub const DELIVERED: &str = "received";
+pub const NOT_DELIVERED: &str = "missing";
+
+/// Publishes `member`'s figures, then asks on `delivered/<role>/<n>` until the answer says they
+/// arrived, or nobody holds that key (at most [`DELIVERY_TRIES`] times, each bounded by
+/// [`DELIVERY_WAIT`]). Blocking.
+///
+/// Why: links close with SO_LINGER 0 (vendor/LINGER.md), so bytes still in flight when the
+/// session closes are dropped. A query travels behind the publication on the same link, and the
+/// router answers it (with the replies of whoever holds the key, `mergebed collect`, or with none)
+/// only after it has read the publication before it; a collector answers it only after it has
+/// received the publication, and says if it did not.
+pub fn deliver_figures(session: &Session, keys: &Keys, member: Member, json: Vec<u8>) {
+    use zenoh::Wait;
+    for _ in 0..DELIVERY_TRIES {
+        let _ = session
+            .put(keys.figures(member), json.clone())
+            .congestion_control(CongestionControl::Block)
+            .wait();
+        let Ok(replies) = session
+            .get(keys.delivered(member))
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .target(zenoh::query::QueryTarget::All)
+            .timeout(DELIVERY_WAIT)
+            .wait()
+        else {
+            return;
+        };
+        let mut missing = false;
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                missing |= sample.payload().to_bytes().as_ref() == NOT_DELIVERED.as_bytes();
+            }
+        }
+        if !missing {
+            return;
+        }
     }
 }

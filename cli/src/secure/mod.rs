@@ -108,6 +108,27 @@ impl Secure {
         &self.dir
     }
 
+    /// The set's manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Another identity's certificate and key, as PEM text from this set's folder: what a
+    /// launcher hands a host agent for a process it starts.
+    pub fn credential_of(&self, identity: &Identity) -> Result<(String, String), String> {
+        let files = self.manifest.files(identity).ok_or_else(|| {
+            format!(
+                "{}: no certificate for {identity} in this set",
+                self.dir.join(certs::MANIFEST).display()
+            )
+        })?;
+        let read = |name: &str| {
+            let path = mergebed_protocol::names::join(&self.dir, name)?;
+            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))
+        };
+        Ok((read(&files.cert)?, read(&files.key)?))
+    }
+
     /// Sets every TLS key on `config` for a session that listens on `listen` and connects to
     /// `connect`: TLS is the only link protocol, both ends present a certificate of the run's
     /// CA, clients check the router's name, and a listening (router) session gets the run's

@@ -9,12 +9,19 @@
 //! - subscribe = ingress `declare_subscriber` on its input keys, and receive = egress `put` on
 //!   the same keys (without both, nothing is delivered);
 //! - its own liveliness token = ingress `liveliness_token` on its one token key;
-//! - watching the run's tokens (coordinator, plants, monitor) = ingress
-//!   `declare_liveliness_subscriber` and egress `liveliness_token` on `alive/**`, as two rules, so
-//!   that a watcher cannot declare somebody else's token.
+//! - watching tokens (the run's for coordinator, plants and monitor; the launcher's for a host;
+//!   the hosts' for the launcher) = ingress `declare_liveliness_subscriber` and
+//!   `liveliness_query`, and egress `liveliness_token`, as two rules, so that a watcher cannot
+//!   declare somebody else's token;
+//! - asking (queries) = ingress `query` and egress `reply` (and egress `declare_queryable`, so a
+//!   client learns who answers); answering = ingress `declare_queryable` and `reply`, and egress
+//!   `query`.
+//!
+//! Host agents (`host-<name>`) get their own control keys only (`mergebed-host/<name>/**`) and
+//! the run's launcher token; only `launcher` may ask them anything.
 
 use mergebed_common::arrivals::owner;
-use mergebed_protocol::keys::{Channel, Keys, Member};
+use mergebed_protocol::keys::{Channel, HostKeys, Keys, Member};
 use mergebed_protocol::{PlantId, VehicleId};
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, BTreeSet};
@@ -28,7 +35,7 @@ pub enum Identity {
     Coordinator,
     Plant(PlantId),
     Vehicle(VehicleId),
-    /// A machine's agent (`mergebed host`, not built yet); see [`Policy::rights`].
+    /// A machine's agent (`mergebed host`); see [`Policy::rights`].
     Host(String),
     /// Sees every key of the run, publishes nothing.
     Monitor,
@@ -100,19 +107,12 @@ impl fmt::Display for Identity {
 }
 
 fn host_name_ok(h: &str) -> bool {
-    !h.is_empty()
-        && h.len() <= 63
-        && h.chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '.' || c == '_')
+    mergebed_protocol::names::check_host(h).is_ok()
 }
 
-/// A run id usable as one key chunk and as plain certificate text.
+/// A run id usable as one key chunk, a file name and plain certificate text.
 fn run_id_ok(id: &str) -> bool {
-    !id.is_empty()
-        && id.len() <= 200
-        && id
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '.' || c == '_')
+    mergebed_protocol::names::check_run_id(id).is_ok()
 }
 
 /// What one identity may do on the run's keys (key expressions, wildcards allowed).
@@ -124,8 +124,12 @@ pub struct Rights {
     pub subscribe: Vec<String>,
     /// Its own liveliness token.
     pub token: Option<String>,
-    /// It may watch the run's liveliness tokens.
-    pub watch: bool,
+    /// Liveliness tokens it may watch (subscribe to and look up).
+    pub watch: Vec<String>,
+    /// Keys it may query, receiving the replies.
+    pub ask: Vec<String>,
+    /// Keys it may answer queries on.
+    pub answer: Vec<String>,
 }
 
 /// The identities of one run and who owns which vehicle: everything the access rules follow
@@ -340,70 +344,89 @@ impl Policy {
 
     /// What `identity` may do. Nothing for an identity outside the run.
     ///
-    /// `host-<name>`: the certificate lets a machine's agent connect (and serve TLS on its own
-    /// machine); on the run's keys it gets no right yet. The role processes a host starts connect
-    /// to the run's router with their own certificates, so every right stays per process; the
-    /// host agent will get only its own control keys when it exists.
+    /// Every role process may also ask for the delivery of its figures (`delivered/<role>/<n>`)
+    /// before it closes. A host agent has its own control keys and the run's launcher token, and
+    /// the processes it starts connect with their own certificates, so every right on the run's
+    /// keys stays per process. Only the launcher may send host requests, and only it may answer
+    /// the hosts' confirmation queries.
     pub fn rights(&self, identity: &Identity) -> Rights {
         if !self.has(identity) {
             return Rights::default();
         }
         let k = Keys::new(&self.run_id);
+        let role = |member: Member, mut publish: Vec<String>, subscribe, watch| {
+            publish.push(k.figures(member));
+            Rights {
+                publish,
+                subscribe,
+                token: Some(k.liveliness(member)),
+                watch,
+                ask: vec![k.delivered(member)],
+                answer: vec![],
+            }
+        };
         match identity {
-            Identity::Vehicle(v) => {
-                let member = Member::Vehicle(*v);
-                let mut publish = k.vehicle_outputs(*v);
-                publish.push(k.figures(member));
-                Rights {
-                    publish,
-                    subscribe: k.vehicle_inputs(*v),
-                    token: Some(k.liveliness(member)),
-                    watch: false,
-                }
-            }
+            Identity::Vehicle(v) => role(
+                Member::Vehicle(*v),
+                k.vehicle_outputs(*v),
+                k.vehicle_inputs(*v),
+                vec![],
+            ),
             Identity::Plant(p) => {
-                let member = Member::Plant(*p);
                 let owned = self.owned_by(*p);
-                let mut publish = k.plant_outputs(*p, owned);
-                publish.push(k.figures(member));
-                Rights {
-                    publish,
-                    subscribe: k.plant_inputs(owned),
-                    token: Some(k.liveliness(member)),
-                    watch: true,
-                }
+                role(
+                    Member::Plant(*p),
+                    k.plant_outputs(*p, owned),
+                    k.plant_inputs(owned),
+                    vec![k.liveliness_all()],
+                )
             }
-            Identity::Coordinator => {
-                let mut publish = k.coordinator_outputs();
-                publish.push(k.figures(Member::Coordinator));
-                Rights {
-                    publish,
-                    subscribe: k.coordinator_inputs(),
-                    token: Some(k.liveliness(Member::Coordinator)),
-                    watch: true,
-                }
-            }
+            Identity::Coordinator => role(
+                Member::Coordinator,
+                k.coordinator_outputs(),
+                k.coordinator_inputs(),
+                vec![k.liveliness_all()],
+            ),
             // The launcher's progress bar follows the index channel; figures are its to collect.
-            Identity::Launcher => Rights {
-                publish: vec![],
-                subscribe: vec![k.channel(Channel::Index), k.figures_all()],
-                token: None,
-                watch: false,
-            },
+            // It holds the run's launcher token, asks the hosts and confirms what it asked.
+            Identity::Launcher => {
+                let hosts: Vec<HostKeys> = self.hosts.iter().map(|h| HostKeys::new(h)).collect();
+                let mut subscribe = vec![k.channel(Channel::Index), k.figures_all()];
+                subscribe.extend(hosts.iter().map(HostKeys::exits));
+                Rights {
+                    publish: vec![],
+                    subscribe,
+                    token: Some(k.launcher()),
+                    watch: hosts.iter().map(HostKeys::alive).collect(),
+                    ask: hosts.iter().map(HostKeys::request).collect(),
+                    answer: vec![k.launcher_confirm()],
+                }
+            }
             Identity::Monitor => Rights {
                 publish: vec![],
                 subscribe: vec![k.everything()],
                 token: None,
-                watch: true,
+                watch: vec![k.liveliness_all()],
+                ask: vec![],
+                answer: vec![],
             },
-            Identity::Host(_) => Rights::default(),
+            Identity::Host(name) => {
+                let h = HostKeys::new(name);
+                Rights {
+                    publish: vec![h.exits()],
+                    subscribe: vec![],
+                    token: Some(h.alive()),
+                    watch: vec![k.launcher()],
+                    ask: vec![k.launcher_confirm()],
+                    answer: vec![h.request()],
+                }
+            }
         }
     }
 
     /// zenoh's `access_control` object for the run's router: default deny, one subject per
     /// certificate common name, and per identity the rules of [`Policy::rights`].
     pub fn access_control(&self) -> Value {
-        let k = Keys::new(&self.run_id);
         let mut rules: Vec<Value> = Vec::new();
         let mut subjects: Vec<Value> = Vec::new();
         let mut policies: Vec<Value> = Vec::new();
@@ -437,19 +460,30 @@ impl Policy {
             add("receive", "egress", &["put"], &rights.subscribe);
             let token: Vec<String> = rights.token.iter().cloned().collect();
             add("token", "ingress", &["liveliness_token"], &token);
-            if rights.watch {
-                let alive = [k.liveliness_all()];
-                add(
-                    "watch",
-                    "ingress",
-                    &["declare_liveliness_subscriber"],
-                    &alive,
-                );
-                add("watched", "egress", &["liveliness_token"], &alive);
-            }
+            add(
+                "watch",
+                "ingress",
+                &["declare_liveliness_subscriber", "liveliness_query"],
+                &rights.watch,
+            );
+            add("watched", "egress", &["liveliness_token"], &rights.watch);
+            add("ask", "ingress", &["query"], &rights.ask);
+            add(
+                "answers",
+                "egress",
+                &["reply", "declare_queryable"],
+                &rights.ask,
+            );
+            add(
+                "answer",
+                "ingress",
+                &["declare_queryable", "reply"],
+                &rights.answer,
+            );
+            add("asked", "egress", &["query"], &rights.answer);
             subjects.push(json!({ "id": name, "cert_common_names": [name] }));
-            // An identity with no right (a host, for now) still has its subject, so that it is
-            // known by name, and no policy: everything it sends is denied.
+            // An identity with no right would still have its subject, so that it is known by
+            // name, and no policy: everything it sends is denied.
             if !ids.is_empty() {
                 policies.push(json!({ "id": name, "subjects": [name], "rules": ids }));
             }
@@ -689,7 +723,7 @@ mod tests {
             assert!(!may_receive(&p, &v2, key), "{key}");
         }
         assert_eq!(p.rights(&v2).token, Some(k.liveliness(Member::Vehicle(2))));
-        assert!(!p.rights(&v2).watch);
+        assert!(p.rights(&v2).watch.is_empty());
         // Another run's keys are nobody's.
         for who in p.identities() {
             assert!(!may_publish(&p, &who, "mergebed/lab2/command/1"));
@@ -710,10 +744,11 @@ mod tests {
     }
 
     #[test]
-    fn the_monitor_sees_everything_and_publishes_nothing_and_hosts_have_no_rights_yet() {
+    fn the_monitor_sees_everything_and_publishes_nothing() {
         let p = lab();
         let m = p.rights(&Identity::Monitor);
-        assert!(m.publish.is_empty() && m.token.is_none() && m.watch);
+        assert!(m.publish.is_empty() && m.token.is_none() && !m.watch.is_empty());
+        assert!(m.ask.is_empty() && m.answer.is_empty());
         assert!(may_receive(
             &p,
             &Identity::Monitor,
@@ -724,9 +759,9 @@ mod tests {
             &Identity::Monitor,
             "mergebed/lab1/figures/plant/0"
         ));
-        assert_eq!(p.rights(&Identity::Host("b".into())), Rights::default());
         let l = p.rights(&Identity::Launcher);
-        assert!(l.publish.is_empty() && l.token.is_none());
+        assert!(l.publish.is_empty());
+        assert_eq!(l.token, Some(Keys::new("lab1").launcher()));
         // Identities outside the run have nothing.
         for stranger in [
             Identity::Vehicle(6),
@@ -736,6 +771,76 @@ mod tests {
             assert!(!p.has(&stranger));
             assert_eq!(p.rights(&stranger), Rights::default());
         }
+    }
+
+    fn may(rights: &[String], key: &str) -> bool {
+        rights.iter().any(|r| includes(r, key))
+    }
+
+    #[test]
+    fn a_host_has_its_own_control_keys_and_only_the_launcher_may_ask_it() {
+        let p = lab();
+        let k = Keys::new("lab1");
+        let b = HostKeys::new("b");
+        let host = Identity::Host("b".into());
+        let r = p.rights(&host);
+        assert_eq!(
+            r,
+            Rights {
+                publish: vec![b.exits()],
+                subscribe: vec![],
+                token: Some(b.alive()),
+                watch: vec![k.launcher()],
+                ask: vec![k.launcher_confirm()],
+                answer: vec![b.request()],
+            }
+        );
+        // Every key a host may touch is its own or the run's launcher's.
+        for key in r.publish.iter().chain(&r.answer).chain(r.token.iter()) {
+            assert!(key.starts_with("mergebed-host/b/"), "{key}");
+        }
+        // A host has no right on any message key of the run.
+        for v in p.vehicles().to_vec() {
+            for m in messages(v, 0) {
+                let key = k.of(&m);
+                assert!(!may_publish(&p, &host, &key) && !may_receive(&p, &host, &key));
+            }
+        }
+        for who in p.identities() {
+            let rights = p.rights(&who);
+            // Only the launcher may ask a host (spawn, stop, status) and read its exits.
+            assert_eq!(
+                may(&rights.ask, &b.request()),
+                who == Identity::Launcher,
+                "{who}"
+            );
+            assert_eq!(
+                may(&rights.subscribe, &b.exits()),
+                who == Identity::Launcher,
+                "{who}"
+            );
+            // Only host b answers on its key, holds its token and publishes its exits.
+            assert_eq!(may(&rights.answer, &b.request()), who == host, "{who}");
+            assert_eq!(
+                rights.token.as_deref() == Some(b.alive().as_str()),
+                who == host
+            );
+            assert_eq!(may(&rights.publish, &b.exits()), who == host, "{who}");
+            // Only the launcher holds the launcher token and confirms host requests.
+            assert_eq!(
+                rights.token.as_deref() == Some(k.launcher().as_str()),
+                who == Identity::Launcher
+            );
+            assert_eq!(
+                may(&rights.answer, &k.launcher_confirm()),
+                who == Identity::Launcher,
+                "{who}"
+            );
+        }
+        // Every role process may ask for the delivery of its own figures only.
+        let v2 = p.rights(&Identity::Vehicle(2));
+        assert_eq!(v2.ask, vec![k.delivered(Member::Vehicle(2))]);
+        assert!(!may(&v2.ask, &k.delivered(Member::Vehicle(3))));
     }
 
     #[test]
@@ -806,11 +911,12 @@ mod tests {
         config
             .insert_json5("access_control", &acl.to_string())
             .unwrap();
-        // One subject per identity; the host has a subject but no policy (no right).
+        // One subject and one policy per identity.
         let subjects = acl["subjects"].as_array().unwrap();
         assert_eq!(subjects.len(), lab().identities().len());
         let policies = acl["policies"].as_array().unwrap();
-        assert!(!policies.iter().any(|p| p["id"] == "host-b"));
+        assert_eq!(policies.len(), lab().identities().len());
+        assert!(policies.iter().any(|p| p["id"] == "host-b"));
         assert!(policies.iter().any(|p| p["id"] == "vehicle-3"));
         // Rule ids are unique, and every rule a policy names exists.
         let ids: Vec<&str> = acl["rules"]
