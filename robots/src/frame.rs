@@ -151,6 +151,42 @@ impl FrameTransform {
     }
 }
 
+impl FrameTransform {
+    /// The mocap pose of a body at `p` in the plane, `height` m above it: what a motion
+    /// capture system streams for it (the fake robots publish this). [`FrameTransform::apply`]
+    /// of the result gives `p` back.
+    pub fn to_mocap(&self, p: &PlanePose, height: f64) -> Pose {
+        let s = self.unit.metres();
+        let mut ex = [0.0; 3];
+        ex[self.x.index()] = self.x.sign();
+        let mut ey = [0.0; 3];
+        ey[self.y.index()] = self.y.sign();
+        let up = [
+            ex[1] * ey[2] - ex[2] * ey[1],
+            ex[2] * ey[0] - ex[0] * ey[2],
+            ex[0] * ey[1] - ex[1] * ey[0],
+        ];
+        let v: Vec<f64> = (0..3)
+            .map(|i| (ex[i] * p.x + ey[i] * p.y + up[i] * height) / s)
+            .collect();
+        // A turn about the plane's up axis, which takes ex towards ey.
+        let (sin, cos) = ((p.yaw - self.yaw_offset) / 2.0).sin_cos();
+        Pose {
+            position: crate::msgs::Point {
+                x: v[0],
+                y: v[1],
+                z: v[2],
+            },
+            orientation: Quaternion {
+                x: up[0] * sin,
+                y: up[1] * sin,
+                z: up[2] * sin,
+                w: cos,
+            },
+        }
+    }
+}
+
 /// An angle in (-pi, pi].
 pub fn wrap(a: f64) -> f64 {
     use std::f64::consts::PI;
@@ -225,6 +261,31 @@ mod tests {
             ..t
         };
         assert!(close(off.apply(&pose).yaw, 0.0));
+    }
+
+    #[test]
+    fn to_mocap_inverts_apply_for_every_axis_layout() {
+        use Axis::*;
+        let plane = PlanePose {
+            x: 1.25,
+            y: -0.5,
+            yaw: 2.0,
+        };
+        for (x, y) in [(X, Y), (X, NegZ), (NegY, X), (Z, X), (Y, NegX)] {
+            for unit in [Unit::M, Unit::Mm] {
+                let t = FrameTransform {
+                    x,
+                    y,
+                    unit,
+                    yaw_offset: 0.3,
+                };
+                let back = t.apply(&t.to_mocap(&plane, 0.1));
+                assert!(
+                    close(back.x, plane.x) && close(back.y, plane.y) && close(back.yaw, plane.yaw),
+                    "{x:?} {y:?} {unit:?}: {back:?}"
+                );
+            }
+        }
     }
 
     #[test]

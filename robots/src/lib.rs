@@ -10,7 +10,12 @@
 //! - [`ros2`]: the Zenoh key of a topic for zenoh-bridge-ros2dds and for rmw_zenoh, type names
 //!   and RIHS01 hashes, rmw_zenoh's attachment and graph tokens;
 //! - [`frame`]: a mocap pose in the track's plane (axes, unit, yaw offset);
-//! - [`track`]: the roads as line and arc segments, and a pose's projection onto its road.
+//! - [`track`]: the roads as line and arc segments, and a pose's projection onto its road;
+//! - [`estimate`]: speed from poses, and the localization's real noise;
+//! - [`lowlevel`]: the speed set-point from the controller's u, and lane keeping;
+//! - [`guard`]: the bridge's safety rules (watchdog, stale pose, off track, e-stop);
+//! - [`fake`]: a simulated robot with its motion capture and odometry (`mergebed fake-robots`);
+//! - [`config`]: the robots file.
 //!
 //! Checked against golden bytes and type hashes from an independent implementation (PyPI's
 //! `rosbags`, `scripts/ros2_golden.py`) and against rmw_zenoh's documented key expressions; not
@@ -18,7 +23,12 @@
 //! docs/ros2.md.
 
 pub mod cdr;
+pub mod config;
+pub mod estimate;
+pub mod fake;
 pub mod frame;
+pub mod guard;
+pub mod lowlevel;
 pub mod msgs;
 pub mod ros2;
 pub mod track;

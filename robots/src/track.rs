@@ -191,6 +191,24 @@ impl Road {
         ([end[0] + past * d[0], end[1] + past * d[1]], h)
     }
 
+    /// The curvature at arc length `s`, 1/m, positive turning left (0 on lines and on the
+    /// straight extensions).
+    pub fn curvature(&self, s: f64) -> f64 {
+        if s < 0.0 || s > self.length {
+            return 0.0;
+        }
+        let piece = self
+            .pieces
+            .iter()
+            .rev()
+            .find(|p| p.s0 <= s)
+            .expect("s >= 0 lies in or after the first piece");
+        match piece.segment {
+            Segment::Line { .. } => 0.0,
+            Segment::Arc { radius, angle } => angle.signum() / radius,
+        }
+    }
+
     /// The feet of `p` on each piece (and on the straight extensions before the origin and past
     /// the end): every local candidate.
     fn feet(&self, p: [f64; 2]) -> Vec<Foot> {
@@ -539,6 +557,9 @@ mod tests {
             close(p[0], 3.04) && p[1].abs() < 1e-9 && h.abs() < 1e-9,
             "{p:?} {h}"
         );
+        assert!(close(ramp.curvature(line + 0.1), -1.0));
+        assert_eq!(ramp.curvature(0.5), 0.0);
+        assert_eq!(ramp.curvature(-1.0), 0.0);
     }
 
     #[test]

@@ -1,0 +1,249 @@
+//! The bridge's safety rules for one robot, as a pure state machine on its own clock (seconds,
+//! whatever origin the driver uses):
+//!
+//! - **watchdog**: no command from the robot's vehicle process for longer than the command
+//!   timeout, while it drives;
+//! - **stale motion capture**: the latest pose is older than the pose timeout;
+//! - **off track**: the pose left its road (lateral or heading gate) or the arena;
+//! - **e-stop**: the e-stop topic, or the bridge told to stop (Ctrl-C, SIGTERM).
+//!
+//! Each trips once, is reported once (a fault for the report's `faults`), and stops the robot
+//! for the rest of the run: a robot that lost its localization or its controller is not driven
+//! again without a person looking at it. None of them stops the run for the other vehicles.
+
+use serde::{Deserialize, Serialize};
+
+/// The limits a robot's guard enforces.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    /// The oldest pose the bridge drives on, s.
+    pub pose_timeout: f64,
+    /// The longest a driving robot may go without a command, s.
+    pub command_timeout: f64,
+    /// The arena, in the track's plane: `[x_min, y_min, x_max, y_max]`, m.
+    #[serde(default)]
+    pub arena: Option<[f64; 4]>,
+}
+
+impl Default for Limits {
+    fn default() -> Limits {
+        Limits {
+            pose_timeout: 0.2,
+            command_timeout: 0.5,
+            arena: None,
+        }
+    }
+}
+
+impl Limits {
+    pub fn check(&self) -> Result<(), String> {
+        if !(self.pose_timeout > 0.0 && self.pose_timeout.is_finite()) {
+            return Err("limits.pose_timeout must be a positive number of seconds".into());
+        }
+        if !(self.command_timeout > 0.0 && self.command_timeout.is_finite()) {
+            return Err("limits.command_timeout must be a positive number of seconds".into());
+        }
+        if let Some([x0, y0, x1, y1]) = self.arena {
+            if !(x0 < x1 && y0 < y1) {
+                return Err("limits.arena is [x_min, y_min, x_max, y_max] with min < max".into());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a robot was stopped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Trip {
+    /// No command for `silent_s` while driving.
+    Watchdog { silent_s: f64 },
+    /// The latest pose was `age_s` old.
+    StalePose { age_s: f64 },
+    /// Off its road (`why` says which gate) or out of the arena.
+    OffTrack { why: String },
+    /// The e-stop topic, or the bridge stopping (`source`).
+    EStop { source: String },
+}
+
+/// One robot's guard.
+#[derive(Debug, Clone)]
+pub struct Guard {
+    limits: Limits,
+    /// Clock of the latest pose (its capture time), of the latest command.
+    last_pose: Option<f64>,
+    last_command: Option<f64>,
+    /// Whether the robot is being driven (it is in the run, past its entry).
+    driving: bool,
+    tripped: Option<(f64, Trip)>,
+}
+
+impl Guard {
+    pub fn new(limits: Limits) -> Guard {
+        Guard {
+            limits,
+            last_pose: None,
+            last_command: None,
+            driving: false,
+            tripped: None,
+        }
+    }
+
+    /// The robot may move: nothing has tripped.
+    pub fn may_drive(&self) -> bool {
+        self.tripped.is_none()
+    }
+
+    /// What tripped, and when.
+    pub fn tripped(&self) -> Option<&(f64, Trip)> {
+        self.tripped.as_ref()
+    }
+
+    fn trip(&mut self, now: f64, why: Trip) -> Option<Trip> {
+        if self.tripped.is_some() {
+            return None;
+        }
+        self.tripped = Some((now, why.clone()));
+        Some(why)
+    }
+
+    /// The robot enters the run: from now on it is driven, and the watchdog counts from here.
+    pub fn start_driving(&mut self, now: f64) {
+        if !self.driving {
+            self.driving = true;
+            self.last_command.get_or_insert(now);
+        }
+    }
+
+    /// A pose captured at `stamp` arrived at `now`, in the arena at `(x, y)` if given: trips on
+    /// an off-arena pose (a stale one is caught by [`Guard::on_tick`]).
+    pub fn on_pose(&mut self, now: f64, stamp: f64, at: Option<(f64, f64)>) -> Option<Trip> {
+        let _ = now;
+        self.last_pose = Some(self.last_pose.map_or(stamp, |t| t.max(stamp)));
+        if let (Some([x0, y0, x1, y1]), Some((x, y))) = (self.limits.arena, at) {
+            if !(x0..=x1).contains(&x) || !(y0..=y1).contains(&y) {
+                return self.trip(
+                    now,
+                    Trip::OffTrack {
+                        why: format!("at ({x:.3}, {y:.3}), outside the arena"),
+                    },
+                );
+            }
+        }
+        None
+    }
+
+    /// The pose fell outside its road's gates.
+    pub fn off_track(&mut self, now: f64, why: String) -> Option<Trip> {
+        self.trip(now, Trip::OffTrack { why })
+    }
+
+    /// A command came from the robot's vehicle process.
+    pub fn on_command(&mut self, now: f64) {
+        self.last_command = Some(now);
+    }
+
+    /// The e-stop.
+    pub fn estop(&mut self, now: f64, source: &str) -> Option<Trip> {
+        self.trip(
+            now,
+            Trip::EStop {
+                source: source.to_string(),
+            },
+        )
+    }
+
+    /// Checks the clocks at `now` (every motion-loop tick): a stale pose or a silent
+    /// controller trips.
+    pub fn on_tick(&mut self, now: f64) -> Option<Trip> {
+        let age = self.last_pose.map_or(f64::INFINITY, |t| now - t);
+        if self.driving && age > self.limits.pose_timeout {
+            return self.trip(
+                now,
+                Trip::StalePose {
+                    age_s: if age.is_finite() { age } else { -1.0 },
+                },
+            );
+        }
+        if let Some(c) = self.last_command {
+            let silent = now - c;
+            if self.driving && silent > self.limits.command_timeout {
+                return self.trip(now, Trip::Watchdog { silent_s: silent });
+            }
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn guard() -> Guard {
+        Guard::new(Limits {
+            pose_timeout: 0.2,
+            command_timeout: 0.5,
+            arena: Some([-1.0, -1.0, 5.0, 3.0]),
+        })
+    }
+
+    #[test]
+    fn a_stale_pose_trips_once_and_stays_tripped() {
+        let mut g = guard();
+        g.start_driving(0.0);
+        g.on_pose(0.0, 0.0, Some((0.0, 0.0)));
+        g.on_command(0.0);
+        assert_eq!(g.on_tick(0.15), None);
+        let t = g.on_tick(0.25).unwrap();
+        assert!(matches!(t, Trip::StalePose { age_s } if (age_s - 0.25).abs() < 1e-12));
+        assert!(!g.may_drive());
+        // Poses coming back do not drive it again, nor report again.
+        g.on_pose(0.3, 0.3, Some((0.0, 0.0)));
+        assert_eq!(g.on_tick(0.31), None);
+        assert!(!g.may_drive());
+    }
+
+    #[test]
+    fn the_watchdog_trips_when_the_controller_goes_silent() {
+        let mut g = guard();
+        // Not yet driving: silence is fine.
+        assert_eq!(g.on_tick(10.0), None);
+        g.start_driving(10.0);
+        for k in 0..5 {
+            let t = 10.0 + 0.1 * f64::from(k);
+            g.on_pose(t, t, Some((1.0, 1.0)));
+            assert_eq!(g.on_tick(t), None, "{t}");
+        }
+        g.on_pose(10.6, 10.6, Some((1.0, 1.0)));
+        assert!(matches!(g.on_tick(10.6), Some(Trip::Watchdog { .. })));
+    }
+
+    #[test]
+    fn leaving_the_arena_and_the_estop_trip() {
+        let mut g = guard();
+        assert!(matches!(
+            g.on_pose(0.0, 0.0, Some((6.0, 0.0))),
+            Some(Trip::OffTrack { .. })
+        ));
+        let mut g = guard();
+        assert_eq!(
+            g.estop(1.0, "SIGTERM"),
+            Some(Trip::EStop {
+                source: "SIGTERM".into()
+            })
+        );
+        assert_eq!(g.estop(1.1, "topic"), None, "reported once");
+        assert!(!g.may_drive());
+    }
+
+    #[test]
+    fn limits_are_checked() {
+        assert!(Limits::default().check().is_ok());
+        let bad = Limits {
+            arena: Some([1.0, 0.0, 0.0, 1.0]),
+            ..Limits::default()
+        };
+        assert!(bad.check().unwrap_err().contains("arena"));
+    }
+}
