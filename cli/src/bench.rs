@@ -166,7 +166,10 @@ fn hwm_of(pid: u32) -> Option<u64> {
         .and_then(|v| v.split_whitespace().next()?.parse().ok())
 }
 
-/// The role and number of vehicles of a run's process, from its command line.
+/// The role and number of vehicles of a run's process, from its command line; `None` until
+/// it is a role's: between fork and exec a child still shows the launcher's `mergebed run`
+/// command line, and taking that for its role lost the process from the counts (a busy machine
+/// makes that window long enough to be sampled).
 fn role_of(pid: u32) -> Option<(String, usize)> {
     let raw = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
     let args: Vec<String> = raw
@@ -182,7 +185,8 @@ fn role_of(pid: u32) -> Option<(String, usize)> {
             .and_then(|i| args.get(i + 1))
             .and_then(|l| crate::args::ids(l).ok())
             .map_or(0, |v| v.len()),
-        _ => 0,
+        "coordinator" | "plant" => 0,
+        _ => return None,
     };
     Some((role, vehicles))
 }

@@ -41,7 +41,7 @@
 //! and its frame (about 17 KB per tick for 130 vehicles, so half a second of a stalled router
 //! would fill the queue). A lockstep plant on zenoh's thread made lockstep faster, but `mergebed collect`
 //! then missed the plant's figures (about 1 MB, published just before the session closes) in
-//! 2 or 3 of 12 runs of tests/hosts.rs's collect test, against none of 12 on mergebed's
+//! 2 or 3 of 12 runs of tests/e2e/hosts.rs's collect test, against none of 12 on mergebed's
 //! runtime: what zenoh had not yet written when the session closed (SO_LINGER 0,
 //! .cargo/config.toml) was lost.
 

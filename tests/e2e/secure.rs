@@ -5,6 +5,7 @@
 //! test's own session, opened with the library's `open_session` and `Secure` (the code path of
 //! the launcher's router), and the run joins it with `--connect`.
 
+use crate::support::{free_port, mergebed_bin, scenario_path, temp_dir};
 use mergebed::bus::{self, SimOptions};
 use mergebed::net::{open_session, NetArgs};
 use mergebed::secure::{denials, Identity, Secure};
@@ -14,7 +15,6 @@ use mergebed_protocol::wire::{
     self, Command, Measurement, Message, NeighbourUpdate, StateReport, Sync,
 };
 use mergebed_protocol::{Mode, Neighbour, Road};
-mod support;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -22,7 +22,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::{free_port, mergebed_bin, scenario_path, temp_dir};
 
 fn tls(port: u16) -> String {
     format!("tls/127.0.0.1:{port}")
@@ -110,7 +109,7 @@ fn without_timing(mut v: Value) -> Value {
     v
 }
 
-/// The simulator's report, minus what a Zenoh run differs in (as tests/zenoh.rs compares).
+/// The simulator's report, minus what a Zenoh run differs in (as tests/e2e/zenoh.rs compares).
 fn sim_comparable(name: &str, plants: u32) -> Value {
     let text = std::fs::read_to_string(scenario_path(name)).unwrap();
     let s = Scenario::from_toml(&text).unwrap();

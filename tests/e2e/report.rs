@@ -2,15 +2,14 @@
 //! same report as the launcher once its figures files are gathered in one folder; figures that
 //! do not belong together are refused with what is wrong.
 
-mod support;
+use crate::support::{
+    comparable, free_port, mergebed_bin, scenario_path, sim_report, temp_dir, text, wait,
+};
 use mergebed_protocol::Mode;
 use serde_json::Value;
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
-use support::{
-    comparable, free_port, mergebed_bin, scenario_path, sim_report, temp_dir, text, wait,
-};
 
 fn role(args: &[&str]) -> Child {
     Command::new(mergebed_bin())

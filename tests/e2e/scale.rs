@@ -1,11 +1,10 @@
 //! Scale: lockstep barriers that skip the vehicles with nothing to decide, many vehicle roles
 //! in one process, the crowd scenario.
 
+use crate::support::{load, quick, scenario_path};
 use mergebed::bus;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
-mod support;
-use support::{load, quick, scenario_path};
 
 /// Dense traffic, small enough for CI: 16 vehicles, 0.6 veh/s per road, 1 s minimum headway
 /// (followers and merges interact at most instants, so chains of `Go` are long).

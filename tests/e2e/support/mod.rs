@@ -23,12 +23,78 @@ pub fn scenario_path(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// A fresh temporary folder for one test.
-pub fn temp_dir(label: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("mergebed-test-{label}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("create temp dir");
-    dir
+/// A test's own temporary folder: removed when the test passes (when the folder is dropped
+/// outside a panic), kept and named on stderr when it fails, so that what the failed run wrote
+/// can be read.
+pub struct TestDir {
+    path: PathBuf,
+}
+
+impl TestDir {
+    /// The folder of a fixture that several tests share for the whole run (a recording made
+    /// once): kept, as no one test owns it.
+    pub fn shared(self) -> PathBuf {
+        let path = self.path.clone();
+        std::mem::forget(self);
+        path
+    }
+}
+
+impl std::ops::Deref for TestDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for TestDir {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for TestDir {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.path.as_os_str()
+    }
+}
+
+impl Drop for TestDir {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("test failed: its folder is kept at {}", self.path.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
+/// A fresh temporary folder for one test (see [`TestDir`]).
+pub fn temp_dir(label: &str) -> TestDir {
+    let path = std::env::temp_dir().join(format!("mergebed-test-{label}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&path);
+    std::fs::create_dir_all(&path).expect("create temp dir");
+    TestDir { path }
+}
+
+#[test]
+fn a_test_folder_goes_when_its_test_passes_and_stays_when_it_fails() {
+    let passed = temp_dir("support-passed");
+    std::fs::write(passed.join("f"), "x").unwrap();
+    let path = passed.to_path_buf();
+    drop(passed);
+    assert!(!path.exists(), "{} is left behind", path.display());
+    let failed = std::panic::catch_unwind(|| {
+        let dir = temp_dir("support-failed");
+        let path = dir.to_path_buf();
+        std::fs::write(dir.join("f"), "x").unwrap();
+        // Hand the path out through the panic, as a failing test does with its folder.
+        std::panic::panic_any(path)
+    })
+    .unwrap_err();
+    let path = failed.downcast::<PathBuf>().unwrap();
+    assert!(path.join("f").exists(), "a failed test's folder is kept");
+    std::fs::remove_dir_all(*path).unwrap();
 }
 
 /// A TCP port free on loopback now (below the ephemeral range: see `net::free_port`).

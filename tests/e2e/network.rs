@@ -2,14 +2,13 @@
 //! themselves, so that the simulator and a lockstep run over real Zenoh sessions lose and delay
 //! exactly the same messages, and a faulty run is still reproducible from its seed.
 
+use crate::support::{
+    comparable, endpoint, free_port, load, quick, report, scenario_path, start_run, temp_dir, wait,
+};
 use mergebed::bus;
 use mergebed_protocol::Mode;
 use serde_json::Value;
 use std::time::Duration;
-mod support;
-use support::{
-    comparable, endpoint, free_port, load, quick, report, scenario_path, start_run, temp_dir, wait,
-};
 
 /// Every kind of fault at once: V2I loss with delay and jitter, late commands, lost
 /// measurements, and vehicle 3 cut off from the coordinator for two seconds.

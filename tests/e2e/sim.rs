@@ -1,14 +1,13 @@
 //! The in-process simulator end to end: determinism, the paper's trends, safety, message
 //! accounting, and bad scenario files.
 
+use crate::support::{load, mergebed_bin, quick, scenario_path, temp_dir};
 use mergebed::bus::{self, SimOptions};
 use mergebed_common::safety::ViolationClass;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
-mod support;
 use std::collections::BTreeMap;
 use std::process::Command;
-use support::{load, mergebed_bin, quick, scenario_path, temp_dir};
 
 /// A CI-sized slice of the Table I scenario: 30 vehicles instead of 100.
 fn table1_small() -> Scenario {

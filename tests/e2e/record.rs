@@ -1,7 +1,7 @@
 //! Recordings, replay and the live Foxglove view, end to end: real `mergebed` processes over
 //! Zenoh on loopback, the files read back with the `mcap` crate, a WebSocket client of our own.
 
-mod support;
+use crate::support::{free_port, mergebed_bin, report, scenario_path, temp_dir, text, wait};
 use futures_util::{SinkExt, StreamExt};
 use mergebed_protocol::wire::{decode, Message as Wire, Sync};
 use serde_json::Value;
@@ -9,7 +9,6 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
-use support::{free_port, mergebed_bin, report, scenario_path, temp_dir, text, wait};
 use tokio_tungstenite::tungstenite::{client::IntoClientRequest, http::HeaderValue, Message};
 
 const VIEWS: [&str; 5] = ["truth", "measured", "command", "event", "qp"];
@@ -18,7 +17,7 @@ fn start_run(out: &Path, extra: &[&str]) -> Child {
     let listen = format!("tcp/127.0.0.1:{}", free_port());
     let mut args = vec!["--listen", &listen];
     args.extend(extra);
-    support::start_run(&scenario_path("lab-5-robots.toml"), out, &args)
+    crate::support::start_run(&scenario_path("lab-5-robots.toml"), out, &args)
 }
 
 fn replay(file: &Path, extra: &[&str]) -> Output {
@@ -36,7 +35,7 @@ fn lockstep_recording() -> PathBuf {
     DIR.get_or_init(|| {
         let dir = temp_dir("record-lockstep");
         assert!(wait(start_run(&dir, &[]), Duration::from_secs(120)).success());
-        dir
+        dir.shared()
     })
     .clone()
 }
@@ -48,7 +47,7 @@ fn realtime_recording() -> PathBuf {
         let dir = temp_dir("record-realtime");
         let run = start_run(&dir, &["--clock", "realtime", "--speed", "3"]);
         assert!(wait(run, Duration::from_secs(180)).success());
-        dir
+        dir.shared()
     })
     .clone()
 }
@@ -329,7 +328,8 @@ fn replay_finds_a_changed_command_and_says_where() {
     let dir = lockstep_recording();
     let same = replay(&dir.join("run.mcap"), &[]);
     assert!(same.status.success(), "{}", text(&same.stdout));
-    let edited = temp_dir("record-edited").join("edited.mcap");
+    let edited_dir = temp_dir("record-edited");
+    let edited = edited_dir.join("edited.mcap");
     let output = with_one_command_changed(&dir.join("run.mcap"), &edited);
     let out = replay(&edited, &[]);
     let stdout = text(&out.stdout);

@@ -3,7 +3,10 @@
 //! namespaces cannot be made, they fail saying so), and `mergebed collect`. Real processes,
 //! real sockets; every wait bounded.
 
-mod support;
+use crate::support::{
+    comparable, endpoint, free_port, leftovers, load, mergebed_bin, report, scenario_path,
+    sim_report, temp_dir, test_router, text, wait,
+};
 use mergebed::net::host::{HostReply, HostRequest, Process, SpawnRequest, HOST_PROTOCOL};
 use mergebed_protocol::keys::HostKeys;
 use mergebed_protocol::{Clock, Mode};
@@ -12,10 +15,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
-use support::{
-    comparable, endpoint, free_port, leftovers, load, mergebed_bin, report, scenario_path,
-    sim_report, temp_dir, test_router, text, wait,
-};
 
 /// Runs `ip ARGS`; the error names the command and what it printed.
 fn ip(args: &[&str]) -> Result<(), String> {
@@ -394,7 +393,7 @@ fn watch_from_a(ns: &str, connect: &str, certs: &Path, watched: &Watched) -> Chi
         .args([
             "--ignored",
             "--exact",
-            "watcher_inside_namespace_a",
+            "hosts::watcher_inside_namespace_a",
             "--nocapture",
         ])
         .env("MERGEBED_WATCH_CONNECT", connect)
@@ -418,7 +417,8 @@ fn watch_from_a(ns: &str, connect: &str, certs: &Path, watched: &Watched) -> Chi
                     key.to_string(),
                     SystemTime::UNIX_EPOCH + Duration::from_nanos(ns.parse().unwrap()),
                 ),
-                _ => {}
+                // The helper's own test harness (and a panic's message, if it fails).
+                _ => eprintln!("  watcher | {line}"),
             }
         }
     });

@@ -1,17 +1,16 @@
 //! The distributed system end to end: real `mergebed` processes, real Zenoh sessions on
 //! loopback, each test on its own ports.
 
+use crate::support::{
+    comparable, endpoint, free_port, leftovers, mergebed_bin, report, run_command, scenario_path,
+    sim_report, start_run, temp_dir, test_router, wait,
+};
 use mergebed_protocol::Mode;
-mod support;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Child, Command};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::{
-    comparable, endpoint, free_port, leftovers, mergebed_bin, report, run_command, scenario_path,
-    sim_report, start_run, temp_dir, test_router, wait,
-};
 
 /// The lab scenario in realtime at `speed`, joined to the network by `--listen` or `--connect`.
 fn realtime_command(dir: &Path, speed: u32, join: &str, endpoint: &str) -> Command {

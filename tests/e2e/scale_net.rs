@@ -2,18 +2,17 @@
 //! same decisions as one process per vehicle, each vehicle still its own identity, and a killed
 //! multi-vehicle process loses exactly its vehicles.
 
+use crate::support::{
+    comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, start_run,
+    temp_dir, test_router, wait,
+};
 use mergebed::bus::{self, SimOptions};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
-mod support;
 use serde_json::Value;
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use support::{
-    comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, start_run,
-    temp_dir, test_router, wait,
-};
 
 #[test]
 fn vehicles_hosted_three_per_process_decide_as_one_per_process() {
