@@ -607,7 +607,23 @@ fn crowd_case(
         ),
         "",
     );
+    // Every member of the crowd is legitimate: any refusal is a message lost for nothing.
+    let mut refused: BTreeMap<String, u64> = BTreeMap::new();
+    for c in mergebed_protocol::keys::Channel::ALL {
+        for (why, n) in &r.messages.get(c).rejected_by_reason {
+            *refused.entry(format!("{c}.{why}")).or_default() += n;
+        }
+    }
+    if !refused.is_empty() {
+        eprintln!(
+            "{}",
+            title(&format!(
+                "REFUSED messages of legitimate members: {refused:?}"
+            ))
+        );
+    }
     Ok(json!({
+        "refused": refused,
         "per_process": per_process,
         "scenario": r.scenario,
         "vehicles": r.vehicles,

@@ -298,6 +298,14 @@ pub fn run_summary(r: &Report) -> String {
             c.sent, c.received, c.bytes
         );
     }
+    if r.clock == mergebed_protocol::Clock::Lockstep && r.messages.measurement.sent == 0 {
+        let _ = writeln!(
+            s,
+            "\nIn lockstep the measurements travel inside the barrier (each plant's `Instant` to \
+             the coordinator, then each vehicle's `Go`), so they are counted under `sync`: \
+             `measurement` carries none."
+        );
+    }
     if !r.safety.violating.is_empty() {
         let _ = writeln!(
             s,

@@ -27,6 +27,8 @@ use crate::cbf::CbfRow;
 use crate::dynamics::State;
 use crate::model::Model;
 use crate::scenario::{Minima, XV};
+use mergebed_protocol::timebase::{Tick, Timebase};
+use mergebed_protocol::Mode;
 use serde::{Deserialize, Serialize};
 
 /// A closed interval.
@@ -330,6 +332,66 @@ pub fn speed_min_bound(me: &StateBox, m: &Model) -> CbfRow {
 /// beyond it, and the guard box covers the overshoot.
 pub fn left_box(centre: State, now: State, s: XV) -> bool {
     (now.x - centre.x).abs() >= s.x || (now.v - centre.v).abs() >= s.v
+}
+
+/// Whether a vehicle's own state calls for a decision at the lockstep instant `tick` (its own
+/// trigger, apart from entries, relation changes and neighbour updates): time-driven, the
+/// instant is on the Delta grid; event-triggered, its latest measured state `measured` lies
+/// outside the box around `anchor`, its state at its last decision. The vehicle decides on
+/// this rule and the coordinator sends a lockstep `Go` on it: one rule, so the two can never
+/// disagree on who has something to decide.
+pub fn own_trigger(
+    mode: Mode,
+    timebase: &Timebase,
+    tick: Tick,
+    anchor: Option<State>,
+    measured: Option<State>,
+    s: XV,
+) -> bool {
+    match mode {
+        Mode::Time => timebase.is_qp(tick),
+        Mode::Event => matches!((anchor, measured), (Some(a), Some(m)) if left_box(a, m, s)),
+    }
+}
+
+#[cfg(test)]
+mod trigger_tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn timebase() -> Timebase {
+        let s =
+            crate::scenario::Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml"))
+                .unwrap();
+        Model::from_scenario(&s).timebase
+    }
+
+    proptest! {
+        /// Event-triggered: a trigger exactly when the measured state left the box (on either
+        /// side, by either component), never without an anchor or a measurement, whatever the
+        /// tick; time-driven: exactly on the Delta grid, whatever the states.
+        #[test]
+        fn the_own_trigger_is_the_box_or_the_grid(
+            ax in -5.0f64..5.0, av in 0.0f64..2.0,
+            dx in -0.5f64..0.5, dv in -0.3f64..0.3,
+            sx in 0.01f64..0.4, sv in 0.01f64..0.2,
+            tick in 0u64..10_000,
+        ) {
+            let tb = timebase();
+            let s = XV { x: sx, v: sv };
+            let a = State::new(ax, av);
+            let m = State::new(ax + dx, av + dv);
+            let outside = dx.abs() >= sx || dv.abs() >= sv;
+            prop_assert_eq!(own_trigger(Mode::Event, &tb, tick, Some(a), Some(m), s), outside);
+            // The box is symmetric.
+            let mirrored = State::new(ax - dx, av - dv);
+            prop_assert_eq!(own_trigger(Mode::Event, &tb, tick, Some(a), Some(mirrored), s), outside);
+            prop_assert!(!own_trigger(Mode::Event, &tb, tick, None, Some(m), s));
+            prop_assert!(!own_trigger(Mode::Event, &tb, tick, Some(a), None, s));
+            prop_assert_eq!(own_trigger(Mode::Time, &tb, tick, Some(a), Some(m), s), tb.is_qp(tick));
+            prop_assert_eq!(own_trigger(Mode::Time, &tb, tick, None, None, s), tb.is_qp(tick));
+        }
+    }
 }
 
 #[cfg(test)]

@@ -22,7 +22,7 @@
 //! `Instant` and one `Done`.
 
 use mergebed_common::dynamics::State;
-use mergebed_common::event::left_box;
+use mergebed_common::event::{left_box, own_trigger};
 use mergebed_common::model::Model;
 use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::queue::{Place, PlaceChange, QueueTable};
@@ -62,6 +62,10 @@ pub struct CoordinatorCounters {
     /// overtaken by a fill-in): not forwarded.
     #[serde(default)]
     pub superseded: u64,
+    /// Reports that came after their vehicle had crossed and left the queue (realtime: it
+    /// decided before it heard it had left): taken, not forwarded, not refused.
+    #[serde(default)]
+    pub after_departure: u64,
 }
 
 /// A vehicle process the run lost (its liveliness token went away before its body crossed).
@@ -124,6 +128,10 @@ pub struct Coordinator {
     queue: QueueTable,
     reports: Vec<(Tick, VehicleId)>,
     seen: BTreeSet<VehicleId>,
+    /// Reports of vehicles whose entry the coordinator has not seen yet (realtime: a vehicle's
+    /// first report can overtake the plant's frame that enters it), the newest of each; taken
+    /// when the vehicle arrives. At most one per vehicle of the schedule.
+    early: BTreeMap<VehicleId, StateReport>,
     crossed: BTreeSet<VehicleId>,
     last_report: BTreeMap<VehicleId, StateReport>,
     /// The measurements of the lockstep instant in progress, from the plants' `Instant`s that
@@ -186,6 +194,7 @@ impl Coordinator {
             queue: QueueTable::new(),
             reports: Vec::new(),
             seen: BTreeSet::new(),
+            early: BTreeMap::new(),
             crossed: BTreeSet::new(),
             last_report: BTreeMap::new(),
             pending: BTreeMap::new(),
@@ -229,7 +238,7 @@ impl Coordinator {
     /// Whether `vehicle` may decide something at the lockstep instant `st`: it is sent an index
     /// or neighbour update at this instant, or the instant is on the Delta grid (time-driven),
     /// or (event-triggered) its latest measurement lies outside the box of its latest report
-    /// (its own event, on the vehicle's rule, `left_box`). A vehicle for which none holds has no
+    /// (its own event): the vehicle's own rule, [`own_trigger`]. A vehicle for which none holds has no
     /// trigger: its decision would be to do nothing, so it needs no `Go`.
     ///
     /// The last instant (every plant finished) is the exception: everyone acknowledges it, so
@@ -244,13 +253,14 @@ impl Coordinator {
         {
             return true;
         }
-        match self.mode {
-            Mode::Time => self.timebase.is_qp(st.tick),
-            Mode::Event => match (self.anchors.get(&vehicle), self.measured.get(&vehicle)) {
-                (Some(anchor), Some((_, now))) => left_box(*anchor, *now, self.s),
-                _ => false,
-            },
-        }
+        own_trigger(
+            self.mode,
+            &self.timebase,
+            st.tick,
+            self.anchors.get(&vehicle).copied(),
+            self.measured.get(&vehicle).map(|(_, now)| *now),
+            self.s,
+        )
     }
 
     fn on_message(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
@@ -545,11 +555,13 @@ impl Coordinator {
         let mut sorted: Vec<&Measurement> = measurements.iter().collect();
         sorted.sort_by_key(|m| m.vehicle);
         let mut changes = Vec::new();
+        let mut entered = Vec::new();
         for m in &sorted {
             if self.seen.insert(m.vehicle) {
                 let road = self.roads[&m.vehicle];
                 self.counters.arrivals += 1;
                 changes.extend(self.queue.arrive(m.vehicle, road));
+                entered.push(m.vehicle);
             }
         }
         for m in &sorted {
@@ -594,6 +606,12 @@ impl Coordinator {
                 if let Some(r) = self.last_report.get(&about).copied() {
                     out.push(self.update(v, neighbour, &r, tick));
                 }
+            }
+        }
+        // The reports that came before their vehicles' entries, now that they are in.
+        for v in entered {
+            if let Some(r) = self.early.remove(&v) {
+                out.extend(self.take_report(&r, tick).unwrap_or_default());
             }
         }
         out
@@ -652,12 +670,24 @@ impl Coordinator {
     /// to its followers stamped with instant `at` (later than its own when it was delayed:
     /// followers count updates by the instant they are sent at).
     fn take_report(&mut self, r: &StateReport, at: Tick) -> Result<Vec<Message>, Rejection> {
+        if !self.seen.contains(&r.vehicle) {
+            // Not refused: its vehicle is in the run and decided on a measurement the plant
+            // sent before its frame; it is taken as soon as that frame enters the vehicle.
+            if self.early.get(&r.vehicle).is_none_or(|e| e.tick <= r.tick) {
+                self.early.insert(r.vehicle, *r);
+            }
+            return Ok(Vec::new());
+        }
         self.anchors.insert(r.vehicle, State::new(r.x, r.v));
         if r.seq > 0 {
             let last = self.report_seq.insert(r.vehicle, r.seq).unwrap_or(0);
             self.counters.missed_reports += r.seq.saturating_sub(last + 1) as u64;
         }
         if !self.queue.contains(r.vehicle) {
+            if self.crossed.contains(&r.vehicle) {
+                self.counters.after_departure += 1;
+                return Ok(Vec::new());
+            }
             return Err(Rejection::NotInQueue(r.vehicle));
         }
         if self
@@ -849,6 +879,63 @@ mod tests {
             .collect()
     }
 
+    /// A realtime coordinator of vehicles 1 and 2, both on the main road.
+    fn two_on_main() -> Coordinator {
+        Coordinator::new(
+            [(1, Road::Main), (2, Road::Main)].into_iter().collect(),
+            1,
+            Clock::Realtime,
+            Mode::Event,
+            &model(),
+        )
+    }
+
+    /// Realtime: a vehicle's first report can overtake the plant's frame that enters it. It is
+    /// held, not refused, and routed once the frame comes.
+    #[test]
+    fn a_report_before_its_vehicles_entry_is_held_until_the_frame() {
+        use Road::*;
+        let mut c = two_on_main();
+        c.handle(&frame(meas(1, Main, 1, false)), None).unwrap();
+        // Vehicle 2's report comes first, then the frame that enters it: vehicle 2 is 1's
+        // follower, so nothing routes it yet.
+        assert_eq!(c.handle(&report(2, 3), None).unwrap(), vec![]);
+        c.handle(&frame(meas(2, Main, 3, false)), None).unwrap();
+        assert_eq!(c.last_report.get(&2).map(|r| r.tick), Some(3));
+        // Vehicle 1 is in: its report goes to its follower 2 at once.
+        let out = c.handle(&report(1, 4), None).unwrap();
+        assert_eq!(neighbour_updates(&out), vec![(2, 1, Neighbour::Leader)]);
+        // Once 1 crossed and left the queue (when 2 crossed too), a report of it that comes
+        // late is taken, not forwarded, not refused.
+        c.handle(&frame(meas(1, Main, 5, true)), None).unwrap();
+        c.handle(&frame(meas(2, Main, 6, true)), None).unwrap();
+        assert_eq!(c.handle(&report(1, 7), None).unwrap(), vec![]);
+        assert_eq!(c.counters.after_departure, 1);
+    }
+
+    /// The follower whose leader's report came before the leader's own entry gets it with the
+    /// leader's place, as soon as both are in.
+    #[test]
+    fn a_held_report_reaches_the_followers_when_its_vehicle_enters() {
+        use Road::*;
+        let mut c = two_on_main();
+        assert_eq!(c.handle(&report(1, 2), None).unwrap(), vec![]);
+        let out = c
+            .handle(
+                &instant(
+                    3,
+                    &[meas(1, Main, 3, false), meas(2, Main, 3, false)],
+                    false,
+                ),
+                None,
+            )
+            .unwrap();
+        assert!(
+            neighbour_updates(&out).contains(&(2, 1, Neighbour::Leader)),
+            "{out:?}"
+        );
+    }
+
     #[test]
     fn a_report_reaches_exactly_the_followers_it_affects() {
         let mut c = lab();
@@ -889,10 +976,9 @@ mod tests {
         assert!(out
             .iter()
             .any(|m| matches!(m, Message::Index(i) if i.vehicle == 1 && i.index == -1)));
-        assert!(matches!(
-            c.handle(&report(1, 31), None),
-            Err(Rejection::NotInQueue(1))
-        ));
+        // 1 crossed and left: its late report is taken, not forwarded, not refused.
+        assert!(neighbour_updates(&c.handle(&report(1, 31), None).unwrap()).is_empty());
+        assert_eq!(c.counters.after_departure, 1);
         assert!(matches!(
             c.handle(&frame(meas(99, Road::Main, 31, false)), None),
             Err(Rejection::UnknownVehicle(99))

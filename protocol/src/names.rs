@@ -11,8 +11,9 @@ use std::path::{Component, Path, PathBuf};
 pub const RUN_ID_MAX: usize = 128;
 /// The longest host name (a DNS label's limit).
 pub const HOST_MAX: usize = 63;
-/// The longest scenario name.
-pub const SCENARIO_MAX: usize = 100;
+/// The longest scenario name: a launcher's run id is `<name>-<mode>-<pid>-<16 hex>`, which must
+/// stay within [`RUN_ID_MAX`].
+pub const SCENARIO_MAX: usize = 64;
 
 /// Checks that `name` is a name (see the module doc) of at most `max` bytes; the error says
 /// what `what` is and what is allowed.

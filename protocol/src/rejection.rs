@@ -31,6 +31,9 @@ pub enum Rejection {
     WrongInstant,
     /// A command for a body whose vehicle process was lost (its watchdog has taken over).
     VehicleLost(VehicleId),
+    /// Came while the process still waited for the rest of the run to join (a plant before its
+    /// first instant): nobody has started, so no message is the run's yet.
+    BeforeStart,
 }
 
 impl Rejection {
@@ -48,6 +51,7 @@ impl Rejection {
             Rejection::Stale => "stale",
             Rejection::WrongInstant => "wrong_instant",
             Rejection::VehicleLost(_) => "vehicle_lost",
+            Rejection::BeforeStart => "before_start",
         }
     }
 }
@@ -76,6 +80,7 @@ impl fmt::Display for Rejection {
                     "vehicle {v}'s process was lost: its body's watchdog drives it"
                 )
             }
+            Rejection::BeforeStart => f.write_str("came before the run had assembled"),
         }
     }
 }

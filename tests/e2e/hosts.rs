@@ -1299,6 +1299,8 @@ async fn a_secure_agent_obeys_only_the_launcher() {
     }
     // A vehicle's certificate: in, but it may not ask an agent anything, hold the launcher's
     // token or answer for the launcher.
+    // What the router refuses from here on: the vehicle's messages below, exactly.
+    let mark = mergebed::secure::denials::seen().len();
     let vehicle = Secure::load(&set, Identity::Vehicle(1)).unwrap();
     let client = NetArgs {
         connect: vec![ep.clone()],
@@ -1342,6 +1344,27 @@ async fn a_secure_agent_obeys_only_the_launcher() {
     ] {
         assert!(seen.contains(what), "{what} not in:\n{seen}");
     }
+    // Exactly those six, each counted once: the denials are read off zenoh's TRACE lines, so a
+    // zenoh whose wording (or number of cached permission lines) changed fails here instead of
+    // quietly counting something else.
+    let acl_since = |mark: usize| -> Vec<String> {
+        mergebed::secure::denials::seen()[mark..]
+            .iter()
+            .filter(|l| l.starts_with("access denied"))
+            .cloned()
+            .collect()
+    };
+    let denied = acl_since(mark);
+    let kinds: Vec<usize> = [
+        "Liveliness Token (ingress)",
+        "Declare Queryable (ingress)",
+        "Query (ingress) on mergebed-host/b/request",
+    ]
+    .iter()
+    .map(|k| denied.iter().filter(|l| l.contains(k)).count())
+    .collect();
+    assert_eq!((denied.len(), kinds), (6, vec![1, 1, 4]), "{denied:#?}");
+    let mark = mergebed::secure::denials::seen().len();
     for f in &sentinels {
         assert!(f.exists(), "{} was removed", f.display());
     }
@@ -1370,6 +1393,9 @@ async fn a_secure_agent_obeys_only_the_launcher() {
         comparable(report(&out)),
         comparable(sim_report("lab-2-robots.toml", Mode::Event))
     );
+    // The launcher, the agent and each process had every right they used.
+    let denied = acl_since(mark);
+    assert!(denied.is_empty(), "the real run was refused: {denied:#?}");
     let all = log.all();
     assert!(
         all.contains("secure): started vehicle 1, vehicle 2"),

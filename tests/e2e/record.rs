@@ -222,7 +222,13 @@ fn a_recorded_lockstep_run_holds_every_channel_and_the_reports_counts() {
 
 #[test]
 fn a_realtime_lab_run_replays_without_a_difference() {
-    let file = realtime_recording().join("run.mcap");
+    let dir = realtime_recording();
+    let refused = crate::support::refused(&report(&dir));
+    assert!(
+        refused.is_empty(),
+        "a member's messages were refused: {refused:?}"
+    );
+    let file = dir.join("run.mcap");
     let out = replay(&file, &[]);
     let stdout = text(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", text(&out.stderr));
@@ -441,6 +447,38 @@ async fn a_foxglove_client_sees_every_vehicle_channel_live() {
             }
         }
     };
+    // A client of the older subprotocol name (Lichtblick, Foxglove Studio before the SDK) is
+    // served too, under its own name, with the same protocol: the server's info, then the
+    // channels.
+    let mut legacy = format!("ws://{addr}").into_client_request().unwrap();
+    legacy.headers_mut().insert(
+        "sec-websocket-protocol",
+        HeaderValue::from_static("foxglove.websocket.v1"),
+    );
+    let (mut old, answer) = tokio_tungstenite::connect_async(legacy)
+        .await
+        .expect("a foxglove.websocket.v1 client is accepted");
+    assert_eq!(
+        answer.headers().get("sec-websocket-protocol").unwrap(),
+        "foxglove.websocket.v1"
+    );
+    let mut ops = Vec::new();
+    while !ops.iter().any(|o| o == "advertise") {
+        match tokio::time::timeout_at(deadline, old.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => {
+                let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                ops.push(v["op"].as_str().unwrap_or_default().to_string());
+            }
+            Ok(Some(Ok(_))) => {}
+            other => panic!("the legacy client's stream ended: {other:?} after {ops:?}"),
+        }
+    }
+    assert_eq!(
+        ops.first().map(String::as_str),
+        Some("serverInfo"),
+        "{ops:?}"
+    );
+    drop(old);
     let mut topics: HashMap<u64, String> = HashMap::new();
     let mut subscriptions: HashMap<u32, String> = HashMap::new();
     let mut got: HashMap<String, u64> = HashMap::new();

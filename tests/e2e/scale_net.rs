@@ -271,6 +271,8 @@ fn the_bench_measures_the_realtime_crowd_per_process_and_hosted() {
         assert_eq!(x["per_process"], per_process, "{case}: {x}");
         assert_eq!(x["vehicle_processes"], processes, "{case}: {x}");
         assert_eq!(x["completed"], 8, "{case}: {x}");
+        // Every member is legitimate: nothing of theirs may be refused.
+        assert_eq!(x["refused"], serde_json::json!({}), "{case}: {x}");
         assert!(x["latency_ms_p99"].as_f64().unwrap() > 0.0, "{case}: {x}");
     }
 }

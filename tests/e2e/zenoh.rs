@@ -60,6 +60,9 @@ fn lockstep_run_equals_sim_in_both_modes() {
         ] {
             assert!(dir.join(f).exists(), "{f}");
         }
+        // `measurement 0 0` would read as if none were sent: the table says where they went.
+        let summary = std::fs::read_to_string(dir.join("summary.md")).unwrap();
+        assert!(summary.contains("counted under `sync`"), "{summary}");
     }
 }
 
@@ -255,6 +258,13 @@ fn a_realtime_run_completes_safely_with_latency_figures() {
     assert_eq!(r["clock"], "realtime");
     assert_eq!(r["completed"], 5);
     assert_eq!(r["safety"]["violations"], 0, "{}", r["safety"]);
+    // Every process is a member of the run: none of their messages is refused (a vehicle's
+    // first report may overtake the frame that enters it; the coordinator holds it).
+    assert!(
+        crate::support::refused(&r).is_empty(),
+        "{:?}",
+        crate::support::refused(&r)
+    );
     let p50 = r["timing"]["latency_ms_p50"].as_f64().unwrap();
     let p99 = r["timing"]["latency_ms_p99"].as_f64().unwrap();
     assert!(p50 > 0.0 && p50 <= p99, "{p50} {p99}");
@@ -745,4 +755,79 @@ fn each_process_runs_zenoh_on_the_threads_its_part_needs() {
     for (who, names) in [("launcher", &launcher), ("vehicle 1", &vehicle)] {
         assert_eq!(rx(names), 3, "{who} keeps the user's layout: {names:?}");
     }
+}
+
+/// A plant that waits for the run to assemble counts what reaches it meanwhile: received, and
+/// refused as `before_start` (it used to drop them uncounted). Hand-started roles on a test
+/// router; vehicle 2 starts only after three stray commands reached the waiting plant.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_waiting_plant_counts_what_comes_before_the_run() {
+    use mergebed_protocol::wire::{encode, Command as Cmd, Message};
+    let (router, port) = test_router().await;
+    let dir = temp_dir("before-start");
+    let figures = dir.join("figures");
+    let run_id = format!("before-start-{}", std::process::id());
+    let scenario = crate::support::scenario_path("lab-2-robots.toml");
+    let role = |extra: &[&str]| {
+        let mut c = Command::new(crate::support::mergebed_bin());
+        c.args(extra)
+            .args([
+                "--run-id",
+                &run_id,
+                "--connect",
+                &crate::support::endpoint(port),
+            ])
+            .arg("--scenario")
+            .arg(&scenario)
+            .arg("--figures")
+            .arg(&figures)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null());
+        c.spawn().unwrap()
+    };
+    // The plant subscribes, then declares its token, then waits: once the token is up, what
+    // it is sent reaches it during the wait.
+    let plant_token = format!("mergebed/{run_id}/alive/plant/0");
+    let seen = router
+        .liveliness()
+        .declare_subscriber(&plant_token)
+        .await
+        .unwrap();
+    let plant = role(&["plant"]);
+    let coordinator = role(&["coordinator"]);
+    let v1 = role(&["vehicle", "--id", "1"]);
+    let sample = tokio::time::timeout(Duration::from_secs(30), seen.recv_async())
+        .await
+        .expect("the plant's token within 30 s")
+        .unwrap();
+    assert_eq!(sample.key_expr().as_str(), plant_token);
+    let stray = encode(&Message::Command(Cmd {
+        vehicle: 1,
+        tick: 0,
+        u: 0.5,
+        stamp_us: 0,
+    }));
+    for _ in 0..3 {
+        router
+            .put(format!("mergebed/{run_id}/command/1"), stray.clone())
+            .await
+            .unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let v2 = role(&["vehicle", "--id", "2"]);
+    for c in [plant, coordinator, v1, v2] {
+        let status = tokio::task::spawn_blocking(move || wait(c, Duration::from_secs(60)))
+            .await
+            .unwrap();
+        assert!(status.success());
+    }
+    let text = std::fs::read_to_string(figures.join("plant-0.json")).unwrap();
+    let f: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let command = &f["counts"]["command"];
+    assert_eq!(
+        command["rejected_by_reason"]["before_start"], 3,
+        "{command}"
+    );
+    assert!(command["received"].as_u64().unwrap() >= 3, "{command}");
+    router.close().await.unwrap();
 }

@@ -31,7 +31,7 @@
 
 use mergebed_common::controller::{decide_event, decide_time_driven, Neighbours, QpRecord};
 use mergebed_common::dynamics::State;
-use mergebed_common::event::{left_box, StateBox};
+use mergebed_common::event::{own_trigger, StateBox};
 use mergebed_common::model::Model;
 use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::qp::{QpSolver, QpStatus};
@@ -446,8 +446,17 @@ impl Vehicle {
             return;
         }
         let undecided = self.decided_tick.is_none_or(|t| t < prev.tick);
+        let tick = prev.tick;
         let prev = State::new(prev.x, prev.v);
-        if undecided && self.anchor.is_some_and(|a| left_box(a, prev, self.model.s)) {
+        let trigger = own_trigger(
+            Mode::Event,
+            &self.model.timebase,
+            tick,
+            self.anchor,
+            Some(prev),
+            self.model.s,
+        );
+        if undecided && trigger {
             self.counters.missed_events += 1;
         }
     }
@@ -638,7 +647,14 @@ impl Vehicle {
                 // Delta period (the grid as the wall clock delivers it).
                 let slot = tick / self.model.timebase.qp_every;
                 let due = if self.lockstep {
-                    self.model.timebase.is_qp(tick)
+                    own_trigger(
+                        Mode::Time,
+                        &self.model.timebase,
+                        tick,
+                        None,
+                        None,
+                        self.model.s,
+                    )
                 } else {
                     self.last_qp_slot.is_none_or(|last| slot > last)
                 };
@@ -667,7 +683,14 @@ impl Vehicle {
         if self.finished {
             return;
         }
-        let own_event = self.anchor.is_some_and(|a| left_box(a, me, self.model.s));
+        let own_event = own_trigger(
+            Mode::Event,
+            &self.model.timebase,
+            tick,
+            self.anchor,
+            Some(me),
+            self.model.s,
+        );
         let t = std::mem::take(&mut self.triggers);
         let (leader, merge) = (self.re_solve_for(t.leader), self.re_solve_for(t.merge));
         if !(own_event || t.entry || t.relation || leader || merge) {

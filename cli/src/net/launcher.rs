@@ -363,15 +363,9 @@ fn secure_setup(
             let _ = std::fs::remove_dir_all(&dir);
             let policy = Policy::split(&fresh_id, vehicles, l.plants, &[], &[])?;
             let mut names = certs::default_router_names();
-            for e in &l.net.listen {
-                if let Some(host) = e
-                    .strip_prefix("tls/")
-                    .and_then(|r| r.rsplit_once(':'))
-                    .map(|(h, _)| h.to_string())
-                {
-                    if host != "0.0.0.0" && !names.contains(&host) {
-                        names.push(host);
-                    }
+            for host in crate::secure::listened_names(&l.net.listen) {
+                if !names.contains(&host) {
+                    names.push(host);
                 }
             }
             certs::issue(&policy, &names, FRESH_DAYS, &dir)?;

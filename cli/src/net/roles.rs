@@ -15,7 +15,7 @@ use mergebed_common::scenario::Scenario;
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
-use mergebed_protocol::{Clock, Mode, PlantId, VehicleId};
+use mergebed_protocol::{Clock, Mode, PlantId, Rejection, VehicleId};
 use mergebed_vehicle::Vehicle;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -195,7 +195,13 @@ async fn wait_for(ctx: &mut Ctx, expected: &BTreeSet<String>, timeout: f64) -> R
             Ok(Some(Incoming::Alive(key, false))) => {
                 alive.remove(&key);
             }
-            Ok(Some(Incoming::Payload(..))) => {}
+            // Nothing is the run's before it starts, but every message is counted: received,
+            // then refused by reason.
+            Ok(Some(Incoming::Payload(channel, bytes))) => {
+                if ctx.link.receive(channel, &bytes).is_ok() {
+                    ctx.link.reject(channel, &Rejection::BeforeStart);
+                }
+            }
             Ok(None) => return Err("the session closed while waiting for the run".into()),
             Err(_) => {
                 let missing: Vec<&String> = expected.difference(&alive).take(5).collect();

@@ -213,6 +213,8 @@ impl LiveState {
 pub struct Live {
     server: foxglove::WebSocketServerHandle,
     port: u16,
+    /// The door on the user's address, in front of the SDK's server (see [`super::subprotocol`]).
+    door: tokio::task::JoinHandle<()>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
@@ -238,14 +240,23 @@ impl Live {
             }
         }
         sink.channel(SCENE_TOPIC, &Scene::schema());
+        // Clients connect to the door on `addr`; it serves both subprotocol names and passes
+        // each connection to the SDK's server on a loopback port of its own.
+        let door = tokio::net::TcpListener::bind(addr)
+            .await
+            .map_err(|e| format!("--foxglove {addr}: cannot listen: {e}"))?;
+        let port = door
+            .local_addr()
+            .map_err(|e| format!("--foxglove {addr}: {e}"))?
+            .port();
         let server = foxglove::WebSocketServer::new()
             .name("mergebed")
-            .bind(addr.ip().to_string(), addr.port())
+            .bind("127.0.0.1", 0)
             .context(&ctx)
             .start()
             .await
             .map_err(|e| format!("--foxglove {addr}: cannot start the Foxglove server: {e}"))?;
-        let port = server.port();
+        let door = tokio::spawn(super::subprotocol::run(door, server.port()));
         let state = Arc::new(Mutex::new(LiveState {
             views: Views::new(model),
             model: model.clone(),
@@ -283,6 +294,7 @@ impl Live {
         Ok(Live {
             server,
             port,
+            door,
             _subscribers: subscribers,
         })
     }
@@ -294,6 +306,7 @@ impl Live {
     /// Stops the server (clients are disconnected).
     pub async fn stop(self) {
         drop(self._subscribers);
+        self.door.abort();
         self.server.stop().wait().await;
     }
 }

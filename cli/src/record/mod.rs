@@ -4,7 +4,8 @@
 //!   checked reader); [`tap`]: the role processes' hook; [`merge`]: `run.mcap` from the
 //!   processes' recordings; [`replay`]: `mergebed replay`.
 //! - [`views`] and [`scene`]: the decoded channels Foxglove plots and draws, the same in a
-//!   recording and live; [`live`]: `mergebed run --foxglove`.
+//!   recording and live; [`live`]: `mergebed run --foxglove`; [`subprotocol`]: its door for
+//!   clients of the older subprotocol name.
 
 pub mod feed;
 pub mod file;
@@ -12,5 +13,6 @@ pub mod live;
 pub mod merge;
 pub mod replay;
 pub mod scene;
+pub mod subprotocol;
 pub mod tap;
 pub mod views;

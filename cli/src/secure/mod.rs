@@ -45,12 +45,26 @@ fn check_pem(path: &Path, marker: &str, what: &str) -> Result<(), String> {
     }
 }
 
-/// The host part of a `tls/HOST:PORT` endpoint (`[...]` kept for IPv6 literals).
-fn endpoint_host(endpoint: &str) -> Option<&str> {
+/// The host part of a `tls/HOST:PORT` endpoint (`[...]` kept for IPv6 literals), without the
+/// `#...`/`?...` options: the one parser of endpoints, for the names a set's router
+/// certificates carry and for the check at connect alike.
+pub fn endpoint_host(endpoint: &str) -> Option<&str> {
     let rest = endpoint.strip_prefix("tls/")?;
     let rest = rest.split(['#', '?']).next()?;
     let (host, port) = rest.rsplit_once(':')?;
     (!host.is_empty() && port.parse::<u16>().is_ok()).then_some(host)
+}
+
+/// The hosts a router listening on `listen` is reached by, for its certificates' names: each
+/// TLS endpoint's host, except the wildcards (`0.0.0.0`, `[::]`), which name no address.
+pub fn listened_names(listen: &[String]) -> Vec<String> {
+    let mut names: Vec<String> = Vec::new();
+    for host in listen.iter().filter_map(|e| endpoint_host(e)) {
+        if host != "0.0.0.0" && host != "[::]" && !names.iter().any(|n| n == host) {
+            names.push(host.to_string());
+        }
+    }
+    names
 }
 
 fn json(path: &Path) -> String {
@@ -217,6 +231,21 @@ impl Secure {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn listen_endpoints_name_their_hosts_without_options_or_wildcards() {
+        let listen = [
+            "tls/0.0.0.0:7447".to_string(),
+            "tls/[::]:7447".into(),
+            "tls/10.0.0.9:7447#iface=eth0".into(),
+            "tls/robot.lab:7448?x=a:b".into(),
+            "tcp/192.168.1.2:7447".into(),
+        ];
+        assert_eq!(
+            listened_names(&listen),
+            vec!["10.0.0.9".to_string(), "robot.lab".into()]
+        );
+    }
 
     #[test]
     fn endpoints_must_be_tls_with_a_host_and_port() {

@@ -232,3 +232,17 @@ pub fn leftovers(needle: &str) -> Vec<String> {
         .map(str::to_string)
         .collect()
 }
+
+/// What the run's processes refused, per channel and reason (`"state.not_in_queue": 4`): in a
+/// run of legitimate members only, nothing.
+pub fn refused(report: &Value) -> std::collections::BTreeMap<String, u64> {
+    let mut out = std::collections::BTreeMap::new();
+    for (channel, counts) in report["messages"].as_object().unwrap() {
+        if let Some(reasons) = counts["rejected_by_reason"].as_object() {
+            for (why, n) in reasons {
+                out.insert(format!("{channel}.{why}"), n.as_u64().unwrap());
+            }
+        }
+    }
+    out
+}
