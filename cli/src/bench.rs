@@ -1,4 +1,4 @@
-//! `mergebed bench`: the scale and speed figures of issue 11, measured on this machine. A
+//! `mergebed bench`: the scale and speed figures, measured on this machine. A
 //! measuring tool, not a test: it starts `mergebed run` as a child process per case (so every
 //! figure includes start-up, the router and every process of a run, as a user sees it), reads
 //! the run's report and figures, and samples CPU time and peak RSS of the run's processes from
@@ -10,7 +10,7 @@
 //! - `realtime`: crowd.toml at speed 1: vehicles in the zone, tick lateness, latency measurement
 //!   -> command, QP solve times, CPU and memory per vehicle; once as `--per-process` says (one
 //!   process per vehicle by default) and once hosted (`--crowd-hosted`, 13 vehicles per process
-//!   by default: ten processes for 130 vehicles), the two deployments of issue 11 item 4. On a
+//!   by default: ten processes for 130 vehicles), the two ways one machine holds many vehicles. On a
 //!   2-core machine the two differ most in the latency (README, Benchmarks).
 //! - `dense`: the issue's dense slice (table1-sparse, 40 vehicles, 0.5 veh/s per road, 1.5 s
 //!   headway, 100 m exit) event-triggered against time-driven, in lockstep and in realtime; and
@@ -33,7 +33,7 @@ const LAB5: &str = include_str!("../../scenarios/lab-5-robots.toml");
 const TABLE1: &str = include_str!("../../scenarios/table1-sparse.toml");
 const CROWD: &str = include_str!("../../scenarios/crowd.toml");
 
-/// The dense slice of issue 11 (on table1-sparse, which was table1.toml then).
+/// The dense slice: event-triggered against time-driven on table1-sparse.
 const DENSE: [&str; 5] = [
     "arrivals.poisson.count=40",
     "arrivals.poisson.rate_main=0.5",
