@@ -353,6 +353,53 @@ impl QpSolver {
     }
 }
 
+/// The same QP solved exactly, without clarabel. Every row but the CLF constrains u alone, so
+/// the rows make an interval [lo, hi] for u (empty: infeasible); for a given u the best slack is
+/// e = max(0, c u - rhs) (c the CLF row's coefficient), which leaves a convex piecewise
+/// quadratic in u. Its unconstrained minimum is u_ref where the CLF holds there, else
+/// (u_ref + 2 lambda c rhs) / (1 + 2 lambda c^2); clamped to the interval, that is the optimum.
+/// About a hundred floating-point operations: the reference solver stays clarabel, and tests
+/// cross-check the two on random QPs. Not yet used by the roles.
+pub fn solve_exact(input: &QpInput) -> QpSolution {
+    let started = std::time::Instant::now();
+    let tol = 1e-9;
+    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+    let mut empty = false;
+    for b in input.u_bounds() {
+        if b.a > 0.0 {
+            hi = hi.min(b.r / b.a);
+        } else if b.a < 0.0 {
+            lo = lo.max(b.r / b.a);
+        } else if b.r < -tol {
+            empty = true;
+        }
+    }
+    if empty || lo > hi + tol {
+        return QpSolution {
+            status: QpStatus::Infeasible,
+            u: input.u_min,
+            e: None,
+            iterations: 0,
+            solve_us: started.elapsed().as_secs_f64() * 1e6,
+        };
+    }
+    let (c, rhs) = (input.clf.coef_u, input.clf.rhs);
+    let free = if c * input.u_ref - rhs <= 0.0 {
+        input.u_ref
+    } else {
+        (input.u_ref + 2.0 * input.lambda * c * rhs) / (1.0 + 2.0 * input.lambda * c * c)
+    };
+    // max then min: within the tolerance lo may exceed hi by a hair (clamp would panic).
+    let u = free.max(lo).min(hi);
+    QpSolution {
+        status: QpStatus::Solved,
+        u,
+        e: Some((c * u - rhs).max(0.0)),
+        iterations: 0,
+        solve_us: started.elapsed().as_secs_f64() * 1e6,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -416,6 +463,72 @@ mod tests {
             u_min: -2.0,
             u_max: 2.0,
         }
+    }
+
+    /// The exact solver against clarabel and the golden-section oracle, on random QPs of every
+    /// shape: the same verdict wherever the interval is not degenerate, and the same u.
+    #[test]
+    fn the_exact_solver_agrees_with_clarabel_on_random_qps() {
+        let mut rng = ChaCha8Rng::seed_from_u64(24);
+        let mut solver = QpSolver::new();
+        let (mut solved, mut infeasible, mut worst) = (0, 0, 0.0f64);
+        let mut clarabel_failed = 0;
+        for _ in 0..20_000 {
+            let input = random_input(&mut rng);
+            let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+            for b in input.u_bounds() {
+                if b.a > 0.0 {
+                    hi = hi.min(b.r / b.a);
+                } else if b.a < 0.0 {
+                    lo = lo.max(b.r / b.a);
+                }
+            }
+            if (lo - hi).abs() < 1e-6 {
+                continue; // on the edge of feasibility either verdict is right
+            }
+            let exact = solve_exact(&input);
+            let reference = solver.solve(&input);
+            // The oracle is the truth; clarabel now and then fails on a feasible QP (its
+            // fallback, u_min, is full braking), which the exact solver never does.
+            let truth = oracle(&input).map_or(QpStatus::Infeasible, |_| QpStatus::Solved);
+            assert_eq!(exact.status, truth, "{input:?}");
+            if reference.status == QpStatus::Failed {
+                clarabel_failed += 1;
+                continue;
+            }
+            assert_eq!(exact.status, reference.status, "{input:?}");
+            match exact.status {
+                QpStatus::Solved => {
+                    solved += 1;
+                    let cost = |u: f64| {
+                        let e = (input.clf.coef_u * u - input.clf.rhs).max(0.0);
+                        0.5 * (u - input.u_ref).powi(2) + input.lambda * e * e
+                    };
+                    // No worse than clarabel, whose interior point stops at its gap and
+                    // feasibility tolerances (a row may be crossed by ~1e-7, which lowers the
+                    // cost a hair): on flat objectives its u can be off by a few 1e-4.
+                    let c = cost(reference.u);
+                    assert!(cost(exact.u) <= c + 1e-6 * (1.0 + c), "{input:?}");
+                    let off = (exact.u - reference.u).abs();
+                    worst = worst.max(off);
+                    assert!(off < 1e-3, "{input:?}: {exact:?} {reference:?}");
+                    let (u, _) = oracle(&input).unwrap();
+                    assert!(
+                        (exact.u - u).abs() < 1e-6,
+                        "{input:?}: {exact:?} oracle {u}"
+                    );
+                }
+                _ => infeasible += 1,
+            }
+        }
+        eprintln!(
+            "{solved} solved, {infeasible} infeasible, clarabel failed on {clarabel_failed}; \
+             largest |u - clarabel's u| {worst:.1e}"
+        );
+        assert!(
+            solved > 2_000 && infeasible > 2_000,
+            "{solved} {infeasible}"
+        );
     }
 
     #[test]
