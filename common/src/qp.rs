@@ -174,6 +174,22 @@ impl QpInput {
             .fold(0, |m, (i, _)| m | 1 << i)
     }
 
+    /// The interval every u-only row leaves for u, `(lo, hi, empty)`: `empty` when a row
+    /// `0 u <= r` has `r` below `-tol`.
+    pub fn u_interval(&self, tol: f64) -> (f64, f64, bool) {
+        let (mut lo, mut hi, mut empty) = (f64::NEG_INFINITY, f64::INFINITY, false);
+        for b in self.u_bounds() {
+            if b.a > 0.0 {
+                hi = hi.min(b.r / b.a);
+            } else if b.a < 0.0 {
+                lo = lo.max(b.r / b.a);
+            } else if b.r < -tol {
+                empty = true;
+            }
+        }
+        (lo, hi, empty)
+    }
+
     /// Every u-only row as `a u <= r` (CBF rows that apply and the control bounds).
     pub fn u_bounds(&self) -> impl Iterator<Item = UBound> + '_ {
         self.cbf.iter().flatten().copied().chain([
@@ -363,17 +379,7 @@ impl QpSolver {
 pub fn solve_exact(input: &QpInput) -> QpSolution {
     let started = std::time::Instant::now();
     let tol = 1e-9;
-    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
-    let mut empty = false;
-    for b in input.u_bounds() {
-        if b.a > 0.0 {
-            hi = hi.min(b.r / b.a);
-        } else if b.a < 0.0 {
-            lo = lo.max(b.r / b.a);
-        } else if b.r < -tol {
-            empty = true;
-        }
-    }
+    let (lo, hi, empty) = input.u_interval(tol);
     if empty || lo > hi + tol {
         return QpSolution {
             status: QpStatus::Infeasible,
@@ -475,14 +481,7 @@ mod tests {
         let mut clarabel_failed = 0;
         for _ in 0..20_000 {
             let input = random_input(&mut rng);
-            let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
-            for b in input.u_bounds() {
-                if b.a > 0.0 {
-                    hi = hi.min(b.r / b.a);
-                } else if b.a < 0.0 {
-                    lo = lo.max(b.r / b.a);
-                }
-            }
+            let (lo, hi, _) = input.u_interval(1e-9);
             if (lo - hi).abs() < 1e-6 {
                 continue; // on the edge of feasibility either verdict is right
             }

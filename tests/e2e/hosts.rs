@@ -743,7 +743,7 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
     // is removed.
     let _dotdot = session
         .liveliness()
-        .declare_token("mergebed/../launcher")
+        .declare_token(mergebed_protocol::keys::Keys::new("..").launcher())
         .await
         .unwrap();
     let traversal = spawn_request("..", vec![Process::Vehicle { id: 1 }]);
@@ -762,7 +762,7 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
     // A launcher token alone is not a launcher: nobody confirms the request.
     let _rogue_token = session
         .liveliness()
-        .declare_token("mergebed/rogue-run/launcher")
+        .declare_token(mergebed_protocol::keys::Keys::new("rogue-run").launcher())
         .await
         .unwrap();
     let rogue = spawn_request("rogue-run", vec![Process::Vehicle { id: 1 }]);

@@ -787,7 +787,8 @@ async fn a_waiting_plant_counts_what_comes_before_the_run() {
     };
     // The plant subscribes, then declares its token, then waits: once the token is up, what
     // it is sent reaches it during the wait.
-    let plant_token = format!("mergebed/{run_id}/alive/plant/0");
+    let keys = mergebed_protocol::keys::Keys::new(&run_id);
+    let plant_token = keys.liveliness(mergebed_protocol::keys::Member::Plant(0));
     let seen = router
         .liveliness()
         .declare_subscriber(&plant_token)
@@ -801,15 +802,16 @@ async fn a_waiting_plant_counts_what_comes_before_the_run() {
         .expect("the plant's token within 30 s")
         .unwrap();
     assert_eq!(sample.key_expr().as_str(), plant_token);
-    let stray = encode(&Message::Command(Cmd {
+    let stray_command = Message::Command(Cmd {
         vehicle: 1,
         tick: 0,
         u: 0.5,
         stamp_us: 0,
-    }));
+    });
+    let stray = encode(&stray_command);
     for _ in 0..3 {
         router
-            .put(format!("mergebed/{run_id}/command/1"), stray.clone())
+            .put(keys.of(&stray_command), stray.clone())
             .await
             .unwrap();
     }

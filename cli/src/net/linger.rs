@@ -27,8 +27,10 @@ pub fn check() -> Result<(), String> {
     }
 }
 
-/// The SO_LINGER of each socket this process holds that has one set: `(fd, seconds)`.
-pub fn lingering_sockets() -> Vec<(i32, i32)> {
+/// The SO_LINGER of each socket this process holds that has one set: `(fd, seconds)` (what
+/// the test reads off a real link).
+#[cfg(test)]
+fn lingering_sockets() -> Vec<(i32, i32)> {
     let Ok(entries) = std::fs::read_dir("/proc/self/fd") else {
         return vec![];
     };
