@@ -129,7 +129,9 @@ def main():
                     "cdr_hex": bytes(ts.serialize_cdr(msg, name)).hex(),
                 }
             )
-    names = list(messages(ts, 0, "").keys()) + ["std_msgs/msg/String"]
+    # std_msgs/msg/String checks the hash against rmw_zenoh's documented example; Empty is
+    # the e-stop topic's type.
+    names = list(messages(ts, 0, "").keys()) + ["std_msgs/msg/String", "std_msgs/msg/Empty"]
     out = {
         "generator": f"rosbags {getattr(rosbags, '__version__', '0.11.9')}, store {STORE.name}",
         "type_hashes": {n: ts.hash_rihs01(n) for n in names},

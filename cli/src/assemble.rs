@@ -11,7 +11,7 @@ use mergebed_common::model::Model;
 use mergebed_common::network::{NetworkCounts, FAULTABLE};
 use mergebed_common::report::{
     averages, EventCounts, Fault, InsertionFigures, NetworkFigures, PartitionFigures, PerVehicle,
-    Report, SafetyFigures, Timing,
+    Report, RobotFigures, SafetyFigures, Timing,
 };
 use mergebed_common::safety::{SafetySummary, ViolationClass};
 use mergebed_common::scenario::Scenario;
@@ -55,6 +55,7 @@ pub struct RunParts {
     pub max_in_zone: usize,
     pub faults: Vec<Fault>,
     pub network: NetworkFigures,
+    pub robots: Vec<RobotFigures>,
 }
 
 /// One run from the figures of its processes (each counted its own messages).
@@ -89,10 +90,12 @@ pub fn from_roles(
     let mut coordinator = CoordinatorCounters::default();
     let mut reports = Vec::new();
     let mut network = NetworkCounts::default();
+    let mut robots = Vec::new();
     for role in roles {
         match role {
             RoleFigures::Plant(p) => {
                 network.add(&p.network);
+                robots.extend(p.robots);
                 bodies.extend(p.bodies);
                 merger.add(p.truth);
                 latency_ms.extend(p.latency_ms);
@@ -183,7 +186,7 @@ pub fn from_roles(
         unheard_neighbour: vehicles.values().map(|c| c.unheard_neighbour).sum(),
         superseded: coordinator.superseded,
     };
-    let faults = coordinator
+    let mut faults: Vec<Fault> = coordinator
         .losses
         .iter()
         .zip(loss_windows)
@@ -193,13 +196,33 @@ pub fn from_roles(
             detected_t: w.from,
             last_report_t: l.last_report_tick.map(|t| model.timebase.time(t)),
             back_t: l.back_tick.map(|t| model.timebase.time(t)),
-            fallback: model.lost_fallback,
+            fallback: Some(model.lost_fallback),
+            detail: None,
             until_t: w.to,
             min_b_rear: w.own_rear,
             min_b_merge: w.own_merge,
             min_b_others: w.others,
         })
         .collect();
+    // A robot its bridge stopped: a fault of its own kind (its margins are in the run's).
+    robots.sort_by_key(|r: &RobotFigures| r.vehicle);
+    for r in &robots {
+        for trip in &r.trips {
+            faults.push(Fault {
+                kind: format!("robot_{}", trip.kind),
+                vehicle: r.vehicle,
+                detected_t: trip.t,
+                last_report_t: None,
+                back_t: None,
+                fallback: None,
+                detail: Some(format!("{}: {}", r.name, trip.detail)),
+                until_t: model.timebase.time(last_tick),
+                min_b_rear: None,
+                min_b_merge: None,
+                min_b_others: None,
+            });
+        }
+    }
     // A vehicle process that left no figures was lost too, even if liveliness missed it.
     for a in &info.schedule {
         if !vehicles.contains_key(&a.vehicle) && !coordinator.lost_vehicles.contains(&a.vehicle) {
@@ -227,6 +250,7 @@ pub fn from_roles(
         max_in_zone: merger.max_in_zone,
         faults,
         network,
+        robots,
     };
     let reports = reports
         .into_iter()
@@ -357,6 +381,7 @@ pub fn report(p: &RunParts) -> Report {
         },
         lost_vehicles: p.coordinator.lost_vehicles.clone(),
         faults: p.faults.clone(),
+        robots: p.robots.clone(),
         network: p.network.clone(),
         out_of_order_crossings: p.coordinator.out_of_order_crossings,
         sim_time: p.sim_time,

@@ -11,7 +11,6 @@ use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::Member;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
 
 /// A report assembled from a figures folder, and what the user should know about it.
 pub struct Gathered {
@@ -179,41 +178,9 @@ pub async fn over_zenoh(
     dir: &Path,
     wait: &Wait,
 ) -> Result<Gathered, String> {
-    use mergebed_protocol::keys::Keys;
+    use crate::net::inbox::{Arrival, FiguresInbox};
     let session = crate::net::open_session(net, None, scenario.network.lease_s).await?;
-    let keys = Keys::new(run_id);
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
-    // The figures keys published so far: what a process's delivery query is answered from.
-    let arrived: Arc<Mutex<BTreeSet<String>>> = Arc::default();
-    let seen = arrived.clone();
-    let sub = session
-        .declare_subscriber(keys.figures_all())
-        .callback(move |sample| {
-            let key = sample.key_expr().as_str().to_string();
-            seen.lock().expect("arrived lock").insert(key.clone());
-            let _ = tx.send((key, sample.payload().to_bytes().into_owned()));
-        })
-        .await
-        .map_err(|e| format!("cannot subscribe to {}: {e}", keys.figures_all()))?;
-    // A process asks for the delivery of its figures before it closes its session (the query
-    // comes after the publication on the same link, and after it here: zenoh hands both over on
-    // one receive thread, in order).
-    let answer_keys = keys.clone();
-    let delivery = session
-        .declare_queryable(keys.delivered_all())
-        .callback(move |query| {
-            use zenoh::Wait;
-            let asked = answer_keys.figures_of_delivered(query.key_expr().as_str());
-            let have = asked.is_some_and(|k| arrived.lock().expect("arrived lock").contains(&k));
-            let answer = if have {
-                crate::net::DELIVERED
-            } else {
-                crate::net::NOT_DELIVERED
-            };
-            let _ = query.reply(query.key_expr().clone(), answer).wait();
-        })
-        .await
-        .map_err(|e| format!("cannot declare {}: {e}", keys.delivered_all()))?;
+    let mut inbox = FiguresInbox::open(&session, run_id, None).await?;
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     eprintln!(
@@ -238,26 +205,9 @@ pub async fn over_zenoh(
             break Ok(());
         }
         let limit = over_at.map_or(deadline, |t| (t + wait.grace).min(deadline));
-        match tokio::time::timeout_at(limit, rx.recv()).await {
-            Ok(Some((key, bytes))) => {
-                let f: ProcessFigures = match serde_json::from_slice(&bytes) {
-                    Ok(f) => f,
-                    Err(e) => {
-                        warnings.push(format!("ignoring {key}: not a figures publication ({e})"));
-                        continue;
-                    }
-                };
-                if key != keys.figures(f.member) {
-                    warnings.push(format!(
-                        "ignoring {key}: it holds the figures of {}",
-                        f.member
-                    ));
-                    continue;
-                }
-                if let Some(stamp) = f.run.as_ref().filter(|s| s.run_id != run_id) {
-                    warnings.push(format!("ignoring {key}: figures of run {}", stamp.run_id));
-                    continue;
-                }
+        match tokio::time::timeout_at(limit, inbox.next()).await {
+            Ok(Some(Arrival::Ignored(why))) => warnings.push(format!("ignoring {why}")),
+            Ok(Some(Arrival::Figures(f, bytes))) => {
                 let file = dir.join(f.file_name());
                 std::fs::write(&file, &bytes).map_err(|e| format!("{}: {e}", file.display()))?;
                 if f.member == Member::Coordinator {
@@ -282,8 +232,7 @@ pub async fn over_zenoh(
             }
         }
     };
-    drop(delivery);
-    drop(sub);
+    drop(inbox);
     crate::net::close(&session).await;
     result?;
     let mut missing: Vec<String> = (0..plants.unwrap_or(0))

@@ -100,9 +100,9 @@ enum Command {
         /// event, time or both.
         #[arg(long, default_value = "event", value_parser = Modes::from_str)]
         mode: Modes,
-        /// lockstep or realtime.
-        #[arg(long, default_value = "lockstep", value_parser = args::process_clock)]
-        clock: Clock,
+        /// lockstep or realtime (default: lockstep; realtime with --robots).
+        #[arg(long, value_parser = args::process_clock)]
+        clock: Option<Clock>,
         /// Realtime pacing: simulated seconds per wall second.
         #[arg(long, default_value = "1", value_parser = args::speed)]
         speed: f64,
@@ -142,6 +142,16 @@ enum Command {
         /// How long to wait for the --hosts agents, s.
         #[arg(long, default_value = "30", value_parser = args::seconds)]
         hosts_timeout: f64,
+        /// Real robots for some vehicles: a robot plant (`mergebed robots --config FILE`) runs
+        /// beside the simulated plant(s) and owns the file's vehicles; realtime only (README,
+        /// "Real robots"). `mergebed fake-robots --config FILE` stands in for the robots.
+        #[arg(long, value_name = "FILE")]
+        robots: Option<PathBuf>,
+        /// Leave these vehicles (e.g. 3,4) to a plant the launcher does not start (a bridge
+        /// you wrote): one more plant, numbered after the simulated ones; the launcher prints
+        /// its command line and the run starts once it joins (repeatable).
+        #[arg(long = "external-plant", value_name = "IDS", value_parser = args::ids)]
+        external_plant: Vec<Vec<u32>>,
         #[command(flatten)]
         common: ScenarioArgs,
         #[command(flatten)]
@@ -262,6 +272,12 @@ enum Command {
     },
     /// Run one plant process of a run (it owns --vehicles, or its round-robin share).
     Plant(roles::PlantArgs),
+    /// Run a plant whose bodies are ROS 2 robots (motion capture in, drive commands out, over
+    /// the robots' own Zenoh network); realtime only. `mergebed run --robots FILE` starts it.
+    Robots(mergebed::net::robots::RobotsArgs),
+    /// Simulate a robots file's robots on the ROS 2 side (same keys and types as real ones),
+    /// for `mergebed robots` to drive: a lab without robots, and CI.
+    FakeRobots(mergebed::net::fake_robots::FakeRobotsArgs),
     /// Run the coordinator process of a run.
     Coordinator {
         #[command(flatten)]
@@ -495,7 +511,7 @@ fn runtime() -> Result<tokio::runtime::Runtime, Fail> {
 fn run_cmd(
     path: Option<&Path>,
     mode: Modes,
-    clock: Clock,
+    clock: Option<Clock>,
     speed: f64,
     plants: u32,
     timeout: f64,
@@ -503,6 +519,7 @@ fn run_cmd(
     foxglove: Option<std::net::SocketAddr>,
     secure: Option<SecureRun>,
     hosts: &HostsArgs,
+    outside: &OutsideArgs,
     args: &ScenarioArgs,
     record: &RecordArgs,
     net: &NetArgs,
@@ -516,6 +533,12 @@ fn run_cmd(
             )));
         }
     }
+    let clock = clock.unwrap_or(if outside.robots.is_some() {
+        Clock::Realtime
+    } else {
+        Clock::Lockstep
+    });
+    let outside_plants = outside.plants()?;
     let scenario = load_scenario(path, args)?;
     scenario.check_plants(plants).map_err(|e| {
         let origin = path.map_or("embedded default".into(), |p| p.display().to_string());
@@ -549,6 +572,7 @@ fn run_cmd(
             hosts: hosts.hosts.clone(),
             place: hosts.place.clone(),
             hosts_timeout: hosts.timeout,
+            outside: outside_plants.clone(),
         };
         let done = rt.block_on(launcher::launch(&launch)).map_err(Fail)?;
         println!("{}", output::run_summary(&done.data.report));
@@ -563,6 +587,36 @@ fn run_cmd(
         }
     }
     Ok(())
+}
+
+/// `run --robots`, `--external-plant`.
+struct OutsideArgs {
+    robots: Option<PathBuf>,
+    external: Vec<Vec<u32>>,
+}
+
+impl OutsideArgs {
+    /// The plants beside the simulated ones: the robots' first, then each external one.
+    fn plants(&self) -> Result<Vec<launcher::OutsidePlant>, Fail> {
+        let mut out = Vec::new();
+        if let Some(path) = &self.robots {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| Fail(format!("--robots: cannot read {}: {e}", path.display())))?;
+            let file = mergebed_robots::config::RobotsFile::from_toml(&text)
+                .map_err(|e| Fail(format!("--robots {}: {e}", path.display())))?;
+            out.push(launcher::OutsidePlant {
+                vehicles: file.vehicles(),
+                robots: Some(path.clone()),
+            });
+        }
+        for list in &self.external {
+            out.push(launcher::OutsidePlant {
+                vehicles: list.clone(),
+                robots: None,
+            });
+        }
+        Ok(out)
+    }
 }
 
 /// `run --hosts`, `--place`, `--hosts-timeout`.
@@ -748,6 +802,8 @@ fn zenoh_use(command: &Command) -> Option<threads::Use> {
         Command::Run { .. } => Some(threads::Use::Router),
         Command::Host { net, .. } | Command::Collect { net, .. } => Some(net.threads()),
         Command::Plant(p) => Some(p.role.net.threads()),
+        // Two sessions (the run's, the robots'): zenoh's threads as a router's.
+        Command::Robots(_) | Command::FakeRobots(_) => Some(threads::Use::Router),
         Command::Coordinator { role }
         | Command::Vehicle { role, .. }
         | Command::Vehicles { role, .. } => Some(role.net.threads()),
@@ -782,6 +838,8 @@ fn main() -> ExitCode {
             hosts,
             place,
             hosts_timeout,
+            robots,
+            external_plant,
             common,
             record,
             net,
@@ -799,6 +857,10 @@ fn main() -> ExitCode {
                 hosts,
                 place,
                 timeout: hosts_timeout,
+            },
+            &OutsideArgs {
+                robots,
+                external: external_plant,
             },
             &common,
             &record,
@@ -855,6 +917,8 @@ fn main() -> ExitCode {
             // zenoh's thread.
             role(false, roles::plant(p.role, p.id, p.vehicles))
         }
+        Command::Robots(r) => role(false, mergebed::net::robots::robots(r)),
+        Command::FakeRobots(f) => role(false, mergebed::net::fake_robots::fake_robots(f)),
         Command::Certs {
             run_id,
             out,

@@ -340,7 +340,7 @@ pub fn run_summary(r: &Report) -> String {
                 "- vehicle {} lost at {:.2} s ({heard}{back}); its body: {}; until {:.2} s its min true b1 / b2 {} / {} m, everyone else's min {} m",
                 f.vehicle,
                 f.detected_t,
-                f.fallback.name(),
+                f.fallback.map_or("stopped", |f| f.name()),
                 f.until_t,
                 m(f.min_b_rear),
                 m(f.min_b_merge),

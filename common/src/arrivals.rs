@@ -28,6 +28,58 @@ pub fn owner(vehicle: VehicleId, plants: u32) -> PlantId {
     (vehicle - 1) % plants.max(1)
 }
 
+/// Each plant's vehicles when `explicit` fixes some plants' lists (`(p, list)`: plant `p` owns
+/// exactly `list`, e.g. a robot plant): the other vehicles go round robin over the plants not
+/// named there, by [`owner`] when none is.
+pub fn split_owners(
+    vehicles: &[VehicleId],
+    plants: u32,
+    explicit: &[(PlantId, Vec<VehicleId>)],
+) -> Result<Vec<Vec<VehicleId>>, String> {
+    if plants == 0 {
+        return Err("a run needs at least one plant".into());
+    }
+    let mut lists: Vec<Option<Vec<VehicleId>>> = vec![None; plants as usize];
+    for (p, list) in explicit {
+        let slot = lists
+            .get_mut(*p as usize)
+            .ok_or_else(|| format!("plant {p} does not exist: the run has {plants} plants"))?;
+        if slot.is_some() {
+            return Err(format!("plant {p}'s vehicles are given twice"));
+        }
+        *slot = Some(list.clone());
+    }
+    let taken: std::collections::BTreeSet<VehicleId> =
+        lists.iter().flatten().flatten().copied().collect();
+    let free: Vec<PlantId> = (0..plants)
+        .filter(|p| lists[*p as usize].is_none())
+        .collect();
+    let rest: Vec<VehicleId> = vehicles
+        .iter()
+        .copied()
+        .filter(|v| !taken.contains(v))
+        .collect();
+    let mut filled: Vec<Vec<VehicleId>> =
+        lists.into_iter().map(|l| l.unwrap_or_default()).collect();
+    if free.is_empty() {
+        if let Some(v) = rest.first() {
+            return Err(format!(
+                "vehicle {v} is owned by no plant (every plant has an explicit list)"
+            ));
+        }
+    } else if free.len() == plants as usize {
+        // No explicit list: exactly the round robin.
+        for v in rest {
+            filled[owner(v, plants) as usize].push(v);
+        }
+    } else {
+        for (i, v) in rest.into_iter().enumerate() {
+            filled[free[i % free.len()] as usize].push(v);
+        }
+    }
+    Ok(filled)
+}
+
 /// The arrivals plant `plant` of `plants` owns under [`owner`].
 pub fn owned_by(schedule: &[Arrival], plant: PlantId, plants: u32) -> Vec<Arrival> {
     schedule

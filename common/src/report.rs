@@ -36,7 +36,8 @@ impl EventCounts {
 /// longer than the lease).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Fault {
-    /// `vehicle_lost`.
+    /// `vehicle_lost`; for a robot, what its bridge's guard tripped on: `robot_watchdog`,
+    /// `robot_stale_pose`, `robot_off_track`, `robot_estop`, `robot_controller_lost`.
     pub kind: String,
     pub vehicle: VehicleId,
     /// When the run saw it (the coordinator's latest measurement then), s.
@@ -47,8 +48,12 @@ pub struct Fault {
     pub last_report_t: Option<f64>,
     /// When its process came back and was told to stay out, s.
     pub back_t: Option<f64>,
-    /// What its body did from then on (`plant.lost_fallback`).
-    pub fallback: LostFallback,
+    /// What its body did from then on (`plant.lost_fallback`; a robot's bridge stops it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fallback: Option<LostFallback>,
+    /// What the guard saw (a robot's fault).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detail: Option<String>,
     /// Until when the margins below are taken: the body's crossing, or the end of the run, s.
     pub until_t: f64,
     /// The lost body's own smallest true margins over [detected_t, until_t], m.
@@ -56,6 +61,71 @@ pub struct Fault {
     pub min_b_merge: Option<f64>,
     /// The smallest true margin of every other vehicle over the same time, m.
     pub min_b_others: Option<f64>,
+}
+
+/// p50, p99 and max of a series (nearest rank).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Spread {
+    pub samples: usize,
+    pub p50: Option<f64>,
+    pub p99: Option<f64>,
+    pub max: Option<f64>,
+}
+
+impl Spread {
+    pub fn of(values: &[f64]) -> Spread {
+        let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+        v.sort_by(f64::total_cmp);
+        Spread {
+            samples: v.len(),
+            p50: crate::metrics::percentile(&v, 50.0),
+            p99: crate::metrics::percentile(&v, 99.0),
+            max: v.last().copied(),
+        }
+    }
+}
+
+/// A robot's bridge stopped it (`mergebed robots`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotTrip {
+    /// Run time, s.
+    pub t: f64,
+    /// `watchdog`, `stale_pose`, `off_track`, `estop`, `controller_lost`.
+    pub kind: String,
+    pub detail: String,
+}
+
+/// One robot of a run, as its bridge measured it. A robot's "true" state, and so every true
+/// margin that involves it, is its motion capture's: the bridge's localization, not a
+/// simulated body's exact state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotFigures {
+    pub name: String,
+    pub vehicle: VehicleId,
+    /// Where the robot's true state came from.
+    pub truth: String,
+    /// |lateral offset| from the road's centre line while driven, m.
+    pub lateral_error_m: Spread,
+    /// Achieved minus commanded speed at each motion tick under control, m/s (achieved: the
+    /// bridge's estimate, from odometry or poses).
+    pub speed_error_m_s: Spread,
+    /// Mean commanded and achieved speed under control, m/s.
+    pub speed_commanded_mean: Option<f64>,
+    pub speed_achieved_mean: Option<f64>,
+    /// Age of the latest pose at each localization handed to the plant, ms.
+    pub pose_age_ms: Spread,
+    /// From a pose's capture to the drive command computed on it, ms.
+    pub pose_to_command_ms: Spread,
+    /// The localization's real noise: residuals of x against a local quadratic fit, m.
+    pub noise_rms_m: Option<f64>,
+    pub noise_p99_m: Option<f64>,
+    /// Poses received, and refused (off the road's gates).
+    pub poses: u64,
+    pub rejected_poses: u64,
+    /// Drive commands sent to the robot.
+    pub drive_commands: u64,
+    /// What stopped it (at most one: a stopped robot stays stopped).
+    pub trips: Vec<RobotTrip>,
 }
 
 /// The emulated network of a run (`[network]`): what it was and what it did. Per-channel
@@ -210,6 +280,9 @@ pub struct Report {
     /// The emulated network: configured faults, seed, partitions.
     #[serde(default)]
     pub network: NetworkFigures,
+    /// The run's physical robots, if any (`mergebed run --robots`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub robots: Vec<RobotFigures>,
     /// CAVs that crossed out of FIFO order.
     pub out_of_order_crossings: u64,
     /// Simulated time at the end of the run, s.

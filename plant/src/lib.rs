@@ -16,6 +16,11 @@
 //!   publishes its measurements and `Instant`; it advances only after the coordinator's `Done`
 //!   and once it holds the commands `Done` announces. Realtime: the driver calls
 //!   [`Role::on_tick`] on the wall clock and commands apply on arrival.
+//! - A body may be a physical robot ([`Plant::add_robot`], realtime only): the plant does not
+//!   integrate it; its state at each tick is the latest localization its driver gave
+//!   ([`Plant::fix_robot`]), measured as is (the noise is the motion capture's own), and its
+//!   command is read back by the driver ([`Plant::drive_of`]). Everything else (spawning,
+//!   crossing, retiring, lost vehicles, figures) is the one code path of simulated bodies.
 
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::dynamics::{self, State};
@@ -25,6 +30,7 @@ use mergebed_common::model::Model;
 use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::noise::NoiseSource;
 use mergebed_common::queue::QueueTable;
+use mergebed_common::report::RobotFigures;
 use mergebed_common::role::{Now, Observation, Role, TruthBody};
 use mergebed_common::safety::TruthSample;
 use mergebed_common::scenario::{Insertion, LostFallback};
@@ -86,6 +92,9 @@ pub struct PlantFigures {
     /// Commands the emulated network lost or delayed on their way here.
     #[serde(default)]
     pub network: NetworkCounts,
+    /// Its robots, as their bridge measured them (a robot plant's driver fills them in).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub robots: Vec<RobotFigures>,
 }
 
 /// Truth of all bodies of this plant at one tick.
@@ -94,6 +103,38 @@ pub struct TruthFrame {
     pub tick: Tick,
     pub t: f64,
     pub bodies: Vec<(TruthSample, f64)>,
+}
+
+/// A robot's localization, as its driver estimated it: position along its road and speed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    pub x: f64,
+    pub v: f64,
+}
+
+/// What a robot's driver should do with it now.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Drive {
+    /// Not in the run yet (its arrival is still to come).
+    Waiting,
+    /// In the control zone under the acceleration in force.
+    Control(f64),
+    /// Past the merging point: the zone is over; it cruises.
+    Cruise,
+    /// Retired, stopped by its driver, or its vehicle was lost under a braking fallback: bring
+    /// it to rest and keep it there.
+    Park,
+}
+
+/// A body that is a physical robot.
+#[derive(Debug, Clone, Copy)]
+struct RobotSlot {
+    /// Where its body is retired: its track may end before `exit_length` past the merging point.
+    retire_at: f64,
+    fix: Option<Fix>,
+    /// Its driver stopped it (a guard tripped): it takes no more commands, and the run no
+    /// longer waits for it.
+    stopped: bool,
 }
 
 /// Simulated seconds without any motion after which a plant declares its run stalled.
@@ -130,6 +171,8 @@ pub struct Plant {
     observed: usize,
     /// The last tick at which some body moved.
     last_motion: Tick,
+    /// Owned vehicles whose bodies are physical robots.
+    robots: BTreeMap<VehicleId, RobotSlot>,
 }
 
 impl Plant {
@@ -163,6 +206,64 @@ impl Plant {
             lost: BTreeSet::new(),
             last_motion: 0,
             observed: 0,
+            robots: BTreeMap::new(),
+        }
+    }
+
+    /// Makes the body of `vehicle` a physical robot, retired once it is `retire_at` along its
+    /// road. Realtime only: a robot cannot wait for a lockstep barrier.
+    pub fn add_robot(&mut self, vehicle: VehicleId, retire_at: f64) -> Result<(), String> {
+        if self.lockstep {
+            return Err("a robot's body moves on the wall clock: lockstep is not possible".into());
+        }
+        if !self.owns(vehicle) {
+            return Err(format!("vehicle {vehicle} is not this plant's"));
+        }
+        if retire_at <= self.model.length {
+            return Err(format!(
+                "vehicle {vehicle}: a robot must be retired past the merging point ({} m), not at {retire_at} m",
+                self.model.length
+            ));
+        }
+        self.robots.insert(
+            vehicle,
+            RobotSlot {
+                retire_at,
+                fix: None,
+                stopped: false,
+            },
+        );
+        Ok(())
+    }
+
+    /// The robot's latest localization, taken at the next tick.
+    pub fn fix_robot(&mut self, vehicle: VehicleId, fix: Fix) {
+        if let Some(r) = self.robots.get_mut(&vehicle) {
+            r.fix = Some(fix);
+        }
+    }
+
+    /// The robot's driver stopped it for good (a guard tripped): from now on its commands are
+    /// refused and the run does not wait for it (it is never `completed` unless it already
+    /// crossed).
+    pub fn robot_stopped(&mut self, vehicle: VehicleId) {
+        if let Some(r) = self.robots.get_mut(&vehicle) {
+            r.stopped = true;
+        }
+    }
+
+    /// What the driver of `vehicle`'s robot should do now.
+    pub fn drive_of(&self, vehicle: VehicleId) -> Drive {
+        let stopped = self.robots.get(&vehicle).is_some_and(|r| r.stopped);
+        match self.bodies.get(&vehicle) {
+            None => Drive::Waiting,
+            Some(b) if b.retired || stopped => Drive::Park,
+            Some(b) if b.t_cross.is_some() => Drive::Cruise,
+            // A lost vehicle's watchdog braking to a stop: a robot is parked rather than left
+            // creeping at a tiny speed.
+            Some(b) if b.orphaned && b.commanded <= self.model.u_min => Drive::Park,
+            // The latest command: the robot's own motion loop is its actuation.
+            Some(b) => Drive::Control(b.commanded),
         }
     }
 
@@ -226,11 +327,16 @@ impl Plant {
             0.0
         };
         self.queue.arrive(a.vehicle, a.road);
+        // A robot enters where and as fast as it is (its run-up aimed at (0, v0)).
+        let state = match self.robots.get(&a.vehicle).and_then(|r| r.fix) {
+            Some(f) => State::new(f.x, f.v),
+            None => State::new(0.0, a.v0),
+        };
         self.bodies.insert(
             a.vehicle,
             Body {
                 road: a.road,
-                state: State::new(0.0, a.v0),
+                state,
                 u: 0.0,
                 commanded,
                 target: 0.0,
@@ -247,8 +353,12 @@ impl Plant {
     }
 
     fn all_done(&self) -> bool {
-        let settled =
-            self.pending.is_empty() && self.bodies.values().all(|b| b.retired || b.orphaned);
+        let stopped = |v: &VehicleId| self.robots.get(v).is_some_and(|r| r.stopped);
+        let settled = self.pending.is_empty()
+            && self
+                .bodies
+                .iter()
+                .all(|(v, b)| b.retired || b.orphaned || stopped(v));
         settled || self.stalled()
     }
 
@@ -302,25 +412,49 @@ impl Plant {
             body.u = body.target + (body.u - body.target) * keep;
             let u = if body.t_cross.is_some() { 0.0 } else { body.u };
             let before = body.state;
-            let step = dynamics::step(before, u, h, 0.0, v_max);
+            let robot = self.robots.get(id);
+            // A simulated body moves exactly under u; a robot is where its latest fix says,
+            // having moved under u as far as the plant can tell (effort and fuel).
+            let (after, pieces, until) = match robot {
+                None => {
+                    let step = dynamics::step(before, u, h, 0.0, v_max);
+                    let until = dynamics::time_to_reach(before, &step, length).unwrap_or(h);
+                    (step.state, step.pieces, until)
+                }
+                Some(r) => {
+                    let fix = r.fix.map_or(before, |f| State::new(f.x, f.v));
+                    let moved = fix.x - before.x;
+                    let until = if fix.x >= length && before.x < length && moved > 0.0 {
+                        h * (length - before.x) / moved
+                    } else {
+                        h
+                    };
+                    let piece = dynamics::Segment {
+                        v0: before.v,
+                        u,
+                        dt: h,
+                    };
+                    let none = dynamics::Segment { dt: 0.0, ..piece };
+                    (fix, [piece, none], until)
+                }
+            };
             if body.t_cross.is_none() {
                 // Effort and fuel count up to the crossing of the merging point.
-                let until = dynamics::time_to_reach(before, &step, length).unwrap_or(h);
                 let mut left = until;
-                for piece in step.pieces.iter() {
+                for piece in pieces.iter() {
                     let dt = piece.dt.min(left);
                     if dt > 0.0 {
                         body.acc.add(&dynamics::Segment { dt, ..*piece });
                     }
                     left -= dt;
                 }
-                if step.state.x >= length {
+                if after.x >= length {
                     body.t_cross = Some(t_start + until);
                     crossed.push(*id);
                 }
             }
-            body.state = step.state;
-            if body.state.x >= retire_at {
+            body.state = after;
+            if body.state.x >= robot.map_or(retire_at, |r| r.retire_at) {
                 body.retired = true;
             }
         }
@@ -369,7 +503,12 @@ impl Plant {
             return measured;
         }
         for (id, body) in self.bodies.iter_mut().filter(|(_, b)| !b.retired) {
-            let m = body.noise.measure(body.state);
+            // A robot's fix is a measurement already, with the motion capture's own noise.
+            let m = if self.robots.contains_key(id) {
+                body.state
+            } else {
+                body.noise.measure(body.state)
+            };
             let m = Measurement {
                 vehicle: *id,
                 road: body.road,
@@ -445,6 +584,9 @@ impl Plant {
                     .ok_or(Rejection::NotMine(c.vehicle))?;
                 if body.orphaned {
                     return Err(Rejection::VehicleLost(c.vehicle));
+                }
+                if self.robots.get(&c.vehicle).is_some_and(|r| r.stopped) {
+                    return Err(Rejection::RobotStopped(c.vehicle));
                 }
                 // Two commands of one instant are fine (the later wins); an older one is not. A
                 // command can never answer a measurement this plant has not taken yet.
@@ -635,6 +777,7 @@ impl Role for Plant {
             last_tick: self.tick,
             stalled: self.stalled(),
             network: self.edge.counts().clone(),
+            robots: Vec::new(),
         }
     }
 }
@@ -940,5 +1083,89 @@ mod tests {
         assert!(p.model.timebase.is_sensing(p.tick), "tick {}", p.tick);
         let (me, leader) = (p.bodies[&2].state, p.bodies[&1].state);
         assert!(insertion::viable(me, Some(leader), None, &p.model));
+    }
+
+    // --- Robots: bodies the plant does not integrate. ---
+
+    #[test]
+    fn a_robot_body_is_where_its_fixes_say_and_is_measured_as_is() {
+        let s = scenario(&[]);
+        let mut lockstep = lockstep_plant(&s, Mode::Event);
+        let e = lockstep.add_robot(1, 5.0).unwrap_err();
+        assert!(e.contains("lockstep"), "{e}");
+        let mut p = realtime_plant(&s);
+        assert!(p
+            .add_robot(9, 5.0)
+            .unwrap_err()
+            .contains("not this plant's"));
+        assert!(p
+            .add_robot(1, 1.0)
+            .unwrap_err()
+            .contains("past the merging point"));
+        p.add_robot(1, 3.5).unwrap();
+        assert_eq!(p.drive_of(1), Drive::Waiting);
+        // It enters as fast and where it is (its run-up fell a little short).
+        p.fix_robot(1, Fix { x: -0.01, v: 0.55 });
+        let out = p.start(Some(0));
+        let Message::Measurement(m) = &out[0] else {
+            panic!("{out:?}")
+        };
+        assert_eq!((m.x, m.v), (-0.01, 0.55), "no noise is added to a fix");
+        p.handle(&command(1, 0, 0.4), None).unwrap();
+        assert_eq!(p.drive_of(1), Drive::Control(0.4));
+        // Its fixes move it; a tick without a new fix leaves it where it was.
+        p.fix_robot(1, Fix { x: 0.2, v: 0.6 });
+        p.on_tick(None);
+        assert_eq!(p.bodies[&1].state, State::new(0.2, 0.6));
+        p.on_tick(None);
+        assert_eq!(p.bodies[&1].state, State::new(0.2, 0.6));
+        // Crossing: the time is interpolated between the last two fixes.
+        let length = p.model.length;
+        p.fix_robot(
+            1,
+            Fix {
+                x: length - 0.01,
+                v: 0.6,
+            },
+        );
+        p.on_tick(None);
+        let t_before = p.model.timebase.time(p.tick);
+        p.fix_robot(
+            1,
+            Fix {
+                x: length + 0.01,
+                v: 0.6,
+            },
+        );
+        p.on_tick(None);
+        let t_cross = p.bodies[&1].t_cross.unwrap();
+        let dt = p.model.timebase.dt;
+        assert!((t_cross - (t_before + dt / 2.0)).abs() < 1e-9, "{t_cross}");
+        assert_eq!(p.drive_of(1), Drive::Cruise);
+        // Retired at its own retire point, not exit_length past the merging point.
+        p.fix_robot(1, Fix { x: 3.5, v: 0.6 });
+        p.on_tick(None);
+        assert!(p.bodies[&1].retired);
+        assert_eq!(p.drive_of(1), Drive::Park);
+    }
+
+    #[test]
+    fn a_stopped_robot_refuses_commands_and_the_run_does_not_wait_for_it() {
+        let s = scenario(&["arrivals.explicit=[{road=\"main\",t=0.0,v0=0.5}]"]);
+        let mut p = realtime_plant(&s);
+        p.add_robot(1, 4.0).unwrap();
+        p.fix_robot(1, Fix { x: 0.0, v: 0.5 });
+        p.start(None);
+        p.on_tick(None);
+        assert!(!p.is_done());
+        p.robot_stopped(1);
+        assert_eq!(p.drive_of(1), Drive::Park);
+        assert_eq!(
+            p.handle(&command(1, 1, 0.1), None),
+            Err(Rejection::RobotStopped(1))
+        );
+        p.on_tick(None);
+        assert!(p.is_done(), "a stopped robot holds the run");
+        assert!(p.figures().bodies[0].t_cross.is_none());
     }
 }

@@ -31,6 +31,9 @@ pub enum Rejection {
     WrongInstant,
     /// A command for a body whose vehicle process was lost (its watchdog has taken over).
     VehicleLost(VehicleId),
+    /// A command for a robot its driver stopped (a guard tripped: stale pose, off track,
+    /// watchdog, e-stop).
+    RobotStopped(VehicleId),
     /// Came while the process still waited for the rest of the run to join (a plant before its
     /// first instant): nobody has started, so no message is the run's yet.
     BeforeStart,
@@ -51,6 +54,7 @@ impl Rejection {
             Rejection::Stale => "stale",
             Rejection::WrongInstant => "wrong_instant",
             Rejection::VehicleLost(_) => "vehicle_lost",
+            Rejection::RobotStopped(_) => "robot_stopped",
             Rejection::BeforeStart => "before_start",
         }
     }
@@ -79,6 +83,9 @@ impl fmt::Display for Rejection {
                     f,
                     "vehicle {v}'s process was lost: its body's watchdog drives it"
                 )
+            }
+            Rejection::RobotStopped(v) => {
+                write!(f, "vehicle {v}'s robot was stopped by its bridge")
             }
             Rejection::BeforeStart => f.write_str("came before the run had assembled"),
         }

@@ -27,6 +27,10 @@ pub struct RobotsFile {
     /// `std_msgs/msg/Empty` under rmw_zenoh).
     #[serde(default)]
     pub estop: Option<String>,
+    /// Where the robots' Zenoh network is (a zenoh-bridge-ros2dds or rmw_zenoh router): the
+    /// bridge opens a session of its own there, apart from the run's.
+    #[serde(default)]
+    pub zenoh: ZenohSpec,
     #[serde(rename = "robot")]
     pub robots: Vec<RobotSpec>,
     /// What `mergebed fake-robots` simulates; `mergebed robots` ignores it.
@@ -64,6 +68,18 @@ impl TransportSpec {
             TransportSpec::RmwZenoh { domain } => Transport::RmwZenoh { domain: *domain },
         }
     }
+}
+
+/// Endpoints of the robots' Zenoh network.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohSpec {
+    /// Connect to these (e.g. `tcp/192.168.1.30:7447`, the bridge on the robot).
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// Listen on these (the robots' side connects).
+    #[serde(default)]
+    pub listen: Vec<String>,
 }
 
 /// A topic mergebed reads.
@@ -173,6 +189,21 @@ pub struct RobotSpec {
     /// Time constant of the speed estimate from poses, s (without odometry).
     #[serde(default = "speed_filter")]
     pub speed_filter_s: f64,
+    /// The run-up's acceleration, m/s²: the robot waits v0² / (2 run_up) behind its road's
+    /// origin and accelerates to reach the origin at its arrival speed at its arrival time.
+    #[serde(default = "run_up")]
+    pub run_up: f64,
+    /// How long its drive takes to follow a new speed set-point (its time constant), s.
+    #[serde(default = "drive_lag")]
+    pub drive_lag: f64,
+}
+
+fn drive_lag() -> f64 {
+    0.15
+}
+
+fn run_up() -> f64 {
+    1.0
 }
 
 fn speed_filter() -> f64 {
@@ -286,6 +317,8 @@ impl RobotsFile {
                 ("v_max", r.v_max),
                 ("motion_hz", r.motion_hz),
                 ("speed_filter_s", r.speed_filter_s),
+                ("run_up", r.run_up),
+                ("drive_lag", r.drive_lag),
             ] {
                 if !(v > 0.0 && v.is_finite()) {
                     return Err(format!("{who}: {what} must be a positive number"));

@@ -103,6 +103,19 @@ impl FakeRobot {
         self.state
     }
 
+    /// How long no command has come, s (`None`: none ever came).
+    pub fn silent_for(&self, now: f64) -> Option<f64> {
+        self.last_command.map(|c| now - c)
+    }
+
+    /// Whether the driver's own command timeout holds the robot stopped now.
+    pub fn timed_out(&self, now: f64) -> bool {
+        match (self.body.command_timeout, self.last_command) {
+            (Some(limit), Some(last)) => now - last > limit,
+            _ => false,
+        }
+    }
+
     /// A command arrived at `now`.
     pub fn command(&mut self, now: f64, cmd: DriveCommand) {
         self.pending.push_back((now + self.body.input_delay, cmd));

@@ -2,7 +2,8 @@
 //! whatever origin the driver uses):
 //!
 //! - **watchdog**: no command from the robot's vehicle process for longer than the command
-//!   timeout, while it drives;
+//!   timeout, while it is under the controller (in the control zone: before its entry and
+//!   after the merging point no command is due);
 //! - **stale motion capture**: the latest pose is older than the pose timeout;
 //! - **off track**: the pose left its road (lateral or heading gate) or the arena;
 //! - **e-stop**: the e-stop topic, or the bridge told to stop (Ctrl-C, SIGTERM).
@@ -19,7 +20,8 @@ use serde::{Deserialize, Serialize};
 pub struct Limits {
     /// The oldest pose the bridge drives on, s.
     pub pose_timeout: f64,
-    /// The longest a driving robot may go without a command, s.
+    /// The longest a robot under control may go without a command, s. An event-triggered
+    /// controller is silent between its events: this must be longer than its longest silence.
     pub command_timeout: f64,
     /// The arena, in the track's plane: `[x_min, y_min, x_max, y_max]`, m.
     #[serde(default)]
@@ -65,6 +67,9 @@ pub enum Trip {
     OffTrack { why: String },
     /// The e-stop topic, or the bridge stopping (`source`).
     EStop { source: String },
+    /// The robot's vehicle process went away (its liveliness token), `silent_s` after its
+    /// last command.
+    ControllerLost { silent_s: Option<f64> },
 }
 
 /// One robot's guard.
@@ -74,8 +79,10 @@ pub struct Guard {
     /// Clock of the latest pose (its capture time), of the latest command.
     last_pose: Option<f64>,
     last_command: Option<f64>,
-    /// Whether the robot is being driven (it is in the run, past its entry).
+    /// Whether the robot is being driven (its run-up began): poses must be fresh.
     driving: bool,
+    /// Whether it is under the controller (in the control zone): commands must come.
+    controlled: bool,
     tripped: Option<(f64, Trip)>,
 }
 
@@ -86,8 +93,20 @@ impl Guard {
             last_pose: None,
             last_command: None,
             driving: false,
+            controlled: false,
             tripped: None,
         }
+    }
+
+    /// The robot is being driven (it entered the run, or its run-up began).
+    pub fn is_driving(&self) -> bool {
+        self.driving
+    }
+
+    /// The robot's controller is gone: stop it now rather than wait for the watchdog.
+    pub fn controller_lost(&mut self, now: f64) -> Option<Trip> {
+        let silent_s = self.last_command.map(|c| now - c);
+        self.trip(now, Trip::ControllerLost { silent_s })
     }
 
     /// The robot may move: nothing has tripped.
@@ -108,12 +127,18 @@ impl Guard {
         Some(why)
     }
 
-    /// The robot enters the run: from now on it is driven, and the watchdog counts from here.
-    pub fn start_driving(&mut self, now: f64) {
-        if !self.driving {
-            self.driving = true;
-            self.last_command.get_or_insert(now);
+    /// The robot starts moving (its run-up): from now on its poses must be fresh.
+    pub fn start_driving(&mut self) {
+        self.driving = true;
+    }
+
+    /// The robot is (`true`) or is no longer under the controller; the watchdog counts from
+    /// its entry.
+    pub fn under_control(&mut self, now: f64, controlled: bool) {
+        if controlled && !self.controlled {
+            self.last_command = Some(self.last_command.map_or(now, |c| c.max(now)));
         }
+        self.controlled = controlled;
     }
 
     /// A pose captured at `stamp` arrived at `now`, in the arena at `(x, y)` if given: trips on
@@ -168,7 +193,7 @@ impl Guard {
         }
         if let Some(c) = self.last_command {
             let silent = now - c;
-            if self.driving && silent > self.limits.command_timeout {
+            if self.controlled && silent > self.limits.command_timeout {
                 return self.trip(now, Trip::Watchdog { silent_s: silent });
             }
         }
@@ -191,7 +216,7 @@ mod tests {
     #[test]
     fn a_stale_pose_trips_once_and_stays_tripped() {
         let mut g = guard();
-        g.start_driving(0.0);
+        g.start_driving();
         g.on_pose(0.0, 0.0, Some((0.0, 0.0)));
         g.on_command(0.0);
         assert_eq!(g.on_tick(0.15), None);
@@ -207,9 +232,12 @@ mod tests {
     #[test]
     fn the_watchdog_trips_when_the_controller_goes_silent() {
         let mut g = guard();
-        // Not yet driving: silence is fine.
+        // Not yet driving: silence is fine; driving (its run-up) but not yet under control too.
         assert_eq!(g.on_tick(10.0), None);
-        g.start_driving(10.0);
+        g.start_driving();
+        g.on_pose(10.0, 10.0, Some((1.0, 1.0)));
+        assert_eq!(g.on_tick(10.0), None);
+        g.under_control(10.0, true);
         for k in 0..5 {
             let t = 10.0 + 0.1 * f64::from(k);
             g.on_pose(t, t, Some((1.0, 1.0)));
@@ -217,6 +245,13 @@ mod tests {
         }
         g.on_pose(10.6, 10.6, Some((1.0, 1.0)));
         assert!(matches!(g.on_tick(10.6), Some(Trip::Watchdog { .. })));
+        // Past the merging point no command is due.
+        let mut g = guard();
+        g.start_driving();
+        g.under_control(0.0, true);
+        g.under_control(0.3, false);
+        g.on_pose(2.0, 2.0, Some((1.0, 1.0)));
+        assert_eq!(g.on_tick(2.0), None);
     }
 
     #[test]

@@ -13,6 +13,7 @@
 //! - [`track`]: the roads as line and arc segments, and a pose's projection onto its road;
 //! - [`estimate`]: speed from poses, and the localization's real noise;
 //! - [`lowlevel`]: the speed set-point from the controller's u, and lane keeping;
+//! - [`bridge`]: one robot as its bridge drives it (localization, run-up, low level, figures);
 //! - [`guard`]: the bridge's safety rules (watchdog, stale pose, off track, e-stop);
 //! - [`fake`]: a simulated robot with its motion capture and odometry (`mergebed fake-robots`);
 //! - [`config`]: the robots file.
@@ -22,7 +23,9 @@
 //! against a running ROS 2 system (none can be installed where mergebed is built). See
 //! docs/ros2.md.
 
+pub mod bridge;
 pub mod cdr;
+pub mod command;
 pub mod config;
 pub mod estimate;
 pub mod fake;

@@ -1,7 +1,10 @@
 //! The robot's low level, as the paper's test bed does it: the controller's acceleration u
-//! becomes a speed set-point v* = v + u·ΔT at the motion loop's rate (ΔT a fraction of the
-//! sensing period), clamped to the scenario's and the robot's limits; the robot follows its
-//! road's centre line by itself.
+//! is integrated into a speed set-point, v*(t + ΔT) = v*(t) + u·ΔT, at the motion loop's rate
+//! (ΔT a fraction of the sensing period), clamped to the scenario's and the robot's limits and
+//! kept within a window of the measured speed (a robot held back does not wind its set-point
+//! up); the robot's drive tracks v*, and lane keeping turns it onto its road's centre line.
+//! Integrating rather than restarting from the measured speed matters: a drive that lags its
+//! set-point by 0.15 s would otherwise deliver only ΔT / 0.15 of u.
 //!
 //! Lane keeping is a PD law on the lateral offset with the road's curvature fed forward: for a
 //! unicycle near the line, ė ≈ v ψ and ψ̇ = ω − v κ, so ω = v κ − k_ψ ψ − k_e v e gives
@@ -68,8 +71,12 @@ impl DriveCommand {
     };
 }
 
-/// The speed set-point for acceleration `u` at measured speed `v`: v + u·ΔT, within
-/// `[lo, hi]` (the scenario's v limits, the robot's own top speed).
+/// How far the set-point may run ahead of (or behind) the measured speed, m/s.
+pub const SETPOINT_WINDOW: f64 = 0.3;
+
+/// The next speed set-point for acceleration `u` after set-point `v` (the speed the robot is
+/// driven at): v + u·ΔT, within `[lo, hi]` (the scenario's v limits, the robot's own top
+/// speed).
 pub fn speed_setpoint(v: f64, u: f64, dt: f64, lo: f64, hi: f64) -> f64 {
     (v + u * dt).clamp(lo.max(0.0), hi.max(lo.max(0.0)))
 }

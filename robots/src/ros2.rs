@@ -51,14 +51,21 @@ pub const ACKERMANN_DRIVE_STAMPED: MsgType = MsgType {
     dds: "ackermann_msgs::msg::dds_::AckermannDriveStamped_",
     hash: "RIHS01_48ca7612a08d3bb72744fd98b71b7cf2ea24c6ad50fa4e1aa0bbad963c90d8cf",
 };
+/// The e-stop topic's type (its payload is never read).
+pub const EMPTY: MsgType = MsgType {
+    ros: "std_msgs/msg/Empty",
+    dds: "std_msgs::msg::dds_::Empty_",
+    hash: "RIHS01_20b625256f32d5dbc0d04fee44f43c41e51c70d3502f84b4a08e7a9c26a96312",
+};
 
 /// Every type mergebed reads or writes.
-pub const TYPES: [MsgType; 5] = [
+pub const TYPES: [MsgType; 6] = [
     POSE_STAMPED,
     TWIST,
     TWIST_STAMPED,
     ODOMETRY,
     ACKERMANN_DRIVE_STAMPED,
+    EMPTY,
 ];
 
 /// The DDS type name of a `package/msg/Name` type.

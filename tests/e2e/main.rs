@@ -8,6 +8,7 @@ mod hosts;
 mod network;
 mod record;
 mod report;
+mod robots;
 mod scale;
 mod scale_net;
 mod secure;

@@ -133,6 +133,10 @@ pub enum Process {
     Coordinator,
     Plant {
         id: u32,
+        /// The vehicles it owns, when the launcher fixes them (a run with robots or an
+        /// outside plant); otherwise the plant's share of the round robin.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        vehicles: Option<Vec<VehicleId>>,
     },
     Vehicle {
         id: VehicleId,
@@ -148,7 +152,7 @@ impl Process {
     pub fn members(&self) -> Vec<Member> {
         match self {
             Process::Coordinator => vec![Member::Coordinator],
-            Process::Plant { id } => vec![Member::Plant(*id)],
+            Process::Plant { id, .. } => vec![Member::Plant(*id)],
             Process::Vehicle { id } => vec![Member::Vehicle(*id)],
             Process::Vehicles { ids } => ids.iter().map(|v| Member::Vehicle(*v)).collect(),
         }
@@ -159,7 +163,7 @@ impl Process {
     pub fn name(&self) -> String {
         match self {
             Process::Coordinator => "coordinator".into(),
-            Process::Plant { id } => format!("plant {id}"),
+            Process::Plant { id, .. } => format!("plant {id}"),
             Process::Vehicle { id } => format!("vehicle {id}"),
             Process::Vehicles { ids } => {
                 let mut ids = ids.clone();
@@ -173,7 +177,21 @@ impl Process {
     pub(crate) fn command(&self) -> (&'static str, Vec<String>) {
         match self {
             Process::Coordinator => ("coordinator", vec![]),
-            Process::Plant { id } => ("plant", vec!["--id".into(), id.to_string()]),
+            Process::Plant { id, vehicles } => {
+                let mut own = vec!["--id".into(), id.to_string()];
+                if let Some(v) = vehicles {
+                    let mut v = v.clone();
+                    v.sort_unstable();
+                    own.push("--vehicles".into());
+                    own.push(
+                        v.iter()
+                            .map(|v| v.to_string())
+                            .collect::<Vec<_>>()
+                            .join(","),
+                    );
+                }
+                ("plant", own)
+            }
             Process::Vehicle { id } => ("vehicle", vec!["--id".into(), id.to_string()]),
             Process::Vehicles { ids } => {
                 let mut ids = ids.clone();
@@ -391,9 +409,7 @@ impl Process {
         argv
     }
 
-    /// The command that starts it: `exe` with [`Process::argv`], stdin and stdout closed, and
-    /// told to stop (SIGTERM: it writes what it measured and exits) if its parent dies, even by
-    /// SIGKILL, instead of running on as an orphan.
+    /// The command that starts it: `exe` with [`Process::argv`] ([`child_command`]).
     pub(crate) fn start_command(
         &self,
         exe: &Path,
@@ -401,25 +417,32 @@ impl Process {
         recordings: Option<&Path>,
         stderr: Stdio,
     ) -> Command {
-        let mut cmd = Command::new(exe);
-        cmd.args(self.argv(args, recordings));
-        super::threads::for_child(&mut cmd);
-        cmd.stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(stderr)
-            .kill_on_drop(true);
-        // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
-        // lock is touched between fork and exec.
-        unsafe {
-            cmd.pre_exec(|| {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-        cmd
+        child_command(exe, &self.argv(args, recordings), stderr)
     }
+}
+
+/// A `mergebed` child process with arguments `argv`: stdin and stdout closed, and told to stop
+/// (SIGTERM: it writes what it measured and exits) if its parent dies, even by SIGKILL,
+/// instead of running on as an orphan.
+pub(crate) fn child_command(exe: &Path, argv: &[String], stderr: Stdio) -> Command {
+    let mut cmd = Command::new(exe);
+    cmd.args(argv);
+    super::threads::for_child(&mut cmd);
+    cmd.stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .kill_on_drop(true);
+    // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
+    // lock is touched between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd
 }
 
 impl ProcessExit {
@@ -1308,7 +1331,12 @@ mod tests {
                 "vehicle 99",
             ),
             (
-                Box::new(|r| r.processes.push(Process::Plant { id: 1 })),
+                Box::new(|r| {
+                    r.processes.push(Process::Plant {
+                        id: 1,
+                        vehicles: None,
+                    })
+                }),
                 "plant 1",
             ),
             (
@@ -1377,7 +1405,7 @@ mod tests {
         use proptest::prelude::*;
         prop_oneof![
             Just(Process::Coordinator),
-            any::<u32>().prop_map(|id| Process::Plant { id }),
+            any::<u32>().prop_map(|id| Process::Plant { id, vehicles: None }),
             any::<u32>().prop_map(|id| Process::Vehicle { id }),
             proptest::collection::vec(any::<u32>(), 0..4).prop_map(|ids| Process::Vehicles { ids }),
         ]
@@ -1449,7 +1477,14 @@ mod tests {
             Process::Vehicles { ids: vec![3, 1, 2] }.command(),
             ("vehicles", vec!["--ids".to_string(), "1-3".to_string()])
         );
-        assert_eq!(Process::Plant { id: 1 }.name(), "plant 1");
+        assert_eq!(
+            Process::Plant {
+                id: 1,
+                vehicles: None
+            }
+            .name(),
+            "plant 1"
+        );
         assert_eq!(Process::Coordinator.command().1, Vec::<String>::new());
     }
 }

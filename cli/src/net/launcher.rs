@@ -62,6 +62,71 @@ pub struct Launch {
     pub place: Vec<(Placed, String)>,
     /// How long to wait for the hosts' agents, s.
     pub hosts_timeout: f64,
+    /// Plants beside the `plants` simulated ones, numbered after them: robots (`mergebed
+    /// robots`, started here) or a process someone else starts (`--external-plant`).
+    pub outside: Vec<OutsidePlant>,
+}
+
+/// A plant the launcher does not simulate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutsidePlant {
+    pub vehicles: Vec<VehicleId>,
+    /// A robots file: the launcher starts `mergebed robots --config FILE` for it. `None`: the
+    /// launcher waits for someone to start it (a hand-written bridge).
+    pub robots: Option<PathBuf>,
+}
+
+impl Launch {
+    /// Every plant of the run: the simulated ones, then the outside ones.
+    pub fn total_plants(&self) -> u32 {
+        self.plants + self.outside.len() as u32
+    }
+
+    /// The outside plants with their ids.
+    fn outside_plants(&self) -> impl Iterator<Item = (u32, &OutsidePlant)> {
+        self.outside
+            .iter()
+            .enumerate()
+            .map(|(i, o)| (self.plants + i as u32, o))
+    }
+
+    /// Each plant's vehicles, when outside plants fix some (`None`: the plants' own round
+    /// robin).
+    fn owners(&self, vehicles: &[VehicleId]) -> Result<Option<Vec<Vec<VehicleId>>>, String> {
+        if self.outside.is_empty() {
+            return Ok(None);
+        }
+        let explicit: Vec<(u32, Vec<VehicleId>)> = self
+            .outside_plants()
+            .map(|(p, o)| (p, o.vehicles.clone()))
+            .collect();
+        let mut seen = std::collections::BTreeSet::new();
+        for (p, list) in &explicit {
+            if list.is_empty() {
+                return Err(format!("plant {p} (outside the launcher) has no vehicle"));
+            }
+            for v in list {
+                if !vehicles.contains(v) {
+                    return Err(format!(
+                        "plant {p} (outside the launcher): vehicle {v} is not in the scenario (it has vehicles 1..={})",
+                        vehicles.len()
+                    ));
+                }
+                if !seen.insert(*v) {
+                    return Err(format!("vehicle {v} is given to two outside plants"));
+                }
+            }
+        }
+        let lists = arrivals::split_owners(vehicles, self.total_plants(), &explicit)?;
+        if let Some(p) = (0..self.plants).find(|p| lists[*p as usize].is_empty()) {
+            return Err(format!(
+                "simulated plant {p} would own no vehicle: the outside plants take {} of {} vehicles; use fewer --plants",
+                seen.len(),
+                vehicles.len()
+            ));
+        }
+        Ok(Some(lists))
+    }
 }
 
 /// How long a host has to answer a request.
@@ -161,7 +226,7 @@ fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>,
         match what {
             Placed::Plant(Some(p)) if *p >= l.plants => {
                 return Err(format!(
-                    "--place: plant-{p}, but the run has {} plant(s) (plant-0..)",
+                    "--place: plant-{p}, but the run simulates {} plant(s) (plant-0..); outside plants are not placed",
                     l.plants
                 ))
             }
@@ -198,9 +263,11 @@ fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>,
         Process::Coordinator,
         site_of(&|p| *p == Placed::Coordinator).unwrap_or(Site::Local),
     )];
+    let owners = l.owners(vehicles)?;
     for id in 0..l.plants {
         let site = site_of(&|p| matches!(p, Placed::Plant(None)) || *p == Placed::Plant(Some(id)));
-        out.push((Process::Plant { id }, site.unwrap_or(Site::Local)));
+        let vehicles = owners.as_ref().map(|o| o[id as usize].clone());
+        out.push((Process::Plant { id, vehicles }, site.unwrap_or(Site::Local)));
     }
     // Each vehicle's site, then per site groups of `per_process` in arrival order.
     let mut next = 0usize;
@@ -361,7 +428,11 @@ fn secure_setup(
         SecureRun::Fresh => {
             let dir = l.out.join("certs");
             let _ = std::fs::remove_dir_all(&dir);
-            let policy = Policy::split(&fresh_id, vehicles, l.plants, &[], &[])?;
+            let explicit: Vec<(u32, Vec<VehicleId>)> = l
+                .outside_plants()
+                .map(|(p, o)| (p, o.vehicles.clone()))
+                .collect();
+            let policy = Policy::split(&fresh_id, vehicles, l.total_plants(), &explicit, &[])?;
             let mut names = certs::default_router_names();
             for host in crate::secure::listened_names(&l.net.listen) {
                 if !names.contains(&host) {
@@ -376,7 +447,7 @@ fn secure_setup(
     let id = secure.policy().run_id().to_string();
     secure
         .policy()
-        .check_run(&id, vehicles, l.plants)
+        .check_run(&id, vehicles, l.total_plants())
         .map_err(|e| format!("--secure={}: {e}", dir.display()))?;
     Ok((id, secure))
 }
@@ -386,6 +457,54 @@ pub struct Launched {
     pub data: RunData,
     pub dir: PathBuf,
     pub interrupted: bool,
+}
+
+/// Once the run is over, how long the plants outside the launcher have to deliver their figures.
+const OUTSIDE_GRACE: Duration = Duration::from_secs(10);
+
+/// Takes the figures of the plants outside the launcher into the run's figures folder (some may
+/// have come during the run): each named in `failed` if none came within [`OUTSIDE_GRACE`].
+async fn collect_outside(
+    inbox: &mut super::inbox::FiguresInbox,
+    members: &[Member],
+    figures_dir: &Path,
+    failed: &mut Vec<String>,
+) {
+    use super::inbox::Arrival;
+    let mut missing: std::collections::BTreeSet<Member> = members.iter().copied().collect();
+    let limit = tokio::time::Instant::now() + OUTSIDE_GRACE;
+    while !missing.is_empty() {
+        match tokio::time::timeout_at(limit, inbox.next()).await {
+            Ok(Some(Arrival::Figures(f, bytes))) => {
+                let file = figures_dir.join(f.file_name());
+                let written = std::fs::create_dir_all(figures_dir)
+                    .and_then(|_| std::fs::write(&file, &bytes));
+                match written {
+                    Ok(()) => {
+                        missing.remove(&f.member);
+                    }
+                    Err(e) => failed.push(format!("{}: {e}", file.display())),
+                }
+            }
+            Ok(Some(Arrival::Ignored(why))) => eprintln!("ignoring {why}"),
+            Ok(None) | Err(_) => break,
+        }
+    }
+    for m in missing {
+        failed.push(format!(
+            "{m} (outside the launcher: no figures within {} s of the run's end)",
+            OUTSIDE_GRACE.as_secs()
+        ));
+    }
+}
+
+/// A vehicle list as `--vehicles` takes it: `1,3,4`.
+fn list_arg(vehicles: &[VehicleId]) -> String {
+    vehicles
+        .iter()
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(",")
 }
 
 /// Where the children connect: the launcher's listen endpoints, with wildcard hosts made local.
@@ -493,6 +612,22 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         .map(|a| a.vehicle)
         .collect();
     placement(l, &scheduled)?;
+    if l.outside.iter().any(|o| o.robots.is_some()) {
+        if l.clock.is_lockstep() {
+            return Err(
+                "--robots: robots move on the wall clock; the run must be --clock realtime".into(),
+            );
+        }
+        if l.speed != 1.0 {
+            return Err(format!(
+                "--robots: robots move in real time; --speed {} must be 1",
+                l.speed
+            ));
+        }
+    }
+    l.scenario
+        .check_plants(l.total_plants())
+        .map_err(|e| format!("{}: {e}", l.scenario.name))?;
     std::fs::create_dir_all(&l.out).map_err(|e| format!("{}: {e}", l.out.display()))?;
     let scenario_file = l.out.join("scenario.toml");
     std::fs::write(&scenario_file, l.scenario.to_toml())
@@ -531,6 +666,17 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         .declare_token(Keys::new(&id).launcher())
         .await
         .map_err(|e| format!("cannot declare liveliness: {e}"))?;
+    // The figures of the plants this launcher does not start come over Zenoh.
+    let externals: Vec<Member> = l
+        .outside_plants()
+        .filter(|(_, o)| o.robots.is_none())
+        .map(|(p, _)| Member::Plant(p))
+        .collect();
+    let mut inbox = if externals.is_empty() {
+        None
+    } else {
+        Some(super::inbox::FiguresInbox::open(&session, &id, Some(externals.clone())).await?)
+    };
     let sent = host::SentRequests::default();
     let _confirm = if l.hosts.is_empty() {
         None
@@ -558,8 +704,15 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let live = match l.foxglove {
         Some(addr) => {
             let vehicles: Vec<_> = schedule.iter().map(|a| a.vehicle).collect();
-            let live =
-                Live::start(addr, &session, &Keys::new(&id), &model, &vehicles, l.plants).await?;
+            let live = Live::start(
+                addr,
+                &session,
+                &Keys::new(&id),
+                &model,
+                &vehicles,
+                l.total_plants(),
+            )
+            .await?;
             if !l.quiet {
                 eprintln!(
                     "Foxglove live view on ws://{}:{}: in Foxglove, Open connection > Foxglove WebSocket (layout: foxglove/mergebed-layout.json)",
@@ -580,7 +733,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         mode: l.mode,
         clock: l.clock,
         speed: l.speed,
-        plants: l.plants,
+        plants: l.total_plants(),
         figures_dir: &figures_dir,
         connect: &children_connect,
         secure: secure.as_ref().map(|s| s.dir()),
@@ -639,7 +792,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 mode: l.mode,
                 clock: l.clock,
                 speed: l.speed,
-                plants: l.plants,
+                plants: l.total_plants(),
                 processes,
                 monitor: live.is_some(),
                 record: l.record.is_some(),
@@ -705,8 +858,57 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             .map_err(|e| format!("cannot start the {} process: {e}", p.name()))?;
         children.push((p.name(), child));
     }
+    // The outside plants: robots are started here; anyone else's is waited for.
+    for (p, o) in l.outside_plants() {
+        let mut vehicles = o.vehicles.clone();
+        vehicles.sort_unstable();
+        let list = crate::args::ids_text(&vehicles);
+        let own = [
+            "--id".to_string(),
+            p.to_string(),
+            "--vehicles".into(),
+            list_arg(&vehicles),
+        ];
+        match &o.robots {
+            Some(file) => {
+                let file = file
+                    .canonicalize()
+                    .map_err(|e| format!("--robots {}: {e}", file.display()))?;
+                let mut argv = vec!["robots".to_string()];
+                argv.extend(common.iter().cloned());
+                argv.extend(own);
+                argv.extend(["--config".into(), file.display().to_string()]);
+                let stderr = if l.quiet {
+                    Stdio::null()
+                } else {
+                    Stdio::inherit()
+                };
+                let child = host::child_command(&exe, &argv, stderr)
+                    .spawn()
+                    .map_err(|e| format!("cannot start the robots process: {e}"))?;
+                children.push((format!("robots (plant {p}, vehicles {list})"), child));
+            }
+            None => {
+                // Its figures come over Zenoh (the inbox), not through this machine's folder.
+                let mut argv = vec!["mergebed".to_string(), "plant".to_string()];
+                let mut rest = common.iter();
+                while let Some(a) = rest.next() {
+                    if a == "--figures" {
+                        rest.next();
+                    } else {
+                        argv.push(a.clone());
+                    }
+                }
+                argv.extend(own);
+                eprintln!(
+                    "plant {p} (vehicles {list}) is outside this launcher: the run starts once it joins, e.g.\n  {}\n(from another machine: its own copy of the scenario file, and --connect to an address of this one)",
+                    argv.join(" ")
+                );
+            }
+        }
+    }
     let mut members = vec![Member::Coordinator];
-    members.extend((0..l.plants).map(Member::Plant));
+    members.extend((0..l.total_plants()).map(Member::Plant));
     members.extend(vehicles.iter().map(|v| Member::Vehicle(*v)));
     if !l.quiet {
         eprintln!(
@@ -782,14 +984,29 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             if local_done[i] {
                 continue;
             }
-            match child.try_wait() {
+            let ok = match child.try_wait() {
                 Ok(None) => continue,
-                Ok(Some(s)) if s.success() => {}
-                Ok(Some(s)) => failed.push(format!("{name} ({s})")),
-                Err(e) => failed.push(format!("{name} ({e})")),
-            }
+                Ok(Some(s)) if s.success() => true,
+                Ok(Some(s)) => {
+                    failed.push(format!("{name} ({s})"));
+                    false
+                }
+                Err(e) => {
+                    failed.push(format!("{name} ({e})"));
+                    false
+                }
+            };
             local_done[i] = true;
             coordinator_done |= name == "coordinator";
+            // A plant that died took its bodies with it: the run cannot finish, so it ends
+            // now with what was measured (rather than at the timeout).
+            let plant = name.starts_with("plant") || name.starts_with("robots");
+            if plant && !ok && !coordinator_done && !interrupted {
+                if !l.quiet {
+                    eprintln!("{name} died before the run ended: the run cannot finish without its bodies");
+                }
+                interrupted = true;
+            }
         }
         for h in &mut hosted {
             if let Some(problem) = h.finished().await {
@@ -899,6 +1116,9 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             grace = Some(tokio::time::Instant::now() + Duration::from_secs(10));
         }
     }
+    if let Some(inbox) = &mut inbox {
+        collect_outside(inbox, &externals, &figures_dir, &mut failed).await;
+    }
     drop(launcher_token);
     progress.lock().expect("progress lock").finish();
     if let Some(live) = live {
@@ -925,7 +1145,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let data = assemble::from_processes(&info, read_figures(&figures_dir));
     output::write_run(&l.out, &data).map_err(|e| format!("{}: {e}", l.out.display()))?;
     if let Some(path) = &l.record {
-        let header = RunHeader::new(&id, &l.scenario, l.mode, l.clock, l.plants, l.speed)
+        let header = RunHeader::new(&id, &l.scenario, l.mode, l.clock, l.total_plants(), l.speed)
             .with_owners(secure.as_ref().map(|s| s.policy().plant_owners()));
         let mut inputs: Vec<PathBuf> = members.iter().copied().map(recording_of).collect();
         inputs.retain(|p| p.exists());

@@ -6,10 +6,14 @@
 //! writes its figures (a JSON file for a local launcher, and a publication on `figures/` for a
 //! remote one).
 
+pub mod fake_robots;
 pub mod host;
+pub mod inbox;
 pub mod launcher;
 pub mod linger;
+pub mod robots;
 pub mod roles;
+pub mod ros;
 pub mod threads;
 
 use crate::figures::ProcessFigures;
@@ -390,7 +394,8 @@ impl Link {
 
 /// How long a process waits for the answer to its delivery query.
 pub const DELIVERY_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
-/// How often it publishes its figures again when a collector answers that they are missing.
+/// How many times in all, at most, it publishes its figures (again each time a collector answers
+/// that they are missing).
 const DELIVERY_TRIES: usize = 3;
 
 /// What a collector answers a delivery query (`delivered/<role>/<n>`): whether it holds the

@@ -98,9 +98,9 @@ fn load(args: &RoleArgs) -> Result<Scenario, String> {
 
 /// What a process checks before it joins: its scenario, and in a secure run its credentials,
 /// which must be for this run, these vehicles and this many plants.
-struct Prepared {
-    scenario: Scenario,
-    schedule: Vec<Arrival>,
+pub(super) struct Prepared {
+    pub(super) scenario: Scenario,
+    pub(super) schedule: Vec<Arrival>,
     secure: Option<Secure>,
 }
 
@@ -166,7 +166,13 @@ struct Setup {
     /// The plant owners the coordinator enforces (its recording's header keeps them, for
     /// replay).
     owners: Option<BTreeMap<VehicleId, PlantId>>,
+    /// What a plant does once everyone else is up and before it announces itself (robots run
+    /// up to their origins): the run starts when it has (every other plant waits for its token).
+    lead: Option<Lead>,
 }
+
+/// A plant's lead-in before the run starts ([`Setup::lead`]).
+pub type Lead = Box<dyn FnOnce() -> Stop + Send>;
 
 /// Every process of the run, by liveliness token.
 fn everyone(ctx: &Ctx, plants: u32) -> BTreeSet<String> {
@@ -181,6 +187,10 @@ fn everyone(ctx: &Ctx, plants: u32) -> BTreeSet<String> {
         set.insert(k.liveliness(Member::Plant(p)));
     }
     set
+}
+
+fn keys_token(ctx: &Ctx, member: Member) -> String {
+    ctx.link.keys.liveliness(member)
 }
 
 /// Waits until every listed liveliness token is up.
@@ -246,11 +256,24 @@ where
     if setup.watch_peers || setup.wait_for_everyone {
         ctx.link.watch_liveliness(&tx).await?;
     }
-    let _token = ctx.link.declare_alive(setup.member).await?;
-    if setup.wait_for_everyone {
-        let expected = everyone(&ctx, args.plants);
-        wait_for(&mut ctx, &expected, args.start_timeout).await?;
-    }
+    let own_token = keys_token(&ctx, setup.member);
+    let _token = match setup.lead {
+        Some(lead) => {
+            let mut others = everyone(&ctx, args.plants);
+            others.remove(&own_token);
+            wait_for(&mut ctx, &others, args.start_timeout).await?;
+            lead().await;
+            ctx.link.declare_alive(setup.member).await?
+        }
+        None => {
+            let token = ctx.link.declare_alive(setup.member).await?;
+            if setup.wait_for_everyone {
+                let expected = everyone(&ctx, args.plants);
+                wait_for(&mut ctx, &expected, args.start_timeout).await?;
+            }
+            token
+        }
+    };
     let realtime = args.clock == Clock::Realtime;
     let epoch = Instant::now();
     let now = || realtime.then(|| epoch.elapsed().as_micros() as u64);
@@ -384,7 +407,7 @@ pub async fn plant(
 }
 
 /// A plant's checks before it joins, and the vehicles it owns.
-fn prepare_plant(
+pub(super) fn prepare_plant(
     args: &RoleArgs,
     id: u32,
     vehicles: &Option<Vec<VehicleId>>,
@@ -457,8 +480,38 @@ async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> 
         ticks: true,
         vehicles: Some(ids),
         owners: None,
+        lead: None,
     };
     serve(&args, ctx, plant, setup).await
+}
+
+/// `mergebed robots`: `role` is the plant with robots for bodies; `lead` runs once everyone
+/// else is up, before this plant announces itself.
+pub(super) async fn serve_robot_plant<R>(
+    args: RoleArgs,
+    id: u32,
+    owned: Vec<Arrival>,
+    prepared: Prepared,
+    role: R,
+    lead: Lead,
+) -> Result<(), String>
+where
+    R: Role,
+    R::Figures: Into<RoleFigures>,
+{
+    let ctx = connect(&args, prepared).await?;
+    let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
+    let setup = Setup {
+        member: Member::Plant(id),
+        inputs: ctx.link.keys.plant_inputs(&ids),
+        watch_peers: true,
+        wait_for_everyone: true,
+        ticks: true,
+        vehicles: Some(ids),
+        owners: None,
+        lead: Some(lead),
+    };
+    serve(&args, ctx, role, setup).await
 }
 
 /// `mergebed coordinator`.
@@ -543,6 +596,7 @@ async fn serve_coordinator(
         ticks: false,
         vehicles: None,
         owners,
+        lead: None,
     };
     serve(&args, ctx, coordinator, setup).await
 }
@@ -577,6 +631,7 @@ async fn serve_vehicle(args: RoleArgs, id: VehicleId, prepared: Prepared) -> Res
         ticks: false,
         vehicles: None,
         owners: None,
+        lead: None,
     };
     serve(&args, ctx, vehicle, setup).await
 }

@@ -20,7 +20,6 @@
 //! Host agents (`host-<name>`) get their own control keys only (`mergebed-host/<name>/**`) and
 //! the run's launcher token; only `launcher` may ask them anything.
 
-use mergebed_common::arrivals::owner;
 use mergebed_protocol::keys::{Channel, HostKeys, Keys, Member};
 use mergebed_protocol::{PlantId, VehicleId};
 use serde_json::{json, Value};
@@ -215,46 +214,7 @@ impl Policy {
         explicit: &[(PlantId, Vec<VehicleId>)],
         hosts: &[String],
     ) -> Result<Policy, String> {
-        if plants == 0 {
-            return Err("a run needs at least one plant".into());
-        }
-        let mut lists: Vec<Option<Vec<VehicleId>>> = vec![None; plants as usize];
-        for (p, list) in explicit {
-            let slot = lists
-                .get_mut(*p as usize)
-                .ok_or_else(|| format!("plant {p} does not exist: the run has {plants} plants"))?;
-            if slot.is_some() {
-                return Err(format!("plant {p}'s vehicles are given twice"));
-            }
-            *slot = Some(list.clone());
-        }
-        let taken: BTreeSet<VehicleId> = lists.iter().flatten().flatten().copied().collect();
-        let free: Vec<PlantId> = (0..plants)
-            .filter(|p| lists[*p as usize].is_none())
-            .collect();
-        let rest: Vec<VehicleId> = vehicles
-            .iter()
-            .copied()
-            .filter(|v| !taken.contains(v))
-            .collect();
-        let mut filled: Vec<Vec<VehicleId>> =
-            lists.into_iter().map(|l| l.unwrap_or_default()).collect();
-        if free.is_empty() {
-            if let Some(v) = rest.first() {
-                return Err(format!(
-                    "vehicle {v} is owned by no plant (every plant has an explicit list)"
-                ));
-            }
-        } else if free.len() == plants as usize {
-            // No explicit list: exactly the launcher's round robin.
-            for v in rest {
-                filled[owner(v, plants) as usize].push(v);
-            }
-        } else {
-            for (i, v) in rest.into_iter().enumerate() {
-                filled[free[i % free.len()] as usize].push(v);
-            }
-        }
+        let filled = mergebed_common::arrivals::split_owners(vehicles, plants, explicit)?;
         Policy::new(run_id, vehicles, filled, hosts)
     }
 
@@ -399,7 +359,9 @@ impl Policy {
                     token: Some(k.launcher()),
                     watch: hosts.iter().map(HostKeys::alive).collect(),
                     ask: hosts.iter().map(HostKeys::request).collect(),
-                    answer: vec![k.launcher_confirm()],
+                    // It confirms its requests, and answers the delivery of the figures of
+                    // plants it did not start (`--external-plant`).
+                    answer: vec![k.launcher_confirm(), k.delivered_all()],
                 }
             }
             Identity::Monitor => Rights {
@@ -501,6 +463,7 @@ impl Policy {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mergebed_common::arrivals::owner;
     use mergebed_protocol::wire::{
         Command, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
     };

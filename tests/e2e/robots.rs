@@ -1,0 +1,314 @@
+//! Robots: `mergebed run --robots FILE` drives ROS 2 robots over Zenoh, and `mergebed
+//! fake-robots` plays them on the same keys and types. Real processes, two Zenoh networks on
+//! loopback (the run's, the robots'), the bridge a lab runs.
+
+use crate::support::{mergebed_bin, report, scenario_path, start_run, temp_dir, wait};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The shipped robots file for lab-5, with its robots' network on `port`, over `transport`
+/// (`ros2dds` or `rmw_zenoh`), and `edits` (`from`, `to`) applied to its text.
+fn robots_file(dir: &Path, port: u16, transport: &str, edits: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(scenario_path("lab-robots.toml")).unwrap();
+    let connect = "connect = [\"tcp/127.0.0.1:7448\"]";
+    assert!(text.contains(connect), "the shipped file's [zenoh] changed");
+    text = text.replacen(connect, &format!("connect = [\"tcp/127.0.0.1:{port}\"]"), 1);
+    if transport == "rmw_zenoh" {
+        let ros2dds = "kind = \"ros2dds\"\nbridge_namespace = \"/\"";
+        assert!(text.contains(ros2dds));
+        text = text.replacen(ros2dds, "kind = \"rmw_zenoh\"\ndomain = 0", 1);
+    }
+    for (from, to) in edits {
+        assert!(text.contains(from), "{from}");
+        text = text.replacen(from, to, 1);
+    }
+    let path = dir.join("robots.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// `mergebed fake-robots` for `file` on `scenario`, writing its summary into `dir`.
+fn start_fake(file: &Path, scenario: &Path, dir: &Path, extra: &[&str]) -> Child {
+    Command::new(mergebed_bin())
+        .arg("fake-robots")
+        .arg("--config")
+        .arg(file)
+        .arg("--scenario")
+        .arg(scenario)
+        .arg("--summary")
+        .arg(dir.join("fake.json"))
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("start mergebed fake-robots")
+}
+
+/// Stops the fake robots (SIGTERM) and reads what happened to each.
+fn stop_fake(child: Child, dir: &Path) -> Vec<Value> {
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+    let status = wait(child, Duration::from_secs(10));
+    assert!(status.success(), "fake-robots: {status}");
+    let text = std::fs::read_to_string(dir.join("fake.json")).unwrap();
+    serde_json::from_str::<Vec<Value>>(&text).unwrap()
+}
+
+/// The run of lab-5 with vehicle 3 a fake robot over `transport`: its report and the fake's
+/// summary of the robot.
+fn lab5_with_a_robot(label: &str, transport: &str, mode: &str) -> (Value, Value) {
+    let dir = temp_dir(label);
+    let port = crate::support::free_port();
+    let file = robots_file(&dir, port, transport, &[]);
+    let scenario = scenario_path("lab-5-robots.toml");
+    let fake = start_fake(&file, &scenario, &dir, &[]);
+    let out = dir.join("run");
+    let run = start_run(
+        &scenario,
+        &out,
+        &["--robots", file.to_str().unwrap(), "--mode", mode],
+    );
+    let status = wait(run, Duration::from_secs(90));
+    let summary = stop_fake(fake, &dir);
+    assert!(status.success(), "run: {status}");
+    (report(&out), summary[0].clone())
+}
+
+/// What every run with a robot that went well shows.
+fn assert_completed_safely(r: &Value, robot: &Value) {
+    assert_eq!(r["completed"], 5, "{}", r["per_vehicle"]);
+    assert_eq!(r["safety"]["violations"], 0, "{}", r["safety"]);
+    let robots = r["robots"].as_array().expect("robots in the report");
+    assert_eq!(robots.len(), 1);
+    let me = &robots[0];
+    assert_eq!(me["vehicle"], 3);
+    assert!(me["trips"].as_array().unwrap().is_empty(), "{me}");
+    let lateral = &me["lateral_error_m"];
+    assert!(lateral["samples"].as_u64().unwrap() > 100, "{me}");
+    // Lane keeping holds the robot within a few centimetres of its centre line.
+    assert!(lateral["p99"].as_f64().unwrap() < 0.05, "{me}");
+    assert!(me["pose_age_ms"]["p50"].as_f64().unwrap() < 50.0, "{me}");
+    assert!(me["noise_rms_m"].as_f64().is_some(), "{me}");
+    // The robot drove, and the bridge's last word to it was a stop.
+    assert!(robot["commands"].as_u64().unwrap() > 100, "{robot}");
+    assert!(robot["v_max"].as_f64().unwrap() > 0.3, "{robot}");
+    assert_eq!(
+        robot["last_command_speed"].as_f64().unwrap(),
+        0.0,
+        "{robot}"
+    );
+    assert_eq!(robot["v"].as_f64().unwrap(), 0.0, "{robot}");
+}
+
+#[test]
+fn lab5_runs_with_a_fake_robot_over_ros2dds_keys() {
+    let (r, robot) = lab5_with_a_robot("robots-ros2dds", "ros2dds", "event");
+    assert_completed_safely(&r, &robot);
+}
+
+#[test]
+fn lab5_runs_with_a_fake_robot_over_rmw_zenoh_keys() {
+    let (r, robot) = lab5_with_a_robot("robots-rmw", "rmw_zenoh", "event");
+    assert_completed_safely(&r, &robot);
+}
+
+/// A fault run: lab-5 with the robot as vehicle 5 (the last one: a robot stopped in the zone
+/// is still an obstacle there, and would hold up whoever follows it), `fake_extra` faults on
+/// the fake side, `edits` to the robots file. The run must complete for the other vehicles.
+fn faulty(label: &str, edits: &[(&str, &str)], fake_extra: &[&str]) -> (Value, Value) {
+    let dir = temp_dir(label);
+    let port = crate::support::free_port();
+    let mut edits = edits.to_vec();
+    edits.push(("vehicle = 3", "vehicle = 5"));
+    let file = robots_file(&dir, port, "ros2dds", &edits);
+    let scenario = scenario_path("lab-5-robots.toml");
+    let fake = start_fake(&file, &scenario, &dir, fake_extra);
+    let out = dir.join("run");
+    let run = start_run(&scenario, &out, &["--robots", file.to_str().unwrap()]);
+    let status = wait(run, Duration::from_secs(90));
+    let summary = stop_fake(fake, &dir);
+    assert!(status.success(), "run: {status}");
+    (report(&out), summary[0].clone())
+}
+
+/// The report's one robot fault, of `kind`; the other four vehicles completed, and the robot
+/// was stopped.
+fn one_robot_fault(r: &Value, robot: &Value, kind: &str) -> Value {
+    let faults = r["faults"].as_array().unwrap();
+    assert_eq!(faults.len(), 1, "{faults:?}");
+    assert_eq!(faults[0]["kind"], kind, "{faults:?}");
+    assert_eq!(faults[0]["vehicle"], 5);
+    // Everyone else went through; the stopped robot is not `completed`.
+    let done: Vec<u64> = r["per_vehicle"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|v| !v["travel_time"].is_null())
+        .map(|v| v["vehicle"].as_u64().unwrap())
+        .collect();
+    assert_eq!(done, [1, 2, 3, 4], "{}", r["per_vehicle"]);
+    assert_eq!(robot["v"].as_f64().unwrap(), 0.0, "{robot}");
+    assert_eq!(
+        robot["last_command_speed"].as_f64().unwrap(),
+        0.0,
+        "{robot}"
+    );
+    faults[0].clone()
+}
+
+#[test]
+fn stale_motion_capture_stops_the_robot_and_the_run_goes_on() {
+    // One second without poses, 2 s after the robot starts its run-up (in the zone).
+    let (r, robot) = faulty("robots-stale", &[], &["--blackout", "limo3:2.0:1.0"]);
+    let f = one_robot_fault(&r, &robot, "robot_stale_pose");
+    assert!(f["detail"].as_str().unwrap().contains("ms old"), "{f}");
+}
+
+#[test]
+fn the_estop_topic_stops_the_robot_and_the_run_goes_on() {
+    let (r, robot) = faulty("robots-estop", &[], &["--estop-after", "2.0"]);
+    let f = one_robot_fault(&r, &robot, "robot_estop");
+    assert!(f["detail"].as_str().unwrap().contains("/estop"), "{f}");
+}
+
+#[test]
+fn the_watchdog_stops_a_robot_whose_controller_goes_silent() {
+    // A command timeout shorter than the event-triggered controller's silences.
+    let (r, robot) = faulty(
+        "robots-watchdog",
+        &[("command_timeout = 0.5", "command_timeout = 0.05")],
+        &[],
+    );
+    one_robot_fault(&r, &robot, "robot_watchdog");
+}
+
+#[test]
+fn a_killed_bridge_leaves_the_robot_to_its_own_timeout() {
+    let dir = temp_dir("robots-kill");
+    let port = crate::support::free_port();
+    let file = robots_file(&dir, port, "ros2dds", &[]);
+    let scenario = scenario_path("lab-5-robots.toml");
+    let fake = start_fake(&file, &scenario, &dir, &[]);
+    let out = dir.join("run");
+    let run = start_run(&scenario, &out, &["--robots", file.to_str().unwrap()]);
+    // Wait until the robot drives (its run-up starts at 2.2 s of the run), then SIGKILL the
+    // bridge: nothing of it runs again, no last stop is sent.
+    let t0 = Instant::now();
+    let bridge = loop {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no robots process");
+        if let Some(pid) = process_with(&["robots", file.to_str().unwrap()]) {
+            break pid;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    std::thread::sleep(Duration::from_secs(5));
+    // SAFETY: kill(2) on a process this test's run started.
+    unsafe {
+        libc::kill(bridge, libc::SIGKILL);
+    }
+    // The robot's driver stops it after its own 0.5 s timeout.
+    std::thread::sleep(Duration::from_secs(2));
+    let summary = stop_fake(fake, &dir);
+    let robot = &summary[0];
+    assert!(
+        robot["v_max"].as_f64().unwrap() > 0.3,
+        "it never drove: {robot}"
+    );
+    // Its last command asked it to move: only its own timeout stopped it.
+    assert!(
+        robot["last_command_speed"].as_f64().unwrap() > 0.1,
+        "{robot}"
+    );
+    assert!(robot["timed_out"].as_bool().unwrap(), "{robot}");
+    assert_eq!(robot["v"].as_f64().unwrap(), 0.0, "{robot}");
+    // The run cannot finish without its robot plant: it ends at once with what it measured.
+    let status = wait(run, Duration::from_secs(30));
+    assert!(!status.success(), "an interrupted run says so: {status}");
+    let r = report(&out);
+    assert_eq!(r["interrupted"], true);
+}
+
+/// The pid of a process whose command line holds every one of `words`.
+fn process_with(words: &[&str]) -> Option<i32> {
+    for entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmdline
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        if words.iter().all(|w| args.iter().any(|a| a == w)) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// `run --external-plant IDS`: the launcher leaves those vehicles to a plant it does not start,
+/// prints the command line that joins it, and takes its figures over Zenoh. Started from that
+/// very line (a simulated plant here, as a hand-written bridge would be), the lockstep run is
+/// the simulator's, bit for bit.
+#[test]
+fn an_outside_plant_joins_a_normal_run_from_the_printed_command_line() {
+    use std::io::{BufRead, BufReader};
+    let dir = temp_dir("robots-external");
+    let out = dir.join("run");
+    let mut run = crate::support::run_command(
+        &scenario_path("lab-5-robots.toml"),
+        &out,
+        &["--external-plant", "3", "--timeout", "60"],
+    )
+    .stderr(Stdio::piped())
+    .spawn()
+    .expect("start mergebed run");
+    let stderr = BufReader::new(run.stderr.take().unwrap());
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in stderr.lines().map_while(Result::ok) {
+            eprintln!("{line}");
+            let _ = tx.send(line);
+        }
+    });
+    let t0 = Instant::now();
+    let printed = loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(30).saturating_sub(t0.elapsed()))
+            .expect("the launcher prints how to start the outside plant");
+        if let Some(rest) = line.trim().strip_prefix("mergebed plant ") {
+            break rest.to_string();
+        }
+    };
+    assert!(
+        printed.contains("--id 1 ") && printed.contains("--vehicles 3"),
+        "{printed}"
+    );
+    assert!(!printed.contains("--figures"), "{printed}");
+    let mut plant = Command::new(mergebed_bin())
+        .arg("plant")
+        .args(printed.split_whitespace())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let status = wait(run, Duration::from_secs(90));
+    let plant_status = plant.wait().unwrap();
+    assert!(
+        status.success() && plant_status.success(),
+        "{status} / {plant_status}"
+    );
+    assert_eq!(
+        crate::support::comparable(report(&out)),
+        crate::support::comparable(crate::support::sim_report(
+            "lab-5-robots.toml",
+            mergebed_protocol::Mode::Event
+        ))
+    );
+}
