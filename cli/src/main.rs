@@ -540,7 +540,20 @@ fn run_cmd(
     });
     let outside_plants = outside.plants()?;
     let scenario = load_scenario(path, args)?;
-    scenario.check_plants(plants).map_err(|e| {
+    // Robots (or outside plants) for every vehicle: nothing is left to simulate.
+    let outside_vehicles: std::collections::BTreeSet<u32> = outside_plants
+        .iter()
+        .flat_map(|o| o.vehicles.iter().copied())
+        .collect();
+    let plants = if arrivals::schedule(&scenario)
+        .iter()
+        .all(|a| outside_vehicles.contains(&a.vehicle))
+    {
+        0
+    } else {
+        plants
+    };
+    scenario.check_plants(plants.max(1)).map_err(|e| {
         let origin = path.map_or("embedded default".into(), |p| p.display().to_string());
         Fail(format!("{origin}: {e}"))
     })?;

@@ -674,14 +674,14 @@ fn check(schema: &Value, root: &Value, v: &Value, at: &str, errors: &mut Vec<Str
     }
 }
 
-fn schema(name: &str) -> Value {
+pub(crate) fn schema(name: &str) -> Value {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../docs/schemas")
         .join(name);
     serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
 }
 
-fn violations(schema: &Value, v: &Value) -> Vec<String> {
+pub(crate) fn violations(schema: &Value, v: &Value) -> Vec<String> {
     let mut errors = Vec::new();
     check(schema, schema, v, "$", &mut errors);
     errors

@@ -60,26 +60,41 @@ fn stop_fake(child: Child, dir: &Path) -> Vec<Value> {
 
 /// The run of lab-5 with vehicle 3 a fake robot over `transport`: its report and the fake's
 /// summary of the robot.
-fn lab5_with_a_robot(label: &str, transport: &str, mode: &str) -> (Value, Value) {
+fn lab5_with_a_robot(label: &str, transport: &str, extra: &[&str]) -> (Value, Value) {
     let dir = temp_dir(label);
     let port = crate::support::free_port();
     let file = robots_file(&dir, port, transport, &[]);
     let scenario = scenario_path("lab-5-robots.toml");
     let fake = start_fake(&file, &scenario, &dir, &[]);
     let out = dir.join("run");
-    let run = start_run(
-        &scenario,
-        &out,
-        &["--robots", file.to_str().unwrap(), "--mode", mode],
-    );
+    let mut args = vec!["--robots", file.to_str().unwrap()];
+    args.extend(extra);
+    let run = start_run(&scenario, &out, &args);
     let status = wait(run, Duration::from_secs(90));
     let summary = stop_fake(fake, &dir);
     assert!(status.success(), "run: {status}");
+    // The robot plant's figures (plant 1: after the simulated plant 0) follow their schema.
+    let figures: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("figures/plant-1.json")).unwrap())
+            .unwrap();
+    assert_eq!(figures["role"]["plant"]["robots"][0]["name"], "limo3");
+    let schema = crate::record::schema("figures.schema.json");
+    assert_eq!(
+        crate::record::violations(&schema, &figures),
+        Vec::<String>::new()
+    );
     (report(&out), summary[0].clone())
+}
+
+/// A report with robots follows the report's schema.
+fn assert_schema(r: &Value) {
+    let schema = crate::record::schema("report.schema.json");
+    assert_eq!(crate::record::violations(&schema, r), Vec::<String>::new());
 }
 
 /// What every run with a robot that went well shows.
 fn assert_completed_safely(r: &Value, robot: &Value) {
+    assert_schema(r);
     assert_eq!(r["completed"], 5, "{}", r["per_vehicle"]);
     assert_eq!(r["safety"]["violations"], 0, "{}", r["safety"]);
     let robots = r["robots"].as_array().expect("robots in the report");
@@ -106,14 +121,28 @@ fn assert_completed_safely(r: &Value, robot: &Value) {
 
 #[test]
 fn lab5_runs_with_a_fake_robot_over_ros2dds_keys() {
-    let (r, robot) = lab5_with_a_robot("robots-ros2dds", "ros2dds", "event");
+    let (r, robot) = lab5_with_a_robot("robots-ros2dds", "ros2dds", &["--mode", "time"]);
     assert_completed_safely(&r, &robot);
+    assert_eq!(r["mode"], "time");
 }
 
 #[test]
 fn lab5_runs_with_a_fake_robot_over_rmw_zenoh_keys() {
-    let (r, robot) = lab5_with_a_robot("robots-rmw", "rmw_zenoh", "event");
+    let (r, robot) = lab5_with_a_robot("robots-rmw", "rmw_zenoh", &[]);
     assert_completed_safely(&r, &robot);
+}
+
+/// A secure run with a robot: the robot plant joins the run over mutual TLS as `plant-1` of the
+/// run's fresh certificate set (the robots' own network is the lab's, apart from it).
+#[test]
+fn a_secure_run_takes_the_robot_plant_in() {
+    let (r, robot) = lab5_with_a_robot("robots-secure", "ros2dds", &["--secure"]);
+    assert_completed_safely(&r, &robot);
+    assert!(
+        crate::support::refused(&r).is_empty(),
+        "{:?}",
+        crate::support::refused(&r)
+    );
 }
 
 /// A fault run: lab-5 with the robot as vehicle 5 (the last one: a robot stopped in the zone
@@ -138,6 +167,7 @@ fn faulty(label: &str, edits: &[(&str, &str)], fake_extra: &[&str]) -> (Value, V
 /// The report's one robot fault, of `kind`; the other four vehicles completed, and the robot
 /// was stopped.
 fn one_robot_fault(r: &Value, robot: &Value, kind: &str) -> Value {
+    assert_schema(r);
     let faults = r["faults"].as_array().unwrap();
     assert_eq!(faults.len(), 1, "{faults:?}");
     assert_eq!(faults[0]["kind"], kind, "{faults:?}");

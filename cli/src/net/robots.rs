@@ -20,7 +20,7 @@ use mergebed_common::role::{Now, Observation, Role};
 use mergebed_plant::{Drive, Fix, Plant, PlantFigures};
 use mergebed_protocol::wire::Message;
 use mergebed_protocol::{Rejection, Road, VehicleId};
-use mergebed_robots::bridge::{Order, RobotBridge, RobotSetup};
+use mergebed_robots::bridge::{Order, RobotBridge, RobotSetup, RunUp};
 use mergebed_robots::command;
 use mergebed_robots::config::{RobotSpec, RobotsFile};
 use mergebed_robots::lowlevel::DriveCommand;
@@ -124,7 +124,7 @@ pub fn lead_s(file: &RobotsFile, schedule: &[Arrival]) -> f64 {
         .iter()
         .filter_map(|r| {
             let a = schedule.iter().find(|a| a.vehicle == r.vehicle)?;
-            Some(a.v0 / r.run_up - a.t)
+            Some(-RunUp::to_arrive(a.t, a.v0, r.run_up).start)
         })
         .fold(0.0, f64::max)
 }
@@ -428,7 +428,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             .find(|a| a.vehicle == r.vehicle)
             .expect("owned");
         let b = bridges.lock().expect("bridges lock");
-        let run_up = mergebed_robots::bridge::RunUp::to_arrive(a.t, a.v0, r.run_up);
+        let run_up = RunUp::to_arrive(a.t, a.v0, r.run_up);
         let (start, heading) = b.track.road(road_name(a.road)).at(0.0);
         eprintln!(
             "robot {} (vehicle {}): waits {:.2} m behind its road's origin ({:.3}, {:.3}), heading {:.1} degrees, and runs up at {} m/s² to arrive at t = {:.2} s at {:.2} m/s",
