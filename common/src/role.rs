@@ -55,6 +55,20 @@ pub enum Observation {
         t: f64,
         bodies: Vec<TruthBody>,
     },
+    /// A robot's pose on its road, as its bridge localized it (`mergebed robots`): live views
+    /// draw the robot where it really is, off the centre line and turned.
+    Robot {
+        vehicle: VehicleId,
+        /// Capture time of the pose, run time, s.
+        t: f64,
+        road: Road,
+        /// Along its road, m.
+        x: f64,
+        /// Off its centre line (positive left), m.
+        lateral: f64,
+        /// Its heading minus the road's, rad.
+        heading_error: f64,
+    },
     /// A vehicle's QP that decided a command.
     Solve {
         vehicle: VehicleId,

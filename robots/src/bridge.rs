@@ -152,9 +152,9 @@ struct Latest {
 }
 
 impl RobotBridge {
-    /// The latest pose in the track's plane (the live view draws it), with its capture time.
-    pub fn plane_pose(&self) -> Option<(f64, PlanePose)> {
-        self.latest.map(|l| (l.captured, l.plane))
+    /// The latest pose on the track (the live view draws it), with its capture time (run time).
+    pub fn on_track(&self) -> Option<(f64, Projection)> {
+        self.latest.map(|l| (self.run_time(l.captured), l.at))
     }
 }
 

@@ -342,3 +342,78 @@ fn an_outside_plant_joins_a_normal_run_from_the_printed_command_line() {
         ))
     );
 }
+
+/// The live view draws the robot where its motion capture sees it: `/scene` carries a
+/// `robot/3` entity once the robot has poses.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_live_scene_shows_the_robot_on_the_track() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    use tokio_tungstenite::tungstenite::http::HeaderValue;
+    use tokio_tungstenite::tungstenite::Message;
+    let dir = temp_dir("robots-live");
+    let port = crate::support::free_port();
+    let file = robots_file(&dir, port, "ros2dds", &[]);
+    let scenario = scenario_path("lab-5-robots.toml");
+    let fake = start_fake(&file, &scenario, &dir, &[]);
+    let addr = format!("127.0.0.1:{}", crate::support::free_port());
+    let out = dir.join("run");
+    let run = start_run(
+        &scenario,
+        &out,
+        &["--robots", file.to_str().unwrap(), "--foxglove", &addr, "--no-record"],
+    );
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    let mut ws = loop {
+        let mut req = format!("ws://{addr}").into_client_request().unwrap();
+        req.headers_mut().insert(
+            "sec-websocket-protocol",
+            HeaderValue::from_static("foxglove.sdk.v1"),
+        );
+        match tokio_tungstenite::connect_async(req).await {
+            Ok((ws, _)) => break ws,
+            Err(e) => {
+                assert!(tokio::time::Instant::now() < deadline, "no server: {e}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    };
+    let mut seen = false;
+    while !seen {
+        let frame = match tokio::time::timeout_at(deadline, ws.next()).await {
+            Ok(Some(Ok(f))) => f,
+            other => panic!("no robot in the scene before the stream ended: {other:?}"),
+        };
+        match frame {
+            Message::Text(t) => {
+                let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                if v["op"] != "advertise" {
+                    continue;
+                }
+                let scene: Vec<Value> = v["channels"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .filter(|c| c["topic"] == "/scene")
+                    .map(|c| serde_json::json!({"id": 1, "channelId": c["id"]}))
+                    .collect();
+                if !scene.is_empty() {
+                    let op = serde_json::json!({"op": "subscribe", "subscriptions": scene});
+                    ws.send(Message::Text(op.to_string().into())).await.unwrap();
+                }
+            }
+            // A SceneUpdate in protobuf: the entity's id and label are plain strings in it.
+            Message::Binary(b) => {
+                let has = |needle: &[u8]| b.windows(needle.len()).any(|w| w == needle);
+                seen = has(b"robot/3") && has(b"robot 3 (");
+            }
+            _ => {}
+        }
+    }
+    drop(ws);
+    let status = tokio::task::spawn_blocking(move || wait(run, Duration::from_secs(90)))
+        .await
+        .unwrap();
+    stop_fake(fake, &dir);
+    assert!(status.success(), "{status}");
+}

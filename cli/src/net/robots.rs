@@ -134,6 +134,8 @@ pub fn lead_s(file: &RobotsFile, schedule: &[Arrival]) -> f64 {
 pub struct RobotPlant {
     plant: Plant,
     bridges: Arc<Mutex<Bridges>>,
+    /// Per robot, the capture time of the last pose handed out as an observation.
+    shown: BTreeMap<VehicleId, f64>,
 }
 
 impl RobotPlant {
@@ -234,8 +236,31 @@ impl Role for RobotPlant {
         self.plant.is_done()
     }
 
+    /// The plant's truth, and each robot's pose on the track when it has a new one.
     fn observations(&mut self) -> Vec<Observation> {
-        self.plant.observations()
+        let mut out = self.plant.observations();
+        let b = self.bridges.lock().expect("bridges lock");
+        for (v, r) in &b.robots {
+            let Some((t, at)) = r.bridge.on_track() else {
+                continue;
+            };
+            if self.shown.get(v).is_some_and(|s| *s >= t) {
+                continue;
+            }
+            self.shown.insert(*v, t);
+            out.push(Observation::Robot {
+                vehicle: *v,
+                t,
+                road: match at.road {
+                    RoadName::Main => Road::Main,
+                    RoadName::Ramp => Road::Merge,
+                },
+                x: at.x,
+                lateral: at.lateral,
+                heading_error: at.heading_error,
+            });
+        }
+        out
     }
 
     /// The plant's figures with the robots'. A run that did not finish was stopped (Ctrl-C,
@@ -502,6 +527,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
     let role = RobotPlant {
         plant,
         bridges: bridges.clone(),
+        shown: BTreeMap::new(),
     };
     let result =
         roles::serve_robot_plant(p.role.clone(), p.id, owned, prepared, role, lead_in).await;

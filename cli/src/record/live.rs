@@ -10,7 +10,7 @@
 
 use super::file::{parse_member, ViewSchema};
 use super::scene::Scene;
-use super::views::{self, Sink, Solve, TruthRow, Views, SCENE_TOPIC, VEHICLE_VIEWS};
+use super::views::{self, RobotMark, Sink, Solve, TruthRow, Views, SCENE_TOPIC, VEHICLE_VIEWS};
 use crate::truth::TruthMerger;
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
 use mergebed_common::dynamics::State;
@@ -126,6 +126,21 @@ impl LiveState {
                             .collect(),
                     }]);
                 }
+                Observation::Robot {
+                    vehicle,
+                    t,
+                    road,
+                    x,
+                    lateral,
+                    heading_error,
+                } => self.views.robot(RobotMark {
+                    vehicle,
+                    t,
+                    road,
+                    x,
+                    lateral,
+                    heading_error,
+                }),
                 Observation::Solve {
                     vehicle,
                     tick,

@@ -4,11 +4,13 @@
 //! comes in from below at 30 degrees and meets it at the merging point (x = L, the point both
 //! roads' path coordinates reach at `road.length`). A vehicle at path coordinate x on the
 //! merging road sits L - x before the merging point along that road; past it, on the main road.
+//! A robot (`mergebed robots`) is also drawn where its motion capture sees it: off the centre
+//! line by its lateral offset and turned by its heading error, in outline, labelled.
 //! Every update replaces the whole scene (delete all, then every entity), so a viewer that
 //! connects late draws it all from its first message.
 
 use super::file::ViewSchema;
-use super::views::TruthRow;
+use super::views::{RobotMark, TruthRow};
 use foxglove::messages::{
     line_primitive, scene_entity_deletion, Color, CubePrimitive, LinePrimitive, Point3, Pose,
     Quaternion, SceneEntity, SceneEntityDeletion, SceneUpdate, TextPrimitive, Timestamp, Vector3,
@@ -119,9 +121,63 @@ impl Scene {
         ]
     }
 
-    /// The whole scene at time `t`, encoded (protobuf).
-    pub fn update(&self, t: f64, rows: &[TruthRow]) -> Vec<u8> {
+    /// A robot where its motion capture sees it: off its road's centre line by its lateral
+    /// offset, turned by its heading error (a black outline and an arrow), labelled.
+    fn robot(&self, t: f64, m: &RobotMark) -> SceneEntity {
+        let s = self.size;
+        let (x, y, heading) = self.place(m.road, m.x);
+        // Left of the road's direction.
+        let (nx, ny) = (-heading.sin(), heading.cos());
+        let (px, py) = (x + m.lateral * nx, y + m.lateral * ny);
+        let yaw = heading + m.heading_error;
+        let half = yaw / 2.0;
+        let pose = |z: f64| Pose {
+            position: Some(Vector3 { x: px, y: py, z }),
+            orientation: Some(Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: half.sin(),
+                w: half.cos(),
+            }),
+        };
+        let tip = point(px + s * yaw.cos(), py + s * yaw.sin(), s * 0.5);
+        SceneEntity {
+            timestamp: stamp(t),
+            frame_id: "world".into(),
+            id: format!("robot/{}", m.vehicle),
+            cubes: vec![CubePrimitive {
+                pose: Some(pose(s * 0.2)),
+                size: Some(Vector3 {
+                    x: s * 1.1,
+                    y: s * 0.6,
+                    z: s * 0.45,
+                }),
+                color: rgba(0.1, 0.1, 0.1, 0.35),
+            }],
+            lines: vec![LinePrimitive {
+                r#type: line_primitive::Type::LineStrip as i32,
+                thickness: s * 0.15,
+                points: vec![point(px, py, s * 0.5), tip],
+                color: rgba(0.1, 0.1, 0.1, 1.0),
+                ..Default::default()
+            }],
+            texts: vec![TextPrimitive {
+                pose: Some(pose(s * 1.4)),
+                billboard: true,
+                font_size: 12.0,
+                scale_invariant: true,
+                color: rgba(0.1, 0.1, 0.1, 1.0),
+                text: format!("robot {} ({:+.0} mm)", m.vehicle, m.lateral * 1000.0),
+            }],
+            ..Default::default()
+        }
+    }
+
+    /// The whole scene at time `t`, encoded (protobuf): the roads, every body, and the robots
+    /// where their motion capture sees them.
+    pub fn update(&self, t: f64, rows: &[TruthRow], robots: &[RobotMark]) -> Vec<u8> {
         let mut entities = self.roads(t);
+        entities.extend(robots.iter().map(|m| self.robot(t, m)));
         let s = self.size;
         for r in rows {
             let (x, y, heading) = self.place(r.road, r.x);
@@ -199,6 +255,50 @@ mod tests {
         let d = ((3.0 - x).powi(2) + y.powi(2)).sqrt();
         assert!((d - 1.0).abs() < 1e-9, "{d}");
         assert_eq!(s.place(Road::Main, 1.5), (1.5, 0.0, 0.0));
-        assert!(!s.update(0.5, &[]).is_empty());
+        assert!(!s.update(0.5, &[], &[]).is_empty());
+    }
+
+    #[test]
+    fn a_robot_is_drawn_off_its_centre_line_and_turned() {
+        let s = Scene {
+            length: 3.0,
+            exit: 3.0,
+            size: 0.15,
+        };
+        let m = RobotMark {
+            vehicle: 3,
+            t: 1.0,
+            road: Road::Main,
+            x: 1.0,
+            lateral: 0.02,
+            heading_error: 0.1,
+        };
+        let e = s.robot(1.0, &m);
+        let p = e.cubes[0].pose.as_ref().unwrap().position.as_ref().unwrap();
+        assert_eq!((p.x, p.y), (1.0, 0.02));
+        let q = e.cubes[0]
+            .pose
+            .as_ref()
+            .unwrap()
+            .orientation
+            .as_ref()
+            .unwrap();
+        assert!((2.0 * q.z.atan2(q.w) - 0.1).abs() < 1e-12);
+        assert_eq!(e.texts[0].text, "robot 3 (+20 mm)");
+        // On the merging road, left of its 30-degree heading.
+        let e = s.robot(
+            1.0,
+            &RobotMark {
+                road: Road::Merge,
+                heading_error: 0.0,
+                ..m
+            },
+        );
+        let p = e.cubes[0].pose.as_ref().unwrap().position.as_ref().unwrap();
+        let (x, y, h) = s.place(Road::Merge, 1.0);
+        assert!(
+            (p.x - (x - 0.02 * h.sin())).abs() < 1e-12
+                && (p.y - (y + 0.02 * h.cos())).abs() < 1e-12
+        );
     }
 }

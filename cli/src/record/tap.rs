@@ -8,7 +8,7 @@
 
 use super::feed::{Call, Outcome};
 use super::file::{member_name, RunHeader, ViewSchema, Writer, PROCESS_CHUNK};
-use super::views::{Sink, Solve, TruthRow, Views};
+use super::views::{RobotMark, Sink, Solve, TruthRow, Views};
 use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Observation, Role};
 use mergebed_protocol::keys::Member;
@@ -54,6 +54,21 @@ pub fn observe(views: &mut Views, observations: &[Observation], sink: &mut dyn S
                     .collect();
                 views.truth(*t, &rows, sink);
             }
+            Observation::Robot {
+                vehicle,
+                t,
+                road,
+                x,
+                lateral,
+                heading_error,
+            } => views.robot(RobotMark {
+                vehicle: *vehicle,
+                t: *t,
+                road: *road,
+                x: *x,
+                lateral: *lateral,
+                heading_error: *heading_error,
+            }),
             Observation::Solve {
                 vehicle,
                 tick,

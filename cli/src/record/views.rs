@@ -119,7 +119,20 @@ pub struct Views {
     measured: BTreeMap<VehicleId, u64>,
     scene: Scene,
     last_scene: Option<f64>,
+    /// Each robot's latest pose on the track (the scene draws them).
+    robots: BTreeMap<VehicleId, RobotMark>,
     schemas: BTreeMap<&'static str, ViewSchema>,
+}
+
+/// A robot's pose on its road, for the scene.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobotMark {
+    pub vehicle: VehicleId,
+    pub t: f64,
+    pub road: mergebed_protocol::Road,
+    pub x: f64,
+    pub lateral: f64,
+    pub heading_error: f64,
 }
 
 impl Views {
@@ -133,6 +146,7 @@ impl Views {
             measured: BTreeMap::new(),
             scene: Scene::new(model),
             last_scene: None,
+            robots: BTreeMap::new(),
             schemas,
         }
     }
@@ -230,9 +244,15 @@ impl Views {
             .is_none_or(|last| t - last >= 1.0 / SCENE_RATE_HZ - 1e-9)
         {
             self.last_scene = Some(t);
-            let update = self.scene.update(t, rows);
+            let robots: Vec<RobotMark> = self.robots.values().copied().collect();
+            let update = self.scene.update(t, rows, &robots);
             sink.put(SCENE_TOPIC, &self.schemas["scene"], ns(t), &update);
         }
+    }
+
+    /// A robot's latest pose: drawn in the next scene.
+    pub fn robot(&mut self, mark: RobotMark) {
+        self.robots.insert(mark.vehicle, mark);
     }
 
     /// A deciding QP of a vehicle.
