@@ -132,6 +132,39 @@ fn lab5_runs_with_a_fake_robot_over_rmw_zenoh_keys() {
     assert_completed_safely(&r, &robot);
 }
 
+/// With wheel odometry (nav_msgs/Odometry, 3 % scale bias on the fake), the speed comes from it.
+#[test]
+fn lab5_runs_with_a_robot_that_has_odometry() {
+    let dir = temp_dir("robots-odom");
+    let port = crate::support::free_port();
+    let pose = "pose = { topic = \"/vrpn_mocap/limo3/pose\", qos = \"best_effort\" }";
+    let file = robots_file(
+        &dir,
+        port,
+        "ros2dds",
+        &[(
+            pose,
+            &format!("{pose}\nodometry = {{ topic = \"odom\", qos = \"reliable\" }}"),
+        )],
+    );
+    let scenario = scenario_path("lab-5-robots.toml");
+    let fake = start_fake(&file, &scenario, &dir, &[]);
+    let out = dir.join("run");
+    let run = start_run(&scenario, &out, &["--robots", file.to_str().unwrap()]);
+    let status = wait(run, Duration::from_secs(90));
+    let summary = stop_fake(fake, &dir);
+    assert!(status.success(), "run: {status}");
+    let r = report(&out);
+    assert_completed_safely(&r, &summary[0]);
+    // Achieved speed is odometry's, 3 % above the truth the set-points were driven to.
+    let me = &r["robots"][0];
+    let (c, a) = (
+        me["speed_commanded_mean"].as_f64().unwrap(),
+        me["speed_achieved_mean"].as_f64().unwrap(),
+    );
+    assert!(a > c * 1.005, "commanded {c}, achieved {a}: {me}");
+}
+
 /// A secure run with a robot: the robot plant joins the run over mutual TLS as `plant-1` of the
 /// run's fresh certificate set (the robots' own network is the lab's, apart from it).
 #[test]
@@ -361,7 +394,13 @@ async fn the_live_scene_shows_the_robot_on_the_track() {
     let run = start_run(
         &scenario,
         &out,
-        &["--robots", file.to_str().unwrap(), "--foxglove", &addr, "--no-record"],
+        &[
+            "--robots",
+            file.to_str().unwrap(),
+            "--foxglove",
+            &addr,
+            "--no-record",
+        ],
     );
     let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
     let mut ws = loop {

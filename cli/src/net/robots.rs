@@ -11,7 +11,7 @@
 //! ends and the robots are stopped before the figures are written), a panic (a drop guard).
 //! A SIGKILL leaves the robots to their own drivers' command timeouts.
 
-use super::roles::{self, Lead, PlantArgs, Stop};
+use super::roles::{self, Lead, PlantArgs};
 use super::ros::{unix_now, RosNode, RosPublisher};
 use super::NetArgs;
 use mergebed_common::arrivals::Arrival;
@@ -507,8 +507,39 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         })
         .collect();
     let b = bridges.clone();
-    let lead_in: Lead = Box::new(move || -> Stop {
+    let wait_s = p.role.start_timeout;
+    let lead_in: Lead = Box::new(move || {
         Box::pin(async move {
+            // No robot is driven before its motion capture is seen.
+            let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait_s);
+            let mut told = false;
+            loop {
+                let unseen: Vec<String> = {
+                    let b = b.lock().expect("bridges lock");
+                    b.robots
+                        .values()
+                        .filter(|r| r.bridge.on_track().is_none())
+                        .map(|r| r.bridge.setup().name.clone())
+                        .collect()
+                };
+                if unseen.is_empty() {
+                    break;
+                }
+                if tokio::time::Instant::now() >= deadline {
+                    return Err(format!(
+                        "no pose on its road from {} within {wait_s} s: check the motion capture topics, the robots' Zenoh network and the track (`ros2 topic echo` the pose)",
+                        unseen.join(", ")
+                    ));
+                }
+                if !told {
+                    eprintln!(
+                        "robots: waiting for the motion capture of {}",
+                        unseen.join(", ")
+                    );
+                    told = true;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
             let epoch = unix_now() + lead;
             {
                 let mut b = b.lock().expect("bridges lock");
@@ -522,6 +553,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
                 eprintln!("robots: rolling; the run starts in {lead:.2} s");
             }
             tokio::time::sleep(Duration::from_secs_f64(lead.max(0.0))).await;
+            Ok(())
         })
     });
     let role = RobotPlant {

@@ -171,8 +171,12 @@ struct Setup {
     lead: Option<Lead>,
 }
 
-/// A plant's lead-in before the run starts ([`Setup::lead`]).
-pub type Lead = Box<dyn FnOnce() -> Stop + Send>;
+/// A plant's lead-in before the run starts ([`Setup::lead`]); an error ends the process before
+/// the run starts.
+pub type Lead = Box<
+    dyn FnOnce() -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<(), String>> + Send>>
+        + Send,
+>;
 
 /// Every process of the run, by liveliness token.
 fn everyone(ctx: &Ctx, plants: u32) -> BTreeSet<String> {
@@ -262,7 +266,7 @@ where
             let mut others = everyone(&ctx, args.plants);
             others.remove(&own_token);
             wait_for(&mut ctx, &others, args.start_timeout).await?;
-            lead().await;
+            lead().await?;
             ctx.link.declare_alive(setup.member).await?
         }
         None => {
