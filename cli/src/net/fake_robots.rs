@@ -7,7 +7,10 @@
 //! driver's own command timeout, and is seen by motion capture (PoseStamped in the mocap frame,
 //! the file's axes and unit) at its rate with noise, dropouts and latency, and by odometry when
 //! the robot has it. Faults on purpose: `--blackout` silences a robot's motion capture for a
-//! while, `--estop-after` fires the e-stop topic. At the end it writes what happened to each
+//! while, `--estop-after` fires the e-stop topic. A robot parked past the merging point (told
+//! to stand, standing) for [`CARRY_BACK_S`] has finished its run: it is carried back to its
+//! start, as a person does between runs (so `mergebed run --mode both` runs twice). One that
+//! stopped before it stays where it is. At the end it writes what happened to each
 //! robot (`--summary`).
 
 use super::ros::{unix_now, RosNode, RosPublisher};
@@ -21,6 +24,7 @@ use mergebed_robots::fake::{FakeRobot, Frame, State};
 use mergebed_robots::frame::PlanePose;
 use mergebed_robots::msgs::{Header, Odometry, PoseStamped, Time};
 use mergebed_robots::ros2::{self, Reliability};
+use mergebed_robots::track::{RoadName, Track};
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -86,6 +90,10 @@ fn blackout(text: &str) -> Result<Blackout, String> {
     })
 }
 
+/// How long a robot parked past the merging point stands before it is carried back to its
+/// start, s.
+pub const CARRY_BACK_S: f64 = 2.0;
+
 /// What happened to one robot (`--summary`).
 #[derive(Debug, Clone, Serialize)]
 pub struct FakeSummary {
@@ -105,6 +113,8 @@ pub struct FakeSummary {
     /// Seconds without a command at the end, and the speed the last one asked for, m/s.
     pub silent_s: Option<f64>,
     pub last_command_speed: Option<f64>,
+    /// Times it was carried back to its start after a run.
+    pub carried_back: u32,
 }
 
 struct Sim {
@@ -119,6 +129,48 @@ struct Sim {
     first_moved: Option<f64>,
     v_max: f64,
     blackout: Option<(f64, f64)>,
+    /// Where it starts, and how to make it again (body, sensors, seed).
+    start: State,
+    make: (
+        mergebed_robots::fake::Body,
+        mergebed_robots::fake::Sensors,
+        u64,
+    ),
+    road: RoadName,
+    /// Since when it has been parked past the merging point.
+    parked_since: Option<f64>,
+    carried_back: u32,
+}
+
+impl Sim {
+    /// Carries a robot back to its start once it has been parked past the merging point (told
+    /// to stand, standing) for [`CARRY_BACK_S`]: a fresh robot of the next seed, with nothing
+    /// pending (the counts of the summary go on over every run).
+    fn carry_back_if_done(&mut self, now: f64, track: &Track) {
+        let st = self.robot.state();
+        let told_to_stand = self.last_command_speed.is_some_and(|v| v == 0.0);
+        let along = track.road(self.road).project([st.x, st.y], None, 0.0).s;
+        let parked =
+            self.first_moved.is_some() && st.v == 0.0 && told_to_stand && along > track.merge;
+        if !parked {
+            self.parked_since = None;
+            return;
+        }
+        let since = *self.parked_since.get_or_insert(now);
+        if now - since >= CARRY_BACK_S {
+            self.carried_back += 1;
+            let (body, sensors, seed) = self.make;
+            self.robot = FakeRobot::new(
+                body,
+                sensors,
+                self.start,
+                seed + u64::from(self.carried_back),
+            );
+            self.queue.clear();
+            self.first_moved = None;
+            self.parked_since = None;
+        }
+    }
 }
 
 /// `mergebed fake-robots`.
@@ -166,8 +218,8 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
             .find(|a| a.vehicle == r.vehicle)
             .expect("load checked it");
         let road = match a.road {
-            mergebed_protocol::Road::Main => mergebed_robots::track::RoadName::Main,
-            mergebed_protocol::Road::Merge => mergebed_robots::track::RoadName::Ramp,
+            mergebed_protocol::Road::Main => RoadName::Main,
+            mergebed_protocol::Road::Merge => RoadName::Ramp,
         };
         let behind = RunUp::to_arrive(a.t, a.v0, r.run_up).distance();
         let (p, heading) = track.road(road).at(-behind);
@@ -194,6 +246,11 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
                 .iter()
                 .find(|b| b.robot == r.name)
                 .map(|b| (b.after, b.duration)),
+            start,
+            make: (fake.body, fake.sensors, seed),
+            road,
+            parked_since: None,
+            carried_back: 0,
         });
         let topics = r.topics()?;
         pose_out.push(
@@ -272,6 +329,7 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
             let mut s = shared.lock().expect("robots lock");
             for (i, sim) in s.iter_mut().enumerate() {
                 sim.robot.step(last, now - last);
+                sim.carry_back_if_done(now, &track);
                 let st = sim.robot.state();
                 if st.v > 0.0 && sim.first_moved.is_none() {
                     sim.first_moved = Some(now);
@@ -365,6 +423,7 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
                 timed_out: s.robot.timed_out(now),
                 silent_s: s.robot.silent_for(now),
                 last_command_speed: s.last_command_speed,
+                carried_back: s.carried_back,
             }
         })
         .collect();

@@ -48,6 +48,10 @@ pub struct RobotsArgs {
     pub plant: PlantArgs,
 }
 
+/// How far from where it must wait (its run-up distance behind its road's origin) a robot may
+/// stand when the run starts, m: its run-up takes up the rest.
+const START_TOLERANCE: f64 = 0.10;
+
 /// How many zero-velocity commands go to each robot on the way out (one may be lost).
 const LAST_STOPS: usize = 3;
 
@@ -510,33 +514,46 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
     let wait_s = p.role.start_timeout;
     let lead_in: Lead = Box::new(move || {
         Box::pin(async move {
-            // No robot is driven before its motion capture is seen.
+            // No robot is driven before its motion capture sees it where it must wait.
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait_s);
-            let mut told = false;
+            let mut told = String::new();
             loop {
-                let unseen: Vec<String> = {
+                let not_ready: Vec<(String, String)> = {
                     let b = b.lock().expect("bridges lock");
-                    b.robots
-                        .values()
-                        .filter(|r| r.bridge.on_track().is_none())
-                        .map(|r| r.bridge.setup().name.clone())
+                    runups
+                        .iter()
+                        .filter_map(|(v, t, v0, accel)| {
+                            let r = b.robots.get(v)?;
+                            let name = &r.bridge.setup().name;
+                            let wait_at = -RunUp::to_arrive(*t, *v0, *accel).distance();
+                            match r.bridge.on_track() {
+                                None => Some((name.clone(), format!("{name} (no pose on its road yet)"))),
+                                Some((_, at)) if (at.x - wait_at).abs() > START_TOLERANCE => {
+                                    Some((name.clone(), format!(
+                                        "{name} (at {:.2} m along its road; it must wait at {wait_at:.2} m)",
+                                        at.x
+                                    )))
+                                }
+                                Some(_) => None,
+                            }
+                        })
                         .collect()
                 };
-                if unseen.is_empty() {
+                if not_ready.is_empty() {
                     break;
                 }
+                let names: Vec<&str> = not_ready.iter().map(|(n, _)| n.as_str()).collect();
+                let names = names.join(",");
+                let why: Vec<&str> = not_ready.iter().map(|(_, w)| w.as_str()).collect();
+                let why = why.join(", ");
                 if tokio::time::Instant::now() >= deadline {
                     return Err(format!(
-                        "no pose on its road from {} within {wait_s} s: check the motion capture topics, the robots' Zenoh network and the track (`ros2 topic echo` the pose)",
-                        unseen.join(", ")
+                        "robots not at their start within {wait_s} s: {why}; check the motion capture topics, the robots' Zenoh network and the track (`ros2 topic echo` the pose), and place each robot where it must wait"
                     ));
                 }
-                if !told {
-                    eprintln!(
-                        "robots: waiting for the motion capture of {}",
-                        unseen.join(", ")
-                    );
-                    told = true;
+                if names != told {
+                    eprintln!("robots: waiting for {why}");
+                    told = names;
                 }
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
