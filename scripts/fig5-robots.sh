@@ -5,6 +5,7 @@
 # the merging robot. Prints one line per run: min true b2, QPs (infeasible), V2I messages, and
 # the robots' lateral tracking error p99. Needs a built binary (cargo build --release -p mergebed).
 # Usage: scripts/fig5-robots.sh [T2...]   (the merging robot's arrival times; default 0.1..0.5)
+#        REPEAT=N scripts/fig5-robots.sh 0.3   (N runs per point: realtime runs differ)
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 bin="$root/target/release/mergebed"
@@ -14,8 +15,9 @@ gaps=("$@")
 port=${PORT:-7461}
 echo "t2 mode min_b2 violations(controller+unavoidable) qps infeasible v2i_messages lateral_p99_mm faults"
 for t2 in "${gaps[@]}"; do
+ for rep in $(seq 1 "${REPEAT:-1}"); do
   for mode in event time; do
-    dir="$out/t2-$t2-$mode"
+    dir="$out/t2-$t2-$mode-$rep"
     mkdir -p "$dir"
     sed "s#tcp/127.0.0.1:7448#tcp/127.0.0.1:$port#" "$root/scenarios/lab-robots-two.toml" > "$dir/robots.toml"
     set_arrivals="arrivals.explicit=[{road=\"main\",t=0.0,v0=0.6},{road=\"merge\",t=$t2,v0=0.8}]"
@@ -39,4 +41,5 @@ print(sys.argv[2], sys.argv[3], "%.4f" % b2 if b2 is not None else "-", viol, r[
 PY
     port=$((port + 1))
   done
+ done
 done

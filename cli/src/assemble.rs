@@ -56,6 +56,7 @@ pub struct RunParts {
     pub faults: Vec<Fault>,
     pub network: NetworkFigures,
     pub robots: Vec<RobotFigures>,
+    pub qp_verify: Option<mergebed_common::qp::QpVerify>,
 }
 
 /// One run from the figures of its processes (each counted its own messages).
@@ -91,6 +92,7 @@ pub fn from_roles(
     let mut reports = Vec::new();
     let mut network = NetworkCounts::default();
     let mut robots = Vec::new();
+    let mut qp_verify: Option<mergebed_common::qp::QpVerify> = None;
     for role in roles {
         match role {
             RoleFigures::Plant(p) => {
@@ -109,6 +111,9 @@ pub fn from_roles(
             }
             RoleFigures::Vehicle(v) => {
                 network.add(&v.network);
+                if let Some(q) = &v.qp_verify {
+                    qp_verify.get_or_insert_with(Default::default).add(q);
+                }
                 qp_us.extend(v.solve_us);
                 if info.keep_traces {
                     qp_trace.extend(v.trace);
@@ -251,6 +256,7 @@ pub fn from_roles(
         faults,
         network,
         robots,
+        qp_verify,
     };
     let reports = reports
         .into_iter()
@@ -382,6 +388,7 @@ pub fn report(p: &RunParts) -> Report {
         lost_vehicles: p.coordinator.lost_vehicles.clone(),
         faults: p.faults.clone(),
         robots: p.robots.clone(),
+        qp_verify: p.qp_verify,
         network: p.network.clone(),
         out_of_order_crossings: p.coordinator.out_of_order_crossings,
         sim_time: p.sim_time,

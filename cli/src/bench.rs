@@ -585,8 +585,8 @@ fn crowd_case(
         &title("QP solve p50 / p99 (us)"),
         format!(
             "{} / {}",
-            f(r.timing.qp_us_p50, 0),
-            f(r.timing.qp_us_p99, 0)
+            f(r.timing.qp_us_p50, 2),
+            f(r.timing.qp_us_p99, 2)
         ),
         "",
     );

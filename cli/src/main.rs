@@ -42,6 +42,10 @@ struct ScenarioArgs {
     /// Output folder (default: runs/<scenario>-<mode>-<clock>-seed<N>).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Solve every QP with both the exact solver and clarabel, and report where they disagree
+    /// (`qp_verify` in report.json; the same as --set control.verify_qp=true).
+    #[arg(long)]
+    verify_qp: bool,
 }
 
 #[derive(Args, Clone)]
@@ -373,6 +377,9 @@ fn load_scenario(path: Option<&Path>, args: &ScenarioArgs) -> Result<Scenario, F
     let mut overrides = args.set.clone();
     if let Some(seed) = args.seed {
         overrides.push(format!("seed={seed}"));
+    }
+    if args.verify_qp {
+        overrides.push("control.verify_qp=true".into());
     }
     Scenario::from_toml(&text)
         .and_then(|s| s.with_overrides(&overrides))
@@ -759,6 +766,7 @@ fn certs_cmd(
                 seed: None,
                 set: set.to_vec(),
                 out: None,
+                verify_qp: false,
             };
             let s = load_scenario(Some(path), &args)?;
             arrivals::schedule(&s).iter().map(|a| a.vehicle).collect()

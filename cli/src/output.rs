@@ -254,12 +254,21 @@ pub fn run_summary(r: &Report) -> String {
             "QP solve p50 / p99 (us)",
             format!(
                 "{} / {}",
-                fmt(r.timing.qp_us_p50, 1),
-                fmt(r.timing.qp_us_p99, 1)
+                fmt(r.timing.qp_us_p50, 2),
+                fmt(r.timing.qp_us_p99, 2)
             ),
         ),
         ("wall time (s)", format!("{:.2}", r.timing.wall_s)),
     ];
+    if let Some(q) = &r.qp_verify {
+        rows.push((
+            "QPs cross-checked, exact vs clarabel",
+            format!(
+                "{}: {} status and {} u mismatches (max |du| {:.1e}), {} where clarabel failed",
+                q.checked, q.status_mismatch, q.u_mismatch, q.max_du, q.clarabel_failed
+            ),
+        ));
+    }
     if r.timing.latency_ms_p50.is_some() {
         rows.push((
             "latency measurement -> command applied p50 / p99 (ms)",

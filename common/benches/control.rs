@@ -6,8 +6,9 @@ use mergebed_common::controller::{decide_event, plain_input, Neighbours};
 use mergebed_common::dynamics::State;
 use mergebed_common::event::{merge_bound, rear_bound, StateBox};
 use mergebed_common::model::Model;
-use mergebed_common::qp::QpSolver;
+use mergebed_common::qp::{solve_exact, QpSolver, Solver};
 use mergebed_common::reference::{Reference, Target};
+use mergebed_common::scenario::QpBackend;
 use mergebed_common::scenario::{Minima, Scenario};
 use std::hint::black_box;
 
@@ -66,6 +67,14 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    c.bench_function("qp_solve (exact, closed form)", |b| {
+        b.iter(|| {
+            k = k.wrapping_add(1);
+            let mut inp = input;
+            inp.u_ref = 0.4 + 1e-3 * (k % 100) as f64;
+            black_box(solve_exact(black_box(&inp)))
+        })
+    });
     c.bench_function("qp_solve (clarabel, fresh setup)", |b| {
         b.iter(|| black_box(QpSolver::new().solve(black_box(&input))))
     });
@@ -82,9 +91,16 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
-    c.bench_function("event_decision (sign QP + event QP)", |b| {
-        b.iter(|| black_box(decide_event(&mut solver, black_box(me), &nb, target, &m)))
-    });
+    for (name, backend) in [
+        ("exact", QpBackend::Exact),
+        ("clarabel", QpBackend::Clarabel),
+    ] {
+        let mut solver = Solver::new(backend, false);
+        c.bench_function(
+            &format!("event_decision (sign QP + event QP, {name})"),
+            |b| b.iter(|| black_box(decide_event(&mut solver, black_box(me), &nb, target, &m))),
+        );
+    }
     c.bench_function("reference (closed form, full scale)", |b| {
         b.iter(|| {
             black_box(Reference::new(

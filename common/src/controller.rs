@@ -7,7 +7,7 @@ use crate::dynamics::State;
 use crate::event::{merge_bound, rear_bound, speed_max_bound, speed_min_bound, StateBox};
 use crate::model::Model;
 use crate::qp::{
-    QpInput, QpSolution, QpSolver, QpStatus, ROW_MERGE, ROW_MERGE_ALT, ROW_REAR, ROW_VMAX, ROW_VMIN,
+    QpInput, QpSolution, QpStatus, Solver, ROW_MERGE, ROW_MERGE_ALT, ROW_REAR, ROW_VMAX, ROW_VMIN,
 };
 use crate::reference::Target;
 use serde::{Deserialize, Serialize};
@@ -119,7 +119,7 @@ fn record(kind: QpKind, decides: bool, input: QpInput, solution: QpSolution) -> 
 
 /// Time-driven: one plain QP.
 pub fn decide_time_driven(
-    solver: &mut QpSolver,
+    solver: &mut Solver,
     me: State,
     nb: &Neighbours,
     target: Target,
@@ -138,7 +138,7 @@ pub fn decide_time_driven(
 /// then the event QP with the paper's sign rule; if its solution contradicts the assumed sign,
 /// the two-row form that is valid for either sign decides instead.
 pub fn decide_event(
-    solver: &mut QpSolver,
+    solver: &mut Solver,
     me: State,
     nb: &Neighbours,
     target: Target,
@@ -233,7 +233,7 @@ mod tests {
                 leader: Some(State::new(xi + dp, vp)),
                 merge: Some(State::new(xi + dc, vc)),
             };
-            let mut solver = QpSolver::new();
+            let mut solver = Solver::new(m.qp_solver, true);
             let d = decide_event(&mut solver, me, &nb, Target { u_ref, v_ref }, &m);
             // Exactly one QP decides.
             prop_assert_eq!(d.records.iter().filter(|r| r.decides).count(), 1);
@@ -258,7 +258,7 @@ mod tests {
     #[test]
     fn no_merging_partner_needs_no_sign_solve() {
         let m = model(Minima::Joint);
-        let mut solver = QpSolver::new();
+        let mut solver = Solver::new(m.qp_solver, true);
         let nb = Neighbours {
             leader: Some(State::new(2.0, 0.5)),
             merge: None,

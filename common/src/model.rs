@@ -3,7 +3,7 @@
 use crate::dynamics::State;
 use crate::event::StateBox;
 use crate::network::NetworkModel;
-use crate::scenario::{Cascade, Insertion, LostFallback, Minima, Scenario, XV};
+use crate::scenario::{Cascade, Insertion, LostFallback, Minima, QpBackend, Scenario, XV};
 use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
 
@@ -24,6 +24,9 @@ pub struct Model {
     pub c3: f64,
     pub beta: f64,
     pub minima: Minima,
+    /// The QP solver, and whether every QP is cross-checked with the other one.
+    pub qp_solver: QpBackend,
+    pub verify_qp: bool,
     /// Event box half-widths.
     pub s: XV,
     /// When neighbour reports trigger a re-solve.
@@ -65,6 +68,8 @@ impl Model {
             c3: s.control.c3,
             beta: s.beta(),
             minima: s.control.minima,
+            qp_solver: s.control.solver,
+            verify_qp: s.control.verify_qp,
             s: s.event.s,
             cascade: s.event.cascade,
             guard_margin: match s.event.cascade {

@@ -1,5 +1,8 @@
-//! The OCBF QP in clarabel, with one solver per constraint shape, set up once and updated in
-//! place for every later solve of that shape.
+//! The OCBF QP: solved exactly in closed form ([`solve_exact`], what the roles use by default),
+//! or in clarabel ([`QpSolver`], the reference), with one clarabel solver per constraint shape,
+//! set up once and updated in place for every later solve of that shape. [`Solver`] is what a
+//! vehicle holds: the scenario's choice (`control.solver`), and with `control.verify_qp` the
+//! other solver on every QP too, counting where they disagree ([`QpVerify`]).
 //!
 //! Decision z = (u, e). Cost (u - u_ref)^2 / 2 + lambda e^2, i.e. P = diag(1, 2 lambda),
 //! q = (-u_ref, 0). Constraints `A z <= b` in one nonnegative cone, rows in this order, each
@@ -75,6 +78,13 @@ pub struct QpMatrices {
 }
 
 impl QpInput {
+    /// The cost at control `u` with the best slack for it: (u - u_ref)² / 2 + lambda e², with
+    /// e = max(0, c u - rhs).
+    pub fn cost(&self, u: f64) -> f64 {
+        let e = (self.clf.coef_u * u - self.clf.rhs).max(0.0);
+        0.5 * (u - self.u_ref).powi(2) + self.lambda * e * e
+    }
+
     /// The rows of `A z <= b` in solver order (no allocation: the hot path reads these).
     pub fn rows(&self) -> impl Iterator<Item = QpRow> + '_ {
         let cbf = self.cbf.iter().zip(CBF_NAMES).filter_map(|(bound, name)| {
@@ -369,13 +379,116 @@ impl QpSolver {
     }
 }
 
+/// How far apart the two solvers' u may be and still agree, m/s²: clarabel stops at a gap of
+/// 1e-7, which on flat objectives (u_ref far outside a narrow interval) leaves u off by up to
+/// about 5e-4 (`qp` tests, 20,000 random QPs).
+pub const VERIFY_U_TOL: f64 = 1e-3;
+
+/// Where the exact solver and clarabel disagreed over a run (`control.verify_qp`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct QpVerify {
+    /// QPs solved by both.
+    pub checked: u64,
+    /// One said infeasible, the other solved it.
+    pub status_mismatch: u64,
+    /// clarabel failed (neither solved nor infeasible) where the exact solver answered.
+    pub clarabel_failed: u64,
+    /// Both solved, with u more than [`VERIFY_U_TOL`] apart.
+    pub u_mismatch: u64,
+    /// Both solved, and the exact solver's cost was above clarabel's at a u inside the rows
+    /// (the exact answer is the optimum: this would be a bug in it).
+    pub exact_worse: u64,
+    /// The largest |u_exact - u_clarabel| where both solved.
+    pub max_du: f64,
+}
+
+impl QpVerify {
+    pub fn add(&mut self, o: &QpVerify) {
+        self.checked += o.checked;
+        self.status_mismatch += o.status_mismatch;
+        self.clarabel_failed += o.clarabel_failed;
+        self.u_mismatch += o.u_mismatch;
+        self.exact_worse += o.exact_worse;
+        self.max_du = self.max_du.max(o.max_du);
+    }
+
+    /// No disagreement but clarabel's own failures.
+    pub fn agreed(&self) -> bool {
+        self.status_mismatch == 0 && self.u_mismatch == 0 && self.exact_worse == 0
+    }
+
+    fn compare(&mut self, input: &QpInput, exact: &QpSolution, clarabel: &QpSolution) {
+        self.checked += 1;
+        match (exact.status, clarabel.status) {
+            (_, QpStatus::Failed) => self.clarabel_failed += 1,
+            (QpStatus::Solved, QpStatus::Solved) => {
+                let du = (exact.u - clarabel.u).abs();
+                self.max_du = self.max_du.max(du);
+                if du > VERIFY_U_TOL {
+                    self.u_mismatch += 1;
+                }
+                // Only against a clarabel answer inside the rows: an interior-point solution
+                // may sit a hair outside them, where the cost is lower.
+                let (lo, hi, _) = input.u_interval(1e-9);
+                let (ce, cc) = (input.cost(exact.u), input.cost(clarabel.u));
+                let inside = (lo..=hi).contains(&clarabel.u);
+                if inside && ce > cc + 1e-9 * (1.0 + cc.abs()) {
+                    self.exact_worse += 1;
+                }
+            }
+            (a, b) if a == b => {}
+            _ => self.status_mismatch += 1,
+        }
+    }
+}
+
+/// The QP solver a vehicle holds: the scenario's backend, and with `verify` the other one on
+/// every QP too (the chosen one's answer is used).
+pub struct Solver {
+    backend: crate::scenario::QpBackend,
+    clarabel: QpSolver,
+    verify: Option<QpVerify>,
+}
+
+impl Solver {
+    pub fn new(backend: crate::scenario::QpBackend, verify: bool) -> Solver {
+        Solver {
+            backend,
+            clarabel: QpSolver::new(),
+            verify: verify.then(QpVerify::default),
+        }
+    }
+
+    pub fn solve(&mut self, input: &QpInput) -> QpSolution {
+        use crate::scenario::QpBackend;
+        let Some(counts) = &mut self.verify else {
+            return match self.backend {
+                QpBackend::Exact => solve_exact(input),
+                QpBackend::Clarabel => self.clarabel.solve(input),
+            };
+        };
+        let exact = solve_exact(input);
+        let clarabel = self.clarabel.solve(input);
+        counts.compare(input, &exact, &clarabel);
+        match self.backend {
+            QpBackend::Exact => exact,
+            QpBackend::Clarabel => clarabel,
+        }
+    }
+
+    /// The disagreements so far (`None` without verification).
+    pub fn verify(&self) -> Option<QpVerify> {
+        self.verify
+    }
+}
+
 /// The same QP solved exactly, without clarabel. Every row but the CLF constrains u alone, so
 /// the rows make an interval [lo, hi] for u (empty: infeasible); for a given u the best slack is
 /// e = max(0, c u - rhs) (c the CLF row's coefficient), which leaves a convex piecewise
 /// quadratic in u. Its unconstrained minimum is u_ref where the CLF holds there, else
 /// (u_ref + 2 lambda c rhs) / (1 + 2 lambda c^2); clamped to the interval, that is the optimum.
 /// About a hundred floating-point operations: the reference solver stays clarabel, and tests
-/// cross-check the two on random QPs. Not yet used by the roles.
+/// (and `control.verify_qp`, on every QP of a run) cross-check the two.
 pub fn solve_exact(input: &QpInput) -> QpSolution {
     let started = std::time::Instant::now();
     let tol = 1e-9;
@@ -648,5 +761,72 @@ mod tests {
         fine.cbf[ROW_REAR] = Some(UBound { a: 1.0, r: 1.0 });
         assert_eq!(solver.solve(&fine).status, QpStatus::Solved);
         assert_eq!(fine.blocking(), None);
+    }
+
+    #[test]
+    fn verification_counts_each_kind_of_disagreement() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // Its optimum is u = 0.5 (the CLF row never binds).
+        let mut input = random_input(&mut rng);
+        input.u_ref = 0.5;
+        input.clf.coef_u = 0.0;
+        input.clf.rhs = 1.0;
+        input.cbf = [None; CBF_ROWS];
+        (input.u_min, input.u_max) = (-2.0, 2.0);
+        let sol = |status, u| QpSolution {
+            status,
+            u,
+            e: None,
+            iterations: 0,
+            solve_us: 0.0,
+        };
+        let mut v = QpVerify::default();
+        v.compare(
+            &input,
+            &sol(QpStatus::Solved, 0.5),
+            &sol(QpStatus::Solved, 0.5004),
+        );
+        assert!(v.agreed() && v.u_mismatch == 0 && (v.max_du - 4e-4).abs() < 1e-12);
+        v.compare(
+            &input,
+            &sol(QpStatus::Solved, 0.5),
+            &sol(QpStatus::Solved, 0.6),
+        );
+        assert_eq!((v.u_mismatch, v.exact_worse), (1, 0));
+        v.compare(
+            &input,
+            &sol(QpStatus::Solved, 0.6),
+            &sol(QpStatus::Solved, 0.5),
+        );
+        assert_eq!((v.u_mismatch, v.exact_worse), (2, 1));
+        v.compare(
+            &input,
+            &sol(QpStatus::Solved, 0.5),
+            &sol(QpStatus::Failed, -2.0),
+        );
+        assert_eq!(v.clarabel_failed, 1);
+        v.compare(
+            &input,
+            &sol(QpStatus::Infeasible, -2.0),
+            &sol(QpStatus::Solved, 0.1),
+        );
+        assert_eq!(v.status_mismatch, 1);
+        v.compare(
+            &input,
+            &sol(QpStatus::Infeasible, -2.0),
+            &sol(QpStatus::Infeasible, -2.0),
+        );
+        assert_eq!((v.checked, v.status_mismatch), (6, 1));
+        assert!(!v.agreed());
+        // A whole solver: the exact answer is used, both are counted.
+        let mut solver = Solver::new(crate::scenario::QpBackend::Exact, true);
+        for _ in 0..500 {
+            let input = random_input(&mut rng);
+            let (got, want) = (solver.solve(&input), solve_exact(&input));
+            assert_eq!((got.status, got.u, got.e), (want.status, want.u, want.e));
+        }
+        let counts = solver.verify().unwrap();
+        assert_eq!(counts.checked, 500);
+        assert!(counts.agreed(), "{counts:?}");
     }
 }

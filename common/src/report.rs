@@ -280,6 +280,10 @@ pub struct Report {
     /// The emulated network: configured faults, seed, partitions.
     #[serde(default)]
     pub network: NetworkFigures,
+    /// With `control.verify_qp` (`--verify-qp`): where the exact QP solver and clarabel
+    /// disagreed, over every QP of the run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qp_verify: Option<crate::qp::QpVerify>,
     /// The run's physical robots, if any (`mergebed run --robots`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub robots: Vec<RobotFigures>,

@@ -85,6 +85,25 @@ pub struct ControlSpec {
     pub delta_t: f64,
     /// Worst-case style of the event-triggered QP.
     pub minima: Minima,
+    /// The QP solver: `exact` (closed form, the default) or `clarabel` (the interior-point
+    /// reference).
+    #[serde(default)]
+    pub solver: QpBackend,
+    /// Also solve every QP with the other solver and count where the two disagree (the
+    /// report's `qp_verify`; `--verify-qp`).
+    #[serde(default)]
+    pub verify_qp: bool,
+}
+
+/// Which solver the vehicles' QPs go to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum QpBackend {
+    /// `qp::solve_exact`: every row but the CLF bounds u alone, so the QP has a closed form.
+    #[default]
+    Exact,
+    /// clarabel, the interior-point solver (`qp::QpSolver`).
+    Clarabel,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -34,7 +34,7 @@ use mergebed_common::dynamics::State;
 use mergebed_common::event::{own_trigger, StateBox};
 use mergebed_common::model::Model;
 use mergebed_common::network::{Admit, Edge, NetworkCounts};
-use mergebed_common::qp::{QpSolver, QpStatus};
+use mergebed_common::qp::{QpStatus, QpVerify, Solver};
 use mergebed_common::queue::Place;
 use mergebed_common::reference::Reference;
 use mergebed_common::report::EventCounts;
@@ -90,12 +90,15 @@ pub struct VehicleCounters {
 pub struct VehicleFigures {
     pub id: VehicleId,
     pub counters: VehicleCounters,
-    /// Every solve's time as clarabel measured it, microseconds (timing figures only).
+    /// Every solve's time as its solver measured it, microseconds (timing figures only).
     pub solve_us: Vec<f64>,
     pub trace: Vec<QpTraceLine>,
     /// Inputs the emulated network lost or delayed on their way here.
     #[serde(default)]
     pub network: NetworkCounts,
+    /// With `control.verify_qp`: where the exact solver and clarabel disagreed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub qp_verify: Option<QpVerify>,
 }
 
 /// One line of the QP trace.
@@ -155,7 +158,7 @@ pub struct Vehicle {
     mode: Mode,
     lockstep: bool,
     model: Model,
-    solver: QpSolver,
+    solver: Solver,
     reference: Option<Reference>,
     place: Option<Place>,
     own: Option<Measurement>,
@@ -211,12 +214,13 @@ impl Vehicle {
             model.network.clone(),
             &[Channel::Measurement, Channel::Neighbour, Channel::Index],
         );
+        let solver = Solver::new(model.qp_solver, model.verify_qp);
         Vehicle {
             id,
             mode,
             lockstep: clock.is_lockstep(),
             model,
-            solver: QpSolver::new(),
+            solver,
             reference: None,
             place: None,
             own: None,
@@ -866,6 +870,7 @@ impl Role for Vehicle {
             solve_us: self.solve_us.clone(),
             trace: std::mem::take(&mut self.trace),
             network: self.edge.counts().clone(),
+            qp_verify: self.solver.verify(),
         }
     }
 }
