@@ -46,6 +46,32 @@ fn start_fake(file: &Path, scenario: &Path, dir: &Path, extra: &[&str]) -> Child
         .expect("start mergebed fake-robots")
 }
 
+/// lab-5 with the shipped robots file (over `transport`, `edits` applied) and the fake robots
+/// (`fake_extra`) started, in a test folder of its own: what every robot test starts from.
+struct Lab5 {
+    dir: crate::support::TestDir,
+    file: PathBuf,
+    scenario: PathBuf,
+    fake: Child,
+    out: PathBuf,
+}
+
+fn lab5(label: &str, transport: &str, edits: &[(&str, &str)], fake_extra: &[&str]) -> Lab5 {
+    let dir = temp_dir(label);
+    let port = crate::support::free_port();
+    let file = robots_file(&dir, port, transport, edits);
+    let scenario = scenario_path("lab-5-robots.toml");
+    let fake = start_fake(&file, &scenario, &dir, fake_extra);
+    let out = dir.join("run");
+    Lab5 {
+        dir,
+        file,
+        scenario,
+        fake,
+        out,
+    }
+}
+
 /// Stops the fake robots (SIGTERM) and reads what happened to each.
 fn stop_fake(child: Child, dir: &Path) -> Vec<Value> {
     // SAFETY: kill(2) on our own child's pid.
@@ -61,12 +87,13 @@ fn stop_fake(child: Child, dir: &Path) -> Vec<Value> {
 /// The run of lab-5 with vehicle 3 a fake robot over `transport`: its report and the fake's
 /// summary of the robot.
 fn lab5_with_a_robot(label: &str, transport: &str, extra: &[&str]) -> (Value, Value) {
-    let dir = temp_dir(label);
-    let port = crate::support::free_port();
-    let file = robots_file(&dir, port, transport, &[]);
-    let scenario = scenario_path("lab-5-robots.toml");
-    let fake = start_fake(&file, &scenario, &dir, &[]);
-    let out = dir.join("run");
+    let Lab5 {
+        dir,
+        file,
+        scenario,
+        fake,
+        out,
+    } = lab5(label, transport, &[], &[]);
     let mut args = vec!["--robots", file.to_str().unwrap()];
     args.extend(extra);
     let run = start_run(&scenario, &out, &args);
@@ -135,21 +162,15 @@ fn lab5_runs_with_a_fake_robot_over_rmw_zenoh_keys() {
 /// With wheel odometry (nav_msgs/Odometry, 3 % scale bias on the fake), the speed comes from it.
 #[test]
 fn lab5_runs_with_a_robot_that_has_odometry() {
-    let dir = temp_dir("robots-odom");
-    let port = crate::support::free_port();
     let pose = "pose = { topic = \"/vrpn_mocap/limo3/pose\", qos = \"best_effort\" }";
-    let file = robots_file(
-        &dir,
-        port,
-        "ros2dds",
-        &[(
-            pose,
-            &format!("{pose}\nodometry = {{ topic = \"odom\", qos = \"reliable\" }}"),
-        )],
-    );
-    let scenario = scenario_path("lab-5-robots.toml");
-    let fake = start_fake(&file, &scenario, &dir, &[]);
-    let out = dir.join("run");
+    let odometry = format!("{pose}\nodometry = {{ topic = \"odom\", qos = \"reliable\" }}");
+    let Lab5 {
+        dir,
+        file,
+        scenario,
+        fake,
+        out,
+    } = lab5("robots-odom", "ros2dds", &[(pose, &odometry)], &[]);
     let run = start_run(&scenario, &out, &["--robots", file.to_str().unwrap()]);
     let status = wait(run, Duration::from_secs(90));
     let summary = stop_fake(fake, &dir);
@@ -182,14 +203,15 @@ fn a_secure_run_takes_the_robot_plant_in() {
 /// is still an obstacle there, and would hold up whoever follows it), `fake_extra` faults on
 /// the fake side, `edits` to the robots file. The run must complete for the other vehicles.
 fn faulty(label: &str, edits: &[(&str, &str)], fake_extra: &[&str]) -> (Value, Value) {
-    let dir = temp_dir(label);
-    let port = crate::support::free_port();
     let mut edits = edits.to_vec();
     edits.push(("vehicle = 3", "vehicle = 5"));
-    let file = robots_file(&dir, port, "ros2dds", &edits);
-    let scenario = scenario_path("lab-5-robots.toml");
-    let fake = start_fake(&file, &scenario, &dir, fake_extra);
-    let out = dir.join("run");
+    let Lab5 {
+        dir,
+        file,
+        scenario,
+        fake,
+        out,
+    } = lab5(label, "ros2dds", &edits, fake_extra);
     let run = start_run(&scenario, &out, &["--robots", file.to_str().unwrap()]);
     let status = wait(run, Duration::from_secs(90));
     let summary = stop_fake(fake, &dir);
@@ -251,12 +273,13 @@ fn the_watchdog_stops_a_robot_whose_controller_goes_silent() {
 
 #[test]
 fn a_killed_bridge_leaves_the_robot_to_its_own_timeout() {
-    let dir = temp_dir("robots-kill");
-    let port = crate::support::free_port();
-    let file = robots_file(&dir, port, "ros2dds", &[]);
-    let scenario = scenario_path("lab-5-robots.toml");
-    let fake = start_fake(&file, &scenario, &dir, &[]);
-    let out = dir.join("run");
+    let Lab5 {
+        dir,
+        file,
+        scenario,
+        fake,
+        out,
+    } = lab5("robots-kill", "ros2dds", &[], &[]);
     let run = start_run(&scenario, &out, &["--robots", file.to_str().unwrap()]);
     // Wait until the robot drives (its run-up starts at 2.2 s of the run), then SIGKILL the
     // bridge: nothing of it runs again, no last stop is sent.
@@ -384,13 +407,14 @@ async fn the_live_scene_shows_the_robot_on_the_track() {
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     use tokio_tungstenite::tungstenite::http::HeaderValue;
     use tokio_tungstenite::tungstenite::Message;
-    let dir = temp_dir("robots-live");
-    let port = crate::support::free_port();
-    let file = robots_file(&dir, port, "ros2dds", &[]);
-    let scenario = scenario_path("lab-5-robots.toml");
-    let fake = start_fake(&file, &scenario, &dir, &[]);
+    let Lab5 {
+        dir,
+        file,
+        scenario,
+        fake,
+        out,
+    } = lab5("robots-live", "ros2dds", &[], &[]);
     let addr = format!("127.0.0.1:{}", crate::support::free_port());
-    let out = dir.join("run");
     let run = start_run(
         &scenario,
         &out,
@@ -455,4 +479,50 @@ async fn the_live_scene_shows_the_robot_on_the_track() {
         .unwrap();
     stop_fake(fake, &dir);
     assert!(status.success(), "{status}");
+}
+
+/// The run stopped before its end (here by the launcher's `--timeout`, which sends every process
+/// SIGTERM, as Ctrl-C does): the bridge stops its robot with a last zero-velocity command, and
+/// the report says so with a `robot_estop` fault and the partial figures.
+#[test]
+fn a_run_stopped_early_stops_the_robot_and_says_so() {
+    let Lab5 {
+        dir,
+        file,
+        scenario,
+        fake,
+        out,
+    } = lab5("robots-sigterm", "ros2dds", &[], &[]);
+    // Robot 3 runs up from 1.7 s and is in the zone from 3 s: stopped at about 5 s.
+    let run = start_run(
+        &scenario,
+        &out,
+        &["--robots", file.to_str().unwrap(), "--timeout", "6"],
+    );
+    let status = wait(run, Duration::from_secs(60));
+    // The robot brakes through its drive's lag: at rest well within a second.
+    std::thread::sleep(Duration::from_millis(1500));
+    let summary = stop_fake(fake, &dir);
+    assert!(!status.success(), "an interrupted run says so: {status}");
+    let r = report(&out);
+    assert_eq!(r["interrupted"], true);
+    assert_schema(&r);
+    let faults = r["faults"].as_array().unwrap();
+    assert!(
+        faults
+            .iter()
+            .any(|f| f["kind"] == "robot_estop" && f["vehicle"] == 3),
+        "{faults:?}"
+    );
+    let robot = &summary[0];
+    assert!(
+        robot["v_max"].as_f64().unwrap() > 0.3,
+        "it never drove: {robot}"
+    );
+    assert_eq!(
+        robot["last_command_speed"].as_f64().unwrap(),
+        0.0,
+        "{robot}"
+    );
+    assert_eq!(robot["v"].as_f64().unwrap(), 0.0, "{robot}");
 }
