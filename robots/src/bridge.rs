@@ -84,6 +84,10 @@ impl RunUp {
     }
 }
 
+/// How far from where it must wait (its run-up distance behind its road's origin) a robot may
+/// stand when the run starts, m: its run-up takes up the rest.
+pub const START_TOLERANCE: f64 = 0.10;
+
 /// Position gain of the run-up, 1/s: a drive lag of 0.15 s leaves a few millimetres of error.
 const RUN_UP_GAIN: f64 = 3.0;
 
@@ -230,6 +234,21 @@ impl RobotBridge {
 
     pub fn run_up(&self) -> Option<RunUp> {
         self.run_up
+    }
+
+    /// Why the robot may not start `run_up` yet (`None`: it may): no pose on its road, or not
+    /// within [`START_TOLERANCE`] of where it must wait.
+    pub fn not_at_start(&self, run_up: &RunUp) -> Option<String> {
+        let name = &self.setup.name;
+        let wait_at = -run_up.distance();
+        match self.latest {
+            None => Some(format!("{name} (no pose on its road yet)")),
+            Some(l) if (l.at.x - wait_at).abs() > START_TOLERANCE => Some(format!(
+                "{name} (at {:.2} m along its road; it must wait at {wait_at:.2} m)",
+                l.at.x
+            )),
+            Some(_) => None,
+        }
     }
 
     fn run_time(&self, now: f64) -> f64 {
@@ -483,7 +502,6 @@ mod tests {
     use super::*;
     use crate::config::RobotsFile;
     use crate::fake::{FakeRobot, State};
-    use crate::msgs::{Header, Time};
 
     const LAB: &str = include_str!("../../scenarios/lab-robots.toml");
 
@@ -568,21 +586,7 @@ mod tests {
                     .collect();
                 self.frames.retain(|f| f.published > self.now);
                 for f in due {
-                    let pose = transform.to_mocap(
-                        &PlanePose {
-                            x: f.x,
-                            y: f.y,
-                            yaw: f.yaw,
-                        },
-                        0.1,
-                    );
-                    let msg = PoseStamped {
-                        header: Header {
-                            stamp: Time::from_secs(f.captured),
-                            frame_id: "world".into(),
-                        },
-                        pose,
-                    };
+                    let msg = f.pose_stamped(&transform);
                     self.bridge.on_pose(self.now, &msg, &self.track);
                 }
                 if self.now >= self.next_motion {
@@ -599,6 +603,14 @@ mod tests {
     #[test]
     fn the_run_up_brings_the_robot_to_its_origin_at_its_arrival_at_its_speed() {
         let mut l = Loop::new(3.0, 0.8);
+        let run_up = l.bridge.run_up().unwrap();
+        assert!(l.bridge.not_at_start(&run_up).unwrap().contains("no pose"));
+        l.run(100.1, &|_| Order::Wait);
+        assert_eq!(
+            l.bridge.not_at_start(&run_up),
+            None,
+            "the fake starts where it must wait"
+        );
         // Standing still until its run-up (0.8 s at 1 m/s², then 0.5 s at 0.8 m/s, from
         // 0.72 m behind the origin).
         l.run(101.6, &|_| Order::Wait);

@@ -71,6 +71,31 @@ pub struct Frame {
     pub yaw: f64,
 }
 
+/// How high above the floor the fake robots' rigid bodies are, m.
+const MARKER_HEIGHT: f64 = 0.1;
+
+impl Frame {
+    /// The frame as a motion capture driver publishes it: a PoseStamped in the mocap frame
+    /// `transform` maps to the track's plane, stamped with its capture time.
+    pub fn pose_stamped(
+        &self,
+        transform: &crate::frame::FrameTransform,
+    ) -> crate::msgs::PoseStamped {
+        let plane = crate::frame::PlanePose {
+            x: self.x,
+            y: self.y,
+            yaw: self.yaw,
+        };
+        crate::msgs::PoseStamped {
+            header: crate::msgs::Header {
+                stamp: crate::msgs::Time::from_secs(self.captured),
+                frame_id: "world".into(),
+            },
+            pose: transform.to_mocap(&plane, MARKER_HEIGHT),
+        }
+    }
+}
+
 /// One simulated robot.
 #[derive(Debug, Clone)]
 pub struct FakeRobot {

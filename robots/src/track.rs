@@ -19,6 +19,25 @@ pub enum RoadName {
     Ramp,
 }
 
+/// The scenario's road a track road is: the merging road is the track's ramp.
+impl From<mergebed_protocol::Road> for RoadName {
+    fn from(road: mergebed_protocol::Road) -> RoadName {
+        match road {
+            mergebed_protocol::Road::Main => RoadName::Main,
+            mergebed_protocol::Road::Merge => RoadName::Ramp,
+        }
+    }
+}
+
+impl From<RoadName> for mergebed_protocol::Road {
+    fn from(road: RoadName) -> mergebed_protocol::Road {
+        match road {
+            RoadName::Main => mergebed_protocol::Road::Main,
+            RoadName::Ramp => mergebed_protocol::Road::Merge,
+        }
+    }
+}
+
 /// One piece of a road.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]

@@ -429,24 +429,7 @@ async fn a_foxglove_client_sees_every_vehicle_channel_live() {
         ],
     );
     let deadline = tokio::time::Instant::now() + Duration::from_secs(90);
-    // The server comes up before the run's processes; retry until it answers.
-    let mut ws = loop {
-        let mut req = format!("ws://{addr}").into_client_request().unwrap();
-        req.headers_mut().insert(
-            "sec-websocket-protocol",
-            HeaderValue::from_static("foxglove.sdk.v1"),
-        );
-        match tokio_tungstenite::connect_async(req).await {
-            Ok((ws, _)) => break ws,
-            Err(e) => {
-                assert!(
-                    tokio::time::Instant::now() < deadline,
-                    "no Foxglove server on {addr}: {e}"
-                );
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-        }
-    };
+    let mut ws = crate::support::foxglove_client(&addr, deadline).await;
     // A client of the older subprotocol name (Lichtblick, Foxglove Studio before the SDK) is
     // served too, under its own name, with the same protocol: the server's info, then the
     // channels.

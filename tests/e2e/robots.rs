@@ -404,8 +404,6 @@ fn an_outside_plant_joins_a_normal_run_from_the_printed_command_line() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_live_scene_shows_the_robot_on_the_track() {
     use futures_util::{SinkExt, StreamExt};
-    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-    use tokio_tungstenite::tungstenite::http::HeaderValue;
     use tokio_tungstenite::tungstenite::Message;
     let Lab5 {
         dir,
@@ -427,20 +425,7 @@ async fn the_live_scene_shows_the_robot_on_the_track() {
         ],
     );
     let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
-    let mut ws = loop {
-        let mut req = format!("ws://{addr}").into_client_request().unwrap();
-        req.headers_mut().insert(
-            "sec-websocket-protocol",
-            HeaderValue::from_static("foxglove.sdk.v1"),
-        );
-        match tokio_tungstenite::connect_async(req).await {
-            Ok((ws, _)) => break ws,
-            Err(e) => {
-                assert!(tokio::time::Instant::now() < deadline, "no server: {e}");
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-        }
-    };
+    let mut ws = crate::support::foxglove_client(&addr, deadline).await;
     let mut seen = false;
     while !seen {
         let frame = match tokio::time::timeout_at(deadline, ws.next()).await {

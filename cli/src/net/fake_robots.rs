@@ -21,8 +21,8 @@ use mergebed_common::scenario::Scenario;
 use mergebed_robots::bridge::RunUp;
 use mergebed_robots::command;
 use mergebed_robots::fake::{FakeRobot, Frame, State};
-use mergebed_robots::frame::PlanePose;
-use mergebed_robots::msgs::{Header, Odometry, PoseStamped, Time};
+
+use mergebed_robots::msgs::{Header, Odometry, Time};
 use mergebed_robots::ros2::{self, Reliability};
 use mergebed_robots::track::{RoadName, Track};
 use serde::Serialize;
@@ -217,10 +217,7 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
             .iter()
             .find(|a| a.vehicle == r.vehicle)
             .expect("load checked it");
-        let road = match a.road {
-            mergebed_protocol::Road::Main => RoadName::Main,
-            mergebed_protocol::Road::Merge => RoadName::Ramp,
-        };
+        let road = RoadName::from(a.road);
         let behind = RunUp::to_arrive(a.t, a.v0, r.run_up).distance();
         let (p, heading) = track.road(road).at(-behind);
         let start = State {
@@ -360,22 +357,7 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
         last = now;
         for (i, f) in publish {
             let r = &file.robots[i];
-            let transform = r.frame_in(&file);
-            let pose = transform.to_mocap(
-                &PlanePose {
-                    x: f.x,
-                    y: f.y,
-                    yaw: f.yaw,
-                },
-                0.1,
-            );
-            let msg = PoseStamped {
-                header: Header {
-                    stamp: Time::from_secs(f.captured),
-                    frame_id: "world".into(),
-                },
-                pose,
-            };
+            let msg = f.pose_stamped(&r.frame_in(&file));
             let _ = pose_out[i].put(mergebed_robots::cdr::encode(&msg)).await;
         }
         for (i, v) in odometry {

@@ -19,7 +19,7 @@ use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Observation, Role};
 use mergebed_plant::{Drive, Fix, Plant, PlantFigures};
 use mergebed_protocol::wire::Message;
-use mergebed_protocol::{Rejection, Road, VehicleId};
+use mergebed_protocol::{Rejection, VehicleId};
 use mergebed_robots::bridge::{Order, RobotBridge, RobotSetup, RunUp};
 use mergebed_robots::command;
 use mergebed_robots::config::{RobotSpec, RobotsFile};
@@ -47,10 +47,6 @@ pub struct RobotsArgs {
     #[command(flatten)]
     pub plant: PlantArgs,
 }
-
-/// How far from where it must wait (its run-up distance behind its road's origin) a robot may
-/// stand when the run starts, m: its run-up takes up the rest.
-const START_TOLERANCE: f64 = 0.10;
 
 /// How many zero-velocity commands go to each robot on the way out (one may be lost).
 const LAST_STOPS: usize = 3;
@@ -101,16 +97,9 @@ fn braking_distance(model: &Model) -> f64 {
     v * v / (2.0 * model.u_min.abs().max(1e-3)) + 0.1
 }
 
-fn road_name(road: Road) -> RoadName {
-    match road {
-        Road::Main => RoadName::Main,
-        Road::Merge => RoadName::Ramp,
-    }
-}
-
 /// The bridge of robot `spec`, vehicle of arrival `a`.
 fn bridge_of(file: &RobotsFile, spec: &RobotSpec, a: &Arrival, model: &Model) -> RobotBridge {
-    let road = road_name(a.road);
+    let road = RoadName::from(a.road);
     RobotBridge::new(RobotSetup::of(
         file,
         spec,
@@ -255,10 +244,7 @@ impl Role for RobotPlant {
             out.push(Observation::Robot {
                 vehicle: *v,
                 t,
-                road: match at.road {
-                    RoadName::Main => Road::Main,
-                    RoadName::Ramp => Road::Merge,
-                },
+                road: at.road.into(),
                 x: at.x,
                 lateral: at.lateral,
                 heading_error: at.heading_error,
@@ -356,7 +342,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             .iter()
             .find(|a| a.vehicle == r.vehicle)
             .expect("owned");
-        let road = track.road(road_name(a.road));
+        let road = track.road(RoadName::from(a.road));
         let retire_at =
             (model.length + model.exit_length).min(road.length() - braking_distance(&model));
         plant.add_robot(r.vehicle, retire_at)?;
@@ -458,7 +444,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             .expect("owned");
         let b = bridges.lock().expect("bridges lock");
         let run_up = RunUp::to_arrive(a.t, a.v0, r.run_up);
-        let (start, heading) = b.track.road(road_name(a.road)).at(0.0);
+        let (start, heading) = b.track.road(RoadName::from(a.road)).at(0.0);
         eprintln!(
             "robot {} (vehicle {}): waits {:.2} m behind its road's origin ({:.3}, {:.3}), heading {:.1} degrees, and runs up at {} m/s² to arrive at t = {:.2} s at {:.2} m/s",
             r.name,
@@ -524,18 +510,9 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
                         .iter()
                         .filter_map(|(v, t, v0, accel)| {
                             let r = b.robots.get(v)?;
-                            let name = &r.bridge.setup().name;
-                            let wait_at = -RunUp::to_arrive(*t, *v0, *accel).distance();
-                            match r.bridge.on_track() {
-                                None => Some((name.clone(), format!("{name} (no pose on its road yet)"))),
-                                Some((_, at)) if (at.x - wait_at).abs() > START_TOLERANCE => {
-                                    Some((name.clone(), format!(
-                                        "{name} (at {:.2} m along its road; it must wait at {wait_at:.2} m)",
-                                        at.x
-                                    )))
-                                }
-                                Some(_) => None,
-                            }
+                            let run_up = RunUp::to_arrive(*t, *v0, *accel);
+                            let why = r.bridge.not_at_start(&run_up)?;
+                            Some((r.bridge.setup().name.clone(), why))
                         })
                         .collect()
                 };

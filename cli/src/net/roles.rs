@@ -467,7 +467,7 @@ pub(super) fn prepare_plant(
 }
 
 async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> Result<(), String> {
-    let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
+    let setup = plant_setup(&ctx, id, &owned, None);
     let plant = Plant::new(
         id,
         ctx.model.clone(),
@@ -476,7 +476,14 @@ async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> 
         ctx.scenario.seed,
         owned,
     );
-    let setup = Setup {
+    serve(&args, ctx, plant, setup).await
+}
+
+/// How a plant process (simulated or robots) joins its run: it waits for everyone, watches
+/// its vehicles' tokens and ticks on the wall clock in realtime.
+fn plant_setup(ctx: &Ctx, id: u32, owned: &[Arrival], lead: Option<Lead>) -> Setup {
+    let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
+    Setup {
         member: Member::Plant(id),
         inputs: ctx.link.keys.plant_inputs(&ids),
         watch_peers: true,
@@ -484,9 +491,8 @@ async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> 
         ticks: true,
         vehicles: Some(ids),
         owners: None,
-        lead: None,
-    };
-    serve(&args, ctx, plant, setup).await
+        lead,
+    }
 }
 
 /// `mergebed robots`: `role` is the plant with robots for bodies; `lead` runs once everyone
@@ -504,17 +510,7 @@ where
     R::Figures: Into<RoleFigures>,
 {
     let ctx = connect(&args, prepared).await?;
-    let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
-    let setup = Setup {
-        member: Member::Plant(id),
-        inputs: ctx.link.keys.plant_inputs(&ids),
-        watch_peers: true,
-        wait_for_everyone: true,
-        ticks: true,
-        vehicles: Some(ids),
-        owners: None,
-        lead: Some(lead),
-    };
+    let setup = plant_setup(&ctx, id, &owned, Some(lead));
     serve(&args, ctx, role, setup).await
 }
 

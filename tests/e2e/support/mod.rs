@@ -246,3 +246,29 @@ pub fn refused(report: &Value) -> std::collections::BTreeMap<String, u64> {
     }
     out
 }
+
+/// A Foxglove WebSocket client (subprotocol `foxglove.sdk.v1`) of the live view on `addr`,
+/// retried until the server answers (it comes up before the run's processes) or `deadline`.
+pub async fn foxglove_client(
+    addr: &str,
+    deadline: tokio::time::Instant,
+) -> tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>> {
+    use tokio_tungstenite::tungstenite::{client::IntoClientRequest, http::HeaderValue};
+    loop {
+        let mut req = format!("ws://{addr}").into_client_request().unwrap();
+        req.headers_mut().insert(
+            "sec-websocket-protocol",
+            HeaderValue::from_static("foxglove.sdk.v1"),
+        );
+        match tokio_tungstenite::connect_async(req).await {
+            Ok((ws, _)) => return ws,
+            Err(e) => {
+                assert!(
+                    tokio::time::Instant::now() < deadline,
+                    "no Foxglove server on {addr}: {e}"
+                );
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    }
+}
