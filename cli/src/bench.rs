@@ -18,11 +18,11 @@
 //! - `sweep`: `mergebed compare` of table1-paper over 4 and over 20 alphas as child processes:
 //!   wall time, bytes written, and the QP solve time in those runs.
 
-use crate::figures::ProcessFigures;
-use crate::net::launcher::read_figures;
 use mergebed_common::metrics::percentile;
 use mergebed_common::report::Report;
 use mergebed_common::scenario::Scenario;
+use mergebed_net::launcher::read_figures;
+use mergebed_run::figures::ProcessFigures;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -188,7 +188,7 @@ fn role_of(pid: u32) -> Option<(String, usize)> {
             .iter()
             .position(|a| a == "--ids")
             .and_then(|i| args.get(i + 1))
-            .and_then(|l| crate::args::ids(l).ok())
+            .and_then(|l| mergebed_net::args::ids(l).ok())
             .map_or(0, |v| v.len()),
         "coordinator" | "plant" => 0,
         _ => return None,
@@ -280,7 +280,7 @@ impl Bench {
             .args(["--timeout", &self.timeout.to_string(), "--no-record"])
             .args([
                 "--listen",
-                &format!("tcp/127.0.0.1:{}", crate::net::free_port()?),
+                &format!("tcp/127.0.0.1:{}", mergebed_net::free_port()?),
             ])
             .stdin(Stdio::null())
             .stdout(Stdio::null())

@@ -1,18 +1,21 @@
 //! `mergebed`: the in-process simulator (`sim`, `compare`), the launcher (`run`) and the role
 //! processes (`plant`, `coordinator`, `vehicle`).
 
+mod bench;
+
 use clap::{Args, Parser, Subcommand};
-use mergebed::args::{self, Modes};
-use mergebed::bus::{self, SimOptions};
-use mergebed::net::launcher::{self, Launch, SecureRun};
-use mergebed::net::roles::{self, RoleArgs};
-use mergebed::net::{threads, NetArgs};
-use mergebed::record::replay::Rebatch;
-use mergebed::secure::{certs, Policy};
-use mergebed::{compare, margins, output};
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
+use mergebed_net::args::{self, Modes};
+use mergebed_net::launcher::{self, Launch, SecureRun};
+use mergebed_net::roles::{self, RoleArgs};
+use mergebed_net::secure::{certs, Policy};
+use mergebed_net::{threads, NetArgs};
 use mergebed_protocol::Clock;
+use mergebed_record::replay::Rebatch;
+use mergebed_run::{margins, output};
+use mergebed_sim::bus::{self, SimOptions};
+use mergebed_sim::compare;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::str::FromStr;
@@ -109,10 +112,10 @@ enum Command {
     Plant(roles::PlantArgs),
     /// Run a plant whose bodies are ROS 2 robots (motion capture in, drive commands out, over
     /// the robots' own Zenoh network); realtime only. `mergebed run --robots FILE` starts it.
-    Robots(mergebed::net::robots::RobotsArgs),
+    Robots(mergebed_net::robots::RobotsArgs),
     /// Simulate a robots file's robots on the ROS 2 side (same keys and types as real ones),
     /// for `mergebed robots` to drive: a lab without robots, and CI.
-    FakeRobots(mergebed::net::fake_robots::FakeRobotsArgs),
+    FakeRobots(mergebed_net::fake_robots::FakeRobotsArgs),
     /// Run the coordinator process of a run.
     Coordinator(CoordinatorArgs),
     /// Run one vehicle's process.
@@ -248,8 +251,8 @@ struct CertsArgs {
 #[derive(Args)]
 struct BenchArgs {
     /// Only these parts (repeatable): lockstep, realtime, dense, sweep. Default: all.
-    #[arg(long, value_delimiter = ',', value_parser = mergebed::bench::Part::from_str)]
-    only: Vec<mergebed::bench::Part>,
+    #[arg(long, value_delimiter = ',', value_parser = bench::Part::from_str)]
+    only: Vec<bench::Part>,
     /// Vehicles per process in every run (as `run --per-process`).
     #[arg(long, default_value = "1", value_parser = args::per_process)]
     per_process: u32,
@@ -728,7 +731,7 @@ fn host_cmd(
     net: NetArgs,
 ) -> Result<(), Fail> {
     let work = work.unwrap_or_else(|| std::env::temp_dir().join(format!("mergebed-host-{name}")));
-    let args = mergebed::net::host::HostArgs {
+    let args = mergebed_net::host::HostArgs {
         name,
         net,
         work,
@@ -736,7 +739,7 @@ fn host_cmd(
         secure,
     };
     runtime()?
-        .block_on(mergebed::net::host::agent(args))
+        .block_on(mergebed_net::host::agent(args))
         .map_err(Fail)
 }
 
@@ -754,12 +757,12 @@ fn collect_cmd(
         PathBuf::from("runs").join(format!("{}-collect-{run_id}", scenario.name))
     });
     let figures = out.join("figures");
-    let wait = mergebed::collect::Wait {
+    let wait = mergebed_net::collect::Wait {
         timeout: std::time::Duration::from_secs_f64(timeout),
         grace: std::time::Duration::from_secs_f64(grace),
     };
     let g = runtime()?
-        .block_on(mergebed::collect::over_zenoh(
+        .block_on(mergebed_net::collect::over_zenoh(
             net, run_id, &scenario, &figures, &wait,
         ))
         .map_err(Fail)?;
@@ -772,7 +775,7 @@ fn collect_cmd(
 
 fn report_cmd(figures: &Path, path: &Path, args: &ScenarioArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
-    let g = mergebed::collect::from_figures(figures, &scenario).map_err(Fail)?;
+    let g = mergebed_net::collect::from_figures(figures, &scenario).map_err(Fail)?;
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-report-{}", scenario.name, g.run.run_id))
     });
@@ -781,7 +784,7 @@ fn report_cmd(figures: &Path, path: &Path, args: &ScenarioArgs) -> Result<(), Fa
 
 /// Writes the run folder of a run gathered from its processes' figures (`collect`, `report`):
 /// its warnings, the folder, the summary; `how` says where the figures came from.
-fn write_gathered(out: &Path, g: &mergebed::collect::Gathered, how: &str) -> Result<(), Fail> {
+fn write_gathered(out: &Path, g: &mergebed_net::collect::Gathered, how: &str) -> Result<(), Fail> {
     for w in &g.warnings {
         eprintln!("{w}");
     }
@@ -798,7 +801,7 @@ fn write_gathered(out: &Path, g: &mergebed::collect::Gathered, how: &str) -> Res
 }
 
 fn rebatch(path: &Path, how: Rebatch) -> Result<(), Fail> {
-    let d = mergebed::record::replay::rebatch(path, how).map_err(Fail)?;
+    let d = mergebed_record::replay::rebatch(path, how).map_err(Fail)?;
     println!("commands decided per vehicle, as recorded / re-cut ({how:?}):");
     for x in &d {
         println!("  vehicle {}: {} / {}", x.vehicle, x.recorded, x.rebatched);
@@ -811,7 +814,7 @@ fn rebatch(path: &Path, how: Rebatch) -> Result<(), Fail> {
 }
 
 fn replay(path: &Path, vehicle: Option<u32>) -> Result<ExitCode, Fail> {
-    let r = mergebed::record::replay::replay(path, vehicle).map_err(Fail)?;
+    let r = mergebed_record::replay::replay(path, vehicle).map_err(Fail)?;
     print!("{}", r.text());
     Ok(if r.differs() {
         ExitCode::from(1)
@@ -933,11 +936,11 @@ fn main() -> ExitCode {
             timeout,
         }) => {
             let parts = if only.is_empty() {
-                mergebed::bench::Part::ALL.to_vec()
+                bench::Part::ALL.to_vec()
             } else {
                 only
             };
-            let b = mergebed::bench::Bench {
+            let b = bench::Bench {
                 parts,
                 per_process,
                 crowd_hosted,
@@ -946,10 +949,10 @@ fn main() -> ExitCode {
                     .map(|(what, host)| args::place_text(what, host))
                     .collect(),
                 quick,
-                out: out.unwrap_or_else(mergebed::bench::default_out),
+                out: out.unwrap_or_else(bench::default_out),
                 timeout,
             };
-            mergebed::bench::run(&b).map(|_| ()).map_err(Fail)
+            bench::run(&b).map(|_| ()).map_err(Fail)
         }
         Command::Report(ReportArgs {
             figures,
@@ -974,8 +977,8 @@ fn main() -> ExitCode {
             // zenoh's thread.
             role(false, roles::plant(p.role, p.id, p.vehicles))
         }
-        Command::Robots(r) => role(false, mergebed::net::robots::robots(r)),
-        Command::FakeRobots(f) => role(false, mergebed::net::fake_robots::fake_robots(f)),
+        Command::Robots(r) => role(false, mergebed_net::robots::robots(r)),
+        Command::FakeRobots(f) => role(false, mergebed_net::fake_robots::fake_robots(f)),
         Command::Certs(CertsArgs {
             run_id,
             out,

@@ -206,6 +206,20 @@ pub fn encode(message: &Message) -> Vec<u8> {
     bincode::serde::encode_to_vec(&env, config()).expect("messages always encode")
 }
 
+/// A payload as a driver decodes what arrived on `channel`: a message of this protocol version
+/// that belongs on that channel, or why not. Replay decodes recorded inputs with it too.
+pub fn decode_for(
+    channel: crate::keys::Channel,
+    bytes: &[u8],
+) -> Result<Message, crate::Rejection> {
+    let m = decode(bytes).map_err(crate::Rejection::from)?;
+    if crate::keys::Channel::of(&m) == channel {
+        Ok(m)
+    } else {
+        Err(crate::Rejection::WrongChannel)
+    }
+}
+
 pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
     if bytes.len() < 6 {
         return Err(DecodeError::TooShort(bytes.len()));

@@ -7,7 +7,7 @@ use crate::support::{
     comparable, endpoint, free_port, leftovers, load, mergebed_bin, report, scenario_path,
     sim_report, temp_dir, test_router, text, wait,
 };
-use mergebed::net::host::{HostReply, HostRequest, Process, SpawnRequest, HOST_PROTOCOL};
+use mergebed_net::host::{HostReply, HostRequest, Process, SpawnRequest, HOST_PROTOCOL};
 use mergebed_protocol::keys::HostKeys;
 use mergebed_protocol::{Clock, Mode};
 use std::io::{BufRead, BufReader};
@@ -352,13 +352,13 @@ async fn watcher_inside_namespace_a() {
     ) else {
         return;
     };
-    use mergebed::secure::{Identity, Secure};
+    use mergebed_net::secure::{Identity, Secure};
     let monitor = Secure::load(Path::new(&certs), Identity::Monitor).unwrap();
-    let net = mergebed::net::NetArgs {
+    let net = mergebed_net::NetArgs {
         connect: vec![connect],
         ..Default::default()
     };
-    let config = mergebed::net::session_config(&net, Some(&monitor), 1.0).unwrap();
+    let config = mergebed_net::session_config(&net, Some(&monitor), 1.0).unwrap();
     let session = zenoh::open(config).await.unwrap();
     let watched = Watched::default();
     let _subs = watch(&session, monitor.policy().run_id(), &watched).await;
@@ -1230,8 +1230,8 @@ async fn answers(session: &zenoh::Session, name: &str, request: &HostRequest) ->
 /// clients, each under its own identity) equals the simulator.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_secure_agent_obeys_only_the_launcher() {
-    use mergebed::net::{session_config, NetArgs};
-    use mergebed::secure::{Identity, Secure};
+    use mergebed_net::secure::{Identity, Secure};
+    use mergebed_net::{session_config, NetArgs};
     let dir = temp_dir("hosts-secure");
     let needle = dir.display().to_string();
     let run_id = format!("secure-hosts-{}", std::process::id());
@@ -1300,7 +1300,7 @@ async fn a_secure_agent_obeys_only_the_launcher() {
     // A vehicle's certificate: in, but it may not ask an agent anything, hold the launcher's
     // token or answer for the launcher.
     // What the router refuses from here on: the vehicle's messages below, exactly.
-    let mark = mergebed::secure::denials::seen().len();
+    let mark = mergebed_net::secure::denials::seen().len();
     let vehicle = Secure::load(&set, Identity::Vehicle(1)).unwrap();
     let client = NetArgs {
         connect: vec![ep.clone()],
@@ -1334,7 +1334,7 @@ async fn a_secure_agent_obeys_only_the_launcher() {
     assert!(!log.all().contains("refused a request"), "{}", log.all());
     // The router refused each: the TLS session without a certificate, then the vehicle's
     // launcher token, its confirmation queryable and its four requests.
-    let seen = mergebed::secure::denials::seen().join("\n");
+    let seen = mergebed_net::secure::denials::seen().join("\n");
     for what in [
         "peer sent no certificates",
         "Liveliness Token (ingress) on mergebed/",
@@ -1348,7 +1348,7 @@ async fn a_secure_agent_obeys_only_the_launcher() {
     // zenoh whose wording (or number of cached permission lines) changed fails here instead of
     // quietly counting something else.
     let acl_since = |mark: usize| -> Vec<String> {
-        mergebed::secure::denials::seen()[mark..]
+        mergebed_net::secure::denials::seen()[mark..]
             .iter()
             .filter(|l| l.starts_with("access denied"))
             .cloned()
@@ -1364,7 +1364,7 @@ async fn a_secure_agent_obeys_only_the_launcher() {
     .map(|k| denied.iter().filter(|l| l.contains(k)).count())
     .collect();
     assert_eq!((denied.len(), kinds), (6, vec![1, 1, 4]), "{denied:#?}");
-    let mark = mergebed::secure::denials::seen().len();
+    let mark = mergebed_net::secure::denials::seen().len();
     for f in &sentinels {
         assert!(f.exists(), "{} was removed", f.display());
     }

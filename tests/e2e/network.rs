@@ -5,8 +5,8 @@
 use crate::support::{
     comparable, endpoint, free_port, load, quick, report, scenario_path, start_run, temp_dir, wait,
 };
-use mergebed::bus;
 use mergebed_protocol::Mode;
+use mergebed_sim::bus;
 use serde_json::Value;
 use std::time::Duration;
 

@@ -265,7 +265,7 @@ fn a_realtime_lab_run_replays_without_a_difference() {
 /// neighbour update that came with it, where the run decided once on both.
 #[test]
 fn realtime_decisions_hardly_depend_on_how_inputs_were_batched() {
-    use mergebed::record::replay::{rebatch, Rebatch};
+    use mergebed_record::replay::{rebatch, Rebatch};
     let file = realtime_recording().join("run.mcap");
     for how in [Rebatch::EachInput, Rebatch::Reversed, Rebatch::Pairs] {
         let d = rebatch(&file, how).unwrap();

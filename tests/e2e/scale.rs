@@ -2,9 +2,9 @@
 //! in one process, the crowd scenario.
 
 use crate::support::{load, quick, scenario_path};
-use mergebed::bus;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
+use mergebed_sim::bus;
 
 /// Dense traffic, small enough for CI: 16 vehicles, 0.6 veh/s per road, 1 s minimum headway
 /// (followers and merges interact at most instants, so chains of `Go` are long).

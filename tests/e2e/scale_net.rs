@@ -6,9 +6,9 @@ use crate::support::{
     comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, start_run,
     temp_dir, test_router, wait,
 };
-use mergebed::bus::{self, SimOptions};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
+use mergebed_sim::bus::{self, SimOptions};
 use serde_json::Value;
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};

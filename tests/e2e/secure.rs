@@ -6,15 +6,15 @@
 //! the launcher's router), and the run joins it with `--connect`.
 
 use crate::support::{free_port, mergebed_bin, scenario_path, temp_dir};
-use mergebed::bus::{self, SimOptions};
-use mergebed::net::{open_session, NetArgs};
-use mergebed::secure::{denials, Identity, Secure};
 use mergebed_common::scenario::Scenario;
+use mergebed_net::secure::{denials, Identity, Secure};
+use mergebed_net::{open_session, NetArgs};
 use mergebed_protocol::keys::{Channel, Keys};
 use mergebed_protocol::wire::{
     self, Command, Measurement, Message, NeighbourUpdate, StateReport, Sync,
 };
 use mergebed_protocol::{Mode, Neighbour, Road};
+use mergebed_sim::bus::{self, SimOptions};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::io::Read;

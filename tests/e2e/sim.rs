@@ -2,10 +2,10 @@
 //! accounting, and bad scenario files.
 
 use crate::support::{load, mergebed_bin, quick, scenario_path, temp_dir};
-use mergebed::bus::{self, SimOptions};
 use mergebed_common::safety::ViolationClass;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
+use mergebed_sim::bus::{self, SimOptions};
 use std::collections::BTreeMap;
 use std::process::Command;
 

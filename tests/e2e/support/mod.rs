@@ -3,9 +3,9 @@
 
 #![allow(dead_code)] // each test file uses its own subset
 
-use mergebed::bus::{self, SimOptions};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
+use mergebed_sim::bus::{self, SimOptions};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -99,7 +99,7 @@ fn a_test_folder_goes_when_its_test_passes_and_stays_when_it_fails() {
 
 /// A TCP port free on loopback now (below the ephemeral range: see `net::free_port`).
 pub fn free_port() -> u16 {
-    mergebed::net::free_port().unwrap()
+    mergebed_net::free_port().unwrap()
 }
 
 /// A report without what a Zenoh run may differ in from `sim`: timing, the clock, the sync

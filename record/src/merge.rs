@@ -10,11 +10,11 @@
 use super::file::{parse_member, RunHeader, Writer, KIND};
 use super::tap::WriterSink;
 use super::views::{Solve, TruthRow, Views};
-use crate::output::RunData;
 use mergebed_common::model::Model;
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::wire;
 use mergebed_protocol::VehicleId;
+use mergebed_run::output::RunData;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 use std::path::{Path, PathBuf};

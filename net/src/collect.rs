@@ -3,12 +3,12 @@
 //! leave a figures file; copied into one folder, they make the same report as `mergebed run`
 //! writes, once they are checked to be of one run and of the scenario given.
 
-use crate::assemble::{self, RunInfo};
-use crate::figures::{self, ProcessFigures, RunStamp};
-use crate::output::RunData;
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::Member;
+use mergebed_run::assemble::{self, RunInfo};
+use mergebed_run::figures::{self, ProcessFigures, RunStamp};
+use mergebed_run::output::RunData;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
@@ -172,14 +172,14 @@ pub struct Wait {
 /// grace after the coordinator's is over; then assembles them as [`from_figures`] does (with
 /// its checks). No coordinator within the timeout is an error naming what did come.
 pub async fn over_zenoh(
-    net: &crate::net::NetArgs,
+    net: &crate::NetArgs,
     run_id: &str,
     scenario: &Scenario,
     dir: &Path,
     wait: &Wait,
 ) -> Result<Gathered, String> {
-    use crate::net::inbox::{Arrival, FiguresInbox};
-    let session = crate::net::open_session(net, None, scenario.network.lease_s).await?;
+    use crate::inbox::{Arrival, FiguresInbox};
+    let session = crate::open_session(net, None, scenario.network.lease_s).await?;
     let mut inbox = FiguresInbox::open(&session, run_id, None).await?;
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
@@ -233,7 +233,7 @@ pub async fn over_zenoh(
         }
     };
     drop(inbox);
-    crate::net::close(&session).await;
+    crate::close(&session).await;
     result?;
     let mut missing: Vec<String> = (0..plants.unwrap_or(0))
         .map(Member::Plant)

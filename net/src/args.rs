@@ -85,8 +85,8 @@ pub fn owner(s: &str) -> Result<(u32, Vec<u32>), String> {
 }
 
 /// `--rebatch`: how `mergebed replay` re-cuts a vehicle's recorded inputs.
-pub fn rebatch(s: &str) -> Result<crate::record::replay::Rebatch, String> {
-    use crate::record::replay::Rebatch;
+pub fn rebatch(s: &str) -> Result<mergebed_record::replay::Rebatch, String> {
+    use mergebed_record::replay::Rebatch;
     match s {
         "each-input" => Ok(Rebatch::EachInput),
         "reversed" => Ok(Rebatch::Reversed),

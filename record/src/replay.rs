@@ -7,13 +7,13 @@
 
 use super::feed::{Call, Outcome};
 use super::file::{self, MemberRecord, Output, Recording};
-use crate::net::decode_for;
 use mergebed_common::arrivals::{self, owned_by, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Role};
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
+use mergebed_protocol::wire::decode_for;
 use mergebed_protocol::wire::{self, Message};
 use mergebed_protocol::{Rejection, VehicleId};
 use std::fmt::Write as _;

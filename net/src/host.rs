@@ -25,7 +25,6 @@
 //! machine, and it says so when it starts.
 
 use super::{session_config, NetArgs};
-use crate::figures::{self, ProcessFigures};
 use crate::secure::{certs, Identity, Secure};
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
@@ -33,6 +32,7 @@ use mergebed_protocol::keys::{HostKeys, Keys, Member};
 use mergebed_protocol::names;
 use mergebed_protocol::wire::PROTOCOL_VERSION;
 use mergebed_protocol::{Clock, Mode, VehicleId};
+use mergebed_run::figures::{self, ProcessFigures};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeSet, VecDeque};
@@ -1289,7 +1289,7 @@ mod tests {
     use super::*;
 
     fn request() -> SpawnRequest {
-        let s = Scenario::from_toml(include_str!("../../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
         SpawnRequest {
             protocol: HOST_PROTOCOL,
             wire_protocol: PROTOCOL_VERSION,

@@ -4,11 +4,11 @@
 //! and how the violations divide between the controller and the traffic.
 
 use crate::bus::{self, SimOptions};
-use crate::output::RunData;
-use crate::plots::{self, Series};
 use mergebed_common::report::Report;
 use mergebed_common::scenario::{Scenario, ScenarioError};
 use mergebed_protocol::Mode;
+use mergebed_run::output::RunData;
+use mergebed_run::plots::{self, Series};
 use serde_json::json;
 use std::fmt::Write as _;
 

@@ -87,18 +87,18 @@ mod tests {
             .build()
             .unwrap();
         rt.block_on(async {
-            let port = crate::net::free_port().unwrap();
+            let port = crate::free_port().unwrap();
             let endpoint = format!("tcp/127.0.0.1:{port}");
-            let router = crate::net::NetArgs {
+            let router = crate::NetArgs {
                 listen: vec![endpoint.clone()],
                 ..Default::default()
             };
-            let client = crate::net::NetArgs {
+            let client = crate::NetArgs {
                 connect: vec![endpoint],
                 ..Default::default()
             };
-            let r = crate::net::open_session(&router, None, 1.0).await.unwrap();
-            let c = crate::net::open_session(&client, None, 1.0).await.unwrap();
+            let r = crate::open_session(&router, None, 1.0).await.unwrap();
+            let c = crate::open_session(&client, None, 1.0).await.unwrap();
             let t0 = std::time::Instant::now();
             let mut lingering = lingering_sockets();
             while lingering.len() < 2 && t0.elapsed() < std::time::Duration::from_secs(5) {

@@ -3,8 +3,8 @@
 //! ([`super::deliver_figures`]). An inbox takes them, checks them, and answers: `mergebed
 //! collect` takes every process's, the launcher those of plants it did not start.
 
-use crate::figures::ProcessFigures;
 use mergebed_protocol::keys::{Keys, Member};
+use mergebed_run::figures::ProcessFigures;
 use std::collections::BTreeSet;
 use std::sync::{Arc, Mutex};
 use tokio::sync::mpsc;

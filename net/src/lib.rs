@@ -1,27 +1,40 @@
-//! The Zenoh driver: one OS process per role instance, real sessions, real sockets.
+//! The Zenoh side of mergebed: one OS process per role instance, real sessions, real sockets,
+//! and everything that starts, joins, secures or watches such processes.
 //!
-//! The driver is thin. It opens a session, subscribes to the keys its role reads, decodes every
-//! payload with [`mergebed_protocol::wire`], hands it to the role's state machine and publishes what
-//! comes back. It counts, per channel, what it sends and receives (and rejects), and at the end
-//! writes its figures (a JSON file for a local launcher, and a publication on `figures/` for a
-//! remote one).
-
+//! - this module and [`roles`]: the driver of the role state machines. It is thin: it opens a
+//!   session, subscribes to the keys its role reads, decodes every payload with
+//!   [`mergebed_protocol::wire`], hands it to the role's state machine and publishes what comes
+//!   back. It counts, per channel, what it sends and receives (and rejects), and at the end
+//!   writes its figures (a JSON file for a local launcher, and a publication on `figures/` for a
+//!   remote one);
+//! - [`launcher`]: `mergebed run`; [`host`]: the host agent; [`threads`]: thread budgets;
+//!   [`inbox`], [`collect`]: figures gathered over Zenoh;
+//! - [`robots`], [`ros`], [`fake_robots`]: ROS 2 robots as a plant's bodies;
+//! - [`secure`]: the certificate set, the access rules, mutual TLS; [`linger`]: the links'
+//!   socket linger, checked at start;
+//! - [`live`] and [`subprotocol`]: the live Foxglove view;
+//! - [`args`]: command-line values, checked where they are parsed, for every command.
+pub mod args;
+pub mod collect;
 pub mod fake_robots;
 pub mod host;
 pub mod inbox;
 pub mod launcher;
 pub mod linger;
+pub mod live;
 pub mod robots;
 pub mod roles;
 pub mod ros;
+pub mod secure;
+pub mod subprotocol;
 pub mod threads;
 
-use crate::figures::ProcessFigures;
 use crate::secure::Secure;
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::keys::{Channel, Keys, Member};
 use mergebed_protocol::wire::{self, Message};
 use mergebed_protocol::Rejection;
+use mergebed_run::figures::ProcessFigures;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -183,17 +196,6 @@ pub async fn close(session: &Session) {
     let _ = tokio::time::timeout(std::time::Duration::from_secs(2), session.close()).await;
 }
 
-/// A payload as a driver decodes what arrived on `channel`: a message of this protocol version
-/// that belongs on that channel, or why not. Replay decodes recorded inputs with it too.
-pub fn decode_for(channel: Channel, bytes: &[u8]) -> Result<Message, Rejection> {
-    let m = wire::decode(bytes).map_err(Rejection::from)?;
-    if Channel::of(&m) == channel {
-        Ok(m)
-    } else {
-        Err(Rejection::WrongChannel)
-    }
-}
-
 /// What a subscription delivers to a role's event loop.
 pub enum Incoming {
     /// A payload on one of the run's channels.
@@ -329,7 +331,7 @@ impl Link {
             .expect("counts lock")
             .get_mut(channel)
             .received += 1;
-        let decoded = decode_for(channel, bytes);
+        let decoded = wire::decode_for(channel, bytes);
         if let Err(why) = &decoded {
             self.reject(channel, why);
         }

@@ -14,14 +14,6 @@
 //! the coordinator's `Go` that it caused. The lockstep protocol claims that this never changes
 //! a decision; the tests check it.
 
-use crate::assemble::{self, RunInfo};
-use crate::figures::RoleFigures;
-use crate::output::{CrossingProgress, RunData};
-use crate::record::feed::{Call, Outcome};
-use crate::record::file::{RunHeader, Writer};
-use crate::record::merge::assembled_views;
-use crate::record::tap::WriterSink;
-use crate::record::views::Views;
 use mergebed_common::arrivals::{self, owned_by};
 use mergebed_common::model::Model;
 use mergebed_common::role::Role;
@@ -33,6 +25,14 @@ use mergebed_protocol::keys::Member;
 use mergebed_protocol::keys::{Channel, Keys};
 use mergebed_protocol::wire::{self, Message};
 use mergebed_protocol::{Clock, Mode, Rejection};
+use mergebed_record::feed::{Call, Outcome};
+use mergebed_record::file::{RunHeader, Writer};
+use mergebed_record::merge::assembled_views;
+use mergebed_record::tap::WriterSink;
+use mergebed_record::views::Views;
+use mergebed_run::assemble::{self, RunInfo};
+use mergebed_run::figures::RoleFigures;
+use mergebed_run::output::{CrossingProgress, RunData};
 use mergebed_vehicle::Vehicle;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;

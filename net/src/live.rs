@@ -1,5 +1,5 @@
 //! `mergebed run --foxglove [ADDR]`: a Foxglove WebSocket server (the Foxglove SDK) in the
-//! launcher, with the decoded channels of [`super::views`] and the scene, live.
+//! launcher, with the decoded channels of [`mergebed_record::views`] and the scene, live.
 //!
 //! The launcher listens to the run like any monitor: every wire channel (measured, command,
 //! event views) and the monitor keys its children publish with `--monitor` (the plants' ground
@@ -8,10 +8,6 @@
 //! shown once every plant still running has delivered that tick. None of this is counted: the
 //! run's figures are the same with or without a live view.
 
-use super::file::{parse_member, ViewSchema};
-use super::scene::Scene;
-use super::views::{self, RobotMark, Sink, Solve, TruthRow, Views, SCENE_TOPIC, VEHICLE_VIEWS};
-use crate::truth::TruthMerger;
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
 use mergebed_common::dynamics::State;
 use mergebed_common::model::Model;
@@ -22,6 +18,12 @@ use mergebed_protocol::keys::{Keys, Member};
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire;
 use mergebed_protocol::{PlantId, VehicleId};
+use mergebed_record::file::{parse_member, ViewSchema};
+use mergebed_record::scene::Scene;
+use mergebed_record::views::{
+    self, RobotMark, Sink, Solve, TruthRow, Views, SCENE_TOPIC, VEHICLE_VIEWS,
+};
+use mergebed_run::truth::TruthMerger;
 use serde::Deserialize;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::net::SocketAddr;

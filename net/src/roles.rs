@@ -3,10 +3,6 @@
 
 use super::{open_session, Incoming, Link, NetArgs};
 use crate::args;
-use crate::figures::{ProcessFigures, RoleFigures, RunStamp};
-use crate::record::feed::Call;
-use crate::record::file::RunHeader;
-use crate::record::tap::Tap;
 use crate::secure::{Identity, Secure};
 use mergebed_common::arrivals::{self, owned_by, Arrival};
 use mergebed_common::model::Model;
@@ -16,6 +12,10 @@ use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
 use mergebed_protocol::{Clock, Mode, PlantId, Rejection, VehicleId};
+use mergebed_record::feed::Call;
+use mergebed_record::file::RunHeader;
+use mergebed_record::tap::Tap;
+use mergebed_run::figures::{ProcessFigures, RoleFigures, RunStamp};
 use mergebed_vehicle::Vehicle;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;

@@ -1,4 +1,4 @@
-//! The hook a role process's driver ([`crate::net::roles`]) calls after every call it makes:
+//! The hook a role process's driver ((`mergebed_net::roles`)) calls after every call it makes:
 //! it records the call in the process's own recording (`--record FILE`), and gathers what the
 //! role observed for the live view (`--monitor`, set by `mergebed run --foxglove`).
 //!

@@ -1,0 +1,18 @@
+//! One run's figures and what they become: the report and the run folder.
+//!
+//! Every driver of a run (the in-memory bus, the launcher, `mergebed report` over figures
+//! gathered by hand) ends here:
+//! - [`figures`]: what one process of a run measured (its role's figures and its driver's counts);
+//! - [`truth`]: the ground truth merged over the run's plants;
+//! - [`assemble`]: a set of figures to one report;
+//! - [`output`]: the run folder (report, summary, CSV files); [`plots`]: its plots;
+//! - [`margins`]: the Fig. 5 margin plot, true and as measured.
+//!
+//! No runtime and no network: this crate computes and writes files.
+
+pub mod assemble;
+pub mod figures;
+pub mod margins;
+pub mod output;
+pub mod plots;
+pub mod truth;
