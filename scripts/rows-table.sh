@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The paper's CBF rows against the braking-aware ones (control.rows), both modes, on the same
 # traffic: table1-paper seeds 1..20 and crowd.toml (its own seed). Writes the reports under
-# $OUT and prints the table of README "Results" (scripts/rows_table.py sums them).
+# $OUT and prints the table of docs/benchmarks.md, "Braking-aware rows: the summary"
+# (scripts/rows_table.py sums them).
 #
 #   cargo build --release -p mergebed && scripts/rows-table.sh
 #   SEEDS="1 2 3" OUT=/tmp/rows scripts/rows-table.sh

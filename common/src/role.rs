@@ -14,6 +14,9 @@
 //! - [`Role::peer_lost`] when a vehicle's process goes away;
 //! - [`Role::is_done`] to know when to stop, then [`Role::figures`] for what it measured.
 //!
+//! Each call is also a value, [`Call`], with one [`Call::apply`]: every driver makes its calls
+//! through it, and a recording keeps them as they were made.
+//!
 //! A driver that records a run or shows it live also takes [`Role::observations`] after a call:
 //! what the role saw that its messages do not carry (a plant's ground truth, a vehicle's QP
 //! outcomes). Whether anyone takes them changes nothing the role decides.
@@ -23,8 +26,9 @@
 //! decision may depend on it, which is what keeps lockstep runs bit-exact.
 
 use crate::qp::QpStatus;
+use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
-use mergebed_protocol::wire::Message;
+use mergebed_protocol::wire::{self, Message};
 use mergebed_protocol::{Rejection, Road, VehicleId};
 use serde::{Deserialize, Serialize};
 
@@ -125,5 +129,167 @@ pub trait Role {
     /// [`Observation`]). None by default.
     fn observations(&mut self) -> Vec<Observation> {
         Vec::new()
+    }
+}
+
+/// One call a driver makes on a role, as a value: the in-memory bus, the Zenoh driver and a
+/// replay each make a `Call`, [`Call::apply`] it, publish what it gave and (when recording)
+/// keep the call. Recordings keep it in this form (`mergebed_record::feed`; PROTOCOL.md,
+/// "Recordings"): the variants' order is their number there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Call {
+    /// [`Role::start`].
+    Start,
+    /// One payload as received on `channel`: decoded (or refused) as every driver decodes it,
+    /// then handed to [`Role::handle`].
+    Input { channel: Channel, payload: Vec<u8> },
+    /// [`Role::on_idle`]: the batch of waiting inputs is over.
+    Idle,
+    /// [`Role::on_tick`].
+    Tick,
+    /// [`Role::peer_lost`].
+    PeerLost { vehicle: VehicleId },
+    /// The driver stopped; `done` is what [`Role::is_done`] said then (false: interrupted).
+    /// Applying it calls nothing.
+    Stop { done: bool },
+    /// [`Role::peer_back`] (last, so that the earlier variants keep their numbers in
+    /// recordings).
+    PeerBack { vehicle: VehicleId },
+}
+
+/// What a call gave.
+#[derive(Debug)]
+pub struct Applied {
+    /// The input as decoded (`None` when it did not decode, or the call was no input).
+    pub input: Option<Message>,
+    /// What the role answered, or why the input was refused (by the wire or by the role).
+    pub result: Result<Vec<Message>, Rejection>,
+}
+
+impl Call {
+    /// Makes this call on `role` (`now` as in [`Role`]): the one place a call becomes a method
+    /// of the role, and an input's bytes a message.
+    pub fn apply<R: Role + ?Sized>(&self, role: &mut R, now: Now) -> Applied {
+        let answer = |out| Applied {
+            input: None,
+            result: Ok(out),
+        };
+        match self {
+            Call::Start => answer(role.start(now)),
+            Call::Input { channel, payload } => match wire::decode_for(*channel, payload) {
+                Ok(m) => Applied {
+                    result: role.handle(&m, now),
+                    input: Some(m),
+                },
+                Err(why) => Applied {
+                    input: None,
+                    result: Err(why),
+                },
+            },
+            Call::Idle => answer(role.on_idle()),
+            Call::Tick => answer(role.on_tick(now)),
+            Call::PeerLost { vehicle } => answer(role.peer_lost(*vehicle)),
+            Call::PeerBack { vehicle } => answer(role.peer_back(*vehicle)),
+            Call::Stop { .. } => answer(Vec::new()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mergebed_protocol::wire::Command;
+
+    /// Says which method each call reached.
+    #[derive(Default)]
+    struct Said(Vec<String>);
+
+    impl Role for Said {
+        type Figures = ();
+        fn start(&mut self, now: Now) -> Vec<Message> {
+            self.0.push(format!("start {now:?}"));
+            Vec::new()
+        }
+        fn handle(&mut self, m: &Message, now: Now) -> Result<Vec<Message>, Rejection> {
+            self.0.push(format!("handle {now:?}"));
+            Ok(vec![m.clone()])
+        }
+        fn on_idle(&mut self) -> Vec<Message> {
+            self.0.push("idle".into());
+            Vec::new()
+        }
+        fn on_tick(&mut self, now: Now) -> Vec<Message> {
+            self.0.push(format!("tick {now:?}"));
+            Vec::new()
+        }
+        fn peer_lost(&mut self, v: VehicleId) -> Vec<Message> {
+            self.0.push(format!("lost {v}"));
+            Vec::new()
+        }
+        fn peer_back(&mut self, v: VehicleId) -> Vec<Message> {
+            self.0.push(format!("back {v}"));
+            Vec::new()
+        }
+        fn is_done(&self) -> bool {
+            false
+        }
+        fn figures(&mut self) {}
+    }
+
+    #[test]
+    fn each_call_reaches_its_method_and_an_input_is_decoded_on_its_channel() {
+        let command = Message::Command(Command {
+            vehicle: 2,
+            tick: 7,
+            u: -0.5,
+            stamp_us: 0,
+        });
+        let bytes = wire::encode(&command);
+        let mut role = Said::default();
+        let calls = [
+            Call::Start,
+            Call::Input {
+                channel: Channel::Command,
+                payload: bytes.clone(),
+            },
+            Call::Idle,
+            Call::Tick,
+            Call::PeerLost { vehicle: 3 },
+            Call::PeerBack { vehicle: 3 },
+            Call::Stop { done: false },
+        ];
+        let mut outputs = Vec::new();
+        for call in &calls {
+            let applied = call.apply(&mut role, Some(5));
+            outputs.push(applied.result.unwrap().len());
+            assert_eq!(applied.input.is_some(), matches!(call, Call::Input { .. }));
+        }
+        assert_eq!(
+            role.0,
+            [
+                "start Some(5)",
+                "handle Some(5)",
+                "idle",
+                "tick Some(5)",
+                "lost 3",
+                "back 3"
+            ]
+        );
+        assert_eq!(outputs, [0, 1, 0, 0, 0, 0, 0]);
+
+        // On another channel, or not a message at all: refused before the role sees it.
+        let wrong = Call::Input {
+            channel: Channel::Measurement,
+            payload: bytes,
+        };
+        let applied = wrong.apply(&mut role, None);
+        assert!(matches!(applied.result, Err(Rejection::WrongChannel)));
+        assert!(applied.input.is_none());
+        let junk = Call::Input {
+            channel: Channel::Command,
+            payload: vec![1, 2, 3],
+        };
+        assert!(junk.apply(&mut role, None).result.is_err());
+        assert_eq!(role.0.len(), 6, "no refused input reached the role");
     }
 }

@@ -135,24 +135,9 @@ pub fn per_process(s: &str) -> Result<u32, String> {
     plants(s)
 }
 
-/// Compact form of a sorted id list for a command line: `1-3,5`.
-pub fn ids_text(ids: &[u32]) -> String {
-    let mut parts: Vec<String> = Vec::new();
-    let mut i = 0;
-    while i < ids.len() {
-        let mut j = i;
-        while j + 1 < ids.len() && ids[j + 1] == ids[j] + 1 {
-            j += 1;
-        }
-        parts.push(if i == j {
-            ids[i].to_string()
-        } else {
-            format!("{}-{}", ids[i], ids[j])
-        });
-        i = j + 1;
-    }
-    parts.join(",")
-}
+/// Compact form of a sorted id list for a command line: `1-3,5` (the protocol's, so that a
+/// host request's process names and the command lines agree).
+pub use mergebed_protocol::ids::ids_text;
 
 /// A machine's agent name (`mergebed host --name`, `run --hosts`): letters, digits, `-`, `_`
 /// and `.`, at most 63, so that it is one chunk of a key expression and a certificate name.

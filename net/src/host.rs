@@ -26,14 +26,17 @@
 
 use super::{session_config, NetArgs};
 use crate::secure::{certs, Identity, Secure};
-use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
+use mergebed_protocol::host::{
+    Credential, HostReply, HostRequest, Process, ProcessExit, Recording, SpawnRequest, CONFIRMED,
+    HOST_PROTOCOL, NOT_CONFIRMED,
+};
 use mergebed_protocol::keys::{HostKeys, Keys, Member};
 use mergebed_protocol::names;
 use mergebed_protocol::wire::PROTOCOL_VERSION;
-use mergebed_protocol::{Clock, Mode, VehicleId};
+use mergebed_protocol::{Clock, Mode};
 use mergebed_run::figures::{self, ProcessFigures};
-use serde::{Deserialize, Serialize};
+use mergebed_run::spec::RunSpec;
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
@@ -45,18 +48,8 @@ use tokio::sync::mpsc;
 use zenoh::sample::SampleKind;
 use zenoh::Session;
 
-/// The version of the host requests and replies; a request of another version is refused.
-/// 3: spawn and stop requests are confirmed with the run's launcher, and a secure run's spawn
-/// request carries each process's certificate (`credentials`). 2 added `wire_protocol`.
-pub const HOST_PROTOCOL: u32 = 3;
-
 /// How long an agent waits for the launcher to confirm a request.
 const CONFIRM_WAIT: Duration = Duration::from_secs(3);
-
-/// What the launcher answers a confirmation query with the digest of a request it sent.
-pub const CONFIRMED: &str = "sent";
-/// ... and of one it did not send.
-pub const NOT_CONFIRMED: &str = "not sent";
 
 /// How long a stopped process has, after SIGTERM, to write its figures before SIGKILL.
 pub const STOP_GRACE: Duration = Duration::from_secs(5);
@@ -64,216 +57,14 @@ pub const STOP_GRACE: Duration = Duration::from_secs(5);
 /// Runs whose exits an agent keeps for a launcher's `status` request after they ended.
 const HISTORY: usize = 8;
 
-/// What a launcher asks an agent (JSON, one query on `mergebed-host/<name>/request`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
-pub enum HostRequest {
-    /// Start these processes of a run.
-    Spawn(SpawnRequest),
-    /// Stop the processes of this run (SIGTERM: they write what they measured).
-    Stop { run_id: String },
-    /// The exits so far of this run (and what still runs).
-    Status { run_id: String },
-}
-
-/// The processes of one run that an agent is to start.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SpawnRequest {
-    /// [`HOST_PROTOCOL`].
-    pub protocol: u32,
-    /// [`PROTOCOL_VERSION`]: what the run's processes speak on the wire.
-    pub wire_protocol: u16,
-    pub run_id: String,
-    /// The run's scenario, as TOML text (overrides applied).
-    pub scenario: String,
-    /// [`Scenario::hash`] of that scenario: the agent checks it gets the same.
-    pub scenario_hash: String,
-    pub mode: Mode,
-    pub clock: Clock,
-    pub speed: f64,
-    pub plants: u32,
-    pub processes: Vec<Process>,
-    /// Start the processes with `--monitor` (a live view).
-    #[serde(default)]
-    pub monitor: bool,
-    /// Record each process (`--record`, bare) and send the recordings back with the exits.
-    #[serde(default)]
-    pub record: bool,
-    /// A secure run: the certificate and key of each identity the processes are, one each.
-    #[serde(default)]
-    pub credentials: Vec<Credential>,
-}
-
-/// One identity's certificate and private key (PEM), for a process an agent starts in a secure
-/// run. It travels only over the run's mutual-TLS link, inside a request only the agent's
-/// identity may receive.
-#[derive(Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Credential {
-    /// The identity's name (`vehicle-3`, `plant-0`, ...).
-    pub identity: String,
-    pub cert_pem: String,
-    pub key_pem: String,
-}
-
-impl std::fmt::Debug for Credential {
-    // Never print a private key.
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Credential")
-            .field("identity", &self.identity)
-            .finish_non_exhaustive()
-    }
-}
-
-/// One process an agent may start: a role of a run, never anything else.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(tag = "role", rename_all = "lowercase", deny_unknown_fields)]
-pub enum Process {
-    Coordinator,
-    Plant {
-        id: u32,
-        /// The vehicles it owns, when the launcher fixes them (a run with robots or an
-        /// outside plant); otherwise the plant's share of the round robin.
-        #[serde(default, skip_serializing_if = "Option::is_none")]
-        vehicles: Option<Vec<VehicleId>>,
-    },
-    Vehicle {
-        id: VehicleId,
-    },
-    /// Many vehicles in one process (`mergebed vehicles --ids`).
-    Vehicles {
-        ids: Vec<VehicleId>,
-    },
-}
-
-impl Process {
-    /// The members of the run the process is.
-    pub fn members(&self) -> Vec<Member> {
-        match self {
-            Process::Coordinator => vec![Member::Coordinator],
-            Process::Plant { id, .. } => vec![Member::Plant(*id)],
-            Process::Vehicle { id } => vec![Member::Vehicle(*id)],
-            Process::Vehicles { ids } => ids.iter().map(|v| Member::Vehicle(*v)).collect(),
-        }
-    }
-
-    /// How it is named in messages and logs: `coordinator`, `plant 0`, `vehicle 3`,
-    /// `vehicles 1-3,5`.
-    pub fn name(&self) -> String {
-        match self {
-            Process::Coordinator => "coordinator".into(),
-            Process::Plant { id, .. } => format!("plant {id}"),
-            Process::Vehicle { id } => format!("vehicle {id}"),
-            Process::Vehicles { ids } => {
-                let mut ids = ids.clone();
-                ids.sort_unstable();
-                format!("vehicles {}", crate::args::ids_text(&ids))
-            }
-        }
-    }
-
-    /// The `mergebed` subcommand and its own arguments.
-    pub(crate) fn command(&self) -> (&'static str, Vec<String>) {
-        match self {
-            Process::Coordinator => ("coordinator", vec![]),
-            Process::Plant { id, vehicles } => {
-                let mut own = vec!["--id".into(), id.to_string()];
-                if let Some(v) = vehicles {
-                    let mut v = v.clone();
-                    v.sort_unstable();
-                    own.push("--vehicles".into());
-                    own.push(
-                        v.iter()
-                            .map(|v| v.to_string())
-                            .collect::<Vec<_>>()
-                            .join(","),
-                    );
-                }
-                ("plant", own)
-            }
-            Process::Vehicle { id } => ("vehicle", vec!["--id".into(), id.to_string()]),
-            Process::Vehicles { ids } => {
-                let mut ids = ids.clone();
-                ids.sort_unstable();
-                (
-                    "vehicles",
-                    vec!["--ids".into(), crate::args::ids_text(&ids)],
-                )
-            }
-        }
-    }
-}
-
-/// What an agent answers (JSON, one reply per request).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
-pub enum HostReply {
-    /// The processes were started.
-    Accepted {
-        run_id: String,
-        processes: Vec<String>,
-    },
-    /// Nothing was done, and why.
-    Refused { reason: String },
-    /// The run's processes are being stopped.
-    Stopping { run_id: String },
-    /// The exits of the run so far and the processes still running.
-    Status {
-        run_id: String,
-        exits: Vec<ProcessExit>,
-        running: Vec<String>,
-    },
-}
-
-/// One process's end, as its agent saw it (published on `mergebed-host/<name>/exit` and kept
-/// for `status`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ProcessExit {
-    pub run_id: String,
-    pub host: String,
-    pub process: Process,
-    /// The exit code, if it exited.
-    pub code: Option<i32>,
-    /// The signal that ended it, if one did.
-    pub signal: Option<i32>,
-    /// The agent stopped it (and why), rather than it ending on its own.
-    pub stopped: Option<String>,
-    /// The figures it wrote (one per member; a `vehicles` process has several).
-    pub figures: Vec<serde_json::Value>,
-    /// Its members that left no figures.
-    pub missing: Vec<Member>,
-    /// The recordings it made (a `record` request), one per member.
-    #[serde(default)]
-    pub recordings: Vec<Recording>,
-}
-
-/// One member's recording (MCAP, bare: the feed and the wire messages), base64 in the JSON.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Recording {
-    pub member: Member,
-    pub mcap_base64: String,
-}
-
-impl Recording {
-    fn read(member: Member, path: &std::path::Path) -> Option<Recording> {
-        use base64::Engine as _;
-        let bytes = std::fs::read(path).ok()?;
-        Some(Recording {
-            member,
-            mcap_base64: base64::engine::general_purpose::STANDARD.encode(bytes),
-        })
-    }
-
-    /// The MCAP bytes.
-    pub fn bytes(&self) -> Result<Vec<u8>, String> {
-        use base64::Engine as _;
-        base64::engine::general_purpose::STANDARD
-            .decode(&self.mcap_base64)
-            .map_err(|e| format!("the recording of {} is not base64: {e}", self.member))
-    }
+/// A member's recording, read from `path` for its exit report (none if it wrote none).
+fn read_recording(member: Member, path: &Path) -> Option<Recording> {
+    use base64::Engine as _;
+    let bytes = std::fs::read(path).ok()?;
+    Some(Recording {
+        member,
+        mcap_base64: base64::engine::general_purpose::STANDARD.encode(bytes),
+    })
 }
 
 /// Where a member's recording is, in a recordings folder (as the launcher names them).
@@ -381,10 +172,28 @@ impl RoleArgs<'_> {
     }
 }
 
-impl Process {
+/// How a [`Process`] of a host request becomes a `mergebed` command line.
+pub(crate) trait ProcessLine {
+    /// Where it records in the recordings folder `dir`.
+    fn recording(&self, dir: &Path) -> PathBuf;
+    /// The `mergebed` subcommand and its own arguments.
+    fn command(&self) -> (&'static str, Vec<String>);
+    /// Its command line after the program.
+    fn argv(&self, args: &[String], recordings: Option<&Path>) -> Vec<String>;
+    /// The command that starts it.
+    fn start_command(
+        &self,
+        exe: &Path,
+        args: &[String],
+        recordings: Option<&Path>,
+        stderr: Stdio,
+    ) -> Command;
+}
+
+impl ProcessLine for Process {
     /// Where it records in the recordings folder `dir`: its member's file; a `vehicles` process
     /// records each vehicle into its own through the {id} path.
-    pub fn recording(&self, dir: &Path) -> PathBuf {
+    fn recording(&self, dir: &Path) -> PathBuf {
         match self {
             Process::Vehicles { .. } => {
                 dir.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID))
@@ -393,10 +202,41 @@ impl Process {
         }
     }
 
+    /// The `mergebed` subcommand and its own arguments.
+    fn command(&self) -> (&'static str, Vec<String>) {
+        match self {
+            Process::Coordinator => ("coordinator", vec![]),
+            Process::Plant { id, vehicles } => {
+                let mut own = vec!["--id".into(), id.to_string()];
+                if let Some(v) = vehicles {
+                    let mut v = v.clone();
+                    v.sort_unstable();
+                    own.push("--vehicles".into());
+                    own.push(
+                        v.iter()
+                            .map(|v| v.to_string())
+                            .collect::<Vec<_>>()
+                            .join(","),
+                    );
+                }
+                ("plant", own)
+            }
+            Process::Vehicle { id } => ("vehicle", vec!["--id".into(), id.to_string()]),
+            Process::Vehicles { ids } => {
+                let mut ids = ids.clone();
+                ids.sort_unstable();
+                (
+                    "vehicles",
+                    vec!["--ids".into(), crate::args::ids_text(&ids)],
+                )
+            }
+        }
+    }
+
     /// Its command line after the program: `<subcommand> <args> <its own> [--record FILE
     /// --record-bare]` (recording into `recordings` when given). A role the launcher runs inside
     /// itself is parsed from the same words.
-    pub(crate) fn argv(&self, args: &[String], recordings: Option<&Path>) -> Vec<String> {
+    fn argv(&self, args: &[String], recordings: Option<&Path>) -> Vec<String> {
         let (sub, own) = self.command();
         let mut argv = vec![sub.to_string()];
         argv.extend(args.iter().cloned());
@@ -409,8 +249,8 @@ impl Process {
         argv
     }
 
-    /// The command that starts it: `exe` with [`Process::argv`] ([`child_command`]).
-    pub(crate) fn start_command(
+    /// The command that starts it: `exe` with [`ProcessLine::argv`] ([`child_command`]).
+    fn start_command(
         &self,
         exe: &Path,
         args: &[String],
@@ -445,100 +285,55 @@ pub(crate) fn child_command(exe: &Path, argv: &[String], stderr: Stdio) -> Comma
     cmd
 }
 
-impl ProcessExit {
-    pub fn success(&self) -> bool {
-        self.code == Some(0)
+/// Every check an agent makes before it starts anything; the run's validated scenario.
+pub fn validate(request: &SpawnRequest) -> Result<Scenario, String> {
+    if request.protocol != HOST_PROTOCOL {
+        return Err(format!(
+            "host protocol {} is not spoken here (this agent speaks {HOST_PROTOCOL}): use launcher and agent of one mergebed version",
+            request.protocol
+        ));
     }
-
-    /// `exit code 2`, `signal 9`, with why it was stopped.
-    pub fn describe(&self) -> String {
-        let how = match (self.code, self.signal) {
-            (Some(c), _) => format!("exit code {c}"),
-            (None, Some(s)) => format!("signal {s}"),
-            (None, None) => "unknown end".into(),
-        };
-        match &self.stopped {
-            Some(why) => format!("{how}, stopped: {why}"),
-            None => how,
-        }
+    if request.wire_protocol != PROTOCOL_VERSION {
+        return Err(format!(
+            "the run speaks wire protocol {}, this agent's processes speak {PROTOCOL_VERSION}: use launcher and agent of one mergebed version",
+            request.wire_protocol
+        ));
     }
-}
-
-impl SpawnRequest {
-    /// Every check an agent makes before it starts anything; the run's validated scenario.
-    pub fn validate(&self) -> Result<Scenario, String> {
-        if self.protocol != HOST_PROTOCOL {
-            return Err(format!(
-                "host protocol {} is not spoken here (this agent speaks {HOST_PROTOCOL}): use launcher and agent of one mergebed version",
-                self.protocol
-            ));
-        }
-        if self.wire_protocol != PROTOCOL_VERSION {
-            return Err(format!(
-                "the run speaks wire protocol {}, this agent's processes speak {PROTOCOL_VERSION}: use launcher and agent of one mergebed version",
-                self.wire_protocol
-            ));
-        }
-        names::check_run_id(&self.run_id)?;
-        if self.clock == Clock::Sim {
-            return Err("clock `sim` is the in-process clock: use lockstep or realtime".into());
-        }
-        if !(self.speed > 0.0 && self.speed.is_finite()) {
-            return Err(format!("speed {} must be a positive number", self.speed));
-        }
-        let scenario =
-            Scenario::from_toml(&self.scenario).map_err(|e| format!("the scenario: {e}"))?;
-        let hash = scenario.hash();
-        if hash != self.scenario_hash {
-            return Err(format!(
-                "the scenario's hash is {hash}, the request says {}: the text was changed on the way",
-                self.scenario_hash
-            ));
-        }
-        if self.plants == 0 {
-            return Err("plants must be at least 1".into());
-        }
-        scenario
-            .check_plants(self.plants)
-            .map_err(|e| format!("the scenario: {e}"))?;
-        if self.processes.is_empty() {
-            return Err("no process to start".into());
-        }
-        let vehicles: BTreeSet<VehicleId> = arrivals::schedule(&scenario)
-            .iter()
-            .map(|a| a.vehicle)
-            .collect();
-        let mut seen = BTreeSet::new();
-        for p in &self.processes {
-            if let Process::Vehicles { ids } = p {
-                if ids.is_empty() {
-                    return Err("a `vehicles` process with no vehicle".into());
-                }
-            }
-            for m in p.members() {
-                match m {
-                    Member::Plant(id) if id >= self.plants => {
-                        return Err(format!(
-                            "plant {id}: the run has {} plant(s), numbered from 0",
-                            self.plants
-                        ))
-                    }
-                    Member::Vehicle(v) if !vehicles.contains(&v) => {
-                        return Err(format!(
-                            "vehicle {v}: scenario {} has vehicles 1..={}",
-                            scenario.name,
-                            vehicles.len()
-                        ))
-                    }
-                    _ => {}
-                }
-                if !seen.insert(m) {
-                    return Err(format!("{m} is asked for twice"));
-                }
+    names::check_run_id(&request.run_id)?;
+    if request.clock == Clock::Sim {
+        return Err("clock `sim` is the in-process clock: use lockstep or realtime".into());
+    }
+    if !(request.speed > 0.0 && request.speed.is_finite()) {
+        return Err(format!("speed {} must be a positive number", request.speed));
+    }
+    let scenario =
+        Scenario::from_toml(&request.scenario).map_err(|e| format!("the scenario: {e}"))?;
+    let hash = scenario.hash();
+    if hash != request.scenario_hash {
+        return Err(format!(
+            "the scenario's hash is {hash}, the request says {}: the text was changed on the way",
+            request.scenario_hash
+        ));
+    }
+    if request.processes.is_empty() {
+        return Err("no process to start".into());
+    }
+    let spec = RunSpec::new(scenario, request.mode, request.clock, request.plants)?;
+    let mut seen = BTreeSet::new();
+    for p in &request.processes {
+        if let Process::Vehicles { ids } = p {
+            if ids.is_empty() {
+                return Err("a `vehicles` process with no vehicle".into());
             }
         }
-        Ok(scenario)
+        for m in p.members() {
+            spec.check_member(m).map_err(|e| format!("{m}: {e}"))?;
+            if !seen.insert(m) {
+                return Err(format!("{m} is asked for twice"));
+            }
+        }
     }
+    Ok(spec.scenario)
 }
 
 /// `mergebed host`'s options.
@@ -843,7 +638,7 @@ impl Agent {
                 )
             });
         }
-        let scenario = req.validate()?;
+        let scenario = validate(&req)?;
         let files = RunFiles::new(&self.work, &req.run_id)?;
         self.check_credentials(&req)?;
         // Only for a launcher that is there: its token is what stops the run if it goes.
@@ -1109,7 +904,7 @@ impl Agent {
             let recordings: Vec<Recording> = process
                 .members()
                 .into_iter()
-                .filter_map(|m| Recording::read(m, &recording_file(&s.files.recordings, m)))
+                .filter_map(|m| read_recording(m, &recording_file(&s.files.recordings, m)))
                 .collect();
             for m in process.members() {
                 match figures::read_file(&s.files.figures_of(m))
@@ -1312,7 +1107,7 @@ mod tests {
 
     #[test]
     fn a_valid_request_passes_and_every_bad_one_is_named() {
-        assert!(request().validate().is_ok());
+        assert!(validate(&request()).is_ok());
         type Change = Box<dyn Fn(&mut SpawnRequest)>;
         let bad: Vec<(Change, &str)> = vec![
             (Box::new(|r| r.protocol = 9), "protocol 9"),
@@ -1351,7 +1146,7 @@ mod tests {
         for (change, what) in bad {
             let mut r = request();
             change(&mut r);
-            let e = r.validate().unwrap_err();
+            let e = validate(&r).unwrap_err();
             assert!(e.contains(what), "{what}: {e}");
         }
     }
@@ -1390,7 +1185,7 @@ mod tests {
         let work = Path::new("/tmp/mergebed-host-b");
         let mut r = request();
         r.run_id = "..".into();
-        let e = r.validate().unwrap_err();
+        let e = validate(&r).unwrap_err();
         assert!(e.contains("run id `..`"), "{e}");
         let e = RunFiles::new(work, "..").unwrap_err();
         assert!(e.contains("run id `..`"), "{e}");
@@ -1451,7 +1246,7 @@ mod tests {
             r.run_id = run_id.clone();
             r.processes = processes.clone();
             let files = RunFiles::new(work, &run_id);
-            if r.validate().is_ok() {
+            if validate(&r).is_ok() {
                 proptest::prop_assert!(files.is_ok());
             }
             if let Ok(f) = files {

@@ -13,14 +13,14 @@
 //! to start its share before it starts its own, and takes each remote process's exit report
 //! (with its figures) as it takes a local child's exit, so the run folder is the same.
 
-use super::host::{self, HostReply, HostRequest, Process, ProcessExit, SpawnRequest};
+use super::host::{self, ProcessLine};
 use super::{open_session, NetArgs};
 use crate::args::{Placed, LAUNCHER, LOCAL};
 use crate::live::Live;
 use crate::secure::{certs, denials, Identity, Policy, Secure};
 use mergebed_common::arrivals;
-use mergebed_common::model::Model;
 use mergebed_common::scenario::Scenario;
+use mergebed_protocol::host::{HostReply, HostRequest, Process, ProcessExit, SpawnRequest};
 use mergebed_protocol::keys::{Channel, HostKeys, Keys, Member};
 use mergebed_protocol::{Clock, Mode, VehicleId};
 use mergebed_record::file::RunHeader;
@@ -28,6 +28,7 @@ use mergebed_record::merge;
 use mergebed_run::assemble::{self, RunInfo};
 use mergebed_run::figures::{self, ProcessFigures};
 use mergebed_run::output::{self, CrossingProgress, RunData};
+use mergebed_run::spec::RunSpec;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::sync::{Arc, Mutex};
@@ -92,7 +93,8 @@ impl Launch {
 
     /// Each plant's vehicles, when outside plants fix some (`None`: the plants' own round
     /// robin).
-    fn owners(&self, vehicles: &[VehicleId]) -> Result<Option<Vec<Vec<VehicleId>>>, String> {
+    fn owners(&self, spec: &RunSpec) -> Result<Option<Vec<Vec<VehicleId>>>, String> {
+        let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
         if self.outside.is_empty() {
             return Ok(None);
         }
@@ -106,18 +108,15 @@ impl Launch {
                 return Err(format!("plant {p} (outside the launcher) has no vehicle"));
             }
             for v in list {
-                if !vehicles.contains(v) {
-                    return Err(format!(
-                        "plant {p} (outside the launcher): vehicle {v} is not in the scenario (it has vehicles 1..={})",
-                        vehicles.len()
-                    ));
-                }
+                spec.check_member(Member::Vehicle(*v)).map_err(|e| {
+                    format!("plant {p} (outside the launcher): vehicle {v} is not in the run: {e}")
+                })?;
                 if !seen.insert(*v) {
                     return Err(format!("vehicle {v} is given to two outside plants"));
                 }
             }
         }
-        let lists = arrivals::split_owners(vehicles, self.total_plants(), &explicit)?;
+        let lists = arrivals::split_owners(&vehicles, self.total_plants(), &explicit)?;
         if let Some(p) = (0..self.plants).find(|p| lists[*p as usize].is_empty()) {
             return Err(format!(
                 "simulated plant {p} would own no vehicle: the outside plants take {} of {} vehicles; use fewer --plants",
@@ -214,7 +213,8 @@ enum RemoteEvent {
 /// The processes of a run and where each runs: the coordinator and the plants here unless
 /// placed, every vehicle placed or else round robin over the hosts (here without hosts),
 /// `per_process` vehicles of one site to a process.
-fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>, String> {
+fn placement(l: &Launch, spec: &RunSpec) -> Result<Vec<(Process, Site)>, String> {
+    let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
     let mut seen = std::collections::BTreeSet::new();
     for (what, h) in &l.place {
         if h != LOCAL && h != LAUNCHER && !l.hosts.contains(h) {
@@ -230,12 +230,9 @@ fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>,
                     l.plants
                 ))
             }
-            Placed::Vehicle(v) if !vehicles.contains(v) => {
-                return Err(format!(
-                    "--place: vehicle-{v}, but the scenario has vehicles 1..={}",
-                    vehicles.len()
-                ))
-            }
+            Placed::Vehicle(v) => spec
+                .check_member(Member::Vehicle(*v))
+                .map_err(|e| format!("--place: vehicle-{v}, but the {e}"))?,
             _ => {}
         }
         let overlaps = match what {
@@ -263,7 +260,7 @@ fn placement(l: &Launch, vehicles: &[VehicleId]) -> Result<Vec<(Process, Site)>,
         Process::Coordinator,
         site_of(&|p| *p == Placed::Coordinator).unwrap_or(Site::Local),
     )];
-    let owners = l.owners(vehicles)?;
+    let owners = l.owners(spec)?;
     for id in 0..l.plants {
         let site = site_of(&|p| matches!(p, Placed::Plant(None)) || *p == Placed::Plant(Some(id)));
         let vehicles = owners.as_ref().map(|o| o[id as usize].clone());
@@ -542,9 +539,249 @@ fn interrupt(child: &Child) {
     }
 }
 
-/// Runs one mode of a scenario as real processes; returns the collected outputs.
-pub async fn launch(l: &Launch) -> Result<Launched, String> {
-    let started = Instant::now();
+/// A process started on this machine, and whether it has ended.
+struct Local {
+    name: String,
+    child: Child,
+    ended: bool,
+}
+
+/// Where the run stands for the processes it still waits for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Stage {
+    /// Every process runs until it ends by itself.
+    Running,
+    /// Every process was told to stop and write what it measured (Ctrl-C, the timeout, or a
+    /// plant that died); whatever still runs here at `kill_at` is killed.
+    Interrupted {
+        kill_at: Option<tokio::time::Instant>,
+    },
+}
+
+/// What the launcher still waits for from the hosts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum HostsWait {
+    /// The run goes on here.
+    Running,
+    /// The run is over here: the hosts have until `until` to report their processes' exits.
+    Reporting { until: tokio::time::Instant },
+    /// They were told to stop those processes, and have until `until` (their agents' grace).
+    Stopping { until: tokio::time::Instant },
+}
+
+/// What the hosts' side of the supervision asks for next.
+enum HostsStep {
+    Wait,
+    /// Tell these hosts to stop the run's processes.
+    Stop(Vec<String>),
+    /// Stop waiting: what is still out is counted as failed.
+    GiveUp,
+}
+
+/// Every process of a run, wherever it runs (children of this process, roles inside it, and
+/// processes on hosts), and where their supervision stands: explicit states instead of flags.
+struct Supervisor {
+    local: Vec<Local>,
+    hosted: Vec<Hosted>,
+    remotes: Vec<Remote>,
+    stage: Stage,
+    hosts: HostsWait,
+    /// What did not end cleanly, by name and why.
+    failed: Vec<String>,
+    quiet: bool,
+}
+
+impl Supervisor {
+    fn new(
+        local: Vec<(String, Child)>,
+        hosted: Vec<Hosted>,
+        remotes: Vec<Remote>,
+        quiet: bool,
+    ) -> Supervisor {
+        Supervisor {
+            local: local
+                .into_iter()
+                .map(|(name, child)| Local {
+                    name,
+                    child,
+                    ended: false,
+                })
+                .collect(),
+            hosted,
+            remotes,
+            stage: Stage::Running,
+            hosts: HostsWait::Running,
+            failed: Vec::new(),
+            quiet,
+        }
+    }
+
+    fn interrupted(&self) -> bool {
+        matches!(self.stage, Stage::Interrupted { .. })
+    }
+
+    /// The coordinator has ended, wherever it ran: the run is over.
+    fn coordinator_done(&self) -> bool {
+        self.local
+            .iter()
+            .any(|l| l.ended && l.name == "coordinator")
+            || self.hosted.iter().any(|h| h.done && h.is_coordinator)
+            || self
+                .remotes
+                .iter()
+                .any(|r| r.exit.is_some() && r.process == Process::Coordinator)
+    }
+
+    fn local_pending(&self) -> bool {
+        self.local.iter().any(|l| !l.ended) || self.hosted.iter().any(|h| !h.done)
+    }
+
+    fn pending(&self) -> bool {
+        self.local_pending() || self.remotes.iter().any(|r| r.exit.is_none())
+    }
+
+    /// The hosts with a process of the run that has not reported its exit.
+    fn pending_hosts(&self) -> Vec<String> {
+        let mut h: Vec<String> = self
+            .remotes
+            .iter()
+            .filter(|r| r.exit.is_none())
+            .map(|r| r.host.clone())
+            .collect();
+        h.sort();
+        h.dedup();
+        h
+    }
+
+    /// Takes the ends of the processes here. True when a plant died before the run ended: it
+    /// took its bodies with it, so the run cannot finish and should end now with what was
+    /// measured (rather than at the timeout).
+    async fn reap(&mut self) -> bool {
+        let mut plant_died = false;
+        for i in 0..self.local.len() {
+            let l = &mut self.local[i];
+            if l.ended {
+                continue;
+            }
+            let ok = match l.child.try_wait() {
+                Ok(None) => continue,
+                Ok(Some(s)) if s.success() => true,
+                Ok(Some(s)) => {
+                    self.failed.push(format!("{} ({s})", l.name));
+                    false
+                }
+                Err(e) => {
+                    self.failed.push(format!("{} ({e})", l.name));
+                    false
+                }
+            };
+            l.ended = true;
+            let name = l.name.clone();
+            let plant = name.starts_with("plant") || name.starts_with("robots");
+            if plant && !ok && !self.coordinator_done() && !self.interrupted() {
+                if !self.quiet {
+                    eprintln!(
+                        "{name} died before the run ended: the run cannot finish without its bodies"
+                    );
+                }
+                plant_died = true;
+            }
+        }
+        for h in &mut self.hosted {
+            if let Some(problem) = h.finished().await {
+                self.failed.extend(problem);
+            }
+        }
+        plant_died
+    }
+
+    /// Tells every process to stop and write what it measured; the hosts to tell are returned.
+    fn interrupt(&mut self, now: tokio::time::Instant) -> Vec<String> {
+        for l in self.local.iter().filter(|l| !l.ended) {
+            interrupt(&l.child);
+        }
+        for h in &mut self.hosted {
+            h.interrupt();
+        }
+        self.stage = Stage::Interrupted {
+            kill_at: Some(now + Duration::from_secs(10)),
+        };
+        self.pending_hosts()
+    }
+
+    /// After an interrupt's grace: kills what still runs here.
+    async fn kill_overdue(&mut self, now: tokio::time::Instant) {
+        let Stage::Interrupted { kill_at: Some(at) } = self.stage else {
+            return;
+        };
+        if now < at {
+            return;
+        }
+        for l in self.local.iter_mut().filter(|l| !l.ended) {
+            let _ = l.child.kill().await;
+            self.failed
+                .push(format!("{} (killed after the grace period)", l.name));
+            l.ended = true;
+        }
+        for h in self.hosted.iter_mut().filter(|h| !h.done) {
+            h.task.abort();
+            h.done = true;
+            self.failed
+                .push(format!("{} (stopped after the grace period)", h.name));
+        }
+        self.stage = Stage::Interrupted { kill_at: None };
+    }
+
+    /// The hosts' side: once the run is over here they get [`REMOTE_GRACE`] to report, then
+    /// are told to stop what still runs, then given up on.
+    fn hosts_step(&mut self, now: tokio::time::Instant) -> HostsStep {
+        match self.hosts {
+            HostsWait::Running => {
+                if !self.local_pending() && (self.coordinator_done() || self.interrupted()) {
+                    self.hosts = HostsWait::Reporting {
+                        until: now + REMOTE_GRACE,
+                    };
+                }
+                HostsStep::Wait
+            }
+            HostsWait::Reporting { until } if now >= until => {
+                self.hosts = HostsWait::Stopping {
+                    until: now + host::STOP_GRACE + ASK_TIMEOUT,
+                };
+                HostsStep::Stop(self.pending_hosts())
+            }
+            HostsWait::Stopping { until } if now >= until => {
+                for r in self.remotes.iter().filter(|r| r.exit.is_none()) {
+                    self.failed.push(format!(
+                        "{} on host {} (no exit reported)",
+                        r.process.name(),
+                        r.host
+                    ));
+                }
+                HostsStep::GiveUp
+            }
+            _ => HostsStep::Wait,
+        }
+    }
+
+    /// Everything here has ended (or the run goes on here): whether the hosts are polled.
+    fn hosts_over_here(&self) -> bool {
+        self.hosts != HostsWait::Running
+    }
+}
+
+/// What `mergebed run` will do, decided before anything starts.
+struct Plan {
+    spec: RunSpec,
+    /// Every process of the run and where it runs.
+    placed: Vec<(Process, Site)>,
+    /// The hosts that run some of them, each once.
+    hosts_used: Vec<String>,
+}
+
+/// Every check of a launch that needs no process, socket or file, and where each process runs.
+/// `set_hosts`: the hosts a secure run's certificate set has identities for.
+fn plan(l: &Launch, set_hosts: Option<&[String]>) -> Result<Plan, String> {
     match &l.secure {
         Some(SecureRun::Fresh) if !l.net.connect.is_empty() => {
             return Err(
@@ -562,20 +799,18 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                     .into(),
             );
         }
-        // Refuse a set that cannot be read, or lacks a host, before anything is written.
+        // A set that lacks a host.
         Some(SecureRun::Set(dir)) => {
-            let manifest = certs::Manifest::read(
-                &certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?,
-            )?;
-            if let Some(h) = l.hosts.iter().find(|h| !manifest.hosts.contains(h)) {
+            let set_hosts = set_hosts.unwrap_or(&[]);
+            if let Some(h) = l.hosts.iter().find(|h| !set_hosts.contains(h)) {
                 return Err(format!(
                     "--secure={}: the set has no identity for host `{h}` (it has {}): make it \
                      with `mergebed certs --hosts {}`",
                     dir.display(),
-                    if manifest.hosts.is_empty() {
+                    if set_hosts.is_empty() {
                         "none".to_string()
                     } else {
-                        manifest.hosts.join(", ")
+                        set_hosts.join(", ")
                     },
                     l.hosts.join(",")
                 ));
@@ -607,11 +842,10 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             ));
         }
     }
-    let scheduled: Vec<VehicleId> = arrivals::schedule(&l.scenario)
-        .iter()
-        .map(|a| a.vehicle)
-        .collect();
-    placement(l, &scheduled)?;
+    // Which members the run has, and how many plants its scenario allows.
+    let spec = RunSpec::new(l.scenario.clone(), l.mode, l.clock, l.total_plants())
+        .map_err(|e| format!("{}: {e}", l.scenario.name))?;
+    let placed = placement(l, &spec)?;
     if l.outside.iter().any(|o| o.robots.is_some()) {
         if l.clock.is_lockstep() {
             return Err(
@@ -625,9 +859,35 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             ));
         }
     }
-    l.scenario
-        .check_plants(l.total_plants())
-        .map_err(|e| format!("{}: {e}", l.scenario.name))?;
+    let mut hosts_used: Vec<String> = placed
+        .iter()
+        .filter_map(|(_, s)| match s {
+            Site::Host(h) => Some(h.clone()),
+            Site::Local | Site::Launcher => None,
+        })
+        .collect();
+    hosts_used.sort();
+    hosts_used.dedup();
+    Ok(Plan {
+        spec,
+        placed,
+        hosts_used,
+    })
+}
+
+/// Runs one mode of a scenario as real processes; returns the collected outputs.
+pub async fn launch(l: &Launch) -> Result<Launched, String> {
+    let started = Instant::now();
+    // Refuse a set that cannot be read before anything is written.
+    let set_hosts = match &l.secure {
+        Some(SecureRun::Set(dir)) => Some(
+            certs::Manifest::read(&certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?)?
+                .hosts,
+        ),
+        _ => None,
+    };
+    let plan = plan(l, set_hosts.as_deref())?;
+    let spec = &plan.spec;
     std::fs::create_dir_all(&l.out).map_err(|e| format!("{}: {e}", l.out.display()))?;
     let scenario_file = l.out.join("scenario.toml");
     std::fs::write(&scenario_file, l.scenario.to_toml())
@@ -636,7 +896,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let _ = std::fs::remove_dir_all(&figures_dir);
     let recordings_dir = l.out.join("recordings");
     let _ = std::fs::remove_dir_all(&recordings_dir);
-    let schedule = arrivals::schedule(&l.scenario);
+    let schedule = spec.schedule.clone();
     let vehicles: Vec<_> = schedule.iter().map(|a| a.vehicle).collect();
     let (id, secure) = match &l.secure {
         Some(how) => {
@@ -700,15 +960,13 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             .ok()
     };
 
-    let model = Model::from_scenario(&l.scenario);
     let live = match l.foxglove {
         Some(addr) => {
-            let vehicles: Vec<_> = schedule.iter().map(|a| a.vehicle).collect();
             let live = Live::start(
                 addr,
                 &session,
                 &Keys::new(&id),
-                &model,
+                &spec.model,
                 &vehicles,
                 l.total_plants(),
             )
@@ -740,22 +998,10 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         monitor: live.is_some(),
     }
     .to_args();
-    let recording_of = |m: Member| host::recording_file(&recordings_dir, m);
-    // Where each process runs; the hosts are asked first, so that a refusal stops the run
-    // before anything starts here.
-    let placed = placement(l, &vehicles)?;
-    let hosts_used: Vec<String> = {
-        let mut h: Vec<String> = placed
-            .iter()
-            .filter_map(|(_, s)| match s {
-                Site::Host(h) => Some(h.clone()),
-                Site::Local | Site::Launcher => None,
-            })
-            .collect();
-        h.sort();
-        h.dedup();
-        h
-    };
+    // The hosts are asked first, so that a refusal stops the run before anything starts here.
+    let Plan {
+        placed, hosts_used, ..
+    } = &plan;
     let (remote_tx, mut remote_rx) = tokio::sync::mpsc::unbounded_channel::<RemoteEvent>();
     let mut remotes: Vec<Remote> = Vec::new();
     let mut _remote_watch = Vec::new();
@@ -763,28 +1009,29 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         _remote_watch = watch_hosts(&session, &id, &l.hosts, remote_tx.clone()).await?;
         host::wait_for_hosts(&session, &l.hosts, Duration::from_secs_f64(l.hosts_timeout)).await?;
         // A secure run hands each process its own identity's certificate.
-        let credentials = |processes: &[Process]| -> Result<Vec<host::Credential>, String> {
-            let Some(secure) = &secure else {
-                return Ok(vec![]);
-            };
-            processes
-                .iter()
-                .flat_map(Process::members)
-                .map(|m| {
-                    let identity = Identity::of(m);
-                    let (cert_pem, key_pem) = secure.credential_of(&identity)?;
-                    Ok(host::Credential {
-                        identity: identity.name(),
-                        cert_pem,
-                        key_pem,
+        let credentials =
+            |processes: &[Process]| -> Result<Vec<mergebed_protocol::host::Credential>, String> {
+                let Some(secure) = &secure else {
+                    return Ok(vec![]);
+                };
+                processes
+                    .iter()
+                    .flat_map(Process::members)
+                    .map(|m| {
+                        let identity = Identity::of(m);
+                        let (cert_pem, key_pem) = secure.credential_of(&identity)?;
+                        Ok(mergebed_protocol::host::Credential {
+                            identity: identity.name(),
+                            cert_pem,
+                            key_pem,
+                        })
                     })
-                })
-                .collect()
-        };
+                    .collect()
+            };
         let request = |processes: Vec<Process>| -> Result<HostRequest, String> {
             Ok(HostRequest::Spawn(SpawnRequest {
                 credentials: credentials(&processes)?,
-                protocol: host::HOST_PROTOCOL,
+                protocol: mergebed_protocol::host::HOST_PROTOCOL,
                 wire_protocol: mergebed_protocol::wire::PROTOCOL_VERSION,
                 run_id: id.clone(),
                 scenario: l.scenario.to_toml(),
@@ -799,7 +1046,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             }))
         };
         let mut accepted: Vec<String> = Vec::new();
-        for h in &hosts_used {
+        for h in hosts_used {
             let mine: Vec<Process> = placed
                 .iter()
                 .filter(|(_, s)| *s == Site::Host(h.clone()))
@@ -834,7 +1081,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     // The roles placed inside this process: they subscribe before any process starts, as the
     // coordinator process is started first.
     let mut hosted: Vec<Hosted> = Vec::new();
-    for (p, site) in &placed {
+    for (p, site) in placed {
         if *site != Site::Launcher {
             continue;
         }
@@ -842,7 +1089,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         hosted.push(Hosted::start(p, &p.argv(&common, record), &session)?);
     }
     let mut children: Vec<(String, Child)> = Vec::new();
-    for (p, site) in &placed {
+    for (p, site) in placed {
         if *site != Site::Local {
             continue;
         }
@@ -907,9 +1154,6 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             }
         }
     }
-    let mut members = vec![Member::Coordinator];
-    members.extend((0..l.total_plants()).map(Member::Plant));
-    members.extend(vehicles.iter().map(|v| Member::Vehicle(*v)));
     if !l.quiet {
         eprintln!(
             "run {id}: {} processes ({} vehicles, {} per process), {} clock, {} mode",
@@ -919,7 +1163,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             l.clock,
             l.mode
         );
-        for h in &hosts_used {
+        for h in hosts_used {
             let on: Vec<String> = remotes
                 .iter()
                 .filter(|r| r.host == *h)
@@ -939,15 +1183,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     // Wait for every process, here and on the hosts; Ctrl-C or the timeout interrupts them
     // (they write what they have).
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(l.timeout);
-    let mut interrupted = false;
-    let mut interrupt_sent = false;
-    let mut failed: Vec<String> = Vec::new();
-    let mut local_done = vec![false; children.len()];
-    let mut grace: Option<tokio::time::Instant> = None;
-    let mut coordinator_done = false;
-    // Once the run is over here, how long the hosts still have to report.
-    let mut remote_limit: Option<tokio::time::Instant> = None;
-    let mut remote_stop_sent = false;
+    let mut sup = Supervisor::new(children, hosted, remotes, l.quiet);
     let mut poll = tokio::time::interval(Duration::from_secs(1));
     let mut poll_hosts: std::collections::BTreeSet<String> = Default::default();
     let ctrl_c = super::shutdown_signal();
@@ -969,110 +1205,29 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             });
         }
     };
-    let pending_hosts = |remotes: &[Remote]| -> Vec<String> {
-        let mut h: Vec<String> = remotes
-            .iter()
-            .filter(|r| r.exit.is_none())
-            .map(|r| r.host.clone())
-            .collect();
-        h.sort();
-        h.dedup();
-        h
-    };
     loop {
-        for (i, (name, child)) in children.iter_mut().enumerate() {
-            if local_done[i] {
-                continue;
-            }
-            let ok = match child.try_wait() {
-                Ok(None) => continue,
-                Ok(Some(s)) if s.success() => true,
-                Ok(Some(s)) => {
-                    failed.push(format!("{name} ({s})"));
-                    false
-                }
-                Err(e) => {
-                    failed.push(format!("{name} ({e})"));
-                    false
-                }
-            };
-            local_done[i] = true;
-            coordinator_done |= name == "coordinator";
-            // A plant that died took its bodies with it: the run cannot finish, so it ends
-            // now with what was measured (rather than at the timeout).
-            let plant = name.starts_with("plant") || name.starts_with("robots");
-            if plant && !ok && !coordinator_done && !interrupted {
-                if !l.quiet {
-                    eprintln!("{name} died before the run ended: the run cannot finish without its bodies");
-                }
-                interrupted = true;
-            }
-        }
-        for h in &mut hosted {
-            if let Some(problem) = h.finished().await {
-                coordinator_done |= h.is_coordinator;
-                failed.extend(problem);
-            }
-        }
-        for r in &remotes {
-            coordinator_done |= r.exit.is_some() && r.process == Process::Coordinator;
-        }
-        let local_pending = local_done.iter().any(|d| !d) || hosted.iter().any(|h| !h.done);
-        let remote_pending = remotes.iter().any(|r| r.exit.is_none());
-        if !local_pending && !remote_pending {
+        let mut interrupt_now = sup.reap().await;
+        if !sup.pending() {
             break;
         }
         let now = tokio::time::Instant::now();
-        if let Some(g) = grace {
-            if now >= g {
-                for (i, (name, c)) in children.iter_mut().enumerate() {
-                    if !local_done[i] {
-                        let _ = c.kill().await;
-                        failed.push(format!("{name} (killed after the grace period)"));
-                        local_done[i] = true;
-                    }
-                }
-                for h in hosted.iter_mut().filter(|h| !h.done) {
-                    h.task.abort();
-                    h.done = true;
-                    failed.push(format!("{} (stopped after the grace period)", h.name));
-                }
-                grace = None;
-            }
-        }
-        if !local_pending && (coordinator_done || interrupted) && remote_limit.is_none() {
-            remote_limit = Some(now + REMOTE_GRACE);
-        }
-        if let Some(limit) = remote_limit {
-            if now >= limit && !remote_stop_sent {
-                // Over here, still running there: stop them, and give them the agent's grace.
-                ask_all(
-                    pending_hosts(&remotes),
-                    HostRequest::Stop { run_id: id.clone() },
-                );
-                remote_stop_sent = true;
-                remote_limit = Some(now + host::STOP_GRACE + ASK_TIMEOUT);
-            } else if now >= limit {
-                for r in remotes.iter().filter(|r| r.exit.is_none()) {
-                    failed.push(format!(
-                        "{} on host {} (no exit reported)",
-                        r.process.name(),
-                        r.host
-                    ));
-                }
-                break;
-            }
+        sup.kill_overdue(now).await;
+        match sup.hosts_step(now) {
+            HostsStep::Wait => {}
+            // Over here, still running there: stop them, and give them the agent's grace.
+            HostsStep::Stop(hosts) => ask_all(hosts, HostRequest::Stop { run_id: id.clone() }),
+            HostsStep::GiveUp => break,
         }
         tokio::select! {
             _ = tokio::time::sleep(Duration::from_millis(20)) => {}
             Some(event) = remote_rx.recv() => match event {
                 RemoteEvent::Exit(exit) => {
-                    if let Some(problem) = record_exit(&mut remotes, exit, &figures_dir, &recordings_dir) {
-                        failed.push(problem);
+                    if let Some(problem) = record_exit(&mut sup.remotes, exit, &figures_dir, &recordings_dir) {
+                        sup.failed.push(problem);
                     }
                 }
                 RemoteEvent::Host(h, up) => {
-                    if !remotes.iter().any(|r| r.host == h && r.exit.is_none()) {
+                    if !sup.remotes.iter().any(|r| r.host == h && r.exit.is_none()) {
                         continue;
                     }
                     if up {
@@ -1084,38 +1239,28 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                     }
                 }
             },
-            _ = poll.tick(), if remote_limit.is_some() || !poll_hosts.is_empty() => {
+            _ = poll.tick(), if sup.hosts_over_here() || !poll_hosts.is_empty() => {
                 // Exits are published as they happen; when the run is over here (or a host
                 // came back), ask too, in case a publication was missed.
-                let mut hosts = pending_hosts(&remotes);
-                if remote_limit.is_none() {
+                let mut hosts = sup.pending_hosts();
+                if !sup.hosts_over_here() {
                     hosts.retain(|h| poll_hosts.contains(h));
                 }
                 ask_all(hosts, HostRequest::Status { run_id: id.clone() });
             }
-            _ = &mut ctrl_c, if !interrupted => interrupted = true,
-            _ = tokio::time::sleep_until(deadline), if !interrupted => interrupted = true,
+            _ = &mut ctrl_c, if !sup.interrupted() => interrupt_now = true,
+            _ = tokio::time::sleep_until(deadline), if !sup.interrupted() => interrupt_now = true,
         }
-        if interrupted && !interrupt_sent {
-            interrupt_sent = true;
+        if interrupt_now && !sup.interrupted() {
             if !l.quiet {
                 eprintln!("interrupting the run: every process writes what it measured");
             }
-            for (i, (_, c)) in children.iter().enumerate() {
-                if !local_done[i] {
-                    interrupt(c);
-                }
-            }
-            for h in &mut hosted {
-                h.interrupt();
-            }
-            ask_all(
-                pending_hosts(&remotes),
-                HostRequest::Stop { run_id: id.clone() },
-            );
-            grace = Some(tokio::time::Instant::now() + Duration::from_secs(10));
+            let hosts = sup.interrupt(tokio::time::Instant::now());
+            ask_all(hosts, HostRequest::Stop { run_id: id.clone() });
         }
     }
+    let interrupted = sup.interrupted();
+    let mut failed = std::mem::take(&mut sup.failed);
     if let Some(inbox) = &mut inbox {
         collect_outside(inbox, &externals, &figures_dir, &mut failed).await;
     }
@@ -1133,23 +1278,57 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
         eprintln!("the router refused {refused} message(s) or connection(s) during the run");
     }
 
+    let owners = secure.as_ref().map(|s| s.policy().plant_owners());
+    finish(
+        l,
+        &plan.spec,
+        &id,
+        owners,
+        started.elapsed().as_secs_f64(),
+        interrupted,
+    )
+}
+
+/// The run folder of a launch whose processes are over: the report assembled from their
+/// figures files, and the processes' recordings merged into one (`owners`: the plant owners a
+/// secure run enforced).
+fn finish(
+    l: &Launch,
+    spec: &RunSpec,
+    id: &str,
+    owners: Option<std::collections::BTreeMap<VehicleId, mergebed_protocol::PlantId>>,
+    wall_s: f64,
+    interrupted: bool,
+) -> Result<Launched, String> {
+    let figures_dir = l.out.join("figures");
+    let recordings_dir = l.out.join("recordings");
     let info = RunInfo {
         scenario: l.scenario.clone(),
         mode: l.mode,
         clock: l.clock,
-        schedule,
-        wall_s: started.elapsed().as_secs_f64(),
+        schedule: spec.schedule.clone(),
+        wall_s,
         interrupted,
         keep_traces: true,
     };
     let data = assemble::from_processes(&info, read_figures(&figures_dir));
     output::write_run(&l.out, &data).map_err(|e| format!("{}: {e}", l.out.display()))?;
     if let Some(path) = &l.record {
-        let header = RunHeader::new(&id, &l.scenario, l.mode, l.clock, l.total_plants(), l.speed)
-            .with_owners(secure.as_ref().map(|s| s.policy().plant_owners()));
-        let mut inputs: Vec<PathBuf> = members.iter().copied().map(recording_of).collect();
+        let header = RunHeader::new(id, &l.scenario, l.mode, l.clock, l.total_plants(), l.speed)
+            .with_owners(owners);
+        // The coordinator's first, then the plants', then the vehicles'.
+        let mut members = vec![Member::Coordinator];
+        members.extend(
+            spec.members()
+                .into_iter()
+                .filter(|m| *m != Member::Coordinator),
+        );
+        let mut inputs: Vec<PathBuf> = members
+            .into_iter()
+            .map(|m| host::recording_file(&recordings_dir, m))
+            .collect();
         inputs.retain(|p| p.exists());
-        let warnings = merge::merge(path, &inputs, &header, &model, &data)?;
+        let warnings = merge::merge(path, &inputs, &header, &spec.model, &data)?;
         for w in &warnings {
             eprintln!("{w}");
         }
@@ -1177,4 +1356,209 @@ pub fn read_figures(dir: &Path) -> Vec<ProcessFigures> {
                 .ok()
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lab() -> Launch {
+        Launch {
+            scenario: Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml"))
+                .unwrap(),
+            mode: Mode::Event,
+            clock: Clock::Lockstep,
+            speed: 1.0,
+            plants: 1,
+            out: PathBuf::from("/nonexistent/never-written"),
+            net: NetArgs::default(),
+            timeout: 60.0,
+            per_process: 1,
+            quiet: true,
+            record: None,
+            foxglove: None,
+            secure: None,
+            hosts: Vec::new(),
+            place: Vec::new(),
+            hosts_timeout: 1.0,
+            outside: Vec::new(),
+        }
+    }
+
+    fn with_hosts(hosts: &[&str]) -> Launch {
+        let mut l = lab();
+        l.hosts = hosts.iter().map(|h| h.to_string()).collect();
+        l.net.listen = vec!["tcp/127.0.0.1:7447".into()];
+        l
+    }
+
+    fn refused(l: &Launch, set_hosts: Option<&[String]>, what: &str) {
+        match plan(l, set_hosts) {
+            Ok(_) => panic!("planned, but should refuse with {what:?}"),
+            Err(e) => assert!(e.contains(what), "{what:?} not in: {e}"),
+        }
+    }
+
+    fn vehicle(id: VehicleId) -> Process {
+        Process::Vehicle { id }
+    }
+
+    #[test]
+    fn a_plain_launch_runs_everything_here_one_vehicle_per_process() {
+        let p = plan(&lab(), None).unwrap();
+        let mut want = vec![
+            (Process::Coordinator, Site::Local),
+            (
+                Process::Plant {
+                    id: 0,
+                    vehicles: None,
+                },
+                Site::Local,
+            ),
+        ];
+        want.extend((1..=5).map(|v| (vehicle(v), Site::Local)));
+        assert_eq!(p.placed, want);
+        assert!(p.hosts_used.is_empty());
+        assert_eq!(p.spec.members().len(), 7);
+
+        let mut grouped = lab();
+        grouped.per_process = 2;
+        let vehicles: Vec<Process> = plan(&grouped, None)
+            .unwrap()
+            .placed
+            .into_iter()
+            .skip(2)
+            .map(|(p, _)| p)
+            .collect();
+        assert_eq!(
+            vehicles,
+            [vec![1, 2], vec![3, 4], vec![5]].map(|ids| Process::Vehicles { ids })
+        );
+    }
+
+    #[test]
+    fn vehicles_go_round_robin_over_the_hosts_unless_placed() {
+        let p = plan(&with_hosts(&["b", "c"]), None).unwrap();
+        let b = Site::Host("b".into());
+        let c = Site::Host("c".into());
+        // Vehicle i goes to host (i - 1) mod 2; a site's processes are listed together.
+        let sites: Vec<(Process, Site)> = p.placed.iter().skip(2).cloned().collect();
+        assert_eq!(
+            sites,
+            [
+                (vehicle(1), b.clone()),
+                (vehicle(3), b.clone()),
+                (vehicle(5), b.clone()),
+                (vehicle(2), c.clone()),
+                (vehicle(4), c.clone()),
+            ]
+        );
+        assert_eq!(p.placed[0], (Process::Coordinator, Site::Local));
+        assert_eq!(p.placed[1].1, Site::Local);
+        assert_eq!(p.hosts_used, ["b", "c"]);
+
+        let mut l = with_hosts(&["b", "c"]);
+        l.place = vec![
+            (Placed::Coordinator, LAUNCHER.into()),
+            (Placed::Plant(None), "b".into()),
+            (Placed::Vehicle(3), "c".into()),
+            (Placed::Vehicle(1), LOCAL.into()),
+        ];
+        let p = plan(&l, None).unwrap();
+        let site = |want: &Process| p.placed.iter().find(|(q, _)| q == want).unwrap().1.clone();
+        assert_eq!(site(&Process::Coordinator), Site::Launcher);
+        assert_eq!(
+            site(&Process::Plant {
+                id: 0,
+                vehicles: None
+            }),
+            b
+        );
+        assert_eq!(site(&vehicle(1)), Site::Local);
+        assert_eq!(site(&vehicle(3)), c);
+        // The rest round robin, in arrival order.
+        assert_eq!(site(&vehicle(2)), b);
+        assert_eq!(site(&vehicle(4)), c);
+        assert_eq!(site(&vehicle(5)), b);
+    }
+
+    #[test]
+    fn outside_plants_take_their_vehicles_and_the_rest_are_shared() {
+        let mut l = lab();
+        l.plants = 1;
+        l.outside = vec![OutsidePlant {
+            vehicles: vec![3],
+            robots: None,
+        }];
+        let p = plan(&l, None).unwrap();
+        assert_eq!(p.spec.plants, 2);
+        assert_eq!(
+            p.placed[1].0,
+            Process::Plant {
+                id: 0,
+                vehicles: Some(vec![1, 2, 4, 5])
+            }
+        );
+        l.outside[0].vehicles = vec![1, 2, 3, 4, 5];
+        refused(&l, None, "simulated plant 0 would own no vehicle");
+        l.outside[0].vehicles = vec![9];
+        refused(&l, None, "vehicle 9 is not in the run");
+        l.outside[0].vehicles = vec![];
+        refused(&l, None, "has no vehicle");
+    }
+
+    #[test]
+    fn a_launch_that_cannot_work_is_refused_before_anything_starts() {
+        let mut l = with_hosts(&["b"]);
+        l.net.listen.clear();
+        refused(&l, None, "--hosts: give --listen");
+        refused(&with_hosts(&["b", "b"]), None, "listed twice");
+        let mut l = lab();
+        l.place = vec![(Placed::Vehicle(2), "b".into())];
+        refused(&l, None, "needs --hosts");
+        let mut l = with_hosts(&["b"]);
+        l.place = vec![(Placed::Vehicle(9), "b".into())];
+        refused(&l, None, "--place: vehicle-9");
+        l.place = vec![(Placed::Vehicle(2), "z".into())];
+        refused(&l, None, "is not one of --hosts");
+        l.place = vec![(Placed::Plant(Some(1)), "b".into())];
+        refused(&l, None, "plant-1");
+        l.place = vec![
+            (Placed::Plant(None), "b".into()),
+            (Placed::Plant(Some(0)), "b".into()),
+        ];
+        refused(&l, None, "placed twice");
+
+        let mut l = lab();
+        l.secure = Some(SecureRun::Fresh);
+        l.net.connect = vec!["tcp/127.0.0.1:7447".into()];
+        refused(&l, None, "drop --connect");
+        let mut l = with_hosts(&["b"]);
+        l.secure = Some(SecureRun::Fresh);
+        refused(&l, None, "make the set first");
+        let mut l = with_hosts(&["b", "c"]);
+        l.secure = Some(SecureRun::Set("certs".into()));
+        refused(&l, Some(&["b".to_string()]), "no identity for host `c`");
+        assert!(plan(&l, Some(&["b".to_string(), "c".to_string()])).is_ok());
+
+        let mut l = lab();
+        l.outside = vec![OutsidePlant {
+            vehicles: vec![5],
+            robots: Some("robots.toml".into()),
+        }];
+        refused(&l, None, "--clock realtime");
+        l.clock = Clock::Realtime;
+        l.speed = 2.0;
+        refused(&l, None, "--speed 2 must be 1");
+        l.speed = 1.0;
+        assert!(plan(&l, None).is_ok());
+
+        let mut l = lab();
+        l.scenario = l
+            .scenario
+            .with_overrides(&["arrivals.insertion=when-safe".into()])
+            .unwrap();
+        l.plants = 2;
+        refused(&l, None, "arrivals.insertion");
+    }
 }

@@ -338,6 +338,19 @@ impl Link {
         decoded
     }
 
+    /// Counts an input handed to the role: received, and refused by `refused`'s reason (by the
+    /// wire or by the role).
+    pub fn count_input(&self, channel: Channel, refused: Option<&Rejection>) {
+        self.counts
+            .lock()
+            .expect("counts lock")
+            .get_mut(channel)
+            .received += 1;
+        if let Some(why) = refused {
+            self.reject(channel, why);
+        }
+    }
+
     /// Publishes a monitor payload (see [`Keys::monitor`]); not counted, and a failure only
     /// costs the live view a sample.
     pub async fn publish_monitor(&self, member: Member, payload: Vec<u8>) {

@@ -321,8 +321,8 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         ));
     }
     let (prepared, owned) = roles::prepare_plant(&p.role, p.id, &p.vehicles)?;
-    let model = Model::from_scenario(&prepared.scenario);
-    let (file, track) = load(&args.config, &model, &prepared.schedule)?;
+    let model = prepared.spec.model.clone();
+    let (file, track) = load(&args.config, &model, &prepared.spec.schedule)?;
     let owned_ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
     for r in &file.robots {
         if !owned_ids.contains(&r.vehicle) {
@@ -335,14 +335,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             ));
         }
     }
-    let mut plant = Plant::new(
-        p.id,
-        model.clone(),
-        p.role.mode,
-        p.role.clock,
-        prepared.scenario.seed,
-        owned.clone(),
-    );
+    let mut plant = prepared.spec.plant(p.id, owned.clone());
     let mut robots = BTreeMap::new();
     for r in &file.robots {
         let a = owned

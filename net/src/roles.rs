@@ -4,20 +4,17 @@
 use super::{open_session, Incoming, Link, NetArgs};
 use crate::args;
 use crate::secure::{Identity, Secure};
-use mergebed_common::arrivals::{self, owned_by, Arrival};
-use mergebed_common::model::Model;
-use mergebed_common::role::Role;
+use mergebed_common::arrivals::Arrival;
+use mergebed_common::role::{Call, Now, Role};
 use mergebed_common::scenario::Scenario;
-use mergebed_coordinator::Coordinator;
-use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
-use mergebed_protocol::{Clock, Mode, PlantId, Rejection, VehicleId};
-use mergebed_record::feed::Call;
+use mergebed_protocol::wire::Message;
+use mergebed_protocol::{Clock, Mode, Rejection, VehicleId};
 use mergebed_record::file::RunHeader;
 use mergebed_record::tap::Tap;
 use mergebed_run::figures::{ProcessFigures, RoleFigures, RunStamp};
-use mergebed_vehicle::Vehicle;
-use std::collections::{BTreeMap, BTreeSet};
+use mergebed_run::spec::{self, Joining, RunSpec};
+use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
@@ -73,9 +70,7 @@ pub struct RoleArgs {
 
 /// A role process's view of its run.
 struct Ctx {
-    scenario: Scenario,
-    model: Model,
-    schedule: Vec<Arrival>,
+    spec: RunSpec,
     link: Link,
     rx: mpsc::UnboundedReceiver<Incoming>,
     tx: mpsc::UnboundedSender<Incoming>,
@@ -96,21 +91,22 @@ fn load(args: &RoleArgs) -> Result<Scenario, String> {
         .map_err(|e| format!("{}: {e}", args.scenario.display()))
 }
 
-/// What a process checks before it joins: its scenario, and in a secure run its credentials,
-/// which must be for this run, these vehicles and this many plants.
+/// What a process checks before it joins: its scenario, that it is a member of the run, and in
+/// a secure run its credentials, which must be for this run, these vehicles and this many
+/// plants (the certificate set also says which plant owns which vehicle).
 pub(super) struct Prepared {
-    pub(super) scenario: Scenario,
-    pub(super) schedule: Vec<Arrival>,
+    pub(super) spec: RunSpec,
     secure: Option<Secure>,
 }
 
 fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
     let scenario = load(args)?;
-    let schedule = arrivals::schedule(&scenario);
+    let spec = RunSpec::new(scenario, args.mode, args.clock, args.plants)
+        .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
     let secure = match &args.secure {
         Some(dir) => {
             let s = Secure::load(dir, Identity::of(member))?;
-            let vehicles: Vec<VehicleId> = schedule.iter().map(|a| a.vehicle).collect();
+            let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
             s.policy()
                 .check_run(&args.run_id, &vehicles, args.plants)
                 .map_err(|e| format!("--secure {}: {e}", dir.display()))?;
@@ -118,15 +114,18 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
         }
         None => None,
     };
+    // After the credentials, whose error names the identity (`vehicle-6`) first.
+    spec.check_member(member)
+        .map_err(|e| format!("--id {}: {e}", member.number()))?;
+    let owners = secure.as_ref().map(|s| s.policy().plant_owners());
     Ok(Prepared {
-        scenario,
-        schedule,
+        spec: spec.with_owners(owners),
         secure,
     })
 }
 
 async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, String> {
-    let lease_s = prepared.scenario.network.lease_s;
+    let lease_s = prepared.spec.scenario.network.lease_s;
     let session = open_session(&args.net, prepared.secure.as_ref(), lease_s).await?;
     Ok(attach(args, prepared, session, None))
 }
@@ -134,14 +133,9 @@ async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, String> {
 /// A role's view of its run on `session`; with `stop`, the session is someone else's (the
 /// launcher's) and `stop` ends the role.
 fn attach(args: &RoleArgs, prepared: Prepared, session: zenoh::Session, stop: Option<Stop>) -> Ctx {
-    let Prepared {
-        scenario, schedule, ..
-    } = prepared;
     let (tx, rx) = mpsc::unbounded_channel();
     Ctx {
-        model: Model::from_scenario(&scenario),
-        schedule,
-        scenario,
+        spec: prepared.spec,
         link: Link::new(session, Keys::new(&args.run_id)),
         rx,
         tx,
@@ -149,23 +143,15 @@ fn attach(args: &RoleArgs, prepared: Prepared, session: zenoh::Session, stop: Op
     }
 }
 
-/// How a role process joins its run.
+/// How a role process joins its run: the member, its inputs and how it joins, as the run's
+/// [`RunSpec`] says.
 struct Setup {
     member: Member,
     /// The keys it subscribes to.
     inputs: Vec<String>,
-    /// Watch the run's liveliness tokens, to hear of vehicles that go away.
-    watch_peers: bool,
-    /// Start only once every process of the run is up (its token is seen), so that nobody
-    /// misses the first instant. The plants wait; everyone else only answers.
-    wait_for_everyone: bool,
-    /// Run [`Role::on_tick`] on the wall clock (realtime plants).
-    ticks: bool,
+    joining: Joining,
     /// A plant's vehicles (its recording names them, for replay).
     vehicles: Option<Vec<VehicleId>>,
-    /// The plant owners the coordinator enforces (its recording's header keeps them, for
-    /// replay).
-    owners: Option<BTreeMap<VehicleId, PlantId>>,
     /// What a plant does once everyone else is up and before it announces itself (robots run
     /// up to their origins): the run starts when it has (every other plant waits for its token).
     lead: Option<Lead>,
@@ -178,19 +164,32 @@ pub type Lead = Box<
         + Send,
 >;
 
-/// Every process of the run, by liveliness token.
-fn everyone(ctx: &Ctx, plants: u32) -> BTreeSet<String> {
-    let k = &ctx.link.keys;
-    let mut set: BTreeSet<String> = ctx
-        .schedule
-        .iter()
-        .map(|a| k.liveliness(Member::Vehicle(a.vehicle)))
-        .collect();
-    set.insert(k.liveliness(Member::Coordinator));
-    for p in 0..plants {
-        set.insert(k.liveliness(Member::Plant(p)));
+impl Setup {
+    /// `member` of the run (a plant owning `vehicles`), as the run's spec says it joins.
+    fn of(
+        ctx: &Ctx,
+        member: Member,
+        vehicles: Option<Vec<VehicleId>>,
+        lead: Option<Lead>,
+    ) -> Setup {
+        Setup {
+            member,
+            inputs: spec::inputs(&ctx.link.keys, member, vehicles.as_deref().unwrap_or(&[])),
+            joining: ctx.spec.joining(member),
+            vehicles,
+            lead,
+        }
     }
-    set
+}
+
+/// Every process of the run, by liveliness token.
+fn everyone(ctx: &Ctx) -> BTreeSet<String> {
+    let k = &ctx.link.keys;
+    ctx.spec
+        .members()
+        .into_iter()
+        .map(|m| k.liveliness(m))
+        .collect()
 }
 
 fn keys_token(ctx: &Ctx, member: Member) -> String {
@@ -240,30 +239,30 @@ where
 {
     let header = RunHeader::new(
         &args.run_id,
-        &ctx.scenario,
+        &ctx.spec.scenario,
         args.mode,
         args.clock,
         args.plants,
         args.speed,
     )
-    .with_owners(setup.owners.clone());
+    .with_owners(ctx.spec.owners.clone());
     let mut tap = Tap::new(
         setup.member,
         setup.vehicles.as_deref(),
-        &ctx.model,
+        &ctx.spec.model,
         args.record.as_deref().map(|p| (p, &header)),
         args.record_bare,
         args.monitor,
     )?;
     let tx = ctx.tx.clone();
     ctx.link.subscribe(&setup.inputs, &tx).await?;
-    if setup.watch_peers || setup.wait_for_everyone {
+    if setup.joining.watch_peers || setup.joining.wait_for_everyone {
         ctx.link.watch_liveliness(&tx).await?;
     }
     let own_token = keys_token(&ctx, setup.member);
     let _token = match setup.lead {
         Some(lead) => {
-            let mut others = everyone(&ctx, args.plants);
+            let mut others = everyone(&ctx);
             others.remove(&own_token);
             wait_for(&mut ctx, &others, args.start_timeout).await?;
             lead().await?;
@@ -271,8 +270,8 @@ where
         }
         None => {
             let token = ctx.link.declare_alive(setup.member).await?;
-            if setup.wait_for_everyone {
-                let expected = everyone(&ctx, args.plants);
+            if setup.joining.wait_for_everyone {
+                let expected = everyone(&ctx);
                 wait_for(&mut ctx, &expected, args.start_timeout).await?;
             }
             token
@@ -285,15 +284,13 @@ where
     let link = &ctx.link;
     let member = setup.member;
 
-    let n = now();
-    let first = role.start(n);
-    tap.call(&mut role, || Call::Start, n, None, Ok(&first));
+    let first = make(&mut role, Call::Start, now(), link, &mut tap);
     link.publish_all(&first).await?;
     if let Some(p) = tap.monitor_payload(role.is_done()) {
         link.publish_monitor(member, p).await;
     }
-    let ticking = setup.ticks && realtime;
-    let tick_wall = Duration::from_secs_f64(ctx.model.timebase.dt / args.speed);
+    let ticking = setup.joining.ticks;
+    let tick_wall = Duration::from_secs_f64(ctx.spec.model.timebase.dt / args.speed);
     let mut next_tick = tokio::time::Instant::now() + tick_wall;
     let mut lateness_ms = Vec::new();
     let own_session = ctx.stop.is_none();
@@ -311,59 +308,33 @@ where
                     batch.push(more);
                 }
                 for item in batch {
-                    let out = match item {
-                        Incoming::Payload(channel, bytes) => {
-                            let n = now();
-                            let (input, result) = match link.receive(channel, &bytes) {
-                                Ok(message) => {
-                                    let result = role.handle(&message, n);
-                                    (Some(message), result)
-                                }
-                                // Counted by `receive`.
-                                Err(why) => (None, Err(why)),
-                            };
-                            tap.call(
-                                &mut role,
-                                || Call::Input { channel, payload: bytes.clone() },
-                                n,
-                                input.as_ref(),
-                                result.as_deref(),
-                            );
-                            match result {
-                                Ok(out) => out,
-                                Err(why) => {
-                                    if input.is_some() {
-                                        link.reject(channel, &why);
-                                    }
-                                    continue;
-                                }
-                            }
+                    // Only inputs carry the wall clock (see `Role`).
+                    let (call, at) = match item {
+                        Incoming::Payload(channel, payload) => {
+                            (Call::Input { channel, payload }, now())
                         }
                         Incoming::Alive(key, up) => {
                             let Some(vehicle) = keys.vehicle_of_token(&key) else {
                                 continue;
                             };
-                            let (out, call) = if up {
-                                (role.peer_back(vehicle), Call::PeerBack { vehicle })
+                            let call = if up {
+                                Call::PeerBack { vehicle }
                             } else {
-                                (role.peer_lost(vehicle), Call::PeerLost { vehicle })
+                                Call::PeerLost { vehicle }
                             };
-                            tap.call(&mut role, || call, None, None, Ok(&out));
-                            out
+                            (call, None)
                         }
                     };
+                    let out = make(&mut role, call, at, link, &mut tap);
                     link.publish_all(&out).await?;
                 }
-                let out = role.on_idle();
-                tap.call(&mut role, || Call::Idle, None, None, Ok(&out));
+                let out = make(&mut role, Call::Idle, None, link, &mut tap);
                 link.publish_all(&out).await?;
             }
             _ = tokio::time::sleep_until(next_tick), if ticking => {
                 let late = tokio::time::Instant::now().saturating_duration_since(next_tick);
                 lateness_ms.push(late.as_secs_f64() * 1000.0);
-                let n = now();
-                let out = role.on_tick(n);
-                tap.call(&mut role, || Call::Tick, n, None, Ok(&out));
+                let out = make(&mut role, Call::Tick, now(), link, &mut tap);
                 link.publish_all(&out).await?;
                 next_tick += tick_wall;
             }
@@ -381,7 +352,7 @@ where
         role: role.figures().into(),
         run: Some(RunStamp {
             run_id: args.run_id.clone(),
-            scenario_hash: ctx.scenario.hash(),
+            scenario_hash: ctx.spec.scenario.hash(),
             mode: args.mode,
             clock: args.clock,
             plants: args.plants,
@@ -397,6 +368,19 @@ where
         eprintln!("the router refused {refused} message(s) or connection(s) during the run");
     }
     recorded
+}
+
+/// Makes one call on the role: an input is counted as received (and, refused by the wire or by
+/// the role, by its reason); the call goes to the recording and the monitor; what the role
+/// answered is what to publish.
+fn make<R: Role>(role: &mut R, call: Call, now: Now, link: &Link, tap: &mut Tap) -> Vec<Message> {
+    let applied = call.apply(role, now);
+    if let Call::Input { channel, .. } = &call {
+        link.count_input(*channel, applied.result.as_ref().err());
+    }
+    let input = applied.input.as_ref();
+    tap.call(role, &call, now, input, applied.result.as_deref());
+    applied.result.unwrap_or_default()
 }
 
 /// `mergebed plant`.
@@ -416,83 +400,30 @@ pub(super) fn prepare_plant(
     id: u32,
     vehicles: &Option<Vec<VehicleId>>,
 ) -> Result<(Prepared, Vec<Arrival>), String> {
-    if id >= args.plants {
-        return Err(format!("--id {id} must be below --plants {}", args.plants));
-    }
     let prepared = prepare(args, Member::Plant(id))?;
-    prepared
-        .scenario
-        .check_plants(args.plants)
-        .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
-    let schedule = &prepared.schedule;
-    let owned: Vec<Arrival> = match (vehicles, &prepared.secure) {
-        (Some(list), _) => {
-            for v in list {
-                if !schedule.iter().any(|a| a.vehicle == *v) {
-                    return Err(format!(
-                        "--vehicles: vehicle {v} is not in the scenario (it has {} vehicles)",
-                        schedule.len()
-                    ));
-                }
-            }
-            schedule
-                .iter()
-                .filter(|a| list.contains(&a.vehicle))
-                .copied()
-                .collect()
-        }
-        // A secure run's set says which plant owns which vehicle (`mergebed certs --owner`).
-        (None, Some(secure)) => {
-            let mine = secure.policy().owned_by(id);
-            schedule
-                .iter()
-                .filter(|a| mine.contains(&a.vehicle))
-                .copied()
-                .collect()
-        }
-        (None, None) => owned_by(schedule, id, args.plants),
-    };
-    if let Some(secure) = &prepared.secure {
-        let mut ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
-        ids.sort_unstable();
-        let granted = secure.policy().owned_by(id);
-        if ids != granted {
-            return Err(format!(
-                "--vehicles: the certificate set in {} gives plant {id} vehicles {granted:?}",
+    let owned = prepared
+        .spec
+        .plant_vehicles(id, vehicles.as_deref())
+        .map_err(|e| match &prepared.secure {
+            Some(secure) => format!(
+                "--vehicles: {e} (the certificate set in {})",
                 secure.dir().display()
-            ));
-        }
-    }
+            ),
+            None => format!("--vehicles: {e}"),
+        })?;
     Ok((prepared, owned))
 }
 
 async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> Result<(), String> {
     let setup = plant_setup(&ctx, id, &owned, None);
-    let plant = Plant::new(
-        id,
-        ctx.model.clone(),
-        args.mode,
-        args.clock,
-        ctx.scenario.seed,
-        owned,
-    );
+    let plant = ctx.spec.plant(id, owned);
     serve(&args, ctx, plant, setup).await
 }
 
-/// How a plant process (simulated or robots) joins its run: it waits for everyone, watches
-/// its vehicles' tokens and ticks on the wall clock in realtime.
+/// How a plant process (simulated or robots) joins its run.
 fn plant_setup(ctx: &Ctx, id: u32, owned: &[Arrival], lead: Option<Lead>) -> Setup {
     let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
-    Setup {
-        member: Member::Plant(id),
-        inputs: ctx.link.keys.plant_inputs(&ids),
-        watch_peers: true,
-        wait_for_everyone: true,
-        ticks: true,
-        vehicles: Some(ids),
-        owners: None,
-        lead,
-    }
+    Setup::of(ctx, Member::Plant(id), Some(ids), lead)
 }
 
 /// `mergebed robots`: `role` is the plant with robots for bodies; `lead` runs once everyone
@@ -517,14 +448,8 @@ where
 /// `mergebed coordinator`.
 pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
     let prepared = prepare(&args, Member::Coordinator)?;
-    let owners = plant_owners(&prepared);
     let ctx = connect(&args, prepared).await?;
-    serve_coordinator(args, ctx, owners).await
-}
-
-/// Which plant owns which vehicle, when the run fixes it: a secure run's certificate set.
-fn plant_owners(prepared: &Prepared) -> Option<BTreeMap<VehicleId, PlantId>> {
-    Some(prepared.secure.as_ref()?.policy().plant_owners())
+    serve_member(args, ctx, Member::Coordinator).await
 }
 
 /// `mergebed plant`'s arguments.
@@ -567,9 +492,8 @@ impl InLauncher {
         match self {
             InLauncher::Coordinator { role: args } => {
                 let prepared = prepare(&args, Member::Coordinator)?;
-                let owners = plant_owners(&prepared);
                 let ctx = attach(&args, prepared, session, Some(stop));
-                serve_coordinator(args, ctx, owners).await
+                serve_member(args, ctx, Member::Coordinator).await
             }
             InLauncher::Plant(p) => {
                 let (prepared, owned) = prepare_plant(&p.role, p.id, &p.vehicles)?;
@@ -580,25 +504,11 @@ impl InLauncher {
     }
 }
 
-async fn serve_coordinator(
-    args: RoleArgs,
-    ctx: Ctx,
-    owners: Option<BTreeMap<VehicleId, PlantId>>,
-) -> Result<(), String> {
-    let roads = ctx.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-    let mut coordinator = Coordinator::new(roads, args.plants, args.clock, args.mode, &ctx.model);
-    coordinator.set_owners(owners.clone());
-    let setup = Setup {
-        member: Member::Coordinator,
-        inputs: ctx.link.keys.coordinator_inputs(),
-        watch_peers: true,
-        wait_for_everyone: false,
-        ticks: false,
-        vehicles: None,
-        owners,
-        lead: None,
-    };
-    serve(&args, ctx, coordinator, setup).await
+/// Serves a coordinator or a vehicle: the role the run's spec builds for it.
+async fn serve_member(args: RoleArgs, ctx: Ctx, member: Member) -> Result<(), String> {
+    let cast = ctx.spec.cast(member, None)?;
+    let setup = Setup::of(&ctx, member, None, None);
+    serve(&args, ctx, cast.role, setup).await
 }
 
 /// `mergebed vehicle`.
@@ -610,30 +520,12 @@ pub async fn vehicle(args: RoleArgs, id: VehicleId) -> Result<(), String> {
 /// A vehicle's checks before it joins: its scenario has it, and in a secure run its own
 /// certificate (`vehicle-<id>`) is for this run.
 fn prepare_vehicle(args: &RoleArgs, id: VehicleId) -> Result<Prepared, String> {
-    let prepared = prepare(args, Member::Vehicle(id))?;
-    if !prepared.schedule.iter().any(|a| a.vehicle == id) {
-        return Err(format!(
-            "--id {id}: the scenario has vehicles 1..={}",
-            prepared.schedule.len()
-        ));
-    }
-    Ok(prepared)
+    prepare(args, Member::Vehicle(id))
 }
 
 async fn serve_vehicle(args: RoleArgs, id: VehicleId, prepared: Prepared) -> Result<(), String> {
     let ctx = connect(&args, prepared).await?;
-    let vehicle = Vehicle::new(id, args.mode, args.clock, ctx.model.clone());
-    let setup = Setup {
-        member: Member::Vehicle(id),
-        inputs: ctx.link.keys.vehicle_inputs(id),
-        watch_peers: false,
-        wait_for_everyone: false,
-        ticks: false,
-        vehicles: None,
-        owners: None,
-        lead: None,
-    };
-    serve(&args, ctx, vehicle, setup).await
+    serve_member(args, ctx, Member::Vehicle(id)).await
 }
 
 /// What `{id}` in a `mergebed vehicles --record` path becomes.

@@ -9,6 +9,7 @@
 //! - [`rejection`]: why a process refuses an input; [`counts`]: per-channel message accounting.
 
 pub mod counts;
+pub mod host;
 pub mod ids;
 pub mod keys;
 pub mod names;

@@ -10,34 +10,13 @@
 //! PROTOCOL.md, "Recordings"): `seq u64`, `now_us Option<u64>`, the call (`u32` variant, then its
 //! fields), the outcome (`u32` variant, then its fields).
 
-use mergebed_protocol::keys::Channel;
-use mergebed_protocol::VehicleId;
 use serde::{Deserialize, Serialize};
 
 /// The message encoding (and schema encoding) of feed channels.
 pub const ENCODING: &str = "mergebed-feed-v1";
 
-/// One call a driver made.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum Call {
-    /// [`mergebed_common::role::Role::start`].
-    Start,
-    /// One payload as received on `channel`: decoded (or refused) as the driver did, then handed
-    /// to [`mergebed_common::role::Role::handle`].
-    Input { channel: Channel, payload: Vec<u8> },
-    /// [`mergebed_common::role::Role::on_idle`]: the batch of waiting inputs is over.
-    Idle,
-    /// [`mergebed_common::role::Role::on_tick`].
-    Tick,
-    /// [`mergebed_common::role::Role::peer_lost`].
-    PeerLost { vehicle: VehicleId },
-    /// The driver stopped; `done` is what [`mergebed_common::role::Role::is_done`] said then
-    /// (false: interrupted).
-    Stop { done: bool },
-    /// [`mergebed_common::role::Role::peer_back`] (last, so that the earlier variants keep
-    /// their numbers in recordings).
-    PeerBack { vehicle: VehicleId },
-}
+/// One call a driver made: the role's own [`Call`] (its variants are numbered in that order).
+pub use mergebed_common::role::Call;
 
 /// What a call gave.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,6 +69,7 @@ outcome u32: 0 Published(u32 count of messages that follow in the member's outpu
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mergebed_protocol::keys::Channel;
 
     #[test]
     fn entries_round_trip_and_keep_the_documented_layout() {

@@ -7,15 +7,11 @@
 
 use super::feed::{Call, Outcome};
 use super::file::{self, MemberRecord, Output, Recording};
-use mergebed_common::arrivals::{self, owned_by, Arrival};
-use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Role};
-use mergebed_coordinator::Coordinator;
-use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
-use mergebed_protocol::wire::decode_for;
 use mergebed_protocol::wire::{self, Message};
-use mergebed_protocol::{Rejection, VehicleId};
+use mergebed_protocol::VehicleId;
+use mergebed_run::spec::RunSpec;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -116,27 +112,6 @@ fn describe(call: &Call, decoded: Option<&Message>) -> String {
     }
 }
 
-/// Makes one recorded call on `role` (a stop is the caller's): what it gave, and the input as
-/// decoded (none when it did not decode, or the call was not an input).
-fn apply<R: Role>(
-    role: &mut R,
-    call: &Call,
-    now: Now,
-) -> (Result<Vec<Message>, Rejection>, Option<Message>) {
-    match call {
-        Call::Start => (Ok(role.start(now)), None),
-        Call::Input { channel, payload } => match decode_for(*channel, payload) {
-            Ok(m) => (role.handle(&m, now), Some(m)),
-            Err(why) => (Err(why), None),
-        },
-        Call::Idle => (Ok(role.on_idle()), None),
-        Call::Tick => (Ok(role.on_tick(now)), None),
-        Call::PeerLost { vehicle } => (Ok(role.peer_lost(*vehicle)), None),
-        Call::PeerBack { vehicle } => (Ok(role.peer_back(*vehicle)), None),
-        Call::Stop { .. } => (Ok(Vec::new()), None),
-    }
-}
-
 /// Replays one member's feed into `role`.
 fn replay_member<R: Role>(
     mut role: R,
@@ -188,7 +163,10 @@ fn replay_member<R: Role>(
                     },
                 );
             }
-            call => apply(&mut role, call, entry.now_us),
+            call => {
+                let applied = call.apply(&mut role, entry.now_us);
+                (applied.result, applied.input)
+            }
         };
         let at = format!(
             "  at call {i} of {total} ({})",
@@ -276,59 +254,17 @@ fn replay_member<R: Role>(
     )
 }
 
-/// The roles a recording's members were, rebuilt from its header.
-struct Cast {
-    model: Model,
-    schedule: Vec<Arrival>,
-    header: file::RunHeader,
-    seed: u64,
-}
-
-impl Cast {
-    fn replay(&self, member: Member, rec: &MemberRecord) -> Result<MemberReplay, String> {
-        let h = &self.header;
-        let keys = Keys::new(&h.run_id);
-        let check = |v: VehicleId| {
-            if self.schedule.iter().any(|a| a.vehicle == v) {
-                Ok(())
-            } else {
-                Err(format!(
-                    "the recording has a feed for vehicle {v}, which is not in its scenario"
-                ))
-            }
-        };
-        Ok(match member {
-            Member::Plant(p) => {
-                let owned: Vec<Arrival> = match &rec.vehicles {
-                    Some(list) => {
-                        for v in list {
-                            check(*v)?;
-                        }
-                        self.schedule
-                            .iter()
-                            .filter(|a| list.contains(&a.vehicle))
-                            .copied()
-                            .collect()
-                    }
-                    None => owned_by(&self.schedule, p, h.plants),
-                };
-                let plant = Plant::new(p, self.model.clone(), h.mode, h.clock, self.seed, owned);
-                replay_member(plant, member, rec, &keys)
-            }
-            Member::Coordinator => {
-                let roads = self.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-                let mut c = Coordinator::new(roads, h.plants, h.clock, h.mode, &self.model);
-                c.set_owners(h.owners.clone());
-                replay_member(c, member, rec, &keys)
-            }
-            Member::Vehicle(v) => {
-                check(v)?;
-                let vehicle =
-                    mergebed_vehicle::Vehicle::new(v, h.mode, h.clock, self.model.clone());
-                replay_member(vehicle, member, rec, &keys)
-            }
-        })
-    }
+/// Replays `member`'s feed into the role the run built for it (from the recording's header).
+fn replay_one(
+    spec: &RunSpec,
+    run_id: &str,
+    member: Member,
+    rec: &MemberRecord,
+) -> Result<MemberReplay, String> {
+    let role = spec
+        .role(member, rec.vehicles.as_deref())
+        .map_err(|e| format!("the recording has a feed for {member}, but {e}"))?;
+    Ok(replay_member(role, member, rec, &Keys::new(run_id)))
 }
 
 /// Replays every member of the recording at `path` (or only `vehicle`).
@@ -343,12 +279,9 @@ pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String>
             path.display()
         ));
     }
-    let cast = Cast {
-        model: Model::from_scenario(&scenario),
-        schedule: arrivals::schedule(&scenario),
-        seed: scenario.seed,
-        header: header.clone(),
-    };
+    let spec = RunSpec::new(scenario, header.mode, header.clock, header.plants)
+        .map_err(|e| format!("{}: {e}", path.display()))?
+        .with_owners(header.owners.clone());
     let selected: Vec<(&Member, &MemberRecord)> = match vehicle {
         Some(v) => {
             let m = Member::Vehicle(v);
@@ -379,10 +312,8 @@ pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String>
     }
     // A whole-run recording should hold every process of the run.
     let missing = if vehicle.is_none() && members.len() > 1 {
-        let mut all = vec![Member::Coordinator];
-        all.extend((0..header.plants).map(Member::Plant));
-        all.extend(cast.schedule.iter().map(|a| Member::Vehicle(a.vehicle)));
-        all.into_iter()
+        spec.members()
+            .into_iter()
             .filter(|m| !members.contains_key(m))
             .collect()
     } else {
@@ -391,7 +322,7 @@ pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String>
     let mut out = Vec::new();
     for (member, rec) in selected {
         out.push(
-            cast.replay(*member, rec)
+            replay_one(&spec, &header.run_id, *member, rec)
                 .map_err(|e| format!("{}: {e}", path.display()))?,
         );
     }
@@ -433,7 +364,8 @@ pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
     let scenario = header
         .scenario()
         .map_err(|e| format!("{}: {e}", path.display()))?;
-    let model = Model::from_scenario(&scenario);
+    let spec = RunSpec::new(scenario, header.mode, header.clock, header.plants.max(1))
+        .map_err(|e| format!("{}: {e}", path.display()))?;
     let mut out = Vec::new();
     for (member, rec) in &members {
         let Member::Vehicle(v) = *member else {
@@ -444,8 +376,12 @@ pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
             .iter()
             .filter(|o| matches!(wire::decode(&o.bytes), Ok(Message::Command(_))))
             .count();
-        let mut vehicle =
-            mergebed_vehicle::Vehicle::new(v, header.mode, header.clock, model.clone());
+        let mut vehicle = spec.role(*member, None).map_err(|e| {
+            format!(
+                "{}: the recording has a feed for {member}, but {e}",
+                path.display()
+            )
+        })?;
         let mut rebatched = 0;
         let mut count = |msgs: Vec<Message>| {
             rebatched += msgs
@@ -455,7 +391,7 @@ pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
         };
         // A refusal changes nothing in the vehicle: it is skipped, as it was in the run.
         let mut feed = |call: &Call, now: Now| {
-            if let (Ok(msgs), _) = apply(&mut vehicle, call, now) {
+            if let Ok(msgs) = call.apply(&mut vehicle, now).result {
                 count(msgs);
             }
         };

@@ -144,12 +144,12 @@ impl Tap {
         self.writer.is_some() || self.monitor
     }
 
-    /// One call the driver made and its result. `call` builds the feed entry's call (only when
-    /// recording); `input` is the message handed over, when it decoded.
+    /// One call the driver made and its result; `input` is the message handed over, when it
+    /// decoded.
     pub fn call<R: Role>(
         &mut self,
         role: &mut R,
-        call: impl FnOnce() -> Call,
+        call: &Call,
         now: Now,
         input: Option<&Message>,
         result: Result<&[Message], &Rejection>,
@@ -167,7 +167,7 @@ impl Tap {
                 Ok(out) => (Outcome::Published(out.len() as u32), out),
                 Err(why) => (Outcome::Refused(why.reason().to_string()), &[][..]),
             };
-            if let Err(e) = w.call(self.member, call(), now, input, outcome, outputs) {
+            if let Err(e) = w.call(self.member, call.clone(), now, input, outcome, outputs) {
                 self.error = Some(e);
             }
             if let Some(views) = self.views.as_mut() {

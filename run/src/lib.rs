@@ -1,7 +1,9 @@
-//! One run's figures and what they become: the report and the run folder.
+//! One run: who takes part and how each role is built, what each measured, and what that
+//! becomes: the report and the run folder.
 //!
-//! Every driver of a run (the in-memory bus, the launcher, `mergebed report` over figures
-//! gathered by hand) ends here:
+//! Every driver of a run (the in-memory bus, the role processes, the launcher, a host agent,
+//! replay, `mergebed report` over figures gathered by hand) starts and ends here:
+//! - [`spec`]: the run's members and their roles, built in one place ([`spec::RunSpec`]);
 //! - [`figures`]: what one process of a run measured (its role's figures and its driver's counts);
 //! - [`truth`]: the ground truth merged over the run's plants;
 //! - [`assemble`]: a set of figures to one report;
@@ -15,4 +17,5 @@ pub mod figures;
 pub mod margins;
 pub mod output;
 pub mod plots;
+pub mod spec;
 pub mod truth;

@@ -14,12 +14,8 @@
 //! the coordinator's `Go` that it caused. The lockstep protocol claims that this never changes
 //! a decision; the tests check it.
 
-use mergebed_common::arrivals::{self, owned_by};
-use mergebed_common::model::Model;
 use mergebed_common::role::Role;
 use mergebed_common::scenario::Scenario;
-use mergebed_coordinator::Coordinator;
-use mergebed_plant::Plant;
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::keys::Member;
 use mergebed_protocol::keys::{Channel, Keys};
@@ -31,13 +27,13 @@ use mergebed_record::merge::assembled_views;
 use mergebed_record::tap::WriterSink;
 use mergebed_record::views::Views;
 use mergebed_run::assemble::{self, RunInfo};
-use mergebed_run::figures::RoleFigures;
 use mergebed_run::output::{CrossingProgress, RunData};
-use mergebed_vehicle::Vehicle;
+use mergebed_run::spec::{AnyRole, RunSpec};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::{HashMap, VecDeque};
 use std::path::Path;
+use std::rc::Rc;
 use std::time::Instant;
 
 #[derive(Debug, Clone)]
@@ -69,7 +65,7 @@ impl Recorder {
     fn call(
         &mut self,
         node: usize,
-        call: Call,
+        call: &Call,
         input: Option<&Message>,
         result: Result<&[Message], &Rejection>,
     ) {
@@ -83,7 +79,7 @@ impl Recorder {
         let member = self.members[node];
         if let Err(e) = self
             .writer
-            .call(member, call, None, input, outcome, outputs)
+            .call(member, call.clone(), None, input, outcome, outputs)
         {
             self.error = Some(e);
             return;
@@ -109,51 +105,6 @@ impl SimOptions {
             shuffle: None,
             go_to_everyone: false,
         }
-    }
-}
-
-/// One role on the bus.
-enum Node {
-    Plant(Plant),
-    Coordinator(Coordinator),
-    Vehicle(Box<Vehicle>),
-}
-
-impl Node {
-    fn role(&mut self) -> &mut dyn RoleCalls {
-        match self {
-            Node::Plant(p) => p,
-            Node::Coordinator(c) => c,
-            Node::Vehicle(v) => v.as_mut(),
-        }
-    }
-
-    fn figures(&mut self) -> RoleFigures {
-        match self {
-            Node::Plant(p) => p.figures().into(),
-            Node::Coordinator(c) => c.figures().into(),
-            Node::Vehicle(v) => v.figures().into(),
-        }
-    }
-}
-
-/// The calls of [`Role`] the bus makes, without the role's figures type (so the three roles can
-/// sit behind one `dyn`).
-trait RoleCalls {
-    fn start(&mut self) -> Vec<Message>;
-    fn handle(&mut self, message: &Message) -> Result<Vec<Message>, Rejection>;
-    fn is_done(&self) -> bool;
-}
-
-impl<R: Role> RoleCalls for R {
-    fn start(&mut self) -> Vec<Message> {
-        Role::start(self, None)
-    }
-    fn handle(&mut self, message: &Message) -> Result<Vec<Message>, Rejection> {
-        Role::handle(self, message, None)
-    }
-    fn is_done(&self) -> bool {
-        Role::is_done(self)
     }
 }
 
@@ -190,9 +141,12 @@ impl Subscriptions {
     }
 }
 
+/// One message on its way: its channel and its bytes, shared by every subscriber.
+type Delivery = (Channel, Rc<[u8]>);
+
 /// Deliveries waiting, one FIFO per link (sender, receiver), as on Zenoh.
 struct Queue {
-    links: HashMap<(usize, usize), VecDeque<Message>>,
+    links: HashMap<(usize, usize), VecDeque<Delivery>>,
     /// Links in the order their messages were published (FIFO delivery).
     order: VecDeque<(usize, usize)>,
     shuffle: Option<ChaCha8Rng>,
@@ -207,13 +161,13 @@ impl Queue {
         }
     }
 
-    fn push(&mut self, link: (usize, usize), message: Message) {
-        self.links.entry(link).or_default().push_back(message);
+    fn push(&mut self, link: (usize, usize), delivery: Delivery) {
+        self.links.entry(link).or_default().push_back(delivery);
         self.order.push_back(link);
     }
 
-    /// The next delivery: (receiver, message).
-    fn pop(&mut self) -> Option<(usize, Message)> {
+    /// The next delivery: (receiver, delivery).
+    fn pop(&mut self) -> Option<(usize, Delivery)> {
         let link = match &mut self.shuffle {
             None => self.order.pop_front()?,
             Some(rng) => {
@@ -231,13 +185,13 @@ impl Queue {
                 waiting[rng.random_range(0..waiting.len())]
             }
         };
-        let message = self.links.get_mut(&link)?.pop_front()?;
-        Some((link.1, message))
+        let delivery = self.links.get_mut(&link)?.pop_front()?;
+        Some((link.1, delivery))
     }
 }
 
-/// Publishes what `sender` said: counts it, encodes and decodes it with the wire module, and
-/// queues one delivery per subscriber.
+/// Publishes what `sender` said: encodes it with the wire module, counts it, and queues its
+/// bytes once per subscriber (each decodes them, as on Zenoh).
 struct Network {
     keys: Keys,
     subscriptions: Subscriptions,
@@ -248,13 +202,12 @@ struct Network {
 impl Network {
     fn publish(&mut self, sender: usize, messages: Vec<Message>) {
         for message in messages {
-            let bytes = wire::encode(&message);
-            self.counts
-                .get_mut(Channel::of(&message))
-                .count_sent(bytes.len());
-            let message = wire::decode(&bytes).expect("the bus only carries what it encoded");
+            let bytes: Rc<[u8]> = wire::encode(&message).into();
+            let channel = Channel::of(&message);
+            self.counts.get_mut(channel).count_sent(bytes.len());
             for receiver in self.subscriptions.of(&self.keys.of(&message)) {
-                self.queue.push((sender, receiver), message.clone());
+                self.queue
+                    .push((sender, receiver), (channel, bytes.clone()));
             }
         }
     }
@@ -262,7 +215,9 @@ impl Network {
 
 /// Runs one scenario in one mode to the end.
 pub fn run(scenario: &Scenario, opts: &SimOptions) -> RunData {
-    drive(scenario, opts, None).expect("a run without a recording cannot fail")
+    // Without a recording, only a plant count the scenario refuses fails, and every command
+    // checks that first (`Scenario::check_plants`).
+    drive(scenario, opts, None).unwrap_or_else(|e| panic!("mergebed sim: {e}"))
 }
 
 /// [`run`], recording every role's feed and messages (and the decoded views) into `path`.
@@ -276,35 +231,23 @@ pub fn run_recorded(
 
 fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Result<RunData, String> {
     let wall = Instant::now();
-    let model = Model::from_scenario(scenario);
-    let schedule = arrivals::schedule(scenario);
+    let mut spec = RunSpec::new(scenario.clone(), opts.mode, Clock::Sim, opts.plants.max(1))
+        .map_err(|e| format!("scenario {}: {e}", scenario.name))?;
+    spec.keep_qp_trace = opts.keep_qp_trace;
+    spec.go_to_everyone = opts.go_to_everyone;
     let keys = Keys::new("sim");
-    let plants = opts.plants.max(1);
-    let clock = Clock::Sim;
+    let plants = spec.plants;
+    let clock = spec.clock;
+    let model = spec.model.clone();
 
-    let mut nodes: Vec<Node> = Vec::new();
+    let mut nodes: Vec<AnyRole> = Vec::new();
     let mut members: Vec<(Member, Option<Vec<mergebed_protocol::VehicleId>>)> = Vec::new();
     let mut subscriptions = Subscriptions::default();
-    for p in 0..plants {
-        let owned = owned_by(&schedule, p, plants);
-        let ids: Vec<_> = owned.iter().map(|a| a.vehicle).collect();
-        subscriptions.add(nodes.len(), keys.plant_inputs(&ids));
-        let plant = Plant::new(p, model.clone(), opts.mode, clock, scenario.seed, owned);
-        nodes.push(Node::Plant(plant));
-        members.push((Member::Plant(p), Some(ids)));
-    }
-    let roads = schedule.iter().map(|a| (a.vehicle, a.road)).collect();
-    subscriptions.add(nodes.len(), keys.coordinator_inputs());
-    let mut coordinator = Coordinator::new(roads, plants, clock, opts.mode, &model);
-    coordinator.go_to_everyone(opts.go_to_everyone);
-    nodes.push(Node::Coordinator(coordinator));
-    members.push((Member::Coordinator, None));
-    for a in &schedule {
-        let mut v = Vehicle::new(a.vehicle, opts.mode, clock, model.clone());
-        v.keep_trace(opts.keep_qp_trace);
-        subscriptions.add(nodes.len(), keys.vehicle_inputs(a.vehicle));
-        nodes.push(Node::Vehicle(Box::new(v)));
-        members.push((Member::Vehicle(a.vehicle), None));
+    for member in spec.members() {
+        let cast = spec.cast(member, None)?;
+        subscriptions.add(nodes.len(), cast.inputs(&keys));
+        members.push((member, cast.vehicles));
+        nodes.push(cast.role);
     }
     let mut recorder = match record {
         Some(path) => {
@@ -329,32 +272,38 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
         queue: Queue::new(opts.shuffle),
         counts: MessageCounts::default(),
     };
-    let mut progress = CrossingProgress::new(opts.progress, schedule.len());
-    for (n, node) in nodes.iter_mut().enumerate() {
-        let first = node.role().start();
+    let mut progress = CrossingProgress::new(opts.progress, spec.schedule.len());
+    for (n, role) in nodes.iter_mut().enumerate() {
+        let first = Call::Start.apply(role, None).result;
         if let Some(r) = recorder.as_mut() {
-            r.call(n, Call::Start, None, Ok(&first));
+            r.call(n, &Call::Start, None, first.as_deref());
         }
-        net.publish(n, first);
+        net.publish(n, first.unwrap_or_default());
     }
-    while let Some((receiver, message)) = net.queue.pop() {
-        let role = nodes[receiver].role();
+    while let Some((receiver, (channel, bytes))) = net.queue.pop() {
+        let role = &mut nodes[receiver];
         if role.is_done() {
             // Its process has exited: nobody is subscribed any more.
             continue;
         }
-        progress.observe(&message);
-        let channel = Channel::of(&message);
         net.counts.get_mut(channel).received += 1;
-        let result = role.handle(&message);
-        if let Some(r) = recorder.as_mut() {
-            let call = Call::Input {
-                channel,
-                payload: wire::encode(&message),
-            };
-            r.call(receiver, call, Some(&message), result.as_deref());
+        let call = Call::Input {
+            channel,
+            payload: bytes.to_vec(),
+        };
+        let applied = call.apply(role, None);
+        if let Some(m) = &applied.input {
+            progress.observe(m);
         }
-        match result {
+        if let Some(r) = recorder.as_mut() {
+            r.call(
+                receiver,
+                &call,
+                applied.input.as_ref(),
+                applied.result.as_ref().map(Vec::as_slice),
+            );
+        }
+        match applied.result {
             Ok(out) => net.publish(receiver, out),
             Err(why) => net.counts.get_mut(channel).count_rejected(&why),
         }
@@ -364,22 +313,22 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
     // (a barrier waiting for a message nobody will send), never a result to report.
     let coordinator = plants as usize;
     assert!(
-        nodes[coordinator].role().is_done(),
+        nodes[coordinator].is_done(),
         "the in-memory bus ran dry before the run ended (lockstep protocol stalled)"
     );
     if let Some(r) = recorder.as_mut() {
-        for (n, node) in nodes.iter_mut().enumerate() {
-            let done = node.role().is_done();
-            r.call(n, Call::Stop { done }, None, Ok(&[]));
+        for (n, role) in nodes.iter_mut().enumerate() {
+            let done = role.is_done();
+            r.call(n, &Call::Stop { done }, None, Ok(&[]));
         }
     }
 
-    let roles = nodes.iter_mut().map(Node::figures).collect();
+    let roles = nodes.iter_mut().map(Role::figures).collect();
     let info = RunInfo {
         scenario: scenario.clone(),
         mode: opts.mode,
         clock,
-        schedule,
+        schedule: spec.schedule.clone(),
         wall_s: wall.elapsed().as_secs_f64(),
         interrupted: false,
         keep_traces: opts.keep_traces,

@@ -7,7 +7,7 @@ use crate::support::{
     comparable, endpoint, free_port, leftovers, load, mergebed_bin, report, scenario_path,
     sim_report, temp_dir, test_router, text, wait,
 };
-use mergebed_net::host::{HostReply, HostRequest, Process, SpawnRequest, HOST_PROTOCOL};
+use mergebed_protocol::host::{HostReply, HostRequest, Process, SpawnRequest, HOST_PROTOCOL};
 use mergebed_protocol::keys::HostKeys;
 use mergebed_protocol::{Clock, Mode};
 use std::io::{BufRead, BufReader};

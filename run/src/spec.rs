@@ -1,0 +1,412 @@
+//! What fixes a run's roles, and the one place they are built.
+//!
+//! Every driver of the role state machines (the in-memory bus, the Zenoh role processes, roles
+//! inside the launcher, a replay of a recording) builds a member's role from a [`RunSpec`], and
+//! every driver that places members (the launcher, a host agent, a role process checking its own
+//! command line) asks it whether a member is in the run. So a role is the same state machine
+//! under every driver, and the same question gets the same answer everywhere.
+
+use crate::figures::RoleFigures;
+use mergebed_common::arrivals::{self, Arrival};
+use mergebed_common::model::Model;
+use mergebed_common::role::{Now, Observation, Role};
+use mergebed_common::scenario::Scenario;
+use mergebed_coordinator::Coordinator;
+use mergebed_plant::Plant;
+use mergebed_protocol::keys::{Keys, Member};
+use mergebed_protocol::wire::Message;
+use mergebed_protocol::{Clock, Mode, PlantId, Rejection, VehicleId};
+use mergebed_vehicle::Vehicle;
+use std::collections::BTreeMap;
+
+/// A run as its roles see it: the scenario, the mode and clock, how many plants, and which plant
+/// owns which vehicle.
+#[derive(Debug, Clone)]
+pub struct RunSpec {
+    pub scenario: Scenario,
+    pub model: Model,
+    /// Every vehicle of the run, in arrival order.
+    pub schedule: Vec<Arrival>,
+    pub mode: Mode,
+    pub clock: Clock,
+    pub plants: u32,
+    /// Which plant owns which vehicle, where the run fixes it (a secure run's certificate set);
+    /// `None`: round robin by id ([`arrivals::owned_by`]). The coordinator enforces it.
+    pub owners: Option<BTreeMap<VehicleId, PlantId>>,
+    /// Vehicles keep every QP's input and solution (`qp_trace.jsonl`); on by default.
+    pub keep_qp_trace: bool,
+    /// The coordinator sends `Go` to every vehicle at every instant (see
+    /// `Coordinator::go_to_everyone`); off by default.
+    pub go_to_everyone: bool,
+}
+
+/// How a member joins its run: what a driver needs to know before the first call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Joining {
+    /// Watch the run's liveliness tokens, to hear of vehicles that go away (and come back).
+    pub watch_peers: bool,
+    /// Start only once every member of the run is up, so that nobody misses the first instant.
+    /// The plants wait; everyone else only answers.
+    pub wait_for_everyone: bool,
+    /// Call [`Role::on_tick`] on the wall clock (realtime runs).
+    pub ticks: bool,
+}
+
+impl RunSpec {
+    /// The run of `scenario` in `mode` and `clock` over `plants` plants; the scenario must have
+    /// a vehicle for every plant.
+    pub fn new(
+        scenario: Scenario,
+        mode: Mode,
+        clock: Clock,
+        plants: u32,
+    ) -> Result<RunSpec, String> {
+        if plants == 0 {
+            return Err("plants must be at least 1".into());
+        }
+        scenario.check_plants(plants).map_err(|e| e.to_string())?;
+        Ok(RunSpec {
+            model: Model::from_scenario(&scenario),
+            schedule: arrivals::schedule(&scenario),
+            scenario,
+            mode,
+            clock,
+            plants,
+            owners: None,
+            keep_qp_trace: true,
+            go_to_everyone: false,
+        })
+    }
+
+    /// The same run with the plant owners fixed (see [`RunSpec::owners`]).
+    pub fn with_owners(mut self, owners: Option<BTreeMap<VehicleId, PlantId>>) -> RunSpec {
+        self.owners = owners;
+        self
+    }
+
+    /// Every member of the run: the plants, the coordinator, then the vehicles in arrival order.
+    pub fn members(&self) -> Vec<Member> {
+        let mut out: Vec<Member> = (0..self.plants).map(Member::Plant).collect();
+        out.push(Member::Coordinator);
+        out.extend(self.schedule.iter().map(|a| Member::Vehicle(a.vehicle)));
+        out
+    }
+
+    /// Whether `member` belongs to this run; the error says why not (the caller names the
+    /// member its own way: `--id 6`, `--place vehicle-6`, `vehicle 6`).
+    pub fn check_member(&self, member: Member) -> Result<(), String> {
+        match member {
+            Member::Plant(p) if p >= self.plants => Err(format!(
+                "the run has {} plant(s), numbered from 0",
+                self.plants
+            )),
+            Member::Vehicle(v) => self.check_vehicle(v),
+            _ => Ok(()),
+        }
+    }
+
+    fn check_vehicle(&self, v: VehicleId) -> Result<(), String> {
+        if self.schedule.iter().any(|a| a.vehicle == v) {
+            Ok(())
+        } else {
+            Err(format!(
+                "scenario {} has vehicles 1..={}",
+                self.scenario.name,
+                self.schedule.len()
+            ))
+        }
+    }
+
+    /// The vehicles plant `p` owns: `given` (a plant started with `--vehicles`, a recording's
+    /// list), which must be in the scenario and agree with the run's owners; else the owners'
+    /// choice; else round robin.
+    pub fn plant_vehicles(
+        &self,
+        p: PlantId,
+        given: Option<&[VehicleId]>,
+    ) -> Result<Vec<Arrival>, String> {
+        self.check_member(Member::Plant(p))?;
+        let owned: Vec<Arrival> = match (given, &self.owners) {
+            (Some(list), _) => {
+                for v in list {
+                    self.check_vehicle(*v)
+                        .map_err(|e| format!("vehicle {v}: {e}"))?;
+                }
+                self.schedule
+                    .iter()
+                    .filter(|a| list.contains(&a.vehicle))
+                    .copied()
+                    .collect()
+            }
+            (None, Some(owners)) => self
+                .schedule
+                .iter()
+                .filter(|a| owners.get(&a.vehicle) == Some(&p))
+                .copied()
+                .collect(),
+            (None, None) => arrivals::owned_by(&self.schedule, p, self.plants),
+        };
+        if let Some(owners) = &self.owners {
+            let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
+            let granted: Vec<VehicleId> = self
+                .schedule
+                .iter()
+                .map(|a| a.vehicle)
+                .filter(|v| owners.get(v) == Some(&p))
+                .collect();
+            if ids != granted {
+                return Err(format!(
+                    "plant {p} would own vehicles {ids:?}, but the run gives plant {p} vehicles {granted:?}"
+                ));
+            }
+        }
+        Ok(owned)
+    }
+
+    /// `member` as every driver builds it: its role, and a plant's vehicles (`given`, or the
+    /// run's choice: see [`RunSpec::plant_vehicles`]).
+    pub fn cast(&self, member: Member, given: Option<&[VehicleId]>) -> Result<Cast, String> {
+        self.check_member(member)
+            .map_err(|e| format!("{member}: {e}"))?;
+        let (role, vehicles) = match member {
+            Member::Plant(p) => {
+                let owned = self.plant_vehicles(p, given)?;
+                let ids = owned.iter().map(|a| a.vehicle).collect();
+                (AnyRole::Plant(self.plant(p, owned)), Some(ids))
+            }
+            Member::Coordinator => {
+                let roads = self.schedule.iter().map(|a| (a.vehicle, a.road)).collect();
+                let mut c =
+                    Coordinator::new(roads, self.plants, self.clock, self.mode, &self.model);
+                c.set_owners(self.owners.clone());
+                c.go_to_everyone(self.go_to_everyone);
+                (AnyRole::Coordinator(c), None)
+            }
+            Member::Vehicle(v) => {
+                let mut vehicle = Vehicle::new(v, self.mode, self.clock, self.model.clone());
+                vehicle.keep_trace(self.keep_qp_trace);
+                (AnyRole::Vehicle(Box::new(vehicle)), None)
+            }
+        };
+        Ok(Cast {
+            member,
+            role,
+            vehicles,
+            joining: self.joining(member),
+        })
+    }
+
+    /// The role of `member` (see [`RunSpec::cast`]).
+    pub fn role(&self, member: Member, given: Option<&[VehicleId]>) -> Result<AnyRole, String> {
+        Ok(self.cast(member, given)?.role)
+    }
+
+    /// A simulated plant over `owned` (from [`RunSpec::plant_vehicles`]).
+    pub fn plant(&self, p: PlantId, owned: Vec<Arrival>) -> Plant {
+        Plant::new(
+            p,
+            self.model.clone(),
+            self.mode,
+            self.clock,
+            self.scenario.seed,
+            owned,
+        )
+    }
+
+    /// How `member` joins (see [`Joining`]).
+    pub fn joining(&self, member: Member) -> Joining {
+        let plant = matches!(member, Member::Plant(_));
+        Joining {
+            watch_peers: !matches!(member, Member::Vehicle(_)),
+            wait_for_everyone: plant,
+            ticks: plant && self.clock == Clock::Realtime,
+        }
+    }
+}
+
+/// One member of a run, built: what a driver needs to run it.
+pub struct Cast {
+    pub member: Member,
+    pub role: AnyRole,
+    /// A plant's vehicles (its recording names them, for replay); `None` for other members.
+    pub vehicles: Option<Vec<VehicleId>>,
+    pub joining: Joining,
+}
+
+impl Cast {
+    /// The keys the member subscribes to.
+    pub fn inputs(&self, keys: &Keys) -> Vec<String> {
+        inputs(keys, self.member, self.vehicles.as_deref().unwrap_or(&[]))
+    }
+}
+
+/// The keys `member` subscribes to; a plant's depend on its `vehicles`.
+pub fn inputs(keys: &Keys, member: Member, vehicles: &[VehicleId]) -> Vec<String> {
+    match member {
+        Member::Plant(_) => keys.plant_inputs(vehicles),
+        Member::Coordinator => keys.coordinator_inputs(),
+        Member::Vehicle(v) => keys.vehicle_inputs(v),
+    }
+}
+
+/// Any member's role, so that a driver holds one type whatever it runs.
+pub enum AnyRole {
+    Plant(Plant),
+    Coordinator(Coordinator),
+    Vehicle(Box<Vehicle>),
+}
+
+macro_rules! each {
+    ($self:ident, $r:ident => $e:expr) => {
+        match $self {
+            AnyRole::Plant($r) => $e,
+            AnyRole::Coordinator($r) => $e,
+            AnyRole::Vehicle($r) => $e,
+        }
+    };
+}
+
+impl Role for AnyRole {
+    type Figures = RoleFigures;
+
+    fn start(&mut self, now: Now) -> Vec<Message> {
+        each!(self, r => r.start(now))
+    }
+    fn handle(&mut self, message: &Message, now: Now) -> Result<Vec<Message>, Rejection> {
+        each!(self, r => r.handle(message, now))
+    }
+    fn on_idle(&mut self) -> Vec<Message> {
+        each!(self, r => r.on_idle())
+    }
+    fn on_tick(&mut self, now: Now) -> Vec<Message> {
+        each!(self, r => r.on_tick(now))
+    }
+    fn peer_lost(&mut self, vehicle: VehicleId) -> Vec<Message> {
+        each!(self, r => r.peer_lost(vehicle))
+    }
+    fn peer_back(&mut self, vehicle: VehicleId) -> Vec<Message> {
+        each!(self, r => r.peer_back(vehicle))
+    }
+    fn is_done(&self) -> bool {
+        each!(self, r => r.is_done())
+    }
+    fn figures(&mut self) -> RoleFigures {
+        each!(self, r => r.figures().into())
+    }
+    fn observations(&mut self) -> Vec<Observation> {
+        each!(self, r => r.observations())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeSet;
+
+    fn lab(plants: u32, clock: Clock) -> RunSpec {
+        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        RunSpec::new(s, Mode::Event, clock, plants).unwrap()
+    }
+
+    #[test]
+    fn every_member_is_in_the_run_once_and_nothing_else_is() {
+        let spec = lab(2, Clock::Lockstep);
+        let members = spec.members();
+        let mut want = vec![Member::Plant(0), Member::Plant(1), Member::Coordinator];
+        want.extend((1..=5).map(Member::Vehicle));
+        assert_eq!(members, want);
+        for m in &members {
+            assert!(spec.check_member(*m).is_ok(), "{m}");
+        }
+        let e = spec.check_member(Member::Plant(2)).unwrap_err();
+        assert!(e.contains("2 plant(s)"), "{e}");
+        let e = spec.check_member(Member::Vehicle(6)).unwrap_err();
+        assert!(e.contains("lab-5-robots has vehicles 1..=5"), "{e}");
+        let e = spec.cast(Member::Vehicle(6), None).err().unwrap();
+        assert!(e.starts_with("vehicle 6: "), "{e}");
+    }
+
+    #[test]
+    fn a_run_refuses_no_plant_and_plants_its_scenario_cannot_split() {
+        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        assert!(RunSpec::new(s.clone(), Mode::Event, Clock::Sim, 0).is_err());
+        let safe = s
+            .with_overrides(&["arrivals.insertion=when-safe".into()])
+            .unwrap();
+        let e = RunSpec::new(safe.clone(), Mode::Time, Clock::Sim, 2).unwrap_err();
+        assert!(e.contains("arrivals.insertion"), "{e}");
+        assert!(RunSpec::new(safe, Mode::Time, Clock::Sim, 1).is_ok());
+    }
+
+    #[test]
+    fn plants_own_round_robin_unless_told_or_the_run_fixes_owners() {
+        let spec = lab(2, Clock::Lockstep);
+        let ids = |p, given: Option<&[VehicleId]>| -> Result<Vec<VehicleId>, String> {
+            Ok(spec
+                .plant_vehicles(p, given)?
+                .iter()
+                .map(|a| a.vehicle)
+                .collect())
+        };
+        for p in 0..2 {
+            let round_robin: Vec<VehicleId> = arrivals::owned_by(&spec.schedule, p, 2)
+                .iter()
+                .map(|a| a.vehicle)
+                .collect();
+            assert_eq!(ids(p, None).unwrap(), round_robin);
+        }
+        // Every vehicle is some plant's, and only one's.
+        let all: BTreeSet<VehicleId> = (0..2).flat_map(|p| ids(p, None).unwrap()).collect();
+        assert_eq!(all.len(), 5);
+        assert_eq!(ids(1, Some(&[4, 2])).unwrap(), vec![2, 4]);
+        let e = ids(1, Some(&[2, 9])).unwrap_err();
+        assert!(e.contains("vehicle 9"), "{e}");
+
+        let owners: BTreeMap<VehicleId, PlantId> = [(1, 1), (2, 1), (3, 0), (4, 1), (5, 0)]
+            .into_iter()
+            .collect();
+        let fixed = lab(2, Clock::Lockstep).with_owners(Some(owners));
+        let ids = |p, given: Option<&[VehicleId]>| -> Result<Vec<VehicleId>, String> {
+            Ok(fixed
+                .plant_vehicles(p, given)?
+                .iter()
+                .map(|a| a.vehicle)
+                .collect())
+        };
+        assert_eq!(ids(0, None).unwrap(), vec![3, 5]);
+        assert_eq!(ids(1, None).unwrap(), vec![1, 2, 4]);
+        assert_eq!(ids(1, Some(&[4, 1, 2])).unwrap(), vec![1, 2, 4]);
+        let e = ids(0, Some(&[3])).unwrap_err();
+        assert!(e.contains("gives plant 0 vehicles [3, 5]"), "{e}");
+    }
+
+    #[test]
+    fn members_join_as_their_role_needs() {
+        for clock in [Clock::Lockstep, Clock::Realtime] {
+            let spec = lab(1, clock);
+            let plant = spec.joining(Member::Plant(0));
+            assert!(plant.wait_for_everyone && plant.watch_peers);
+            assert_eq!(plant.ticks, clock == Clock::Realtime);
+            let c = spec.joining(Member::Coordinator);
+            assert!(c.watch_peers && !c.wait_for_everyone && !c.ticks);
+            let v = spec.joining(Member::Vehicle(1));
+            assert!(!v.watch_peers && !v.wait_for_everyone && !v.ticks);
+        }
+    }
+
+    #[test]
+    fn a_cast_subscribes_to_its_own_keys() {
+        let spec = lab(2, Clock::Lockstep);
+        let keys = Keys::new("t");
+        let p = spec.cast(Member::Plant(1), None).unwrap();
+        let owned = p.vehicles.clone().unwrap();
+        assert!(matches!(p.role, AnyRole::Plant(_)));
+        assert_eq!(p.inputs(&keys), keys.plant_inputs(&owned));
+        let v = spec.cast(Member::Vehicle(3), None).unwrap();
+        assert!(matches!(v.role, AnyRole::Vehicle(_)) && v.vehicles.is_none());
+        assert_eq!(v.inputs(&keys), keys.vehicle_inputs(3));
+        let c = spec.cast(Member::Coordinator, None).unwrap();
+        assert!(matches!(c.role, AnyRole::Coordinator(_)));
+        assert_eq!(c.inputs(&keys), keys.coordinator_inputs());
+    }
+}
