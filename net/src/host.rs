@@ -318,7 +318,8 @@ pub fn validate(request: &SpawnRequest) -> Result<Scenario, String> {
     if request.processes.is_empty() {
         return Err("no process to start".into());
     }
-    let spec = RunSpec::new(scenario, request.mode, request.clock, request.plants)?;
+    let spec = RunSpec::new(scenario, request.mode, request.clock, request.plants)
+        .map_err(|e| format!("the run: {e}"))?;
     let mut seen = BTreeSet::new();
     for p in &request.processes {
         if let Process::Vehicles { ids } = p {

@@ -1205,11 +1205,23 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             });
         }
     };
+    let interrupt_run = |sup: &mut Supervisor| {
+        if !l.quiet {
+            eprintln!("interrupting the run: every process writes what it measured");
+        }
+        let hosts = sup.interrupt(tokio::time::Instant::now());
+        ask_all(hosts, HostRequest::Stop { run_id: id.clone() });
+    };
     loop {
-        let mut interrupt_now = sup.reap().await;
+        // A plant that died ends the run at once, even if nothing else is left to wait for
+        // (the report says it was interrupted).
+        if sup.reap().await && !sup.interrupted() {
+            interrupt_run(&mut sup);
+        }
         if !sup.pending() {
             break;
         }
+        let mut interrupt_now = false;
         let now = tokio::time::Instant::now();
         sup.kill_overdue(now).await;
         match sup.hosts_step(now) {
@@ -1252,11 +1264,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             _ = tokio::time::sleep_until(deadline), if !sup.interrupted() => interrupt_now = true,
         }
         if interrupt_now && !sup.interrupted() {
-            if !l.quiet {
-                eprintln!("interrupting the run: every process writes what it measured");
-            }
-            let hosts = sup.interrupt(tokio::time::Instant::now());
-            ask_all(hosts, HostRequest::Stop { run_id: id.clone() });
+            interrupt_run(&mut sup);
         }
     }
     let interrupted = sup.interrupted();
@@ -1401,6 +1409,104 @@ mod tests {
 
     fn vehicle(id: VehicleId) -> Process {
         Process::Vehicle { id }
+    }
+
+    fn remote(host: &str, process: Process) -> Remote {
+        Remote {
+            host: host.into(),
+            process,
+            exit: None,
+        }
+    }
+
+    fn ended(r: &mut Remote) {
+        r.exit = Some(ProcessExit {
+            run_id: "r".into(),
+            host: r.host.clone(),
+            process: r.process.clone(),
+            code: Some(0),
+            signal: None,
+            stopped: None,
+            figures: Vec::new(),
+            missing: Vec::new(),
+            recordings: Vec::new(),
+        });
+    }
+
+    #[test]
+    fn the_hosts_get_their_grace_then_a_stop_then_are_given_up_on() {
+        let remotes = vec![remote("b", Process::Coordinator), remote("c", vehicle(1))];
+        let mut sup = Supervisor::new(Vec::new(), Vec::new(), remotes, true);
+        let t0 = tokio::time::Instant::now();
+        let ms = Duration::from_millis(1);
+        // The run goes on while the coordinator runs (on host b).
+        assert!(matches!(sup.hosts_step(t0), HostsStep::Wait));
+        assert_eq!(sup.hosts, HostsWait::Running);
+        assert!(!sup.hosts_over_here());
+        ended(&mut sup.remotes[0]);
+        assert!(matches!(sup.hosts_step(t0), HostsStep::Wait));
+        let t1 = t0 + REMOTE_GRACE;
+        assert_eq!(sup.hosts, HostsWait::Reporting { until: t1 });
+        assert!(sup.hosts_over_here());
+        assert!(matches!(sup.hosts_step(t1 - ms), HostsStep::Wait));
+        match sup.hosts_step(t1) {
+            HostsStep::Stop(hosts) => assert_eq!(hosts, ["c"]),
+            _ => panic!("the hosts are told to stop what still runs"),
+        }
+        let t2 = t1 + host::STOP_GRACE + ASK_TIMEOUT;
+        assert!(matches!(sup.hosts_step(t2 - ms), HostsStep::Wait));
+        assert!(sup.failed.is_empty());
+        assert!(matches!(sup.hosts_step(t2), HostsStep::GiveUp));
+        assert_eq!(sup.failed, ["vehicle 1 on host c (no exit reported)"]);
+        assert!(!sup.interrupted(), "the run ended by itself");
+    }
+
+    #[test]
+    fn a_plant_that_dies_interrupts_the_run_and_an_interrupt_starts_the_hosts_grace() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let spawn = |program: &str| tokio::process::Command::new(program).spawn().unwrap();
+            let local = vec![
+                ("plant 0".to_string(), spawn("false")),
+                ("vehicle 2".to_string(), spawn("true")),
+            ];
+            let mut sup = Supervisor::new(local, Vec::new(), vec![remote("b", vehicle(1))], true);
+            let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+            let mut died = false;
+            while sup.local_pending() && tokio::time::Instant::now() < deadline {
+                died |= sup.reap().await;
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            assert!(died, "a plant that exits with an error ends the run");
+            assert!(!sup.local_pending());
+            assert_eq!(sup.failed.len(), 1, "{:?}", sup.failed);
+            assert!(sup.failed[0].starts_with("plant 0"), "{:?}", sup.failed);
+            assert!(sup.pending(), "vehicle 1 on host b has not reported");
+
+            let now = tokio::time::Instant::now();
+            assert!(matches!(sup.hosts_step(now), HostsStep::Wait));
+            assert_eq!(
+                sup.hosts,
+                HostsWait::Running,
+                "no coordinator end, no interrupt yet"
+            );
+            assert_eq!(sup.interrupt(now), ["b"]);
+            assert!(sup.interrupted());
+            assert!(matches!(sup.hosts_step(now), HostsStep::Wait));
+            assert_eq!(
+                sup.hosts,
+                HostsWait::Reporting {
+                    until: now + REMOTE_GRACE
+                }
+            );
+            // Nothing is left here to kill: the grace only clears.
+            sup.kill_overdue(now + Duration::from_secs(10)).await;
+            assert_eq!(sup.stage, Stage::Interrupted { kill_at: None });
+            assert_eq!(sup.failed.len(), 1);
+        });
     }
 
     #[test]

@@ -312,8 +312,10 @@ pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String>
     }
     // A whole-run recording should hold every process of the run.
     let missing = if vehicle.is_none() && members.len() > 1 {
-        spec.members()
-            .into_iter()
+        // The coordinator first, then the plants, then the vehicles.
+        let mut all = spec.members();
+        all.sort_by_key(|m| *m != Member::Coordinator);
+        all.into_iter()
             .filter(|m| !members.contains_key(m))
             .collect()
     } else {
