@@ -770,6 +770,128 @@ impl Supervisor {
     }
 }
 
+/// What the supervisor needs to reach the hosts and to file their processes' exits.
+struct Watch<'a> {
+    session: &'a zenoh::Session,
+    id: &'a str,
+    sent: &'a host::SentRequests,
+    remote_tx: tokio::sync::mpsc::UnboundedSender<RemoteEvent>,
+    figures_dir: &'a Path,
+    recordings_dir: &'a Path,
+}
+
+impl Watch<'_> {
+    /// Asks each of `hosts`, in the background; the exits a `status` reply lists come back as
+    /// events.
+    fn ask_all(&self, hosts: Vec<String>, request: HostRequest) {
+        for h in hosts {
+            let session = self.session.clone();
+            let request = request.clone();
+            let tx = self.remote_tx.clone();
+            let sent = self.sent.clone();
+            tokio::spawn(async move {
+                if let Ok(HostReply::Status { exits, .. }) =
+                    host::ask(&session, &h, &request, &sent, ASK_TIMEOUT).await
+                {
+                    for e in exits {
+                        let _ = tx.send(RemoteEvent::Exit(e));
+                    }
+                }
+            });
+        }
+    }
+
+    fn stop(&self) -> HostRequest {
+        HostRequest::Stop {
+            run_id: self.id.to_string(),
+        }
+    }
+
+    fn status(&self) -> HostRequest {
+        HostRequest::Status {
+            run_id: self.id.to_string(),
+        }
+    }
+}
+
+impl Supervisor {
+    /// Waits for every process, here and on the hosts, until all have ended or the hosts are
+    /// given up on; Ctrl-C, `deadline` or a plant that dies interrupts them all (they write
+    /// what they have).
+    async fn supervise(
+        &mut self,
+        w: &Watch<'_>,
+        remote_rx: &mut tokio::sync::mpsc::UnboundedReceiver<RemoteEvent>,
+        deadline: tokio::time::Instant,
+    ) {
+        let mut poll = tokio::time::interval(Duration::from_secs(1));
+        let mut poll_hosts: std::collections::BTreeSet<String> = Default::default();
+        let ctrl_c = super::shutdown_signal();
+        tokio::pin!(ctrl_c);
+        let interrupt_run = |sup: &mut Supervisor| {
+            if !sup.quiet {
+                eprintln!("interrupting the run: every process writes what it measured");
+            }
+            let hosts = sup.interrupt(tokio::time::Instant::now());
+            w.ask_all(hosts, w.stop());
+        };
+        loop {
+            // A plant that died ends the run at once, even if nothing else is left to wait for
+            // (the report says it was interrupted).
+            if self.reap().await && !self.interrupted() {
+                interrupt_run(self);
+            }
+            if !self.pending() {
+                break;
+            }
+            let mut interrupt_now = false;
+            let now = tokio::time::Instant::now();
+            self.kill_overdue(now).await;
+            match self.hosts_step(now) {
+                HostsStep::Wait => {}
+                // Over here, still running there: stop them, and give them the agent's grace.
+                HostsStep::Stop(hosts) => w.ask_all(hosts, w.stop()),
+                HostsStep::GiveUp => break,
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+                Some(event) = remote_rx.recv() => match event {
+                    RemoteEvent::Exit(exit) => {
+                        if let Some(problem) = record_exit(&mut self.remotes, exit, w.figures_dir, w.recordings_dir) {
+                            self.failed.push(problem);
+                        }
+                    }
+                    RemoteEvent::Host(h, up) => {
+                        if self.remotes.iter().any(|r| r.host == h && r.exit.is_none()) {
+                            if up {
+                                // Back after a cut: ask what happened meanwhile.
+                                poll_hosts.insert(h.clone());
+                                w.ask_all(vec![h], w.status());
+                            } else if !self.quiet {
+                                eprintln!("host {h} went away; its processes are waited for until it comes back or the run ends");
+                            }
+                        }
+                    }
+                },
+                _ = poll.tick(), if self.hosts_over_here() || !poll_hosts.is_empty() => {
+                    // Exits are published as they happen; when the run is over here (or a host
+                    // came back), ask too, in case a publication was missed.
+                    let mut hosts = self.pending_hosts();
+                    if !self.hosts_over_here() {
+                        hosts.retain(|h| poll_hosts.contains(h));
+                    }
+                    w.ask_all(hosts, w.status());
+                }
+                _ = &mut ctrl_c, if !self.interrupted() => interrupt_now = true,
+                _ = tokio::time::sleep_until(deadline), if !self.interrupted() => interrupt_now = true,
+            }
+            if interrupt_now && !self.interrupted() {
+                interrupt_run(self);
+            }
+        }
+    }
+}
+
 /// What `mergebed run` will do, decided before anything starts.
 struct Plan {
     spec: RunSpec,
@@ -1184,89 +1306,15 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     // (they write what they have).
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(l.timeout);
     let mut sup = Supervisor::new(children, hosted, remotes, l.quiet);
-    let mut poll = tokio::time::interval(Duration::from_secs(1));
-    let mut poll_hosts: std::collections::BTreeSet<String> = Default::default();
-    let ctrl_c = super::shutdown_signal();
-    tokio::pin!(ctrl_c);
-    let ask_all = |hosts: Vec<String>, request: HostRequest| {
-        for h in hosts {
-            let session = session.clone();
-            let request = request.clone();
-            let tx = remote_tx.clone();
-            let sent = sent.clone();
-            tokio::spawn(async move {
-                if let Ok(HostReply::Status { exits, .. }) =
-                    host::ask(&session, &h, &request, &sent, ASK_TIMEOUT).await
-                {
-                    for e in exits {
-                        let _ = tx.send(RemoteEvent::Exit(e));
-                    }
-                }
-            });
-        }
+    let watch = Watch {
+        session: &session,
+        id: &id,
+        sent: &sent,
+        remote_tx: remote_tx.clone(),
+        figures_dir: &figures_dir,
+        recordings_dir: &recordings_dir,
     };
-    let interrupt_run = |sup: &mut Supervisor| {
-        if !l.quiet {
-            eprintln!("interrupting the run: every process writes what it measured");
-        }
-        let hosts = sup.interrupt(tokio::time::Instant::now());
-        ask_all(hosts, HostRequest::Stop { run_id: id.clone() });
-    };
-    loop {
-        // A plant that died ends the run at once, even if nothing else is left to wait for
-        // (the report says it was interrupted).
-        if sup.reap().await && !sup.interrupted() {
-            interrupt_run(&mut sup);
-        }
-        if !sup.pending() {
-            break;
-        }
-        let mut interrupt_now = false;
-        let now = tokio::time::Instant::now();
-        sup.kill_overdue(now).await;
-        match sup.hosts_step(now) {
-            HostsStep::Wait => {}
-            // Over here, still running there: stop them, and give them the agent's grace.
-            HostsStep::Stop(hosts) => ask_all(hosts, HostRequest::Stop { run_id: id.clone() }),
-            HostsStep::GiveUp => break,
-        }
-        tokio::select! {
-            _ = tokio::time::sleep(Duration::from_millis(20)) => {}
-            Some(event) = remote_rx.recv() => match event {
-                RemoteEvent::Exit(exit) => {
-                    if let Some(problem) = record_exit(&mut sup.remotes, exit, &figures_dir, &recordings_dir) {
-                        sup.failed.push(problem);
-                    }
-                }
-                RemoteEvent::Host(h, up) => {
-                    if !sup.remotes.iter().any(|r| r.host == h && r.exit.is_none()) {
-                        continue;
-                    }
-                    if up {
-                        // Back after a cut: ask what happened meanwhile.
-                        poll_hosts.insert(h.clone());
-                        ask_all(vec![h], HostRequest::Status { run_id: id.clone() });
-                    } else if !l.quiet {
-                        eprintln!("host {h} went away; its processes are waited for until it comes back or the run ends");
-                    }
-                }
-            },
-            _ = poll.tick(), if sup.hosts_over_here() || !poll_hosts.is_empty() => {
-                // Exits are published as they happen; when the run is over here (or a host
-                // came back), ask too, in case a publication was missed.
-                let mut hosts = sup.pending_hosts();
-                if !sup.hosts_over_here() {
-                    hosts.retain(|h| poll_hosts.contains(h));
-                }
-                ask_all(hosts, HostRequest::Status { run_id: id.clone() });
-            }
-            _ = &mut ctrl_c, if !sup.interrupted() => interrupt_now = true,
-            _ = tokio::time::sleep_until(deadline), if !sup.interrupted() => interrupt_now = true,
-        }
-        if interrupt_now && !sup.interrupted() {
-            interrupt_run(&mut sup);
-        }
-    }
+    sup.supervise(&watch, &mut remote_rx, deadline).await;
     let interrupted = sup.interrupted();
     let mut failed = std::mem::take(&mut sup.failed);
     if let Some(inbox) = &mut inbox {
