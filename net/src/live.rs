@@ -20,9 +20,7 @@ use mergebed_protocol::wire;
 use mergebed_protocol::{PlantId, VehicleId};
 use mergebed_record::file::{parse_member, ViewSchema};
 use mergebed_record::scene::Scene;
-use mergebed_record::views::{
-    self, RobotMark, Sink, Solve, TruthRow, Views, SCENE_TOPIC, VEHICLE_VIEWS,
-};
+use mergebed_record::views::{self, RobotMark, Sink, Solve, Views, SCENE_TOPIC, VEHICLE_VIEWS};
 use mergebed_run::truth::TruthMerger;
 use serde::Deserialize;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -201,27 +199,8 @@ impl LiveState {
         let upto = self.latest.values().copied().max().unwrap_or(0).min(ready);
         self.shown = Some(self.shown.map_or(upto, |s| s.max(upto)));
         let rows = std::mem::take(&mut self.merger.rows);
-        let mut i = 0;
-        while i < rows.len() {
-            let tick = rows[i].tick;
-            let mut instant = Vec::new();
-            while i < rows.len() && rows[i].tick == tick {
-                let r = &rows[i];
-                instant.push(TruthRow {
-                    vehicle: r.vehicle,
-                    road: r.road,
-                    t: r.t,
-                    x: r.x,
-                    v: r.v,
-                    u: r.u,
-                    departed: r.x >= self.model.length,
-                    b1: r.b_rear,
-                    b2: r.b_merge,
-                });
-                i += 1;
-            }
-            let t = instant[0].t;
-            self.views.truth(t, &instant, &mut self.sink);
+        for instant in views::truth_instants(&rows, self.model.length) {
+            self.views.truth(instant[0].t, &instant, &mut self.sink);
         }
     }
 }

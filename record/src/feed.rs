@@ -10,6 +10,7 @@
 //! PROTOCOL.md, "Recordings"): `seq u64`, `now_us Option<u64>`, the call (`u32` variant, then its
 //! fields), the outcome (`u32` variant, then its fields).
 
+use mergebed_protocol::wire::Message;
 use serde::{Deserialize, Serialize};
 
 /// The message encoding (and schema encoding) of feed channels.
@@ -25,6 +26,18 @@ pub enum Outcome {
     Published(u32),
     /// The input was refused, with its [`mergebed_protocol::Rejection::reason`].
     Refused(String),
+}
+
+impl Outcome {
+    /// What a call's result is in a feed, and the messages it published (none if refused).
+    pub fn of<'a>(
+        result: Result<&'a [Message], &mergebed_protocol::Rejection>,
+    ) -> (Outcome, &'a [Message]) {
+        match result {
+            Ok(out) => (Outcome::Published(out.len() as u32), out),
+            Err(why) => (Outcome::Refused(why.reason().to_string()), &[]),
+        }
+    }
 }
 
 /// One entry of a feed.

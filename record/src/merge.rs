@@ -9,7 +9,7 @@
 
 use super::file::{parse_member, RunHeader, Writer, KIND};
 use super::tap::WriterSink;
-use super::views::{Solve, TruthRow, Views};
+use super::views::{Solve, Views};
 use mergebed_common::model::Model;
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::wire;
@@ -31,26 +31,7 @@ pub fn assembled_views(
         writer,
         error: &mut error,
     };
-    let mut i = 0;
-    let rows = &data.samples;
-    while i < rows.len() {
-        let tick = rows[i].tick;
-        let mut instant = Vec::new();
-        while i < rows.len() && rows[i].tick == tick {
-            let r = &rows[i];
-            instant.push(TruthRow {
-                vehicle: r.vehicle,
-                road: r.road,
-                t: r.t,
-                x: r.x,
-                v: r.v,
-                u: r.u,
-                departed: r.x >= model.length,
-                b1: r.b_rear,
-                b2: r.b_merge,
-            });
-            i += 1;
-        }
+    for instant in super::views::truth_instants(&data.samples, model.length) {
         views.truth(instant[0].t, &instant, &mut sink);
     }
     for line in data.qp_trace.iter().filter(|l| l.record.decides) {

@@ -163,10 +163,7 @@ impl Tap {
             Vec::new()
         };
         if let Some(w) = self.writer.as_mut().filter(|_| self.error.is_none()) {
-            let (outcome, outputs) = match result {
-                Ok(out) => (Outcome::Published(out.len() as u32), out),
-                Err(why) => (Outcome::Refused(why.reason().to_string()), &[][..]),
-            };
+            let (outcome, outputs) = Outcome::of(result);
             if let Err(e) = w.call(self.member, call.clone(), now, input, outcome, outputs) {
                 self.error = Some(e);
             }

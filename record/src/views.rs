@@ -18,6 +18,7 @@ use mergebed_common::qp::QpStatus;
 use mergebed_protocol::timebase::Timebase;
 use mergebed_protocol::wire::{Message, Sync};
 use mergebed_protocol::{Road, VehicleId};
+use mergebed_run::output::SampleRow;
 use serde::Serialize;
 use std::borrow::Cow;
 use std::collections::BTreeMap;
@@ -89,6 +90,33 @@ pub struct TruthRow {
     pub b1: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub b2: Option<f64>,
+}
+
+/// The truth rows of `samples` (a run's assembled samples, in tick order), one `Vec` per
+/// instant, with the true margins: what the truth view shows, in a recording and live alike.
+/// `length` is the road length (a body at or past it has departed).
+pub fn truth_instants(
+    samples: &[SampleRow],
+    length: f64,
+) -> impl Iterator<Item = Vec<TruthRow>> + '_ {
+    samples
+        .chunk_by(|a, b| a.tick == b.tick)
+        .map(move |instant| {
+            instant
+                .iter()
+                .map(|r| TruthRow {
+                    vehicle: r.vehicle,
+                    road: r.road,
+                    t: r.t,
+                    x: r.x,
+                    v: r.v,
+                    u: r.u,
+                    departed: r.x >= length,
+                    b1: r.b_rear,
+                    b2: r.b_merge,
+                })
+                .collect()
+        })
 }
 
 /// One deciding QP of a vehicle.

@@ -72,10 +72,7 @@ impl Recorder {
         if self.error.is_some() {
             return;
         }
-        let (outcome, outputs) = match result {
-            Ok(out) => (Outcome::Published(out.len() as u32), out),
-            Err(why) => (Outcome::Refused(why.reason().to_string()), &[][..]),
-        };
+        let (outcome, outputs) = Outcome::of(result);
         let member = self.members[node];
         if let Err(e) = self
             .writer
