@@ -9,7 +9,7 @@ use mergebed_common::scenario::Scenario;
 use mergebed_net::args::{self, Modes};
 use mergebed_net::launcher::{self, Launch, SecureRun};
 use mergebed_net::roles::{self, RoleArgs};
-use mergebed_net::secure::{certs, Policy};
+use mergebed_net::secure::{certs, Identity, Policy};
 use mergebed_net::{threads, NetArgs};
 use mergebed_protocol::Clock;
 use mergebed_record::replay::Rebatch;
@@ -141,10 +141,14 @@ struct HostArgs {
     /// This machine's name in `run --hosts` (letters, digits, -, _, .).
     #[arg(long, value_parser = args::host_name)]
     name: String,
-    /// Where the runs' scenario and figures files are kept while they run (default: a
-    /// folder in the temporary directory).
+    /// Where the runs' scenario, figures and keys are kept while they run: a folder of this
+    /// user that nobody else can write (default: $XDG_RUNTIME_DIR/mergebed/host-<name>, else
+    /// ~/.local/state/mergebed/host-<name>; made mode 0700).
     #[arg(long)]
     work: Option<PathBuf>,
+    /// The most processes the agent runs at once; a request for more is refused.
+    #[arg(long, default_value_t = mergebed_net::host::DEFAULT_MAX_PROCESSES, value_parser = clap::value_parser!(u32).range(1..))]
+    max_processes: u32,
     /// Link lease, s: how long a silent launcher is waited for before its run is stopped.
     #[arg(long, default_value = "1", value_parser = args::seconds)]
     lease: f64,
@@ -173,6 +177,10 @@ struct CollectArgs {
     /// others', s.
     #[arg(long, default_value = "5", value_parser = args::seconds)]
     grace: f64,
+    /// A secure run: collect as `launcher` of this certificate set (the collector does the
+    /// launcher's part of a hand-started run: it is the router, and takes the figures).
+    #[arg(long, value_name = "DIR")]
+    secure: Option<PathBuf>,
     #[command(flatten)]
     args: ScenarioArgs,
     #[command(flatten)]
@@ -242,6 +250,11 @@ struct CertsArgs {
     /// localhost, ::1 and this machine's host name are always in.
     #[arg(long = "san", value_name = "NAME")]
     san: Vec<String>,
+    /// The one identity that serves TLS as the run's router: launcher (`mergebed run
+    /// --listen`), coordinator (a hand-started coordinator that listens) or host-<name> (an
+    /// agent that listens). No other certificate of the set can serve.
+    #[arg(long, default_value = "launcher", value_name = "IDENTITY")]
+    router: String,
     /// Validity of the certificates, days.
     #[arg(long, default_value_t = 30)]
     days: u32,
@@ -723,47 +736,62 @@ struct HostsArgs {
     timeout: f64,
 }
 
-fn host_cmd(
-    name: String,
-    work: Option<PathBuf>,
-    lease: f64,
-    secure: Option<PathBuf>,
-    net: NetArgs,
-) -> Result<(), Fail> {
-    let work = work.unwrap_or_else(|| std::env::temp_dir().join(format!("mergebed-host-{name}")));
-    let args = mergebed_net::host::HostArgs {
-        name,
-        net,
-        work,
-        lease_s: lease,
-        secure,
+fn host_cmd(h: HostArgs) -> Result<(), Fail> {
+    let work = match h.work {
+        Some(w) => w,
+        None => mergebed_net::workdir::default_work(&h.name).map_err(Fail)?,
     };
-    runtime()?
-        .block_on(mergebed_net::host::agent(args))
-        .map_err(Fail)
+    let args = mergebed_net::host::HostArgs {
+        name: h.name,
+        net: h.net,
+        work,
+        max_processes: h.max_processes as usize,
+        lease_s: h.lease,
+        secure: h.secure,
+    };
+    let rt = runtime()?;
+    let done = rt.block_on(mergebed_net::host::agent(args));
+    // An agent stopped while still joining leaves zenoh's open running on its thread: the
+    // process does not wait for it.
+    rt.shutdown_background();
+    done.map_err(Fail)
 }
 
-fn collect_cmd(
-    run_id: &str,
-    path: &Path,
-    timeout: f64,
-    grace: f64,
-    args: &ScenarioArgs,
-    net: &NetArgs,
-) -> Result<(), Fail> {
+fn collect_cmd(c: &CollectArgs) -> Result<(), Fail> {
+    let (run_id, args, net) = (c.run_id.as_str(), &c.args, &c.net);
     mergebed_protocol::names::check_run_id(run_id).map_err(|e| Fail(format!("--run-id: {e}")))?;
-    let scenario = load_scenario(Some(path), args)?;
+    let scenario = load_scenario(Some(&c.scenario), args)?;
+    let secure = match &c.secure {
+        Some(dir) => {
+            let s = mergebed_net::secure::Secure::load(dir, Identity::Launcher)
+                .map_err(|e| Fail(format!("--secure {}: {e}", dir.display())))?;
+            if s.policy().run_id() != run_id {
+                return Err(Fail(format!(
+                    "--secure {}: the set is for run {}, not {run_id}",
+                    dir.display(),
+                    s.policy().run_id()
+                )));
+            }
+            Some(s)
+        }
+        None => None,
+    };
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-collect-{run_id}", scenario.name))
     });
     let figures = out.join("figures");
     let wait = mergebed_net::collect::Wait {
-        timeout: std::time::Duration::from_secs_f64(timeout),
-        grace: std::time::Duration::from_secs_f64(grace),
+        timeout: std::time::Duration::from_secs_f64(c.timeout),
+        grace: std::time::Duration::from_secs_f64(c.grace),
     };
     let g = runtime()?
         .block_on(mergebed_net::collect::over_zenoh(
-            net, run_id, &scenario, &figures, &wait,
+            net,
+            secure.as_ref(),
+            run_id,
+            &scenario,
+            &figures,
+            &wait,
         ))
         .map_err(Fail)?;
     write_gathered(
@@ -823,29 +851,17 @@ fn replay(path: &Path, vehicle: Option<u32>) -> Result<ExitCode, Fail> {
     })
 }
 
-#[allow(clippy::too_many_arguments)]
-fn certs_cmd(
-    run_id: &str,
-    out: &Path,
-    vehicles: Option<u32>,
-    scenario: Option<&Path>,
-    set: &[String],
-    plants: u32,
-    owner: &[(u32, Vec<u32>)],
-    hosts: &[String],
-    san: &[String],
-    days: u32,
-) -> Result<(), Fail> {
-    let ids: Vec<u32> = match (vehicles, scenario) {
+fn certs_cmd(args: &CertsArgs) -> Result<(), Fail> {
+    let ids: Vec<u32> = match (args.vehicles, &args.scenario) {
         (Some(n), _) => (1..=n).collect(),
         (None, Some(path)) => {
-            let args = ScenarioArgs {
+            let scenario_args = ScenarioArgs {
                 seed: None,
-                set: set.to_vec(),
+                set: args.set.clone(),
                 out: None,
                 verify_qp: false,
             };
-            let s = load_scenario(Some(path), &args)?;
+            let s = load_scenario(Some(path), &scenario_args)?;
             arrivals::schedule(&s).iter().map(|a| a.vehicle).collect()
         }
         (None, None) => return Err(Fail("give --vehicles N or --scenario FILE".into())),
@@ -853,22 +869,27 @@ fn certs_cmd(
     if ids.is_empty() {
         return Err(Fail("the run has no vehicle".into()));
     }
-    let policy = Policy::split(run_id, &ids, plants, owner, hosts)?;
+    let policy = Policy::split(&args.run_id, &ids, args.plants, &args.owner, &args.hosts)?;
+    let router = Identity::parse(&args.router).map_err(|e| Fail(format!("--router: {e}")))?;
     let mut names = certs::default_router_names();
-    for n in san {
+    for n in &args.san {
         if !names.contains(n) {
             names.push(n.clone());
         }
     }
-    let m = certs::issue(&policy, &names, days, out)?;
+    let m = certs::issue(&policy, &router, &names, args.days, &args.out)?;
     println!(
         "certificate set for run {} in {}: {} identities, valid until {}",
         m.run_id,
-        out.display(),
+        args.out.display(),
         m.identities.len(),
         m.not_after
     );
-    println!("router names: {}", m.router_names.join(", "));
+    println!(
+        "router: {} (the only certificate that can serve TLS), reached as {}",
+        m.router,
+        m.router_names.join(", ")
+    );
     for (p, list) in m.plants.iter().enumerate() {
         println!("plant-{p} owns vehicles {list:?}");
     }
@@ -979,44 +1000,9 @@ fn main() -> ExitCode {
         }
         Command::Robots(r) => role(false, mergebed_net::robots::robots(r)),
         Command::FakeRobots(f) => role(false, mergebed_net::fake_robots::fake_robots(f)),
-        Command::Certs(CertsArgs {
-            run_id,
-            out,
-            vehicles,
-            scenario,
-            set,
-            plants,
-            owner,
-            hosts,
-            san,
-            days,
-        }) => certs_cmd(
-            &run_id,
-            &out,
-            vehicles,
-            scenario.as_deref(),
-            &set,
-            plants,
-            &owner,
-            &hosts,
-            &san,
-            days,
-        ),
-        Command::Host(HostArgs {
-            name,
-            work,
-            lease,
-            secure,
-            net,
-        }) => host_cmd(name, work, lease, secure, net),
-        Command::Collect(CollectArgs {
-            run_id,
-            scenario,
-            timeout,
-            grace,
-            args,
-            net,
-        }) => collect_cmd(&run_id, &scenario, timeout, grace, &args, &net),
+        Command::Certs(args) => certs_cmd(&args),
+        Command::Host(h) => host_cmd(h),
+        Command::Collect(c) => collect_cmd(&c),
         Command::Coordinator(CoordinatorArgs { role: r }) => {
             // In realtime the coordinator forwards reports as they come, for 100 vehicles and
             // more: like a realtime plant, it keeps a thread of its own.

@@ -153,8 +153,34 @@ fn first_sensing_tick(tb: &Timebase, t: f64) -> Tick {
 /// The whole schedule, sorted by arrival.
 pub fn schedule(s: &Scenario) -> Vec<Arrival> {
     let tb = Timebase::new(s.sensing.rate_hz, s.control.delta_t).expect("validated scenario");
-    let mut list: Vec<(Road, f64, f64)> = match (&s.arrivals.explicit, &s.arrivals.poisson) {
-        (Some(items), _) => items.iter().map(|a| (a.road, a.t, a.v0)).collect(),
+    let mut list = arrival_times(s, usize::MAX);
+    list.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    list.into_iter()
+        .enumerate()
+        .map(|(n, (road, t, v0))| Arrival {
+            vehicle: n as VehicleId + 1,
+            road,
+            t,
+            tick: first_sensing_tick(&tb, t),
+            v0,
+        })
+        .collect()
+}
+
+/// Whether the scenario has more than `limit` vehicles, found without making more than
+/// `limit + 1` arrivals (a scenario from the network may ask for millions).
+pub fn more_than(s: &Scenario, limit: usize) -> bool {
+    arrival_times(s, limit.saturating_add(1)).len() > limit
+}
+
+/// The arrivals (road, time, speed), unsorted, at most `cap` of them.
+fn arrival_times(s: &Scenario, cap: usize) -> Vec<(Road, f64, f64)> {
+    match (&s.arrivals.explicit, &s.arrivals.poisson) {
+        (Some(items), _) => items
+            .iter()
+            .take(cap)
+            .map(|a| (a.road, a.t, a.v0))
+            .collect(),
         (None, Some(p)) => {
             let mut main = RoadStream::new(s.seed, Road::Main, p.rate_main, p);
             let mut merge = RoadStream::new(s.seed, Road::Merge, p.rate_merge, p);
@@ -170,7 +196,7 @@ pub fn schedule(s: &Scenario) -> Vec<Arrival> {
                     (None, Some(h)) => stream.next_t >= h,
                     (None, None) => true,
                 };
-                if done || !stream.next_t.is_finite() {
+                if done || out.len() >= cap || !stream.next_t.is_finite() {
                     break;
                 }
                 let (t, v0) = stream.pop();
@@ -179,23 +205,28 @@ pub fn schedule(s: &Scenario) -> Vec<Arrival> {
             out
         }
         (None, None) => Vec::new(),
-    };
-    list.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-    list.into_iter()
-        .enumerate()
-        .map(|(n, (road, t, v0))| Arrival {
-            vehicle: n as VehicleId + 1,
-            road,
-            t,
-            tick: first_sensing_tick(&tb, t),
-            v0,
-        })
-        .collect()
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn more_than_counts_without_making_the_whole_schedule() {
+        let s = Scenario::from_toml(include_str!("../../scenarios/table1-sparse.toml")).unwrap();
+        let n = schedule(&s).len();
+        assert!(more_than(&s, n - 1) && !more_than(&s, n));
+        // A million vehicles, found to be more than 10 after 11 arrivals.
+        let huge = s
+            .with_overrides(&["arrivals.poisson.count=1000000".into()])
+            .unwrap();
+        let t0 = std::time::Instant::now();
+        assert!(more_than(&huge, 10));
+        assert!(t0.elapsed() < std::time::Duration::from_millis(50));
+        let lab = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        assert!(more_than(&lab, 4) && !more_than(&lab, 5));
+    }
 
     #[test]
     fn poisson_schedule_is_seeded_and_respects_headway() {

@@ -173,13 +173,14 @@ pub struct Wait {
 /// its checks). No coordinator within the timeout is an error naming what did come.
 pub async fn over_zenoh(
     net: &crate::NetArgs,
+    secure: Option<&crate::secure::Secure>,
     run_id: &str,
     scenario: &Scenario,
     dir: &Path,
     wait: &Wait,
 ) -> Result<Gathered, String> {
     use crate::inbox::{Arrival, FiguresInbox};
-    let session = crate::open_session(net, None, scenario.network.lease_s).await?;
+    let session = crate::open_session(net, secure, scenario.network.lease_s).await?;
     let mut inbox = FiguresInbox::open(&session, run_id, None).await?;
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;

@@ -26,6 +26,7 @@
 
 use super::{session_config, NetArgs};
 use crate::secure::{certs, Identity, Secure};
+use crate::workdir::{self, WorkDir};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::host::{
     Credential, HostReply, HostRequest, Process, ProcessExit, Recording, SpawnRequest, CONFIRMED,
@@ -56,6 +57,57 @@ pub const STOP_GRACE: Duration = Duration::from_secs(5);
 
 /// Runs whose exits an agent keeps for a launcher's `status` request after they ended.
 const HISTORY: usize = 8;
+
+/// The largest request an agent reads, bytes (a spawn request carries the scenario and, in a
+/// secure run, a certificate and key of about 1.3 kB per process).
+pub const MAX_REQUEST_BYTES: usize = 8 << 20;
+
+/// The largest scenario text a spawn request may carry, bytes.
+pub const MAX_SCENARIO_BYTES: usize = 1 << 20;
+
+/// The most vehicles a run's scenario may have for an agent to serve it.
+pub const MAX_VEHICLES: usize = 5_000;
+
+/// The default of `mergebed host --max-processes`: the most processes an agent runs at once.
+pub const DEFAULT_MAX_PROCESSES: u32 = 64;
+
+/// Requests an agent answers at once, and a second after that (a launcher asks each agent
+/// about once a second while a run ends).
+pub const REQUEST_BURST: u32 = 30;
+pub const REQUEST_RATE_PER_S: u32 = 5;
+
+/// A token bucket of [`REQUEST_BURST`] requests, refilled at [`REQUEST_RATE_PER_S`]: what keeps
+/// a peer from making an agent parse, confirm and start things as fast as it can send.
+#[derive(Debug)]
+struct RequestBudget {
+    tokens: f64,
+    at: Option<tokio::time::Instant>,
+}
+
+impl RequestBudget {
+    fn new() -> RequestBudget {
+        RequestBudget {
+            tokens: f64::from(REQUEST_BURST),
+            at: None,
+        }
+    }
+
+    /// Whether a request arriving at `now` may be answered.
+    fn take(&mut self, now: tokio::time::Instant) -> bool {
+        if let Some(at) = self.at {
+            let refill =
+                now.saturating_duration_since(at).as_secs_f64() * f64::from(REQUEST_RATE_PER_S);
+            self.tokens = (self.tokens + refill).min(f64::from(REQUEST_BURST));
+        }
+        self.at = Some(now);
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
 
 /// A member's recording, read from `path` for its exit report (none if it wrote none).
 fn read_recording(member: Member, path: &Path) -> Option<Recording> {
@@ -306,8 +358,19 @@ pub fn validate(request: &SpawnRequest) -> Result<Scenario, String> {
     if !(request.speed > 0.0 && request.speed.is_finite()) {
         return Err(format!("speed {} must be a positive number", request.speed));
     }
+    if request.scenario.len() > MAX_SCENARIO_BYTES {
+        return Err(format!(
+            "the scenario is {} bytes; an agent takes at most {MAX_SCENARIO_BYTES}",
+            request.scenario.len()
+        ));
+    }
     let scenario =
         Scenario::from_toml(&request.scenario).map_err(|e| format!("the scenario: {e}"))?;
+    if mergebed_common::arrivals::more_than(&scenario, MAX_VEHICLES) {
+        return Err(format!(
+            "the scenario has more than {MAX_VEHICLES} vehicles, the most an agent serves"
+        ));
+    }
     let hash = scenario.hash();
     if hash != request.scenario_hash {
         return Err(format!(
@@ -341,8 +404,11 @@ pub fn validate(request: &SpawnRequest) -> Result<Scenario, String> {
 pub struct HostArgs {
     pub name: String,
     pub net: NetArgs,
-    /// Where the runs' scenario and figures files go (a folder per run, removed at its end).
+    /// Where the runs' scenario and figures files go (a folder per run, removed at its end);
+    /// private to this user ([`WorkDir`]).
     pub work: PathBuf,
+    /// The most processes the agent runs at once (one request's).
+    pub max_processes: usize,
     /// The link lease, s: how long a silent launcher keeps its token (and the agent its own).
     pub lease_s: f64,
     /// A certificate set holding this host's identity (`host-<name>`): join over mutual TLS.
@@ -379,7 +445,11 @@ struct Agent {
     keys: HostKeys,
     /// Where the processes it starts connect (the agent's own endpoints).
     connect: Vec<String>,
-    work: PathBuf,
+    /// Held (locked) for the agent's lifetime.
+    work: WorkDir,
+    /// The most processes it runs at once (`--max-processes`).
+    max_processes: usize,
+    budget: RequestBudget,
     exe: PathBuf,
     session: Session,
     /// A secure agent's credentials (`host-<name>` of the run's set).
@@ -414,7 +484,13 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
     };
     let exe =
         std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
-    std::fs::create_dir_all(&args.work).map_err(|e| format!("{}: {e}", args.work.display()))?;
+    let (work, removed) = WorkDir::open(&args.work)?;
+    for run in removed {
+        eprintln!(
+            "host {}: removed the files of run {run} (an earlier agent's, its keys included)",
+            args.name
+        );
+    }
     let mut config = session_config(&args.net, secure.as_ref(), args.lease_s)?;
     if !args.net.connect.is_empty() {
         // An agent waits for its launcher as long as it takes (it may start first), and comes
@@ -445,9 +521,18 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
     eprintln!("host {}: joining {shown}", args.name);
     let shutdown = super::shutdown_signal();
     tokio::pin!(shutdown);
+    // zenoh opens a session synchronously, inside `.await`, and an agent waits for its launcher
+    // as long as it takes: opened on a thread of its own, so that SIGTERM or Ctrl-C still stops
+    // an agent that never got through (a router that fails its TLS check, say).
+    let opening = tokio::task::spawn_blocking(move || zenoh::Wait::wait(zenoh::open(config)));
     let session = tokio::select! {
-        s = zenoh::open(config) => s.map_err(|e| format!("cannot open a Zenoh session: {e}"))?,
-        _ = &mut shutdown => return Ok(()),
+        s = opening => s
+            .map_err(|e| format!("cannot open a Zenoh session: {e}"))?
+            .map_err(|e| format!("cannot open a Zenoh session: {e}"))?,
+        _ = &mut shutdown => {
+            eprintln!("host {}: stopped before it joined {shown}", args.name);
+            return Ok(());
+        }
     };
     let keys = HostKeys::new(&args.name);
     let queryable = session
@@ -470,7 +555,9 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
         name: args.name.clone(),
         keys,
         connect,
-        work: args.work.clone(),
+        work,
+        max_processes: args.max_processes,
+        budget: RequestBudget::new(),
         exe,
         session: session.clone(),
         secure,
@@ -521,9 +608,24 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
 impl Agent {
     /// Answers one request.
     async fn answer(&mut self, query: zenoh::query::Query) {
+        let now = tokio::time::Instant::now();
         let reply = match query.payload().map(|p| p.to_bytes()) {
+            _ if !self.budget.take(now) => HostReply::Refused {
+                reason: format!(
+                    "too many requests: host {} answers at most {REQUEST_BURST} at once and \
+                     {REQUEST_RATE_PER_S} a second after that",
+                    self.name
+                ),
+            },
             None => HostReply::Refused {
                 reason: "malformed request: no payload (a JSON host request is expected)".into(),
+            },
+            Some(bytes) if bytes.len() > MAX_REQUEST_BYTES => HostReply::Refused {
+                reason: format!(
+                    "the request is {} bytes; host {} reads at most {MAX_REQUEST_BYTES}",
+                    bytes.len(),
+                    self.name
+                ),
             },
             Some(bytes) => match serde_json::from_slice::<HostRequest>(&bytes) {
                 Err(e) => HostReply::Refused {
@@ -640,7 +742,16 @@ impl Agent {
             });
         }
         let scenario = validate(&req)?;
-        let files = RunFiles::new(&self.work, &req.run_id)?;
+        if req.processes.len() > self.max_processes {
+            return Err(format!(
+                "the request asks for {} processes; host {} starts at most {} at once \
+                 (--max-processes)",
+                req.processes.len(),
+                self.name,
+                self.max_processes
+            ));
+        }
+        let files = RunFiles::new(self.work.path(), &req.run_id)?;
         self.check_credentials(&req)?;
         // Only for a launcher that is there: its token is what stops the run if it goes.
         let run_keys = Keys::new(&req.run_id);
@@ -677,13 +788,8 @@ impl Agent {
             .await
             .map_err(|e| format!("cannot watch the launcher: {e}"))?;
 
-        let _ = std::fs::remove_dir_all(&files.dir);
-        std::fs::create_dir_all(&files.figures)
-            .map_err(|e| format!("{}: {e}", files.dir.display()))?;
-        // The text as received: it is what the hash was checked on.
-        std::fs::write(&files.scenario, &req.scenario)
-            .map_err(|e| format!("{}: {e}", files.scenario.display()))?;
-        if let Err(e) = self.write_credentials(&files, &req.credentials) {
+        // Everything is checked: only now is anything written, into a fresh private folder.
+        if let Err(e) = self.lay_out(&files, &req) {
             let _ = std::fs::remove_dir_all(&files.dir);
             return Err(e);
         }
@@ -800,34 +906,33 @@ impl Agent {
         Ok(())
     }
 
+    /// A checked request's files: the run's folder made anew (0700), its figures and
+    /// recordings folders, the scenario as received (it is what the hash was checked on), and a
+    /// secure run's credentials. Nothing is written through a symlink or over a file.
+    fn lay_out(&self, files: &RunFiles, req: &SpawnRequest) -> Result<(), String> {
+        workdir::fresh_dir(&files.dir)?;
+        workdir::private_dir(&files.figures)?;
+        workdir::private_dir(&files.recordings)?;
+        workdir::write_new(&files.scenario, req.scenario.as_bytes(), 0o600)?;
+        self.write_credentials(files, &req.credentials)
+    }
+
     /// Lays out a secure run's certificates folder for the processes: the CA and manifest of
     /// the agent's own set (never ones from the request), and each process's certificate and
     /// key (0600) under the manifest's names.
     fn write_credentials(&self, files: &RunFiles, given: &[Credential]) -> Result<(), String> {
-        use std::os::unix::fs::{DirBuilderExt, OpenOptionsExt};
         let Some(secure) = &self.secure else {
             return Ok(());
         };
-        let shown = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
-        std::fs::DirBuilder::new()
-            .mode(0o700)
-            .create(&files.certs)
-            .map_err(|e| shown(&files.certs, e))?;
+        workdir::private_dir(&files.certs)?;
         let manifest = secure.manifest();
         for name in [certs::MANIFEST, manifest.ca.as_str()] {
             let from = names::join(secure.dir(), name)?;
-            let to = names::join(&files.certs, name)?;
-            std::fs::copy(&from, &to).map_err(|e| shown(&from, e))?;
+            let bytes = std::fs::read(&from).map_err(|e| format!("{}: {e}", from.display()))?;
+            workdir::write_new(&names::join(&files.certs, name)?, &bytes, 0o644)?;
         }
         let write = |name: &str, text: &str, mode: u32| -> Result<(), String> {
-            let path = names::join(&files.certs, name)?;
-            let mut f = std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .mode(mode)
-                .open(&path)
-                .map_err(|e| shown(&path, e))?;
-            std::io::Write::write_all(&mut f, text.as_bytes()).map_err(|e| shown(&path, e))
+            workdir::write_new(&names::join(&files.certs, name)?, text.as_bytes(), mode)
         };
         for c in given {
             let identity = Identity::parse(&c.identity)?;
@@ -943,7 +1048,15 @@ impl Agent {
         }
         if s.running.is_empty() {
             let s = self.serving.take().expect("serving");
-            let _ = std::fs::remove_dir_all(&s.files.dir);
+            if let Err(e) = std::fs::remove_dir_all(&s.files.dir) {
+                eprintln!(
+                    "host {}: error: cannot remove run {}'s files ({}: {e}); its keys may be left \
+                     on disk until the agent starts again",
+                    self.name,
+                    s.run_id,
+                    s.files.dir.display()
+                );
+            }
             eprintln!("host {}: run {} is over", self.name, s.run_id);
             self.history.push_back((s.run_id, s.exits));
             while self.history.len() > HISTORY {
@@ -1083,6 +1196,25 @@ pub async fn wait_for_hosts(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_request_budget_allows_a_burst_then_the_rate() {
+        let t0 = tokio::time::Instant::now();
+        let mut b = RequestBudget::new();
+        for _ in 0..REQUEST_BURST {
+            assert!(b.take(t0));
+        }
+        assert!(!b.take(t0), "past the burst");
+        // A second refills the rate, never more than the burst.
+        let t1 = t0 + Duration::from_secs(1);
+        for _ in 0..REQUEST_RATE_PER_S {
+            assert!(b.take(t1));
+        }
+        assert!(!b.take(t1));
+        let later = t1 + Duration::from_secs(3600);
+        let granted = (0..REQUEST_BURST + 5).filter(|_| b.take(later)).count();
+        assert_eq!(granted, REQUEST_BURST as usize);
+    }
 
     fn request() -> SpawnRequest {
         let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
@@ -1226,6 +1358,7 @@ mod tests {
                 vehicles: vec![],
                 plants: vec![],
                 hosts: vec![],
+                router: "launcher".into(),
                 router_names: vec![],
                 not_before: String::new(),
                 not_after: String::new(),

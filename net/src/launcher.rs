@@ -436,7 +436,9 @@ fn secure_setup(
                     names.push(host);
                 }
             }
-            certs::issue(&policy, &names, FRESH_DAYS, &dir)?;
+            // The launcher routes the run (it listens); a launcher that only connects needs a set
+            // made for its router (`mergebed certs --router`).
+            certs::issue(&policy, &Identity::Launcher, &names, FRESH_DAYS, &dir)?;
             dir
         }
     };

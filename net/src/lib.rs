@@ -28,6 +28,7 @@ pub mod ros;
 pub mod secure;
 pub mod subprotocol;
 pub mod threads;
+pub mod workdir;
 
 use crate::secure::Secure;
 use mergebed_protocol::counts::MessageCounts;

@@ -70,10 +70,23 @@ struct Body {
     acc: Accumulator,
     noise: NoiseSource,
     retired: bool,
-    /// Its vehicle process was lost before the body crossed: it follows `plant.lost_fallback`,
-    /// and the run no longer waits for it (a body braked to a stop would otherwise hold the run
-    /// forever).
+    /// Measured at least once as departed: it retires only then, so the coordinator, which
+    /// counts a crossing from the first departed measurement, always sees it cross (an
+    /// `exit_length` shorter than a sensing period's travel once retired a body unseen, and
+    /// left it in the queue for ever).
+    measured_departed: bool,
+    /// Its vehicle process was lost before the body crossed: it follows `plant.lost_fallback`.
+    /// The run waits for it to retire as any body (the truth keeps measuring it), unless it
+    /// is parked ([`Body::parked`]): a body braked to a stop would otherwise hold the run for
+    /// ever.
     orphaned: bool,
+}
+
+impl Body {
+    /// At rest and commanded to stay there: it will never reach its exit.
+    fn parked(&self) -> bool {
+        self.state.v <= 0.0 && self.commanded <= 0.0
+    }
 }
 
 /// What a plant measured, handed over at the end of the run.
@@ -347,6 +360,7 @@ impl Plant {
                 acc: Accumulator::default(),
                 noise: NoiseSource::new(self.seed, a.vehicle, self.model.noise),
                 retired: false,
+                measured_departed: false,
                 orphaned,
             },
         );
@@ -358,7 +372,7 @@ impl Plant {
             && self
                 .bodies
                 .iter()
-                .all(|(v, b)| b.retired || b.orphaned || stopped(v));
+                .all(|(v, b)| b.retired || (b.orphaned && b.parked()) || stopped(v));
         settled || self.stalled()
     }
 
@@ -454,7 +468,7 @@ impl Plant {
                 }
             }
             body.state = after;
-            if body.state.x >= robot.map_or(retire_at, |r| r.retire_at) {
+            if body.measured_departed && body.state.x >= robot.map_or(retire_at, |r| r.retire_at) {
                 body.retired = true;
             }
         }
@@ -519,6 +533,7 @@ impl Plant {
                 departed: body.t_cross.is_some(),
                 stamp_us: now.unwrap_or(0),
             };
+            body.measured_departed |= m.departed;
             // Lockstep: the measurement travels in the instant's `Instant` only, and the
             // coordinator hands it on in the vehicle's next `Go` (PROTOCOL.md, Clocks).
             if !self.lockstep {
@@ -626,15 +641,19 @@ impl Plant {
     }
 
     /// Lockstep: once `Done` and its commands are in, apply them and run to the next instant.
+    /// A lost vehicle's announced commands are not waited for: they are refused if they still
+    /// come (or dropped if they came first), so waiting for them would hold the run for ever.
     fn try_advance(&mut self, out: &mut Vec<Message>) {
         let Some((tick, expected)) = &self.done else {
             return;
         };
         let complete = expected.iter().all(|(v, n)| {
-            self.held
-                .get(v)
-                .map_or(0, |cs| cs.iter().filter(|c| c.0 == *tick).count())
-                >= *n as usize
+            self.bodies.get(v).is_some_and(|b| b.orphaned)
+                || self
+                    .held
+                    .get(v)
+                    .map_or(0, |cs| cs.iter().filter(|c| c.0 == *tick).count())
+                    >= *n as usize
         });
         if !complete {
             return;
@@ -736,7 +755,12 @@ impl Role for Plant {
 
     fn peer_lost(&mut self, vehicle: VehicleId) -> Vec<Message> {
         self.vehicle_lost(vehicle);
-        Vec::new()
+        // The instant may have been waiting for nothing but the lost vehicle's commands.
+        let mut out = Vec::new();
+        if self.lockstep {
+            self.try_advance(&mut out);
+        }
+        out
     }
 
     fn is_done(&self) -> bool {
@@ -981,6 +1005,107 @@ mod tests {
         let f = p.figures();
         assert_eq!(f.bodies.len(), 2);
         assert!(f.bodies.iter().all(|b| b.t_cross.is_some()));
+    }
+
+    /// Runs a lockstep plant to its end with no command, collecting every measurement; the
+    /// vehicles in `lose` are lost at tick 0. Bounded: fails after 100,000 instants.
+    fn run_to_the_end(p: &mut Plant, lose: &[VehicleId]) -> Vec<Measurement> {
+        let mut seen = Vec::new();
+        let mut collect = |out: &[Message]| {
+            for m in out {
+                if let Message::Sync(Sync::Instant { measured, .. }) = m {
+                    seen.extend(measured.iter().copied());
+                }
+            }
+        };
+        collect(&p.start(None));
+        for v in lose {
+            collect(&p.peer_lost(*v));
+        }
+        for _ in 0..100_000 {
+            if p.is_done() {
+                return seen;
+            }
+            let t = p.tick();
+            let out = p.handle(&done(t, &[]), None).unwrap();
+            collect(&out);
+        }
+        panic!("the plant never finished");
+    }
+
+    #[test]
+    fn a_lost_vehicles_announced_command_is_not_waited_for() {
+        let s = scenario(&[]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        p.start(None);
+        // Done says vehicle 1 sent a command at tick 0; then its process is lost, and the
+        // command, still on its way, is refused when it comes. The plant once waited for it for
+        // ever; it moves on as soon as the vehicle is lost.
+        assert!(p.handle(&done(0, &[(1, 1)]), None).unwrap().is_empty());
+        assert_eq!(said(&p.peer_lost(1)), ["Instant2:[1]"]);
+        assert_eq!(
+            p.handle(&command(1, 0, 0.5), None),
+            Err(Rejection::VehicleLost(1))
+        );
+        // Also when the command came first: held, then dropped with the vehicle.
+        let mut p = lockstep_plant(&s, Mode::Event);
+        p.start(None);
+        p.handle(&command(1, 0, 0.5), None).unwrap();
+        p.vehicle_lost(1);
+        let v = p.bodies[&1].state.v;
+        assert_eq!(
+            said(&p.handle(&done(0, &[(1, 1)]), None).unwrap()),
+            ["Instant2:[1]"]
+        );
+        assert_eq!(
+            p.bodies[&1].state.v, v,
+            "a lost vehicle's command was applied"
+        );
+    }
+
+    #[test]
+    fn every_body_is_measured_departed_before_it_retires() {
+        // A sensing period's travel (about 2 cm) is far longer than this exit: once, a body went
+        // from before the merging point to retired between two samples, never measured as
+        // departed, so the coordinator never took it out of the queue.
+        let s = scenario(&["road.length=0.2", "road.exit_length=0.0"]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        let seen = run_to_the_end(&mut p, &[]);
+        for v in [1, 2] {
+            assert!(
+                seen.iter().any(|m| m.vehicle == v && m.departed),
+                "vehicle {v} retired unseen"
+            );
+        }
+        assert!(p.figures().bodies.iter().all(|b| b.t_cross.is_some()));
+    }
+
+    #[test]
+    fn a_lost_body_is_measured_until_it_leaves() {
+        // Vehicle 2 (the later one) is lost at once: under hold-speed its body drives on. The
+        // plant once finished when vehicle 1 retired, and the truth stopped with it, body 2
+        // still on the road; now the run lasts until body 2 leaves too.
+        let s = scenario(&["road.length=0.5", "road.exit_length=0.1"]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        run_to_the_end(&mut p, &[2]);
+        assert!(p.bodies[&2].orphaned && p.bodies[&2].retired);
+        let last = p
+            .truth
+            .iter()
+            .rev()
+            .find(|f| f.bodies.iter().any(|(b, _)| b.vehicle == 2));
+        let (body, _) = last
+            .unwrap()
+            .bodies
+            .iter()
+            .find(|(b, _)| b.vehicle == 2)
+            .unwrap();
+        assert!(body.departed && body.state.x >= 0.5, "{body:?}");
+        // A lost body braked to a stop is not waited for: the run still ends.
+        let s = scenario(&["plant.lost_fallback=\"brake\""]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        run_to_the_end(&mut p, &[2]);
+        assert!(p.bodies[&2].parked() && !p.bodies[&2].retired);
     }
 
     #[test]

@@ -29,6 +29,8 @@ pub fn check(what: &str, name: &str, max: usize) -> Result<(), String> {
         Some("has a character other than letters, digits, `-`, `_` and `.`".into())
     } else if name.starts_with('.') {
         Some("starts with `.` (`.` and `..` are paths, not names)".into())
+    } else if name.starts_with('-') {
+        Some("starts with `-` (it would read as an option on a command line)".into())
     } else {
         None
     };
@@ -36,7 +38,7 @@ pub fn check(what: &str, name: &str, max: usize) -> Result<(), String> {
         None => Ok(()),
         Some(p) => Err(format!(
             "{what} `{}` {p}: a name is letters, digits, `-`, `_` and `.`, not starting with `.` \
-             (at most {max})",
+             or `-` (at most {max})",
             name.escape_debug()
         )),
     }
@@ -107,6 +109,14 @@ mod tests {
             e.contains("run id `..`") && e.contains("not starting with `.`"),
             "{e}"
         );
+        // A name becomes an argument of a child's command line: never one that reads as an
+        // option.
+        for option in ["-x", "--secure", "-"] {
+            let e = check_host(option).unwrap_err();
+            assert!(e.contains("starts with `-`"), "{e}");
+            assert!(check_run_id(option).is_err(), "{option}");
+        }
+        check_host("b-1").unwrap();
     }
 
     #[test]

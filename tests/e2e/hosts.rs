@@ -1014,19 +1014,52 @@ fn start(args: &[&str], extra: &[&Path]) -> Child {
 
 #[test]
 fn collect_assembles_a_hand_started_run_over_zenoh() {
-    let dir = temp_dir("hosts-collect");
+    collect_assembles_a_hand_started_run(false);
+}
+
+/// The same run, secure: collect is the router as the set's `launcher`, each role connects
+/// with its own identity.
+#[test]
+fn collect_assembles_a_hand_started_secure_run_over_zenoh() {
+    collect_assembles_a_hand_started_run(true);
+}
+
+fn collect_assembles_a_hand_started_run(secure: bool) {
+    let dir = temp_dir(if secure {
+        "hosts-collect-secure"
+    } else {
+        "hosts-collect"
+    });
     let port = free_port();
     let scenario = scenario_path("lab-2-robots.toml");
     let s = scenario.to_str().unwrap();
-    let run_id = format!("collect-{}", std::process::id());
+    let run_id = format!("collect-{}-{secure}", std::process::id());
+    let ep = if secure {
+        format!("tls/127.0.0.1:{port}")
+    } else {
+        endpoint(port)
+    };
+    let set = dir.join("certs");
+    let mut secure_args: Vec<String> = Vec::new();
+    if secure {
+        let o = Command::new(mergebed_bin())
+            .args(["certs", "--run-id", &run_id, "--scenario", s, "--out"])
+            .arg(&set)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        secure_args = vec!["--secure".into(), set.display().to_string()];
+    }
     let role = |role: &str| -> Vec<String> {
-        vec![
+        let mut v = vec![
             role.into(),
             "--run-id".into(),
             run_id.clone(),
             "--scenario".into(),
             s.into(),
-        ]
+        ];
+        v.extend(secure_args.iter().cloned());
+        v
     };
     let with = |mut v: Vec<String>, more: &[&str]| -> Vec<String> {
         v.extend(more.iter().map(|x| x.to_string()));
@@ -1039,24 +1072,23 @@ fn collect_assembles_a_hand_started_run_over_zenoh() {
     // collect is the router: it outlives the run, so nothing the processes publish at their
     // end is lost with a router that exits with them.
     let out: PathBuf = dir.join("run");
-    let mut collect = start(
-        &[
-            "collect",
-            "--run-id",
-            &run_id,
-            "--scenario",
-            s,
-            "--timeout",
-            "60",
-            "--listen",
-            &endpoint(port),
-            "--out",
-        ],
-        &[&out],
-    );
+    let mut collect_args = vec![
+        "collect",
+        "--run-id",
+        &run_id,
+        "--scenario",
+        s,
+        "--timeout",
+        "60",
+        "--listen",
+        &ep,
+    ];
+    collect_args.extend(secure_args.iter().map(String::as_str));
+    collect_args.push("--out");
+    let mut collect = start(&collect_args, &[&out]);
     let log = Lines::of(&mut collect);
     log.wait_for("listening for its figures", Duration::from_secs(30));
-    let connect = ["--connect", &endpoint(port)];
+    let connect = ["--connect", &ep];
     let coordinator = spawn(with(role("coordinator"), &connect));
     let plant = spawn(with(role("plant"), &connect));
     let v1 = spawn(with(with(role("vehicle"), &["--id", "1"]), &connect));
@@ -1075,6 +1107,29 @@ fn collect_assembles_a_hand_started_run_over_zenoh() {
     );
     for f in ["coordinator-0", "plant-0", "vehicle-1", "vehicle-2"] {
         assert!(out.join(format!("figures/{f}.json")).exists(), "{f}");
+    }
+    if secure {
+        // A set of another run is refused before anything opens.
+        let o = Command::new(mergebed_bin())
+            .args([
+                "collect",
+                "--run-id",
+                "other-run",
+                "--scenario",
+                s,
+                "--secure",
+            ])
+            .arg(&set)
+            .args(["--listen", &ep, "--timeout", "1"])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        assert!(
+            text(&o.stderr).contains(&format!("the set is for run {run_id}, not other-run")),
+            "{}",
+            text(&o.stderr)
+        );
+        return;
     }
 
     // No run of that id: a clear error after the timeout, naming the run.
@@ -1481,4 +1536,441 @@ fn a_secure_lockstep_run_over_two_hosts_equals_sim() {
     let agent_pid = agent.id();
     assert!(TwoHosts::settle(&net.b, &[agent_pid], Duration::from_secs(10)).is_empty());
     assert!(terminate(agent, Duration::from_secs(15)).success());
+}
+
+/// A router of the test's own on `port` that serves TLS with `identity`'s certificate of `set`
+/// and enforces nothing (what an attacker holding that identity's files would run), counting
+/// what reaches it: liveliness tokens, publications and queries (a launcher's spawn request to
+/// agent b would be one).
+struct FakeRouter {
+    session: zenoh::Session,
+    seen: Arc<Mutex<Vec<String>>>,
+    _subs: (
+        zenoh::pubsub::Subscriber<()>,
+        zenoh::pubsub::Subscriber<()>,
+        zenoh::query::Queryable<()>,
+    ),
+}
+
+impl FakeRouter {
+    async fn serve(set: &Path, identity: &str, port: u16) -> FakeRouter {
+        let json = |p: PathBuf| serde_json::to_string(&p.display().to_string()).unwrap();
+        let mut config = zenoh::Config::default();
+        for (k, v) in [
+            ("mode", r#""router""#.to_string()),
+            ("listen/endpoints", format!(r#"["tls/127.0.0.1:{port}"]"#)),
+            ("scouting/multicast/enabled", "false".into()),
+            ("scouting/gossip/enabled", "false".into()),
+            ("transport/link/protocols", r#"["tls"]"#.into()),
+            (
+                "transport/link/tls/root_ca_certificate",
+                json(set.join("ca.pem")),
+            ),
+            ("transport/link/tls/enable_mtls", "true".into()),
+            (
+                "transport/link/tls/listen_certificate",
+                json(set.join(format!("{identity}.pem"))),
+            ),
+            (
+                "transport/link/tls/listen_private_key",
+                json(set.join(format!("{identity}.key"))),
+            ),
+        ] {
+            config.insert_json5(k, &v).unwrap();
+        }
+        let session = zenoh::open(config).await.unwrap();
+        let seen: Arc<Mutex<Vec<String>>> = Arc::default();
+        let (a, b, c) = (seen.clone(), seen.clone(), seen.clone());
+        let tokens = session
+            .liveliness()
+            .declare_subscriber("**")
+            .callback(move |s| a.lock().unwrap().push(format!("token {}", s.key_expr())))
+            .await
+            .unwrap();
+        let puts = session
+            .declare_subscriber("**")
+            .callback(move |s| b.lock().unwrap().push(format!("put {}", s.key_expr())))
+            .await
+            .unwrap();
+        let queries = session
+            .declare_queryable("mergebed-host/**")
+            .callback(move |q| c.lock().unwrap().push(format!("query {}", q.key_expr())))
+            .await
+            .unwrap();
+        FakeRouter {
+            session,
+            seen,
+            _subs: (tokens, puts, queries),
+        }
+    }
+
+    fn seen(&self) -> Vec<String> {
+        self.seen.lock().unwrap().clone()
+    }
+}
+
+/// Only the set's router can serve TLS to the run's members. An attacker who holds machine c's
+/// agent files (or agent b's, the coordinator's, a vehicle's, the monitor's) and sits where the
+/// others connect serves TLS with that certificate: the launcher (whose spawn request would
+/// carry every vehicle's private key), agent b and a role process each refuse it at TLS, and
+/// nothing of theirs reaches it. The control: the same fake router with the set's router
+/// certificate is joined by the agent, so what the test watches would show a connection.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_certificate_but_the_sets_router_can_pose_as_the_router() {
+    let dir = temp_dir("hosts-pose");
+    let run_id = format!("pose-{}", std::process::id());
+    let scenario = scenario_path("lab-2-robots.toml");
+    let set = dir.join("certs");
+    let o = Command::new(mergebed_bin())
+        .args(["certs", "--run-id", &run_id, "--hosts", "b,c", "--out"])
+        .arg(&set)
+        .arg("--scenario")
+        .arg(&scenario)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stdout).contains("router: launcher"),
+        "{}",
+        text(&o.stdout)
+    );
+    let agent = |ep: &str, work: PathBuf| {
+        let mut child = Command::new(mergebed_bin())
+            .args(["host", "--connect", ep, "--name", "b", "--secure"])
+            .arg(&set)
+            .arg("--work")
+            .arg(work)
+            .stdin(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let log = Lines::of(&mut child);
+        (child, log)
+    };
+
+    // Each poser at once: a client gives up on a router it cannot reach after 30 s.
+    let mut attempts = Vec::new();
+    for poser in ["host-c", "host-b", "coordinator", "vehicle-1", "monitor"] {
+        let port = free_port();
+        let ep = format!("tls/127.0.0.1:{port}");
+        let fake = FakeRouter::serve(&set, poser, port).await;
+        let launcher = Command::new(mergebed_bin())
+            .arg("run")
+            .arg(&scenario)
+            .args(["--connect", &ep, "--hosts", "b", "--hosts-timeout", "3"])
+            .arg(format!("--secure={}", set.display()))
+            .args(["--no-record", "--out"])
+            .arg(dir.join(format!("run-{poser}")))
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let vehicle = Command::new(mergebed_bin())
+            .args(["vehicle", "--run-id", &run_id, "--id", "1", "--scenario"])
+            .arg(&scenario)
+            .args(["--connect", &ep, "--secure"])
+            .arg(&set)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let agent = agent(&ep, dir.join(format!("work-{poser}")));
+        attempts.push((poser, fake, launcher, vehicle, agent));
+    }
+    for (poser, fake, launcher, vehicle, (agent_child, agent_log)) in attempts {
+        // The launcher and the vehicle give up; the agent keeps trying (it waits for its
+        // launcher as long as it takes) and is stopped.
+        assert!(
+            !wait(launcher, Duration::from_secs(90)).success(),
+            "{poser}: the launcher ran"
+        );
+        assert!(
+            !wait(vehicle, Duration::from_secs(90)).success(),
+            "{poser}: the vehicle ran"
+        );
+        assert!(
+            !agent_log.all().contains("host b: ready"),
+            "{poser}: agent b joined the fake router:\n{}",
+            agent_log.all()
+        );
+        assert!(terminate(agent_child, Duration::from_secs(15)).success());
+        assert_eq!(
+            fake.seen(),
+            Vec::<String>::new(),
+            "{poser} posed as the router"
+        );
+        fake.session.close().await.unwrap();
+    }
+
+    // The control: with the router's own certificate, the agent joins and its token shows.
+    let port = free_port();
+    let ep = format!("tls/127.0.0.1:{port}");
+    let fake = FakeRouter::serve(&set, "launcher", port).await;
+    let (agent_child, agent_log) = agent(&ep, dir.join("work-control"));
+    agent_log.wait_for("host b: ready", Duration::from_secs(30));
+    let t0 = Instant::now();
+    while !fake
+        .seen()
+        .iter()
+        .any(|s| s == "token mergebed-host/b/alive")
+    {
+        assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", fake.seen());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(terminate(agent_child, Duration::from_secs(15)).success());
+    fake.session.close().await.unwrap();
+}
+
+/// A spawn request of `scenario` (its text and hash) for `processes` of run `run_id`.
+fn spawn_of(
+    run_id: &str,
+    scenario: &mergebed_common::scenario::Scenario,
+    processes: Vec<Process>,
+) -> HostRequest {
+    HostRequest::Spawn(SpawnRequest {
+        scenario: scenario.to_toml(),
+        scenario_hash: scenario.hash(),
+        ..spawn_request(run_id, processes)
+    })
+}
+
+/// An agent states its bounds and refuses what is over them, each naming the bound: processes
+/// (`--max-processes`), a request's and a scenario's size, a scenario's vehicles, names that
+/// read as options, and the request rate. Nothing starts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_refuses_what_is_over_its_bounds() {
+    let (session, port) = test_router().await;
+    let dir = temp_dir("hosts-bounds");
+    let name = format!("bounds-{}", std::process::id());
+    let mut agent = Command::new(mergebed_bin())
+        .args(["host", "--connect", &endpoint(port), "--name", &name])
+        .args(["--max-processes", "2", "--work"])
+        .arg(dir.join("work"))
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = Lines::of(&mut agent);
+    log.wait_for(&format!("host {name}: ready"), Duration::from_secs(30));
+    let agent_pid = agent.id();
+    let lab = load("lab-5-robots.toml");
+    let reason = |request: &HostRequest| {
+        let session = session.clone();
+        let name = name.clone();
+        let payload = serde_json::to_vec(request).unwrap();
+        async move { refused(ask(&session, &name, payload).await) }
+    };
+
+    let three = (1..=3).map(|id| Process::Vehicle { id }).collect();
+    let r = reason(&spawn_of("r", &lab, three)).await;
+    assert!(
+        r.contains("asks for 3 processes") && r.contains("at most 2 at once (--max-processes)"),
+        "{r}"
+    );
+    // A scenario of a million vehicles is refused without making a million arrivals.
+    let million = load("table1-paper.toml")
+        .with_overrides(&["arrivals.poisson.count=1000000".into()])
+        .unwrap();
+    let t0 = Instant::now();
+    let r = reason(&spawn_of("r", &million, vec![Process::Vehicle { id: 1 }])).await;
+    assert!(r.contains("more than 5000 vehicles"), "{r}");
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+    // 1.5 MiB of scenario (a comment), then 9 MiB of request.
+    let mut big = spawn_request("r", vec![Process::Vehicle { id: 1 }]);
+    big.scenario = format!("{}\n#{}\n", lab.to_toml(), "x".repeat(3 << 19));
+    let r = reason(&HostRequest::Spawn(big)).await;
+    assert!(r.contains("an agent takes at most 1048576"), "{r}");
+    let r = refused(ask(&session, &name, vec![b' '; 9 << 20]).await);
+    assert!(r.contains("reads at most 8388608"), "{r}");
+    // A run id that would read as an option on the children's command lines.
+    let r = reason(&spawn_of(
+        "--secure",
+        &lab,
+        vec![Process::Vehicle { id: 1 }],
+    ))
+    .await;
+    assert!(r.contains("starts with `-`"), "{r}");
+    assert!(
+        children_of(agent_pid).is_empty(),
+        "a refused request started something"
+    );
+    // So is such a host name, at the command line.
+    let o = Command::new(mergebed_bin())
+        .args(["host", "--connect", &endpoint(port), "--name=-x"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        text(&o.stderr).contains("starts with `-`"),
+        "{}",
+        text(&o.stderr)
+    );
+
+    // The rate: a burst of status requests, as fast as they go; past the burst they are
+    // refused, and a second later the agent answers again.
+    let status = serde_json::to_vec(&HostRequest::Status { run_id: "r".into() }).unwrap();
+    let mut too_many = 0;
+    for _ in 0..60 {
+        if let HostReply::Refused { reason } = ask(&session, &name, status.clone()).await {
+            too_many += reason.contains("too many requests") as u32;
+        }
+    }
+    assert!(
+        too_many > 0,
+        "60 requests in a burst, none refused for the rate"
+    );
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let r = refused(ask(&session, &name, status).await);
+    assert!(r.contains("has no run r"), "{r}");
+    assert!(terminate(agent, Duration::from_secs(15)).success());
+    session.close().await.unwrap();
+}
+
+/// `setpriv` as `uid` (its own group, no others): the command for another local user.
+fn as_user(uid: u32, program: &Path) -> Command {
+    let mut cmd = Command::new("setpriv");
+    cmd.args([
+        &format!("--reuid={uid}"),
+        &format!("--regid={uid}"),
+        "--clear-groups",
+        "--",
+    ])
+    .arg(program);
+    cmd
+}
+
+/// Two local users on one machine: A (uid 4242) plants folders with a symlink to a private file
+/// of B (uid 4243), where B's agent once wrote (the old default `$TMPDIR/mergebed-host-<name>`,
+/// or a `--work` folder A made). B's agent refuses A's folder; without `--work` it works in a
+/// private folder of its own, serves a spawn there, and B's file is untouched.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_never_writes_through_another_users_folder() {
+    let (session, port) = test_router().await;
+    let dir = temp_dir("hosts-two-users");
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let (a, b) = (4242u32, 4243u32);
+    // A shared, sticky, world-writable folder (a /tmp), and mergebed where both may run it.
+    let shared = dir.join("tmp");
+    std::fs::create_dir_all(&shared).unwrap();
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    std::fs::set_permissions(&shared, std::fs::Permissions::from_mode(0o1777)).unwrap();
+    let bin = dir.join("mergebed");
+    std::fs::copy(mergebed_bin(), &bin).unwrap();
+    let home_b = dir.join("home-b");
+    std::fs::create_dir_all(&home_b).unwrap();
+    let victim = home_b.join("authorized_keys");
+    std::fs::write(&victim, "B's own line\n").unwrap();
+    for p in [&home_b, &victim] {
+        std::os::unix::fs::chown(p, Some(b), Some(b)).unwrap();
+    }
+    std::fs::set_permissions(&home_b, std::fs::Permissions::from_mode(0o700)).unwrap();
+    std::fs::set_permissions(&victim, std::fs::Permissions::from_mode(0o600)).unwrap();
+    // A plants the old default folder and a folder to hand B as --work, each with run `evil`'s
+    // scenario a link to B's file.
+    for planted in ["mergebed-host-b", "work-for-b"] {
+        let evil = shared.join(planted).join("evil");
+        let o = Command::new("setpriv")
+            .args([
+                &format!("--reuid={a}"),
+                &format!("--regid={a}"),
+                "--clear-groups",
+                "sh",
+                "-c",
+            ])
+            .arg(format!(
+                "mkdir -p '{}' && ln -s '{}' '{}/scenario.toml'",
+                evil.display(),
+                victim.display(),
+                evil.display()
+            ))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "user A: {}", text(&o.stderr));
+        assert_eq!(std::fs::metadata(&evil).unwrap().uid(), a);
+    }
+
+    // B's agent, given A's folder: refused, naming the owner.
+    let o = as_user(b, &bin)
+        .args([
+            "host",
+            "--connect",
+            &endpoint(port),
+            "--name",
+            "b",
+            "--work",
+        ])
+        .arg(shared.join("work-for-b"))
+        .env("HOME", &home_b)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        text(&o.stderr).contains(&format!("belongs to uid {a}, not to this user (uid {b})")),
+        "{}",
+        text(&o.stderr)
+    );
+
+    // B's agent with the defaults (TMPDIR the shared folder A planted): its own folder.
+    let mut agent = as_user(b, &bin)
+        .args(["host", "--connect", &endpoint(port), "--name", "b"])
+        .env("HOME", &home_b)
+        .env("TMPDIR", &shared)
+        .env_remove("XDG_RUNTIME_DIR")
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = Lines::of(&mut agent);
+    log.wait_for("host b: ready", Duration::from_secs(30));
+    let work = home_b.join(".local/state/mergebed/host-b");
+    let meta = std::fs::metadata(&work).unwrap();
+    assert_eq!((meta.uid(), meta.permissions().mode() & 0o777), (b, 0o700));
+
+    // A peer (anyone, without --secure) starts run `evil` as its own launcher.
+    let keys = mergebed_protocol::keys::Keys::new("evil");
+    let _token = session
+        .liveliness()
+        .declare_token(keys.launcher())
+        .await
+        .unwrap();
+    let sent = mergebed_net::host::SentRequests::default();
+    let _confirm = sent.confirm(&session, &keys).await.unwrap();
+    let lab = load("lab-5-robots.toml");
+    let spawn = spawn_of("evil", &lab, vec![Process::Vehicle { id: 1 }]);
+    let reply = mergebed_net::host::ask(&session, "b", &spawn, &sent, Duration::from_secs(10))
+        .await
+        .unwrap();
+    assert!(matches!(reply, HostReply::Accepted { .. }), "{reply:?}");
+    let written = work.join("evil/scenario.toml");
+    assert_eq!(std::fs::read_to_string(&written).unwrap(), lab.to_toml());
+    assert_eq!(
+        std::fs::metadata(work.join("evil"))
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777,
+        0o700
+    );
+    let stop = HostRequest::Stop {
+        run_id: "evil".into(),
+    };
+    let reply = mergebed_net::host::ask(&session, "b", &stop, &sent, Duration::from_secs(10))
+        .await
+        .unwrap();
+    assert!(matches!(reply, HostReply::Stopping { .. }), "{reply:?}");
+    log.wait_for("run evil is over", Duration::from_secs(30));
+    assert!(!work.join("evil").exists(), "the run's folder outlived it");
+    assert!(terminate(agent, Duration::from_secs(15)).success());
+    // B's file is as it was; A's planted links are still links, never followed.
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "B's own line\n");
+    for planted in ["mergebed-host-b", "work-for-b"] {
+        let link = shared.join(planted).join("evil/scenario.toml");
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+    }
+    session.close().await.unwrap();
 }

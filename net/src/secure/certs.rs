@@ -13,11 +13,15 @@
 //! The CA's private key is never written: nobody can issue another identity for the run, and
 //! a run folder holds nothing that could. A new participant means a new set.
 //!
-//! Certificates of the router-capable identities (`launcher`, `coordinator`, `host-<name>`)
-//! are TLS server and client certificates with the router's host names (`router_names`) as
-//! subject alternative names; every other certificate is a client certificate only (no name,
-//! extended key usage clientAuth), so a vehicle's, a plant's or the monitor's key cannot serve
-//! as the router.
+//! A set names its one router ([`Manifest::router`]: `launcher` unless `mergebed certs --router`
+//! says `coordinator` or `host-<name>`). Only that identity's certificate is a TLS server
+//! certificate (extended key usage serverAuth, with the router's host names, `router_names`, as
+//! subject alternative names); every other certificate, the other router-capable identities'
+//! included, is a client certificate only (no name, clientAuth). A client checks the router
+//! against the run's CA and the name it connects to, so the one server certificate the CA ever
+//! signed is the only one it accepts: nobody holding a host's, a vehicle's, a plant's or the
+//! monitor's key can pose as the router (an agent that received the keys of the processes it
+//! starts, or a machine that holds only its agent's files, included).
 
 use super::policy::{Identity, Policy};
 use mergebed_protocol::VehicleId;
@@ -32,7 +36,9 @@ use std::path::{Path, PathBuf};
 use time::{Duration, OffsetDateTime};
 
 /// The manifest's format version.
-pub const FORMAT: u32 = 1;
+/// Format 1 gave every router-capable identity a server certificate; 2 gives the set's router
+/// only, and a set of format 1 is refused (make a new one).
+pub const FORMAT: u32 = 2;
 pub const MANIFEST: &str = "manifest.json";
 pub const CA: &str = "ca.pem";
 pub const RULES: &str = "access-control.json";
@@ -70,7 +76,7 @@ pub struct IdentityFiles {
     pub name: String,
     pub cert: String,
     pub key: String,
-    /// A TLS server certificate too (may act as the run's router).
+    /// A TLS server certificate too: the set's router (exactly one identity).
     pub router: bool,
 }
 
@@ -85,6 +91,9 @@ pub struct Manifest {
     /// `plants[p]`: the vehicles plant `p` owns.
     pub plants: Vec<Vec<VehicleId>>,
     pub hosts: Vec<String>,
+    /// The identity that serves as the run's router, the only one whose certificate can serve
+    /// TLS.
+    pub router: String,
     /// The subject alternative names of the router certificates: a client may connect to
     /// `tls/<name>:<port>` for these names only.
     pub router_names: Vec<String>,
@@ -108,13 +117,37 @@ impl Manifest {
             serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
         if m.format != FORMAT {
             return Err(format!(
-                "{}: format {}, this build reads {FORMAT}",
+                "{}: format {}, this build reads {FORMAT} (a set of format 1 let every agent's \
+                 certificate serve as the router): make a new set with `mergebed certs`",
                 path.display(),
                 m.format
             ));
         }
         m.policy().map_err(|e| format!("{}: {e}", path.display()))?;
+        m.router_identity()
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         Ok(m)
+    }
+
+    /// The set's router, checked: a router-capable identity of the run, and the one identity
+    /// whose certificate the manifest records as a server certificate.
+    pub fn router_identity(&self) -> Result<Identity, String> {
+        let router = Identity::parse(&self.router)?;
+        check_router(&self.policy()?, &router)?;
+        let servers: Vec<&str> = self
+            .identities
+            .iter()
+            .filter(|f| f.router)
+            .map(|f| f.name.as_str())
+            .collect();
+        if servers != [self.router.as_str()] {
+            return Err(format!(
+                "the router is {}, but the server certificates are those of [{}]",
+                self.router,
+                servers.join(", ")
+            ));
+        }
+        Ok(router)
     }
 
     /// The run's policy, as the manifest records it.
@@ -157,14 +190,32 @@ fn write_new(path: &Path, bytes: &[u8], mode: u32) -> Result<(), String> {
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 
-/// Issues a set for `policy` into `out`, which must not exist or be empty. Router certificates
-/// carry `router_names`; every certificate is valid for `days` days from now.
+/// Checks that `router` may be the router of a run of `policy`.
+pub fn check_router(policy: &Policy, router: &Identity) -> Result<(), String> {
+    if !router.can_route() {
+        return Err(format!(
+            "{router} cannot be the run's router: only launcher, coordinator or host-<name> can"
+        ));
+    }
+    if !policy.has(router) {
+        return Err(format!(
+            "the router {router} is not an identity of this set (give the host with --hosts)"
+        ));
+    }
+    Ok(())
+}
+
+/// Issues a set for `policy` into `out`, which must not exist or be empty. `router` is the one
+/// identity whose certificate can serve TLS, with `router_names`; every certificate is valid
+/// for `days` days from now.
 pub fn issue(
     policy: &Policy,
+    router: &Identity,
     router_names: &[String],
     days: u32,
     out: &Path,
 ) -> Result<Manifest, String> {
+    check_router(policy, router)?;
     if days == 0 {
         return Err("--days must be at least 1".into());
     }
@@ -200,9 +251,9 @@ pub fn issue(
     let mut files = Vec::new();
     for identity in policy.identities() {
         let name = identity.name();
-        let router = identity.can_route();
-        let sans: Vec<String> = match (&identity, router) {
-            (Identity::Host(h), _) => {
+        let is_router = identity == *router;
+        let sans: Vec<String> = match (&identity, is_router) {
+            (Identity::Host(h), true) => {
                 let mut s = router_names.to_vec();
                 if !s.contains(h) {
                     s.push(h.clone());
@@ -217,7 +268,7 @@ pub fn issue(
         p.distinguished_name.push(DnType::CommonName, name.as_str());
         p.is_ca = IsCa::ExplicitNoCa;
         p.key_usages = vec![Ku::DigitalSignature];
-        p.extended_key_usages = if router {
+        p.extended_key_usages = if is_router {
             vec![Eku::ServerAuth, Eku::ClientAuth]
         } else {
             vec![Eku::ClientAuth]
@@ -230,7 +281,7 @@ pub fn issue(
             cert: format!("{name}.pem"),
             key: format!("{name}.key"),
             name,
-            router,
+            router: is_router,
         };
         write_new(&out.join(&f.cert), cert.pem().as_bytes(), 0o644)?;
         write_new(&out.join(&f.key), key.serialize_pem().as_bytes(), 0o600)?;
@@ -245,6 +296,7 @@ pub fn issue(
         vehicles: policy.vehicles().to_vec(),
         plants: policy.plant_lists().to_vec(),
         hosts: policy.hosts().to_vec(),
+        router: router.name(),
         router_names: router_names.to_vec(),
         not_before: rfc3339(now - Duration::hours(1)),
         not_after: rfc3339(now + Duration::days(i64::from(days))),
@@ -278,13 +330,15 @@ mod tests {
     fn a_set_has_every_identity_private_keys_and_a_manifest_that_reads_back() {
         let dir = temp("set");
         let policy = Policy::split("r1", &[1, 2, 3], 2, &[], &["b".into()]).unwrap();
-        let m = issue(&policy, &["127.0.0.1".into()], 3, &dir).unwrap();
+        let m = issue(&policy, &Identity::Launcher, &["127.0.0.1".into()], 3, &dir).unwrap();
         assert_eq!(Manifest::read(&dir).unwrap(), m);
         assert_eq!(m.policy().unwrap(), policy);
+        assert_eq!(m.router_identity().unwrap(), Identity::Launcher);
         assert_eq!(m.identities.len(), policy.identities().len());
         for id in policy.identities() {
             let f = m.files(&id).unwrap();
-            assert_eq!(f.router, id.can_route(), "{id}");
+            // Only the set's router holds a server certificate: not the coordinator, not b.
+            assert_eq!(f.router, id == Identity::Launcher, "{id}");
             let pem = std::fs::read_to_string(dir.join(&f.cert)).unwrap();
             assert!(pem.starts_with("-----BEGIN CERTIFICATE-----"));
             let key = dir.join(&f.key);
@@ -301,10 +355,52 @@ mod tests {
             assert!(!name.starts_with("ca.") || name == "ca.pem", "{name}");
         }
         // A second set never lands on top of the first.
-        assert!(issue(&policy, &["127.0.0.1".into()], 3, &dir)
-            .unwrap_err()
-            .contains("not empty"));
+        assert!(
+            issue(&policy, &Identity::Launcher, &["127.0.0.1".into()], 3, &dir)
+                .unwrap_err()
+                .contains("not empty")
+        );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_set_has_one_router_of_the_runs_router_capable_identities() {
+        let policy = Policy::split("r2", &[1, 2], 1, &[], &["b".into(), "c".into()]).unwrap();
+        let dir = temp("router-b");
+        let host_b = Identity::Host("b".into());
+        let m = issue(&policy, &host_b, &["10.0.0.2".into()], 1, &dir).unwrap();
+        assert_eq!(m.router, "host-b");
+        let servers: Vec<&str> = m
+            .identities
+            .iter()
+            .filter(|f| f.router)
+            .map(|f| f.name.as_str())
+            .collect();
+        assert_eq!(servers, ["host-b"]);
+        assert_eq!(Manifest::read(&dir).unwrap().router_identity(), Ok(host_b));
+
+        // A manifest edited to name another router, or a second server, is refused.
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(
+            &path,
+            text.replace("\"router\": \"host-b\"", "\"router\": \"host-c\""),
+        )
+        .unwrap();
+        let e = Manifest::read(&dir).unwrap_err();
+        assert!(e.contains("the router is host-c"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+
+        for (bad, why) in [
+            (Identity::Vehicle(1), "cannot be the run's router"),
+            (Identity::Monitor, "cannot be the run's router"),
+            (Identity::Host("d".into()), "not an identity of this set"),
+        ] {
+            let dir = temp("router-bad");
+            let e = issue(&policy, &bad, &["127.0.0.1".into()], 1, &dir).unwrap_err();
+            assert!(e.contains(why), "{bad}: {e}");
+            assert!(!dir.join(MANIFEST).exists());
+        }
     }
 
     #[test]

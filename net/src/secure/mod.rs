@@ -7,10 +7,11 @@
 //! - [`denials`]: the router's refusals on stderr.
 //! - [`Secure`] (here): one process's credentials, and the zenoh keys they set.
 //!
-//! Trust: the process that is the run's router (the launcher, or a coordinator or host that
-//! listens) enforces the rules on everyone else; its own session is not filtered, so only
-//! router-capable identities may listen, and their certificates are the only server
-//! certificates of a set.
+//! Trust: the process that is the run's router enforces the rules on everyone else, and its own
+//! session is not filtered. A set names that one identity (`launcher` by default, or the
+//! `coordinator` or a `host-<name>` that listens: `mergebed certs --router`); its certificate
+//! is the set's only server certificate, so a client that checks the run's CA and the router's
+//! name accepts nobody else, and only that identity may listen.
 
 pub mod certs;
 pub mod denials;
@@ -97,7 +98,7 @@ impl Secure {
         check_pem(&cert, "BEGIN CERTIFICATE", "certificate")?;
         check_pem(&key, "PRIVATE KEY", "private key")?;
         Ok(Secure {
-            router: files.router && identity.can_route(),
+            router: files.router && manifest.router == identity.name(),
             identity,
             dir,
             ca,
@@ -180,8 +181,13 @@ impl Secure {
         }
         if !listen.is_empty() && !self.router {
             return Err(format!(
-                "--secure: {} cannot listen: only launcher, coordinator and host-<name> hold \
-                 router certificates (connect to the run's router instead)",
+                "--secure: {} cannot listen: the router of the set in {} is {}, the only \
+                 identity whose certificate can serve TLS (connect to it instead, or make a set \
+                 for a run that {} routes with `mergebed certs --router {}`)",
+                self.identity,
+                self.dir.display(),
+                self.manifest.router,
+                self.identity,
                 self.identity
             ));
         }
@@ -262,7 +268,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mergebed-secure-load-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let policy = Policy::split("r", &[1, 2], 1, &[], &[]).unwrap();
-        certs::issue(&policy, &["127.0.0.1".into()], 1, &dir).unwrap();
+        certs::issue(&policy, &Identity::Launcher, &["127.0.0.1".into()], 1, &dir).unwrap();
 
         let v1 = Secure::load(&dir, Identity::Vehicle(1)).unwrap();
         let mut c = zenoh::Config::default();
@@ -282,6 +288,19 @@ mod tests {
             &[],
         )
         .unwrap();
+        // The coordinator could route a run, but this set's router is the launcher.
+        let c = Secure::load(&dir, Identity::Coordinator).unwrap();
+        let e = c
+            .configure(
+                &mut zenoh::Config::default(),
+                &["tls/0.0.0.0:7447".into()],
+                &[],
+            )
+            .unwrap_err();
+        assert!(
+            e.contains("the router of the set") && e.contains("is launcher"),
+            "{e}"
+        );
 
         let e = Secure::load(&dir, Identity::Vehicle(9)).unwrap_err();
         assert!(e.contains("no certificate for vehicle-9"), "{e}");
