@@ -29,8 +29,6 @@ pub fn check(what: &str, name: &str, max: usize) -> Result<(), String> {
         Some("has a character other than letters, digits, `-`, `_` and `.`".into())
     } else if name.starts_with('.') {
         Some("starts with `.` (`.` and `..` are paths, not names)".into())
-    } else if name.starts_with('-') {
-        Some("starts with `-` (it would read as an option on a command line)".into())
     } else {
         None
     };
@@ -38,20 +36,34 @@ pub fn check(what: &str, name: &str, max: usize) -> Result<(), String> {
         None => Ok(()),
         Some(p) => Err(format!(
             "{what} `{}` {p}: a name is letters, digits, `-`, `_` and `.`, not starting with `.` \
-             or `-` (at most {max})",
+             (at most {max})",
             name.escape_debug()
         )),
     }
 }
 
-/// A run id ([`check`], at most [`RUN_ID_MAX`]).
+/// A run id ([`check`], at most [`RUN_ID_MAX`], not starting with `-`).
 pub fn check_run_id(id: &str) -> Result<(), String> {
-    check("run id", id, RUN_ID_MAX)
+    check("run id", id, RUN_ID_MAX)?;
+    not_an_option("run id", id)
 }
 
-/// A host name ([`check`], at most [`HOST_MAX`]).
+/// A host name ([`check`], at most [`HOST_MAX`], not starting with `-`).
 pub fn check_host(name: &str) -> Result<(), String> {
-    check("host name", name, HOST_MAX)
+    check("host name", name, HOST_MAX)?;
+    not_an_option("host name", name)
+}
+
+/// Run ids and host names become arguments of a child's command line (`--run-id ID`, a host's
+/// identity): never one that reads as an option.
+fn not_an_option(what: &str, name: &str) -> Result<(), String> {
+    if name.starts_with('-') {
+        return Err(format!(
+            "{what} `{}` starts with `-`: it would read as an option on a command line",
+            name.escape_debug()
+        ));
+    }
+    Ok(())
 }
 
 /// `base/<file>`, where `file` must be exactly one normal component (a name, or a name built
