@@ -2,10 +2,10 @@
 //! Run: `cargo bench -p mergebed-common --bench control`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use mergebed_common::controller::{decide_event, plain_input, Neighbours};
 use mergebed_common::dynamics::State;
 use mergebed_common::event::{merge_bound, rear_bound, StateBox};
 use mergebed_common::model::Model;
+use mergebed_common::ocbf::{decide_event, plain_input, Neighbours};
 use mergebed_common::qp::{solve_exact, QpSolver, Solver};
 use mergebed_common::reference::{Reference, Target};
 use mergebed_common::scenario::QpBackend;

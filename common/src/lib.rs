@@ -5,7 +5,8 @@
 //! - [`dynamics`]: exact zero-order-hold integration of the double integrator.
 //! - [`reference`]: the unconstrained optimal reference in closed form.
 //! - [`cbf`], [`qp`]: the CBF/CLF rows and the clarabel QP; [`event`]: event-triggered worst cases
-//!   and event detection; [`controller`]: one time-driven or event-triggered decision.
+//!   and event detection; [`ocbf`]: one time-driven or event-triggered OCBF decision.
+//! - [`controller`]: the `Controller` trait, what a vehicle's controller sees and decides.
 //! - [`queue`]: the FIFO queue table; [`safety`]: the ground-truth safety monitor;
 //!   [`metrics`]: effort, fuel, percentiles.
 //! - [`arrivals`]: the seeded arrival schedule and which plant owns which vehicle;
@@ -27,6 +28,7 @@ pub mod metrics;
 pub mod model;
 pub mod network;
 pub mod noise;
+pub mod ocbf;
 pub mod qp;
 pub mod queue;
 pub mod reference;

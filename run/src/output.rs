@@ -178,7 +178,7 @@ struct TraceJson<'a> {
     tick: Tick,
     vehicle: VehicleId,
     mode: &'a str,
-    kind: mergebed_common::controller::QpKind,
+    kind: mergebed_common::ocbf::QpKind,
     decides: bool,
     qp: mergebed_common::qp::QpMatrices,
     status: mergebed_common::qp::QpStatus,

@@ -1,27 +1,16 @@
-//! The vehicle role: one CAV's controller, as a deterministic state machine with no I/O and no
-//! clock.
+//! The vehicle role: the driver of one CAV's controller, as a deterministic state machine with
+//! no I/O and no clock.
 //!
 //! Inputs are wire messages: its measurements, its neighbours' states from the coordinator, its place
 //! in the queue, lockstep barriers.
 //! Outputs are wire messages (commands to the plant, state reports to the coordinator, lockstep
 //! acknowledgements). Drivers only move bytes.
 //!
-//! - Event-triggered mode: the QP is solved at entry, when its leader or merge neighbour
-//!   changes, when the own measured state leaves its box (event 1), and when a new state of the
-//!   leader (event 2) or of the merge neighbour (event 3) needs it. A new report from a neighbour
-//!   means that neighbour re-centred its box (it reports exactly when it re-solves). Under the
-//!   paper's rule (`event.cascade = "paper"`) every such update is an event. Cascade-free
-//!   (`guarded`, the default): the QP guards each neighbour with its announced box extended
-//!   below by a margin, and an update is an event only when the newly announced box reaches
-//!   below what the current QP guards; otherwise the current u still keeps the constraint, and
-//!   re-solving would only start a chain of re-solves and reports down the followers.
-//!   u is held between events. Each solve publishes the measured state it used (V2I up) and the
-//!   new command.
-//! - Time-driven mode: the QP is solved at entry and at every Delta instant of the shared grid,
-//!   with the latest measurement and the latest neighbour reports; each solve publishes as above.
-//! - After crossing the merging point the vehicle no longer controls anything (the plant cruises
-//!   it), but it keeps reporting its state on the same rule, because it can still be a follower's
-//!   leader or merge neighbour. It is finished once the queue drops it (index -1) or the run ends.
+//! The role keeps what the messages say (its latest measurement, its place, its neighbours'
+//! latest reports, the emulated network's deliveries) and hands it, at each decision point, to a
+//! [`Controller`]: when to solve, what to command and when to report are the controller's
+//! business ([`ocbf`]: the paper's event-triggered and time-driven OCBF). The role sends what it
+//! decided and counts it. It is finished once the queue drops it (index -1) or the run ends.
 //!
 //! Lockstep: decisions wait for the coordinator's `Go`, which says how many inputs of this instant
 //! to expect, so delivery order never changes a decision. Realtime: the vehicle takes every
@@ -29,19 +18,17 @@
 //! both neighbours caused by one upstream event lead to one QP, not one per update (which would
 //! double at every step down a chain of followers).
 
-use mergebed_common::controller::{
-    decide_event, decide_time_driven, in_safe_set, Neighbours, QpRecord,
-};
+pub mod ocbf;
+
+use mergebed_common::controller::{Controller, Decision, Situation, Solve};
 use mergebed_common::dynamics::State;
-use mergebed_common::event::{own_trigger, StateBox};
 use mergebed_common::model::Model;
 use mergebed_common::network::{Admit, Edge, NetworkCounts};
-use mergebed_common::qp::{QpStatus, QpVerify, Solver};
+use mergebed_common::ocbf::QpRecord;
+use mergebed_common::qp::{QpStatus, QpVerify};
 use mergebed_common::queue::Place;
-use mergebed_common::reference::Reference;
 use mergebed_common::report::EventCounts;
 use mergebed_common::role::{Now, Observation, Role};
-use mergebed_common::scenario::Cascade;
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{
@@ -61,7 +48,7 @@ pub struct VehicleCounters {
     /// Infeasible QPs in the first second after entry, and later.
     pub infeasible_by_phase: BTreeMap<String, u64>,
     /// Infeasible QPs decided on measured states inside the rows' safe set
-    /// (`controller::in_safe_set`): 0 by construction with the braking-aware rows.
+    /// (`ocbf::in_safe_set`): 0 by construction with the braking-aware rows.
     #[serde(default)]
     pub infeasible_in_safe_set: u64,
     pub qp_failed: u64,
@@ -118,29 +105,6 @@ pub struct QpTraceLine {
     pub record: QpRecord,
 }
 
-/// What may trigger the next decision.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-struct Triggers {
-    entry: bool,
-    relation: bool,
-    leader: News,
-    merge: News,
-}
-
-/// What a neighbour's updates since the last decision said. Whether they call for a re-solve
-/// also depends on the vehicle's own state (past the merging point, held by its last decision),
-/// and that is judged at the decision, on the measurement it decides on: so the order in which
-/// an update and the own measurement came in (in lockstep the measurement comes inside the
-/// `Go`, after the instant's updates; in realtime both may be in one batch) changes nothing.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-struct News {
-    /// An update came.
-    heard: bool,
-    /// One of them left the box the current QP guards (or no QP guards the neighbour yet, or
-    /// updates about it were lost).
-    unguarded: bool,
-}
-
 /// A lockstep barrier: decide at `tick` once the own measurement of tick `measurement` and
 /// these updates of that instant are in.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -163,9 +127,9 @@ pub struct Vehicle {
     id: VehicleId,
     mode: Mode,
     lockstep: bool,
-    model: Model,
-    solver: Solver,
-    reference: Option<Reference>,
+    controller: Box<dyn Controller>,
+    /// The time of the first own measurement taken: its entry.
+    entered_at: Option<f64>,
     place: Option<Place>,
     own: Option<Measurement>,
     /// Lockstep: the tick of the latest own measurement that reached the process (taken or not:
@@ -179,18 +143,9 @@ pub struct Vehicle {
     merge: Option<(VehicleId, State)>,
     /// The sequence number of the latest update taken about each vehicle.
     update_seq: BTreeMap<VehicleId, u32>,
-    /// The boxes the current QP guards for the leader and the merge neighbour (`None`: that
-    /// neighbour was not guarded at the last solve).
-    leader_guard: Option<StateBox>,
-    merge_guard: Option<StateBox>,
-    /// The last QP was infeasible (its fallback is in force).
-    last_infeasible: bool,
-    /// Own measured state at the last report (the event box centre).
-    anchor: Option<State>,
-    /// Tick of the measurement last reported.
-    reported_tick: Option<Tick>,
-    /// Delta period of the last time-driven QP (realtime).
-    last_qp_slot: Option<u64>,
+    /// The tick of the measurement last reported and its measured state (the event box
+    /// centre).
+    last_report: Option<(Tick, State)>,
     /// Realtime: the latest instant of the inputs taken and not yet decided on.
     pending_tick: Option<Tick>,
     u: f64,
@@ -199,7 +154,6 @@ pub struct Vehicle {
     /// finished (so that what it receives never depends on when its process exits).
     leaving: bool,
     finished: bool,
-    triggers: Triggers,
     barrier: Option<Barrier>,
     received: Received,
     /// Lockstep: the instant of the last `Go` released.
@@ -215,19 +169,30 @@ pub struct Vehicle {
 }
 
 impl Vehicle {
+    /// A vehicle under the paper's OCBF controller, event-triggered or time-driven by `mode`.
     pub fn new(id: VehicleId, mode: Mode, clock: Clock, model: Model) -> Vehicle {
+        let controller = Box::new(ocbf::Ocbf::new(mode, clock, &model));
+        Vehicle::with_controller(id, mode, clock, model, controller)
+    }
+
+    /// A vehicle under any controller; `mode` is the run's (it labels the QP trace).
+    pub fn with_controller(
+        id: VehicleId,
+        mode: Mode,
+        clock: Clock,
+        model: Model,
+        controller: Box<dyn Controller>,
+    ) -> Vehicle {
         let edge = Edge::new(
             model.network.clone(),
             &[Channel::Measurement, Channel::Neighbour, Channel::Index],
         );
-        let solver = Solver::new(model.qp_solver, model.verify_qp);
         Vehicle {
             id,
             mode,
             lockstep: clock.is_lockstep(),
-            model,
-            solver,
-            reference: None,
+            controller,
+            entered_at: None,
             place: None,
             own: None,
             arrived_own: None,
@@ -236,18 +201,12 @@ impl Vehicle {
             leader: None,
             merge: None,
             update_seq: BTreeMap::new(),
-            leader_guard: None,
-            merge_guard: None,
-            last_infeasible: false,
-            anchor: None,
-            reported_tick: None,
-            last_qp_slot: None,
+            last_report: None,
             pending_tick: None,
             u: 0.0,
             departed: false,
             leaving: false,
             finished: false,
-            triggers: Triggers::default(),
             barrier: None,
             received: Received::default(),
             decided_tick: None,
@@ -431,16 +390,8 @@ impl Vehicle {
             return Err(Rejection::Stale);
         }
         self.check_decided_on_own();
-        if self.reference.is_none() {
-            // Entry: the reference is computed once, from the first measurement, and never again.
-            let m_ = &self.model;
-            let mut v0 = m.v.clamp(m_.v_min, m_.v_max);
-            if m_.beta == 0.0 {
-                v0 = v0.max(1e-3);
-            }
-            self.reference = Some(Reference::new(m.t, v0, m_.length, m_.beta));
-            self.triggers.entry = true;
-        }
+        self.entered_at.get_or_insert(m.t);
+        self.controller.on_measurement(m);
         if m.departed {
             self.departed = true;
         }
@@ -448,24 +399,18 @@ impl Vehicle {
         Ok(())
     }
 
-    /// Lockstep, event-triggered: a measurement about to be replaced that showed an own event
-    /// should have been decided on (see [`VehicleCounters::missed_events`]).
+    /// Lockstep: a measurement about to be replaced that the controller should have decided on
+    /// (event-triggered: it showed an own event; see [`VehicleCounters::missed_events`]).
     fn check_decided_on_own(&mut self) {
         let Some(prev) = self.own else { return };
-        if !self.lockstep || self.mode != Mode::Event || self.finished || self.leaving {
+        if !self.lockstep || self.finished || self.leaving {
             return;
         }
         let undecided = self.decided_tick.is_none_or(|t| t < prev.tick);
-        let tick = prev.tick;
-        let prev = State::new(prev.x, prev.v);
-        let trigger = own_trigger(
-            Mode::Event,
-            &self.model.timebase,
-            tick,
-            self.anchor,
-            Some(prev),
-            self.model.s,
-        );
+        let anchor = self.last_report.map(|(_, s)| s);
+        let trigger = self
+            .controller
+            .missed(prev.tick, State::new(prev.x, prev.v), anchor);
         if undecided && trigger {
             self.counters.missed_events += 1;
         }
@@ -490,41 +435,17 @@ impl Vehicle {
         self.adopt_relation(n);
         let place = self.place.ok_or(Rejection::NotANeighbour(n.about))?;
         let state = State::new(n.x, n.v);
-        let model = &self.model;
-        let unguarded = |guard: &Option<StateBox>| {
-            missed || guard.is_none_or(|g| model.needs_resolve(&g, state))
-        };
-        let (news, u) = match n.neighbour {
+        match n.neighbour {
             Neighbour::Leader if place.leader == Some(n.about) => {
-                let u = unguarded(&self.leader_guard);
                 self.leader = Some((n.about, state));
-                (&mut self.triggers.leader, u)
             }
             Neighbour::Merge if place.merge == Some(n.about) => {
-                let u = unguarded(&self.merge_guard);
                 self.merge = Some((n.about, state));
-                (&mut self.triggers.merge, u)
             }
             _ => return Err(Rejection::NotANeighbour(n.about)),
-        };
-        news.heard = true;
-        news.unguarded |= u;
+        }
+        self.controller.on_neighbour(n.neighbour, state, missed);
         Ok(())
-    }
-
-    /// Whether a neighbour's news since the last decision calls for a re-solve now. Past the
-    /// merging point nothing is controlled: a neighbour's news changes nothing under
-    /// cascade-free triggering (the paper's rule still re-reports). A vehicle held by its last
-    /// decision (an infeasible QP's braking fallback, or standing still) has no own events to
-    /// look forward to: it must hear about every move of its neighbours, or it would wait for
-    /// ever behind one that has long gone (cascade-free triggering keeps safety, and this keeps
-    /// progress).
-    fn re_solve_for(&self, news: News) -> bool {
-        news.heard
-            && match self.model.cascade {
-                Cascade::Paper => true,
-                Cascade::Guarded => !self.departed && (self.held() || news.unguarded),
-            }
     }
 
     /// The coordinator addresses updates by its queue table. An update naming a neighbour this
@@ -552,10 +473,11 @@ impl Vehicle {
         }
         *slot = Some(n.about);
         match n.neighbour {
-            Neighbour::Leader => (self.leader, self.leader_guard) = (None, None),
-            Neighbour::Merge => (self.merge, self.merge_guard) = (None, None),
+            Neighbour::Leader => self.leader = None,
+            Neighbour::Merge => self.merge = None,
         }
-        self.triggers.relation = true;
+        self.controller.on_neighbour_forgotten(n.neighbour);
+        self.controller.on_relation_changed();
         self.counters.relations_adopted += 1;
         self.place = Some(place);
     }
@@ -581,16 +503,16 @@ impl Vehicle {
         };
         if let Some(old) = self.place {
             if old.leader != new.leader || old.merge != new.merge {
-                self.triggers.relation = true;
+                self.controller.on_relation_changed();
             }
         }
         if self.leader.is_some_and(|(id, _)| Some(id) != new.leader) {
             self.leader = None;
-            self.leader_guard = None;
+            self.controller.on_neighbour_forgotten(Neighbour::Leader);
         }
         if self.merge.is_some_and(|(id, _)| Some(id) != new.merge) {
             self.merge = None;
-            self.merge_guard = None;
+            self.controller.on_neighbour_forgotten(Neighbour::Merge);
         }
         self.place = Some(new);
         Ok(())
@@ -634,176 +556,82 @@ impl Vehicle {
         }));
     }
 
-    /// Its place names a leader or a merge neighbour it has no state of.
-    fn neighbour_unheard(&self) -> bool {
-        self.place.is_some_and(|p| {
-            (p.leader.is_some() && self.leader.is_none())
-                || (p.merge.is_some() && self.merge.is_none())
-        })
-    }
-
-    fn neighbours(&self) -> Neighbours {
-        Neighbours {
-            leader: self.leader.map(|(_, s)| s),
-            merge: self.merge.map(|(_, s)| s),
-        }
-    }
-
+    /// Hands the controller what the vehicle knows at instant `tick`, and sends and counts what
+    /// it decided. Nothing to decide on before the first own measurement, nor once finished.
     fn decide(&mut self, tick: Tick, out: &mut Vec<Message>) {
-        match self.mode {
-            Mode::Event => self.decide_event(tick, out),
-            Mode::Time => {
-                // Lockstep: the QP instants of the shared grid. Realtime: the first input of each
-                // Delta period (the grid as the wall clock delivers it).
-                let slot = tick / self.model.timebase.qp_every;
-                let due = if self.lockstep {
-                    own_trigger(
-                        Mode::Time,
-                        &self.model.timebase,
-                        tick,
-                        None,
-                        None,
-                        self.model.s,
-                    )
-                } else {
-                    self.last_qp_slot.is_none_or(|last| slot > last)
-                };
-                if due {
-                    self.last_qp_slot = Some(slot);
-                }
-                self.decide_time(tick, due, out)
-            }
-        }
-    }
-
-    fn measured(&self) -> Option<(Measurement, State)> {
-        self.own.map(|m| (m, State::new(m.x, m.v)))
-    }
-
-    /// Its last decision holds it: the QP was infeasible (the fallback brakes), or it stands
-    /// still (its box will not move by itself).
-    fn held(&self) -> bool {
-        self.last_infeasible || self.own.is_some_and(|m| m.v <= self.model.noise.v)
-    }
-
-    fn decide_event(&mut self, tick: Tick, out: &mut Vec<Message>) {
-        let Some((m, me)) = self.measured() else {
+        let Some(own) = self.own else {
             return;
         };
         if self.finished {
             return;
         }
-        let own_event = own_trigger(
-            Mode::Event,
-            &self.model.timebase,
+        let situation = Situation {
             tick,
-            self.anchor,
-            Some(me),
-            self.model.s,
-        );
-        let t = std::mem::take(&mut self.triggers);
-        let (leader, merge) = (self.re_solve_for(t.leader), self.re_solve_for(t.merge));
-        if !(own_event || t.entry || t.relation || leader || merge) {
-            return;
+            own,
+            place: self.place,
+            leader: self.leader,
+            merge: self.merge,
+            last_report: self.last_report,
+            departed: self.departed,
+        };
+        let decision = self.controller.decide(&situation);
+        self.count(tick, &own, &decision);
+        if let Some(u) = decision.command {
+            self.command(tick, u, own.stamp_us, out);
         }
-        let e = &mut self.counters.events;
-        e.own += own_event as u64;
-        e.leader += leader as u64;
-        e.merge += merge as u64;
-        e.entry += t.entry as u64;
-        e.relation += t.relation as u64;
-        if !self.departed {
-            self.solve(tick, m, me, out);
+        if decision.report {
+            self.report(tick, own, out);
         }
-        self.report(tick, m, me, out);
     }
 
-    fn decide_time(&mut self, tick: Tick, qp_instant: bool, out: &mut Vec<Message>) {
-        let Some((m, me)) = self.measured() else {
+    /// The figures of one decision: its events, its QP, its trace.
+    fn count(&mut self, tick: Tick, own: &Measurement, decision: &Decision) {
+        let c = &mut self.counters;
+        c.events.add(&decision.events);
+        c.unheard_neighbour += decision.unheard_neighbour as u64;
+        let Some(Solve {
+            status,
+            records,
+            infeasible_in_safe_set,
+        }) = &decision.solve
+        else {
             return;
         };
-        if self.finished {
-            return;
-        }
-        let t = std::mem::take(&mut self.triggers);
-        if !(qp_instant || t.entry) {
-            // Keep relation changes for the next Delta instant; neighbour states are simply the
-            // latest ones then.
-            self.triggers.relation |= t.relation;
-            return;
-        }
-        self.counters.events.entry += t.entry as u64;
-        if self.departed && self.reported_tick == Some(m.tick) {
-            // Past the merging point, a body no longer measured has nothing new to report.
-            return;
-        }
-        if !self.departed {
-            self.solve(tick, m, me, out);
-        }
-        self.report(tick, m, me, out);
-    }
-
-    fn solve(&mut self, tick: Tick, m: Measurement, me: State, out: &mut Vec<Message>) {
-        if self.neighbour_unheard() {
-            // It knows it has this neighbour but not where it is (the update carrying its state
-            // is late or lost): no QP can guard it, so brake until it is heard of, as an
-            // infeasible QP's fallback would. The update, when it comes, is an event.
-            self.leader_guard = None;
-            self.merge_guard = None;
-            self.counters.unheard_neighbour += 1;
-            self.command(tick, self.model.u_min, m.stamp_us, out);
-            return;
-        }
-        let reference = self.reference.expect("a measured vehicle has a reference");
-        let model = &self.model;
-        // What this QP guards for each neighbour, until the next solve.
-        self.leader_guard = self.leader.map(|(_, s)| model.guarded_box(s));
-        self.merge_guard = self.merge.map(|(_, s)| model.guarded_box(s));
-        let target = reference.target(m.t, (model.u_min, model.u_max), (model.v_min, model.v_max));
-        let nb = self.neighbours();
-        let decision = match self.mode {
-            Mode::Event => decide_event(&mut self.solver, me, &nb, target, model),
-            Mode::Time => decide_time_driven(&mut self.solver, me, &nb, target, model),
-        };
-        self.counters.qp_solved += 1;
-        self.counters.qp_aux += decision.records.iter().filter(|r| !r.decides).count() as u64;
-        self.last_infeasible = decision.status != QpStatus::Solved;
-        match decision.status {
+        c.qp_solved += 1;
+        c.qp_aux += records.iter().filter(|r| !r.decides).count() as u64;
+        match status {
             QpStatus::Solved => {}
             QpStatus::Infeasible => {
-                let c = &mut self.counters;
                 c.qp_infeasible += 1;
-                let deciding = decision.records.iter().find(|r| r.decides);
+                let deciding = records.iter().find(|r| r.decides);
                 let by = deciding
                     .and_then(|r| r.input.blocking())
                     .unwrap_or_else(|| "numerical".to_string());
                 *c.infeasible_by_constraint.entry(by).or_default() += 1;
-                let phase = if m.t - reference.t0 < 1.0 {
+                let entered = self.entered_at.unwrap_or(own.t);
+                let phase = if own.t - entered < 1.0 {
                     "first_second"
                 } else {
                     "later"
                 };
                 *c.infeasible_by_phase.entry(phase.into()).or_default() += 1;
-                if in_safe_set(me, &nb, model) {
-                    c.infeasible_in_safe_set += 1;
-                }
+                c.infeasible_in_safe_set += *infeasible_in_safe_set as u64;
             }
-            QpStatus::Failed => self.counters.qp_failed += 1,
+            QpStatus::Failed => c.qp_failed += 1,
         }
         self.solve_us
-            .extend(decision.records.iter().map(|r| r.solution.solve_us));
+            .extend(records.iter().map(|r| r.solution.solve_us));
         if self.keep_trace {
-            for record in decision.records {
+            for record in records {
                 self.trace.push(QpTraceLine {
-                    t: m.t,
+                    t: own.t,
                     tick,
                     vehicle: self.id,
                     mode: self.mode,
-                    record,
+                    record: *record,
                 });
             }
         }
-        self.command(tick, decision.u, m.stamp_us, out);
     }
 
     /// Holds `u` from now on and tells the plant, answering the measurement stamped `stamp_us`.
@@ -818,9 +646,8 @@ impl Vehicle {
         }));
     }
 
-    fn report(&mut self, tick: Tick, m: Measurement, me: State, out: &mut Vec<Message>) {
-        self.anchor = Some(me);
-        self.reported_tick = Some(m.tick);
+    fn report(&mut self, tick: Tick, m: Measurement, out: &mut Vec<Message>) {
+        self.last_report = Some((m.tick, State::new(m.x, m.v)));
         self.counters.reports += 1;
         out.push(Message::StateReport(StateReport {
             vehicle: self.id,
@@ -879,7 +706,7 @@ impl Role for Vehicle {
             solve_us: self.solve_us.clone(),
             trace: std::mem::take(&mut self.trace),
             network: self.edge.counts().clone(),
-            qp_verify: self.solver.verify(),
+            qp_verify: self.controller.qp_verify(),
         }
     }
 }
@@ -889,7 +716,7 @@ mod tests {
     //! Feed messages, assert exactly what comes out (smoltcp style).
 
     use super::*;
-    use mergebed_common::scenario::Scenario;
+    use mergebed_common::scenario::{Cascade, Scenario};
     use mergebed_protocol::Road;
 
     fn model() -> Model {
@@ -1119,6 +946,82 @@ mod tests {
         // Decided on: nothing missed.
         feed(&mut v, &[meas(2, 10, 2.0 * s.x, 0.5)]);
         assert_eq!(v.figures().counters.missed_events, 1);
+    }
+
+    /// A controller of the test's own: commands `u` and reports at every decision, and notes
+    /// what the driver told it.
+    struct Scripted {
+        u: f64,
+        seen: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+    }
+
+    impl Controller for Scripted {
+        fn on_measurement(&mut self, m: &Measurement) {
+            self.seen.lock().unwrap().push(format!("M{}", m.tick));
+        }
+        fn on_neighbour(&mut self, which: Neighbour, state: State, missed: bool) {
+            self.seen.lock().unwrap().push(format!(
+                "N{which:?}@{}{}",
+                state.x,
+                if missed { "!" } else { "" }
+            ));
+        }
+        fn on_relation_changed(&mut self) {
+            self.seen.lock().unwrap().push("relation".into());
+        }
+        fn decide(&mut self, s: &Situation) -> Decision {
+            self.seen.lock().unwrap().push(format!(
+                "decide@{} on M{} leader {:?} reported {:?}",
+                s.tick,
+                s.own.tick,
+                s.leader.map(|(id, _)| id),
+                s.last_report.map(|(t, _)| t)
+            ));
+            Decision {
+                command: Some(self.u),
+                report: true,
+                ..Decision::default()
+            }
+        }
+    }
+
+    #[test]
+    fn the_role_drives_any_controller_and_sends_what_it_decides() {
+        let seen = std::sync::Arc::default();
+        let controller = Box::new(Scripted {
+            u: 0.25,
+            seen: std::sync::Arc::clone(&seen),
+        });
+        let mut v = Vehicle::with_controller(2, Mode::Event, Clock::Lockstep, model(), controller);
+        let out = feed(
+            &mut v,
+            &[
+                index(0, 2, Some(1)),
+                leader_state(0, 2.0, 0.5),
+                meas(2, 0, 0.0, 0.5),
+                go(0, 0, 1, 1),
+            ],
+        );
+        assert_eq!(kinds(&out), ["C", "R", "D1/1"]);
+        let Message::Command(c) = &out[0] else {
+            unreachable!()
+        };
+        assert_eq!((c.vehicle, c.tick, c.u), (2, 0, 0.25));
+        // The next decision knows what it reported; no QP was solved, none is counted.
+        feed(&mut v, &[meas(2, 2, 0.01, 0.5), go(2, 2, 0, 0)]);
+        assert_eq!(
+            *seen.lock().unwrap(),
+            [
+                "NLeader@2",
+                "M0",
+                "decide@0 on M0 leader Some(1) reported None",
+                "M2",
+                "decide@2 on M2 leader Some(1) reported Some(0)",
+            ]
+        );
+        let f = v.figures();
+        assert_eq!((f.counters.commands, f.counters.reports), (2, 2));
+        assert_eq!((f.counters.qp_solved, f.trace.len()), (0, 0));
     }
 
     #[test]
