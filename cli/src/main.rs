@@ -49,6 +49,15 @@ struct ScenarioArgs {
     /// (`qp_verify` in report.json; the same as --set control.verify_qp=true).
     #[arg(long)]
     verify_qp: bool,
+    /// The vehicles' controller: ocbf (the paper's, event-triggered or time-driven by --mode)
+    /// or full-throttle (always u_max: deliberately unsafe, for the shield); the same as --set
+    /// control.kind=KIND.
+    #[arg(long, value_name = "KIND")]
+    controller: Option<String>,
+    /// Pass every command through the braking-aware CBF rows (the closest control that keeps
+    /// them); the same as --set control.shield=true.
+    #[arg(long)]
+    shield: bool,
 }
 
 #[derive(Args, Clone)]
@@ -450,6 +459,12 @@ fn load_scenario(path: Option<&Path>, args: &ScenarioArgs) -> Result<Scenario, F
     }
     if args.verify_qp {
         overrides.push("control.verify_qp=true".into());
+    }
+    if let Some(kind) = &args.controller {
+        overrides.push(format!("control.kind={kind}"));
+    }
+    if args.shield {
+        overrides.push("control.shield=true".into());
     }
     Scenario::from_toml(&text)
         .and_then(|s| s.with_overrides(&overrides))
@@ -860,6 +875,8 @@ fn certs_cmd(args: &CertsArgs) -> Result<(), Fail> {
                 set: args.set.clone(),
                 out: None,
                 verify_qp: false,
+                controller: None,
+                shield: false,
             };
             let s = load_scenario(Some(path), &scenario_args)?;
             arrivals::schedule(&s).iter().map(|a| a.vehicle).collect()

@@ -6,7 +6,8 @@
 //! - [`reference`]: the unconstrained optimal reference in closed form.
 //! - [`cbf`], [`qp`]: the CBF/CLF rows and the clarabel QP; [`event`]: event-triggered worst cases
 //!   and event detection; [`ocbf`]: one time-driven or event-triggered OCBF decision.
-//! - [`controller`]: the `Controller` trait, what a vehicle's controller sees and decides.
+//! - [`controller`]: the `Controller` trait, what a vehicle's controller sees and decides;
+//!   [`shield`]: any controller's commands through the braking-aware rows.
 //! - [`queue`]: the FIFO queue table; [`safety`]: the ground-truth safety monitor;
 //!   [`metrics`]: effort, fuel, percentiles.
 //! - [`arrivals`]: the seeded arrival schedule and which plant owns which vehicle;
@@ -36,3 +37,4 @@ pub mod report;
 pub mod role;
 pub mod safety;
 pub mod scenario;
+pub mod shield;

@@ -3,7 +3,9 @@
 use crate::dynamics::State;
 use crate::event::StateBox;
 use crate::network::NetworkModel;
-use crate::scenario::{Cascade, CbfRows, Insertion, LostFallback, Minima, QpBackend, Scenario, XV};
+use crate::scenario::{
+    Cascade, CbfRows, ControllerKind, Insertion, LostFallback, Minima, QpBackend, Scenario, XV,
+};
 use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
 
@@ -29,6 +31,10 @@ pub struct Model {
     pub verify_qp: bool,
     /// The paper's rear-end and merging rows, or the braking-aware ones.
     pub rows: CbfRows,
+    /// The vehicles' controller.
+    pub controller: ControllerKind,
+    /// Commands pass through the braking-aware rows (`control.shield`).
+    pub shield: bool,
     /// Event box half-widths.
     pub s: XV,
     /// When neighbour reports trigger a re-solve.
@@ -73,6 +79,8 @@ impl Model {
             qp_solver: s.control.solver,
             verify_qp: s.control.verify_qp,
             rows: s.control.rows,
+            controller: s.control.kind,
+            shield: s.control.shield.unwrap_or(false),
             s: s.event.s,
             cascade: s.event.cascade,
             guard_margin: match s.event.cascade {

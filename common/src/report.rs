@@ -235,6 +235,33 @@ pub struct Timing {
     pub wall_s: f64,
 }
 
+/// What the shield (`control.shield`) did over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ShieldFigures {
+    /// Commands that went through it.
+    pub commands: u64,
+    /// Commands it changed (moved to the closest control the braking-aware rows allow).
+    pub changed: u64,
+    /// The largest and the mean change of a changed command, m/s^2.
+    pub change_max: f64,
+    pub change_mean: f64,
+}
+
+impl ShieldFigures {
+    pub fn of(c: &crate::shield::ShieldCounts) -> ShieldFigures {
+        ShieldFigures {
+            commands: c.commands,
+            changed: c.changed,
+            change_max: c.change_max,
+            change_mean: if c.changed > 0 {
+                c.change_sum / c.changed as f64
+            } else {
+                0.0
+            },
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
     pub scenario: String,
@@ -288,6 +315,9 @@ pub struct Report {
     /// disagreed, over every QP of the run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub qp_verify: Option<crate::qp::QpVerify>,
+    /// With `control.shield`: how often the shield changed a command, and by how much.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield: Option<ShieldFigures>,
     /// The run's physical robots, if any (`mergebed run --robots`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub robots: Vec<RobotFigures>,

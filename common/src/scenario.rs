@@ -97,6 +97,40 @@ pub struct ControlSpec {
     /// whose safe sets stay invariant under u = u_min (docs/model.md, "Braking-aware rows").
     #[serde(default)]
     pub rows: CbfRows,
+    /// The vehicles' controller (`--controller`): `ocbf`, the paper's (event-triggered or
+    /// time-driven by the mode), or `full-throttle`, always u_max (deliberately unsafe: what
+    /// the shield is tested on). Written out only when not the default.
+    #[serde(default, skip_serializing_if = "ControllerKind::is_default")]
+    pub kind: ControllerKind,
+    /// Pass every command through the braking-aware rows before it reaches the plant (the
+    /// closest control that keeps them; common/src/shield.rs). Off unless given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield: Option<bool>,
+}
+
+/// Which controller drives the vehicles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ControllerKind {
+    /// The paper's OCBF: event-triggered or time-driven by the run's mode.
+    #[default]
+    Ocbf,
+    /// Always u_max, reporting every Delta: a deliberately unsafe controller, for the shield.
+    FullThrottle,
+}
+
+impl ControllerKind {
+    /// The name a scenario file gives it.
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Ocbf => "ocbf",
+            ControllerKind::FullThrottle => "full-throttle",
+        }
+    }
+
+    fn is_default(&self) -> bool {
+        *self == ControllerKind::Ocbf
+    }
 }
 
 /// The rear-end and merging CBFs.

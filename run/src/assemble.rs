@@ -390,6 +390,13 @@ pub fn report(p: &RunParts) -> Report {
         faults: p.faults.clone(),
         robots: p.robots.clone(),
         qp_verify: p.qp_verify,
+        shield: p.scenario.control.shield.unwrap_or(false).then(|| {
+            let mut all = mergebed_common::shield::ShieldCounts::default();
+            for c in p.vehicles.values() {
+                all.merge(&c.shield);
+            }
+            mergebed_common::report::ShieldFigures::of(&all)
+        }),
         network: p.network.clone(),
         out_of_order_crossings: p.coordinator.out_of_order_crossings,
         sim_time: p.sim_time,

@@ -460,3 +460,87 @@ fn compare_without_trace_keeps_the_reports_and_sweeps_the_rows() {
     }
     assert!(report(&dir, "paper", "event")["qp_aux"].as_u64().unwrap() > 0);
 }
+
+/// Samples where two vehicles truly collide: the true gap to the leader (b1 + phi v + delta) or
+/// to the merge neighbour (b2 + phi v x / L + delta) below zero, outside every unavoidable
+/// episode (an entry closer than any control could keep apart, the same for every controller).
+fn collisions(data: &mergebed_run::output::RunData, s: &Scenario) -> Vec<String> {
+    use mergebed_common::safety::Constraint;
+    let (phi, delta, length) = (s.safety.phi, s.safety.delta, s.road.length);
+    let unavoidable = |vehicle, constraint, t: f64| {
+        data.report.safety.violating.iter().any(|e| {
+            e.vehicle == vehicle
+                && e.constraint == constraint
+                && e.class == ViolationClass::Unavoidable
+                && (e.t_start - 1e-9..=e.t_end + 1e-9).contains(&t)
+        })
+    };
+    let mut out = Vec::new();
+    for r in &data.samples {
+        let gaps = [
+            (Constraint::Rear, r.b_rear.map(|b| b + phi * r.v + delta)),
+            (
+                Constraint::Merge,
+                r.b_merge.map(|b| b + phi * r.v * r.x / length + delta),
+            ),
+        ];
+        for (constraint, gap) in gaps {
+            if let Some(g) = gap.filter(|g| *g < 0.0) {
+                if !unavoidable(r.vehicle, constraint, r.t) {
+                    out.push(format!(
+                        "vehicle {} {constraint:?} gap {g:.3} m at t = {:.2}",
+                        r.vehicle, r.t
+                    ));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The shield (`control.shield`) wraps a deliberately unsafe controller, always full throttle.
+/// Alone, on paper-like traffic, it drives vehicles into each other; shielded, none collide, and
+/// its controller violations (sampled-data ones, between two decisions) are no more than
+/// time-driven OCBF's on the same traffic. On the lab's 5 robots full throttle alone collides
+/// with nothing: at v_max = 1 m/s the schedule keeps them apart (a result, not a tuning).
+#[test]
+fn the_shield_keeps_a_full_throttle_controller_from_colliding() {
+    for (name, collides_alone) in [("table1-paper.toml", true), ("lab-5-robots.toml", false)] {
+        let s = load(name);
+        let with = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|x| x.to_string()).collect();
+            bus::run(
+                &s.with_overrides(&sets).unwrap(),
+                &SimOptions::new(Mode::Time),
+            )
+        };
+        let alone = with(&["control.kind=full-throttle"]);
+        let shielded = with(&["control.kind=full-throttle", "control.shield=true"]);
+        let ocbf = with(&[]);
+        let crashes = collisions(&alone, &s);
+        assert_eq!(!crashes.is_empty(), collides_alone, "{name}: {crashes:?}");
+        assert!(alone.report.shield.is_none());
+        let crashes = collisions(&shielded, &s);
+        assert!(crashes.is_empty(), "{name}, shielded: {crashes:?}");
+        let shield = shielded
+            .report
+            .shield
+            .expect("a shielded run reports its shield");
+        assert!(shield.commands > 0 && shield.change_max <= s.limits.u_max - s.limits.u_min);
+        if collides_alone {
+            assert!(shield.changed > 0, "{name}: the shield never acted");
+        }
+        let (sv, ov) = (
+            shielded.report.safety.violations_controller,
+            ocbf.report.safety.violations_controller,
+        );
+        assert!(
+            sv <= ov,
+            "{name}: shielded full throttle {sv} controller violations, OCBF {ov}"
+        );
+        assert_eq!(
+            shielded.report.completed, shielded.report.vehicles,
+            "{name}"
+        );
+    }
+}

@@ -18,6 +18,8 @@
 //! both neighbours caused by one upstream event lead to one QP, not one per update (which would
 //! double at every step down a chain of followers).
 
+pub mod full_throttle;
+mod grid;
 pub mod ocbf;
 
 use mergebed_common::controller::{Controller, Decision, Situation, Solve};
@@ -29,6 +31,8 @@ use mergebed_common::qp::{QpStatus, QpVerify};
 use mergebed_common::queue::Place;
 use mergebed_common::report::EventCounts;
 use mergebed_common::role::{Now, Observation, Role};
+use mergebed_common::scenario::ControllerKind;
+use mergebed_common::shield::{Shield, ShieldCounts};
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{
@@ -76,6 +80,9 @@ pub struct VehicleCounters {
     /// vehicle brakes instead of solving a QP blind to it.
     #[serde(default)]
     pub unheard_neighbour: u64,
+    /// `control.shield`: the commands it passed and what it changed.
+    #[serde(default)]
+    pub shield: ShieldCounts,
 }
 
 /// What a vehicle measured, handed over at the end of the run.
@@ -128,6 +135,8 @@ pub struct Vehicle {
     mode: Mode,
     lockstep: bool,
     controller: Box<dyn Controller>,
+    /// `control.shield`: every command through the braking-aware rows.
+    shield: Option<Shield>,
     /// The time of the first own measurement taken: its entry.
     entered_at: Option<f64>,
     place: Option<Place>,
@@ -169,9 +178,15 @@ pub struct Vehicle {
 }
 
 impl Vehicle {
-    /// A vehicle under the paper's OCBF controller, event-triggered or time-driven by `mode`.
+    /// A vehicle under the scenario's controller (`control.kind`): the paper's OCBF,
+    /// event-triggered or time-driven by `mode`, unless the scenario names another.
     pub fn new(id: VehicleId, mode: Mode, clock: Clock, model: Model) -> Vehicle {
-        let controller = Box::new(ocbf::Ocbf::new(mode, clock, &model));
+        let controller: Box<dyn Controller> = match model.controller {
+            ControllerKind::Ocbf => Box::new(ocbf::Ocbf::new(mode, clock, &model)),
+            ControllerKind::FullThrottle => {
+                Box::new(full_throttle::FullThrottle::new(clock, &model))
+            }
+        };
         Vehicle::with_controller(id, mode, clock, model, controller)
     }
 
@@ -191,6 +206,7 @@ impl Vehicle {
             id,
             mode,
             lockstep: clock.is_lockstep(),
+            shield: model.shield.then(|| Shield::new(&model)),
             controller,
             entered_at: None,
             place: None,
@@ -577,6 +593,22 @@ impl Vehicle {
         let decision = self.controller.decide(&situation);
         self.count(tick, &own, &decision);
         if let Some(u) = decision.command {
+            let u = match &self.shield {
+                Some(shield) => {
+                    let nb = mergebed_common::ocbf::Neighbours {
+                        leader: self.leader.map(|(_, s)| s),
+                        merge: self.merge.map(|(_, s)| s),
+                    };
+                    let shielded = if situation.neighbour_unheard() {
+                        shield.brake(u)
+                    } else {
+                        shield.filter(u, situation.me(), &nb)
+                    };
+                    self.counters.shield.add(&shielded);
+                    shielded.u
+                }
+                None => u,
+            };
             self.command(tick, u, own.stamp_us, out);
         }
         if decision.report {

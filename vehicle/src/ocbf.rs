@@ -20,6 +20,7 @@
 //!   keeps reporting its state on the same rule, because it can still be a follower's leader or
 //!   merge neighbour.
 
+use crate::grid::DeltaGrid;
 use mergebed_common::controller::{Controller, Decision, Situation, Solve};
 use mergebed_common::dynamics::State;
 use mergebed_common::event::{own_trigger, StateBox};
@@ -59,7 +60,6 @@ struct News {
 /// OCBF, event-triggered or time-driven.
 pub struct Ocbf {
     mode: Mode,
-    lockstep: bool,
     model: Model,
     solver: Solver,
     /// The unconstrained optimal reference, from the first measurement on.
@@ -70,8 +70,8 @@ pub struct Ocbf {
     merge_guard: Option<StateBox>,
     /// The last QP was infeasible (its fallback is in force).
     last_infeasible: bool,
-    /// Realtime, time-driven: the Delta period of the last QP.
-    last_qp_slot: Option<u64>,
+    /// Time-driven: when to solve.
+    grid: DeltaGrid,
     triggers: Triggers,
 }
 
@@ -79,14 +79,13 @@ impl Ocbf {
     pub fn new(mode: Mode, clock: Clock, model: &Model) -> Ocbf {
         Ocbf {
             mode,
-            lockstep: clock.is_lockstep(),
             solver: Solver::new(model.qp_solver, model.verify_qp),
             model: model.clone(),
             reference: None,
             leader_guard: None,
             merge_guard: None,
             last_infeasible: false,
-            last_qp_slot: None,
+            grid: DeltaGrid::new(clock),
             triggers: Triggers::default(),
         }
     }
@@ -145,18 +144,7 @@ impl Ocbf {
     }
 
     fn decide_time(&mut self, s: &Situation) -> Decision {
-        // Lockstep: the QP instants of the shared grid. Realtime: the first input of each Delta
-        // period (the grid as the wall clock delivers it).
-        let tb = &self.model.timebase;
-        let slot = s.tick / tb.qp_every;
-        let due = if self.lockstep {
-            own_trigger(Mode::Time, tb, s.tick, None, None, self.model.s)
-        } else {
-            self.last_qp_slot.is_none_or(|last| slot > last)
-        };
-        if due {
-            self.last_qp_slot = Some(slot);
-        }
+        let due = self.grid.due(s.tick, &self.model);
         let t = std::mem::take(&mut self.triggers);
         if !(due || t.entry) {
             // Keep relation changes for the next Delta instant; neighbour states are simply the
