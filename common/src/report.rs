@@ -124,6 +124,11 @@ pub struct RobotFigures {
     pub rejected_poses: u64,
     /// Drive commands sent to the robot.
     pub drive_commands: u64,
+    /// Of those, the ones sent while the robots' network showed no subscriber of the robot's
+    /// command topic (docs/ros2.md, "The start check"): they reached nobody, or a subscriber
+    /// not yet shown. Absent in reports from before it was counted.
+    #[serde(default)]
+    pub drive_commands_unrouted: u64,
     /// What stopped it (at most one: a stopped robot stays stopped).
     pub trips: Vec<RobotTrip>,
 }

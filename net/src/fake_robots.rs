@@ -279,6 +279,10 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
             },
         )
         .await?;
+        // As a robot behind a real zenoh-bridge-ros2dds shows it: the bridge's route token
+        // for the command topic, which the run waits for before it starts.
+        node.declare_bridge_route(&topics.command, kind.msg_type())
+            .await?;
     }
     *shared.lock().expect("robots lock") = sims;
     let estop = match &file.estop {

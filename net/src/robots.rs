@@ -61,6 +61,10 @@ pub(crate) struct Bridges {
 struct Robot {
     bridge: RobotBridge,
     order: Order,
+    /// Its command topic, and the types of subscribers of it that take another type.
+    command_topic: String,
+    command_key: String,
+    other_types: Vec<String>,
 }
 
 /// Reads and checks a robots file against the scenario: every robot is a vehicle of the
@@ -305,6 +309,48 @@ impl Drop for StopOnDrop {
     }
 }
 
+/// Which way the robots' graph is reached, for what a refusal tells to check.
+#[derive(Clone, Copy)]
+enum Via {
+    Bridge,
+    RmwZenoh,
+}
+
+impl Via {
+    fn what_to_check(self) -> &'static str {
+        match self {
+            Via::Bridge => {
+                "zenoh-bridge-ros2dds routes a topic to DDS only once it has discovered a reader \
+                 of it, and only for ROS 2 nodes announced on ros_discovery_info (a Humble robot \
+                 needs ROS_DISTRO=humble in the bridge's environment); on the robot, `ros2 topic \
+                 info -v` the topic should show the driver's subscription, and the robots \
+                 file's bridge_namespace must be the bridge's --namespace"
+            }
+            Via::RmwZenoh => {
+                "under rmw_zenoh its subscription must be in the graph (`ros2 topic info -v` the \
+                 topic), on the robots file's domain, with the type mergebed sends"
+            }
+        }
+    }
+}
+
+/// What a robot whose command topic has no known subscriber lacks.
+fn no_subscriber(r: &Robot) -> String {
+    let mut why = format!(
+        "no subscriber of robot {}'s command topic {} (Zenoh key {})",
+        r.bridge.setup().name,
+        r.command_topic,
+        r.command_key
+    );
+    if !r.other_types.is_empty() {
+        why.push_str(&format!(
+            " of the type it is sent (there are subscribers of {})",
+            r.other_types.join(", ")
+        ));
+    }
+    why
+}
+
 /// `mergebed robots`.
 pub async fn robots(args: RobotsArgs) -> Result<(), String> {
     let p = &args.plant;
@@ -346,11 +392,20 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         let retire_at =
             (model.length + model.exit_length).min(road.length() - braking_distance(&model));
         plant.add_robot(r.vehicle, retire_at)?;
+        let command_topic = r.topics()?.command;
+        let command_key = file
+            .transport
+            .transport()
+            .key(&command_topic, r.command.kind.msg_type())
+            .map_err(|e| format!("robot {}: {e}", r.name))?;
         robots.insert(
             r.vehicle,
             Robot {
                 bridge: bridge_of(&file, r, a, &model, p.role.mode),
                 order: Order::Wait,
+                command_topic,
+                command_key,
+                other_types: Vec::new(),
             },
         );
     }
@@ -409,6 +464,33 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
                 r.command.qos.reliability(),
             )
             .await?;
+        // Whether anything drives the robot from this topic: the bridge's route token (or
+        // the rmw_zenoh graph's subscription token), watched for the whole run. The run starts
+        // only once it is there; commands sent without it are counted.
+        let b = bridges.clone();
+        node.watch_subscribers(&topics.command, r.command.kind.msg_type(), move |subs| {
+            if let Some(r) = b.lock().expect("bridges lock").robots.get_mut(&v) {
+                let (was, now) = (r.bridge.command_subscriber(), subs.matching > 0);
+                r.bridge.set_command_subscriber(now);
+                r.other_types = subs.other_types;
+                // Losing it mid-run is news (the driver or the bridge went away); its coming is
+                // what the start waits for.
+                if was && !now {
+                    eprintln!(
+                        "robots: {}: its command topic {} has no subscriber any more: its commands reach nobody (counted in the report)",
+                        r.bridge.setup().name,
+                        r.command_topic
+                    );
+                } else if !was && now {
+                    eprintln!(
+                        "robots: {}: its command topic {} has a subscriber",
+                        r.bridge.setup().name,
+                        r.command_topic
+                    );
+                }
+            }
+        })
+        .await?;
         outlets.push(Outlet {
             vehicle: v,
             publisher,
@@ -497,16 +579,28 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         })
         .collect();
     let b = bridges.clone();
-    let wait_s = p.role.start_timeout;
+    let wait_s = file.start_timeout.unwrap_or(p.role.start_timeout);
+    let via = match file.transport.transport() {
+        ros2::Transport::Ros2Dds { .. } => Via::Bridge,
+        ros2::Transport::RmwZenoh { .. } => Via::RmwZenoh,
+    };
     let lead_in: Lead = Box::new(move || {
         Box::pin(async move {
-            // No robot is driven before its motion capture sees it where it must wait.
+            // No robot is driven before its motion capture sees it where it must wait, nor
+            // before something on the robots' network takes its commands.
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait_s);
             let mut told = String::new();
             loop {
-                let not_ready: Vec<(String, String)> = {
+                let (unrouted, not_ready): (Vec<String>, Vec<(String, String)>) = {
                     let b = b.lock().expect("bridges lock");
-                    runups
+                    let unrouted = runups
+                        .iter()
+                        .filter_map(|(v, ..)| {
+                            let r = b.robots.get(v)?;
+                            (!r.bridge.command_subscriber()).then(|| no_subscriber(r))
+                        })
+                        .collect();
+                    let not_ready = runups
                         .iter()
                         .filter_map(|(v, t, v0, accel)| {
                             let r = b.robots.get(v)?;
@@ -514,22 +608,39 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
                             let why = r.bridge.not_at_start(&run_up)?;
                             Some((r.bridge.setup().name.clone(), why))
                         })
-                        .collect()
+                        .collect();
+                    (unrouted, not_ready)
                 };
-                if not_ready.is_empty() {
+                if unrouted.is_empty() && not_ready.is_empty() {
                     break;
                 }
                 let names: Vec<&str> = not_ready.iter().map(|(n, _)| n.as_str()).collect();
-                let names = names.join(",");
+                let names = format!("{} {}", names.join(","), unrouted.join(","));
                 let why: Vec<&str> = not_ready.iter().map(|(_, w)| w.as_str()).collect();
                 let why = why.join(", ");
                 if tokio::time::Instant::now() >= deadline {
-                    return Err(format!(
-                        "robots not at their start within {wait_s} s: {why}; check the motion capture topics, the robots' Zenoh network and the track (`ros2 topic echo` the pose), and place each robot where it must wait"
-                    ));
+                    let mut refusals = Vec::new();
+                    if !unrouted.is_empty() {
+                        refusals.push(format!(
+                            "{} on the robots' Zenoh network within {wait_s} s: is the robot's driver running? {}",
+                            unrouted.join("; "),
+                            via.what_to_check()
+                        ));
+                    }
+                    if !not_ready.is_empty() {
+                        refusals.push(format!(
+                            "robots not at their start within {wait_s} s: {why}; check the motion capture topics, the robots' Zenoh network and the track (`ros2 topic echo` the pose), and place each robot where it must wait"
+                        ));
+                    }
+                    return Err(refusals.join("; and "));
                 }
                 if names != told {
-                    eprintln!("robots: waiting for {why}");
+                    if !unrouted.is_empty() {
+                        eprintln!("robots: still {}", unrouted.join("; "));
+                    }
+                    if !not_ready.is_empty() {
+                        eprintln!("robots: waiting for {why}");
+                    }
                     told = names;
                 }
                 tokio::time::sleep(Duration::from_millis(20)).await;

@@ -197,6 +197,13 @@ pub struct RobotBridge {
     rejected_poses: u64,
     trips: Vec<RobotTrip>,
     drive_commands: u64,
+    /// Whether a subscriber of the robot's command topic is known on the robots' network (the
+    /// net layer tells: a bridge's route token, or an rmw_zenoh graph token). Until it is told,
+    /// none is.
+    command_subscriber: bool,
+    /// Drive commands sent while no subscriber was known: they reached nobody, or at best a
+    /// subscriber the tokens had not shown yet.
+    drive_commands_unrouted: u64,
     /// The run started (its t = 0) at this bridge time.
     epoch: Option<f64>,
 }
@@ -225,12 +232,31 @@ impl RobotBridge {
             rejected_poses: 0,
             trips: Vec::new(),
             drive_commands: 0,
+            command_subscriber: false,
+            drive_commands_unrouted: 0,
             epoch: None,
         }
     }
 
     pub fn setup(&self) -> &RobotSetup {
         &self.setup
+    }
+
+    /// What the robots' network now shows: a subscriber of the command topic, or none.
+    pub fn set_command_subscriber(&mut self, known: bool) {
+        self.command_subscriber = known;
+    }
+
+    pub fn command_subscriber(&self) -> bool {
+        self.command_subscriber
+    }
+
+    /// One more drive command goes out (every [`RobotBridge::motion_tick`] sends one).
+    fn sent(&mut self) {
+        self.drive_commands += 1;
+        if !self.command_subscriber {
+            self.drive_commands_unrouted += 1;
+        }
     }
 
     /// The run's t = 0 is `epoch` on the bridge's clock; the robot runs up to arrive at its
@@ -392,7 +418,7 @@ impl RobotBridge {
         let tripped = self.trip(now, t);
         if !self.guard.may_drive() {
             self.setpoint = 0.0;
-            self.drive_commands += 1;
+            self.sent();
             return (DriveCommand::STOP, tripped);
         }
         let s = &self.setup;
@@ -418,7 +444,7 @@ impl RobotBridge {
         }
         self.setpoint = setpoint;
         let Some(l) = self.latest else {
-            self.drive_commands += 1;
+            self.sent();
             return (
                 DriveCommand {
                     speed: setpoint,
@@ -440,7 +466,7 @@ impl RobotBridge {
         if driving {
             self.pose_to_command.push((now - l.captured) * 1000.0);
         }
-        self.drive_commands += 1;
+        self.sent();
         (
             DriveCommand {
                 speed: setpoint,
@@ -475,6 +501,7 @@ impl RobotBridge {
             poses: self.poses,
             rejected_poses: self.rejected_poses,
             drive_commands: self.drive_commands,
+            drive_commands_unrouted: self.drive_commands_unrouted,
             trips: self.trips.clone(),
         }
     }
@@ -635,6 +662,33 @@ mod tests {
         );
         assert!((fix.v - 0.8).abs() < 0.05, "at {:.3} m/s", fix.v);
         assert!(l.bridge.may_drive());
+    }
+
+    /// Commands computed while the robots' network shows no subscriber of the command topic
+    /// are counted apart, and only those.
+    #[test]
+    fn commands_without_a_known_subscriber_are_counted() {
+        let mut l = Loop::new(3.0, 0.8);
+        l.run(100.1, &|_| Order::Wait);
+        let before = l.bridge.figures();
+        assert!(before.drive_commands > 0);
+        assert_eq!(
+            before.drive_commands_unrouted, before.drive_commands,
+            "nothing was known yet"
+        );
+        l.bridge.set_command_subscriber(true);
+        l.run(100.3, &|_| Order::Wait);
+        let routed = l.bridge.figures();
+        assert!(routed.drive_commands > before.drive_commands);
+        assert_eq!(routed.drive_commands_unrouted, before.drive_commands_unrouted);
+        l.bridge.set_command_subscriber(false);
+        l.run(100.4, &|_| Order::Wait);
+        let lost = l.bridge.figures();
+        assert!(lost.drive_commands > routed.drive_commands);
+        assert_eq!(
+            lost.drive_commands_unrouted - routed.drive_commands_unrouted,
+            lost.drive_commands - routed.drive_commands
+        );
     }
 
     #[test]

@@ -27,6 +27,12 @@ pub struct RobotsFile {
     /// `std_msgs/msg/Empty` under rmw_zenoh).
     #[serde(default)]
     pub estop: Option<String>,
+    /// How long, s, the robot plant waits, once the run's other processes are up, for every
+    /// robot to be at its start and every command topic to have a subscriber on the robots'
+    /// network; then the run is refused, naming what is missing. Absent: the plant's
+    /// `--start-timeout` (120 s).
+    #[serde(default)]
+    pub start_timeout: Option<f64>,
     /// Where the robots' Zenoh network is (a zenoh-bridge-ros2dds or rmw_zenoh router): the
     /// bridge opens a session of its own there, apart from the run's.
     #[serde(default)]
@@ -44,7 +50,9 @@ pub struct RobotsFile {
 pub enum TransportSpec {
     /// zenoh-bridge-ros2dds next to the robots' DDS nodes.
     Ros2dds {
-        /// The bridge's `namespace` setting.
+        /// The bridge's `namespace` setting (`--namespace`): the bridge puts it, without its
+        /// `/`, in front of every topic's key (`/limo3`: DDS `/cmd_vel` is `limo3/cmd_vel`).
+        /// The robots' topics in this file are named as on their DDS side.
         #[serde(default = "root")]
         bridge_namespace: String,
     },
@@ -166,7 +174,8 @@ pub struct RobotSpec {
     pub vehicle: u32,
     /// Its name (logs, the report).
     pub name: String,
-    /// Its ROS namespace, for relative topics.
+    /// Its ROS namespace, for relative topics (on the robot's DDS side: a bridge's namespace
+    /// is the transport's `bridge_namespace`, not this).
     #[serde(default = "root")]
     pub namespace: String,
     pub pose: InTopic,
@@ -328,6 +337,13 @@ impl RobotsFile {
         if let Some(e) = &self.estop {
             ros2::check_fully_qualified(e).map_err(|e| format!("estop: {e}"))?;
         }
+        if let Some(t) = self.start_timeout {
+            if !(t > 0.0 && t.is_finite()) {
+                return Err(format!(
+                    "start_timeout = {t}: must be a positive number of seconds"
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -370,6 +386,36 @@ mod tests {
         assert!(f.fake.is_some());
     }
 
+    /// A robot behind a bridge started with `--namespace /limo3`: its DDS topics are
+    /// `/cmd_vel` and `/vrpn_mocap/limo3/pose`, and its keys the bridge's namespace then those.
+    /// (Before the rule was put right, this file was refused: the pose topic was "not under the
+    /// bridge's namespace".)
+    #[test]
+    fn a_bridge_namespace_goes_in_front_of_every_key() {
+        let text = LAB
+            .replacen("bridge_namespace = \"/\"", "bridge_namespace = \"/limo3\"", 1)
+            .replacen("\nnamespace = \"/limo3\"\n", "\nnamespace = \"/\"\n", 1);
+        let f = RobotsFile::from_toml(&text).unwrap();
+        let t = f.robot(3).unwrap().topics().unwrap();
+        assert_eq!(t.command, "/cmd_vel");
+        let transport = f.transport.transport();
+        assert_eq!(
+            transport.key(&t.command, &ros2::TWIST).unwrap(),
+            "limo3/cmd_vel"
+        );
+        assert_eq!(
+            transport.key(&t.pose, &ros2::POSE_STAMPED).unwrap(),
+            "limo3/vrpn_mocap/limo3/pose"
+        );
+        let e = RobotsFile::from_toml(&text.replacen(
+            "bridge_namespace = \"/limo3\"",
+            "bridge_namespace = \"limo3\"",
+            1,
+        ))
+        .unwrap_err();
+        assert!(e.contains("must start with `/`"), "{e}");
+    }
+
     #[test]
     fn wrong_files_are_named() {
         let bad = |from: &str, to: &str| {
@@ -386,5 +432,7 @@ mod tests {
         assert!(e.contains("motion_hz"), "{e}");
         let e = bad("namespace = \"/limo3\"", "namespace = \"limo3\"");
         assert!(e.contains("must start with `/`"), "{e}");
+        let e = bad("estop = \"/estop\"", "estop = \"/estop\"\nstart_timeout = -1.0");
+        assert!(e.contains("start_timeout = -1"), "{e}");
     }
 }

@@ -1,9 +1,11 @@
 //! Where a ROS 2 topic lives on Zenoh, for the two ways a robot's ROS 2 graph reaches a Zenoh
 //! network without a ROS installation on mergebed's side:
 //!
-//! - **zenoh-bridge-ros2dds** (a bridge next to DDS nodes): the key is the topic's fully
-//!   qualified name, less the bridge's namespace, without its leading `/`; the payload is the
-//!   CDR sample with its encapsulation header; no attachment.
+//! - **zenoh-bridge-ros2dds** (a bridge next to DDS nodes): the key is the bridge's namespace
+//!   without its leading `/`, then the topic's fully qualified name without its leading `/`
+//!   (the bridge *adds* its namespace; every topic is routed); the payload is the CDR sample
+//!   with its encapsulation header; no attachment. The bridge tells which topics it routes with
+//!   liveliness tokens of its own ([`bridge_route_token`]).
 //! - **rmw_zenoh** (Jazzy and later, nodes on Zenoh themselves): the key is
 //!   `<domain>/<name without leading />/<DDS type name>/<RIHS01 type hash>`; every sample carries
 //!   a 33-byte attachment ([`Attachment`]); subscribers drop samples without one. Liveliness
@@ -11,7 +13,9 @@
 //!   ([`graph_token`]).
 //!
 //! From rmw_zenoh's docs/design.md ("Topic and Service name mapping to Zenoh key expressions",
-//! "Graph Cache", "Publishers") and zenoh-bridge-ros2dds's README; docs/ros2.md holds both.
+//! "Graph Cache", "Publishers") and zenoh-plugin-ros2dds's code (`ros2_utils.rs`,
+//! `liveliness_mgt.rs`), with the bridge's keys as the real bridge produced them; docs/ros2.md
+//! holds both.
 
 use std::fmt;
 
@@ -134,40 +138,36 @@ pub fn qualify(namespace: &str, topic: &str) -> Result<String, NameError> {
 /// How a robot's ROS 2 graph is reached over Zenoh.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Transport {
-    /// Through zenoh-bridge-ros2dds, started with `namespace` (`/` by default): the bridge
-    /// strips it from the names it routes to Zenoh and adds it to what it routes to DDS.
+    /// Through zenoh-bridge-ros2dds, started with `--namespace` `bridge_namespace` (`/` by
+    /// default): the bridge puts it in front of every DDS name it routes to Zenoh, and takes it
+    /// off what it routes back to DDS.
     Ros2Dds { bridge_namespace: String },
     /// rmw_zenoh nodes on domain `domain` (`ROS_DOMAIN_ID`).
     RmwZenoh { domain: u32 },
 }
 
 impl Transport {
-    /// The Zenoh key of topic `name` (fully qualified) of type `ty`.
+    /// The Zenoh key of topic `name` (fully qualified, as the robot's DDS side names it) of type
+    /// `ty`.
     pub fn key(&self, name: &str, ty: &MsgType) -> Result<String, NameError> {
         check_fully_qualified(name)?;
+        let bare = name.trim_start_matches('/');
         match self {
             Transport::Ros2Dds { bridge_namespace } => {
                 check_fully_qualified(bridge_namespace)?;
-                let rest = if bridge_namespace == "/" {
-                    Some(name)
-                } else {
-                    name.strip_prefix(bridge_namespace.as_str())
-                        .filter(|r| r.starts_with('/'))
-                };
-                let Some(rest) = rest else {
-                    return Err(NameError(format!(
-                        "topic `{name}` is not under the bridge's namespace `{bridge_namespace}`: \
-                         the bridge routes only its own namespace's topics"
-                    )));
-                };
-                Ok(rest.trim_start_matches('/').to_string())
+                // As the bridge does: the namespace without its `/`, then the name without its
+                // `/`; under `/`, the name alone. The root topic `/` has no key.
+                if bare.is_empty() {
+                    return Err(NameError(format!("topic `{name}`: the root is not a topic")));
+                }
+                Ok(match bridge_namespace.trim_start_matches('/') {
+                    "" => bare.to_string(),
+                    ns => format!("{ns}/{bare}"),
+                })
             }
-            Transport::RmwZenoh { domain } => Ok(format!(
-                "{domain}/{}/{}/{}",
-                name.trim_start_matches('/'),
-                ty.dds,
-                ty.hash
-            )),
+            Transport::RmwZenoh { domain } => {
+                Ok(format!("{domain}/{bare}/{}/{}", ty.dds, ty.hash))
+            }
         }
     }
 
@@ -175,6 +175,97 @@ impl Transport {
     pub fn attachments(&self) -> bool {
         matches!(self, Transport::RmwZenoh { .. })
     }
+
+    /// The liveliness key expression that matches every token telling that something on the
+    /// robots' network subscribes to topic `name` (any type: [`Transport::subscriber_token`]
+    /// reads the type). Over zenoh-bridge-ros2dds, the bridge's route tokens for the key (a
+    /// route exists once the bridge has discovered a DDS reader of the topic); under rmw_zenoh,
+    /// the graph's subscription tokens for the topic.
+    pub fn subscriber_tokens(&self, name: &str, ty: &MsgType) -> Result<String, NameError> {
+        let key = self.key(name, ty)?;
+        Ok(match self {
+            Transport::Ros2Dds { .. } => {
+                format!("@/*/{BRIDGE_LV}/MS/{}/**", bridge_escape(&key))
+            }
+            // @ros2_lv/<domain>/<session>/<node id>/<entity id>/MS/<enclave>/<namespace>/
+            // <node>/<topic>/<type>/<hash>/<qos>
+            Transport::RmwZenoh { domain } => {
+                format!("@ros2_lv/{domain}/*/*/*/MS/*/*/*/{}/**", mangle(name))
+            }
+        })
+    }
+
+    /// What a token matched by [`Transport::subscriber_tokens`] says: the type of the
+    /// subscription, and whether it is `ty` (so that samples of `ty` reach it). `None` for a key
+    /// that is not such a token.
+    pub fn subscriber_token(&self, token: &str, ty: &MsgType) -> Option<SubscriberToken> {
+        let chunks: Vec<&str> = token.split('/').collect();
+        match self {
+            // @/<zid>/@ros2_lv/MS/<key>/<type>/<qos>
+            Transport::Ros2Dds { .. } => {
+                // The QoS text is one chunk today; more after it would still be a route.
+                let ["@", _zid, BRIDGE_LV, "MS", _key, typ, _qos, ..] = chunks[..] else {
+                    return None;
+                };
+                let typ = typ.replace(BRIDGE_SLASH, "/");
+                Some(SubscriberToken {
+                    matches: typ == ty.ros,
+                    ty: typ,
+                })
+            }
+            Transport::RmwZenoh { .. } => {
+                let ["@ros2_lv", _, _, _, _, "MS", _, _, _, _topic, dds, hash, ..] = chunks[..]
+                else {
+                    return None;
+                };
+                Some(SubscriberToken {
+                    matches: dds == ty.dds && hash == ty.hash,
+                    ty: format!("{dds} {hash}"),
+                })
+            }
+        }
+    }
+}
+
+/// What one subscriber token says ([`Transport::subscriber_token`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SubscriberToken {
+    /// The subscription's type, as the token names it.
+    pub ty: String,
+    /// It is the type mergebed publishes.
+    pub matches: bool,
+}
+
+/// The chunk under which zenoh-bridge-ros2dds keeps its liveliness tokens, after `@/<zid>`.
+const BRIDGE_LV: &str = "@ros2_lv";
+
+/// What the bridge writes for `/` in a key or type name inside one chunk of its tokens.
+const BRIDGE_SLASH: char = '§';
+
+fn bridge_escape(s: &str) -> String {
+    s.replace('/', &BRIDGE_SLASH.to_string())
+}
+
+/// The QoS text of a route token for a keyless (no key fields), reliable, volatile, keep-last-10
+/// DDS reader of a type with hash `hash`, as the real bridge wrote it for such a reader:
+/// cyclors' numbers for reliable (1) and keep last (0), the default durability left out, then
+/// the reader's USER_DATA (Iron and later put the type hash there).
+pub fn bridge_reader_qos(hash: &str) -> String {
+    format!(":1::0,10:typehash={hash};")
+}
+
+/// The liveliness token zenoh-bridge-ros2dds session `zid` declares while it routes Zenoh key
+/// `key` to DDS readers of type `ty` (a "route subscriber": it subscribes to the key on Zenoh
+/// and writes to DDS): `@/<zid>/@ros2_lv/MS/<key>/<type>/<qos>`, with each `/` of the key and
+/// type written `§`. `qos` is the bridge's text of the DDS reader's QoS
+/// (`[K]:<reliability>:<durability>:<history>,<depth>`, cyclors' numbers); the check of a
+/// route reads none of it. mergebed's fake robots declare this token as the bridge would.
+pub fn bridge_route_token(zid: &str, key: &str, ty: &MsgType, qos: &str) -> String {
+    format!(
+        "@/{zid}/{BRIDGE_LV}/MS/{}/{}/{qos}",
+        bridge_escape(key),
+        bridge_escape(ty.ros)
+    )
 }
 
 /// What rmw_zenoh attaches to each sample: the publisher's sequence number, the source
@@ -381,20 +472,113 @@ mod tests {
         assert_eq!(qos_text(Reliability::BestEffort, 1), "2::,1:,:,:,,");
     }
 
+    /// The keys the real zenoh-bridge-ros2dds (zenoh-plugin-ros2dds 1.10.2) produced: started
+    /// with `--namespace /limo3`, it routed DDS `/cmd_vel` as `limo3/cmd_vel` and
+    /// `/vrpn_mocap/limo3/pose` as `limo3/vrpn_mocap/limo3/pose`; under `/`, the name without
+    /// its `/`.
     #[test]
-    fn bridge_keys_strip_the_leading_slash_and_the_bridge_namespace() {
+    fn bridge_keys_are_its_namespace_then_the_name() {
         let root = Transport::Ros2Dds {
             bridge_namespace: "/".into(),
         };
         assert_eq!(root.key("/limo3/cmd_vel", &TWIST).unwrap(), "limo3/cmd_vel");
+        assert_eq!(root.key("/cmd_vel", &TWIST).unwrap(), "cmd_vel");
+        assert_eq!(
+            root.key("/vrpn_mocap/limo3/pose", &POSE_STAMPED).unwrap(),
+            "vrpn_mocap/limo3/pose"
+        );
         assert!(!root.attachments());
         let ns = Transport::Ros2Dds {
             bridge_namespace: "/limo3".into(),
         };
-        assert_eq!(ns.key("/limo3/cmd_vel", &TWIST).unwrap(), "cmd_vel");
-        let e = ns.key("/limo30/cmd_vel", &TWIST).unwrap_err();
-        assert!(e.0.contains("not under the bridge's namespace"), "{e}");
-        assert!(ns.key("/vrpn_mocap/limo3/pose", &POSE_STAMPED).is_err());
+        assert_eq!(ns.key("/cmd_vel", &TWIST).unwrap(), "limo3/cmd_vel");
+        assert_eq!(
+            ns.key("/vrpn_mocap/limo3/pose", &POSE_STAMPED).unwrap(),
+            "limo3/vrpn_mocap/limo3/pose"
+        );
+        // Every topic is routed, the namespace's own included: it is added, never taken off.
+        assert_eq!(ns.key("/limo3/cmd_vel", &TWIST).unwrap(), "limo3/limo3/cmd_vel");
+        let deep = Transport::Ros2Dds {
+            bridge_namespace: "/lab/limo3".into(),
+        };
+        assert_eq!(deep.key("/cmd_vel", &TWIST).unwrap(), "lab/limo3/cmd_vel");
+        for bad in ["limo3", "/limo3/", "/3limo"] {
+            let t = Transport::Ros2Dds {
+                bridge_namespace: bad.into(),
+            };
+            assert!(t.key("/cmd_vel", &TWIST).is_err(), "{bad}");
+        }
+        assert!(ns.key("/", &TWIST).is_err());
+    }
+
+    /// The route token the real bridge (zenoh-plugin-ros2dds 1.10.2, `--namespace /limo3`)
+    /// declared for a Cyclone DDS reader of `/cmd_vel` (reliable, volatile, keep last 10, the
+    /// type hash in USER_DATA) is made again from its parts, matched by the selector the start
+    /// check watches, and read back with its type.
+    #[test]
+    fn bridge_route_tokens_are_matched_and_read() {
+        let ns = Transport::Ros2Dds {
+            bridge_namespace: "/limo3".into(),
+        };
+        let seen = "@/ff842f6672b8bc04b9fbbb6fa5488a11/@ros2_lv/MS/limo3§cmd_vel/geometry_msgs§msg§Twist/:1::0,10:typehash=RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a;";
+        let token = bridge_route_token(
+            "ff842f6672b8bc04b9fbbb6fa5488a11",
+            "limo3/cmd_vel",
+            &TWIST,
+            &bridge_reader_qos(TWIST.hash),
+        );
+        assert_eq!(token, seen);
+        assert_eq!(
+            ns.subscriber_tokens("/cmd_vel", &TWIST).unwrap(),
+            "@/*/@ros2_lv/MS/limo3§cmd_vel/**"
+        );
+        let read = ns.subscriber_token(&token, &TWIST).unwrap();
+        assert_eq!(read.ty, "geometry_msgs/msg/Twist");
+        assert!(read.matches);
+        let other = ns.subscriber_token(&token, &TWIST_STAMPED).unwrap();
+        assert!(!other.matches, "a Twist reader does not take TwistStamped");
+        // A publisher route (MP) or a short key is not a subscriber token.
+        assert!(ns
+            .subscriber_token(&token.replace("/MS/", "/MP/"), &TWIST)
+            .is_none());
+        assert!(ns.subscriber_token("@/x/@ros2_lv/MS", &TWIST).is_none());
+        assert!(ns.subscriber_token("", &TWIST).is_none());
+    }
+
+    /// Under rmw_zenoh, the graph token of a subscription (the documented form) is matched by
+    /// its topic and read with its type and hash.
+    #[test]
+    fn rmw_zenoh_subscription_tokens_are_matched_and_read() {
+        let t = Transport::RmwZenoh { domain: 2 };
+        let sub = GraphEntity {
+            domain: 2,
+            session: "aac3178e146ba6f1fc6e6a4085e77f21",
+            node_id: 0,
+            entity_id: 10,
+            kind: Entity::Subscription,
+            namespace: "/limo3",
+            node: "limo_base",
+            topic: Some((
+                "/limo3/cmd_vel",
+                &TWIST,
+                qos_text(Reliability::Reliable, 10),
+            )),
+        };
+        let token = graph_token(&sub);
+        assert_eq!(
+            t.subscriber_tokens("/limo3/cmd_vel", &TWIST).unwrap(),
+            "@ros2_lv/2/*/*/*/MS/*/*/*/%limo3%cmd_vel/**"
+        );
+        let read = t.subscriber_token(&token, &TWIST).unwrap();
+        assert!(read.matches, "{read:?}");
+        assert!(!t.subscriber_token(&token, &TWIST_STAMPED).unwrap().matches);
+        let humble = token.replace(TWIST.hash, "TypeHashNotSupported");
+        assert!(!t.subscriber_token(&humble, &TWIST).unwrap().matches);
+        let publisher = graph_token(&GraphEntity {
+            kind: Entity::Publisher,
+            ..sub
+        });
+        assert!(t.subscriber_token(&publisher, &TWIST).is_none());
     }
 
     #[test]

@@ -150,6 +150,10 @@ fn assert_completed_safely(r: &Value, robot: &Value) {
     assert!(lateral["p99"].as_f64().unwrap() < 0.05, "{me}");
     assert!(me["pose_age_ms"]["p50"].as_f64().unwrap() < 50.0, "{me}");
     assert!(me["noise_rms_m"].as_f64().is_some(), "{me}");
+    // The fake robot's route token was there before the robot plant opened: no command went
+    // out unrouted.
+    assert!(me["drive_commands"].as_u64().unwrap() > 100, "{me}");
+    assert_eq!(me["drive_commands_unrouted"], 0, "{me}");
     // The robot drove, and the bridge's last word to it was a stop.
     assert!(robot["commands"].as_u64().unwrap() > 100, "{robot}");
     assert!(robot["v_max"].as_f64().unwrap() > 0.3, "{robot}");
@@ -575,4 +579,46 @@ fn a_run_stopped_early_stops_the_robot_and_says_so() {
         "{robot}"
     );
     assert_eq!(robot["v"].as_f64().unwrap(), 0.0, "{robot}");
+}
+
+/// A run whose robot's command topic has no subscriber on the robots' network is refused
+/// within the robots file's start_timeout, with the topic named and what to check. The fake
+/// robot plays limo3 on `/limo3/cmd_vel`; the run's file sends on `/limo3/cmd_vel_nobody`.
+#[test]
+fn a_robot_without_a_command_subscriber_is_refused_with_its_topic() {
+    let Lab5 {
+        dir,
+        file: _,
+        scenario,
+        fake,
+        out,
+    } = lab5("robots-unrouted", "ros2dds", &[], &[]);
+    let theirs = std::fs::read_to_string(dir.join("robots.toml")).unwrap();
+    let mine = theirs
+        .replacen("topic = \"cmd_vel\"", "topic = \"cmd_vel_nobody\"", 1)
+        .replacen("estop = \"/estop\"", "estop = \"/estop\"\nstart_timeout = 4.0", 1);
+    assert_ne!(mine, theirs);
+    let file = dir.join("robots-unrouted.toml");
+    std::fs::write(&file, mine).unwrap();
+    let log = dir.join("run.stderr");
+    let t0 = Instant::now();
+    let run = crate::support::run_command(&scenario, &out, &["--robots", file.to_str().unwrap()])
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .expect("start mergebed run");
+    let status = wait(run, Duration::from_secs(60));
+    let took = t0.elapsed();
+    let summary = stop_fake(fake, &dir);
+    assert!(!status.success(), "a run with no command subscriber starts: {status}");
+    let err = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        err.contains("no subscriber of robot limo3's command topic /limo3/cmd_vel_nobody (Zenoh key limo3/cmd_vel_nobody)")
+            && err.contains("within 4 s: is the robot's driver running?"),
+        "{err}"
+    );
+    // Not at its start is not the reason: the fake robot is where it must wait.
+    assert!(!err.contains("robots not at their start"), "{err}");
+    assert!(took < Duration::from_secs(40), "refused after {took:?}");
+    // Nothing drove the robot.
+    assert_eq!(summary[0]["commands"], 0, "{}", summary[0]);
 }
