@@ -288,10 +288,12 @@ def check_report(case, path, label, unrouted):
     case.check(f"{label}: over 100 drive commands sent", sent > 100, str(sent))
     ok, want = unrouted(lost, sent)
     case.check(f"{label}: commands sent with no subscriber known {want}", ok, f"{lost} of {sent}")
+    p99 = lat.get("p99")
     print(
         f"      {label}: completed {r.get('completed')}, violations {v}, lateral p99 "
-        f"{1000 * (lat.get('p99') or math.nan):.1f} mm, pose age p50 {age} ms, "
-        f"drive commands {sent}, with no subscriber known {lost}",
+        f"{'-' if p99 is None else f'{1000 * p99:.1f}'} mm, pose age p50 "
+        f"{'-' if age is None else f'{age:.1f}'} ms, drive commands {sent}, "
+        f"with no subscriber known {lost}",
         flush=True,
     )
     return me

@@ -680,7 +680,10 @@ mod tests {
         l.run(100.3, &|_| Order::Wait);
         let routed = l.bridge.figures();
         assert!(routed.drive_commands > before.drive_commands);
-        assert_eq!(routed.drive_commands_unrouted, before.drive_commands_unrouted);
+        assert_eq!(
+            routed.drive_commands_unrouted,
+            before.drive_commands_unrouted
+        );
         l.bridge.set_command_subscriber(false);
         l.run(100.4, &|_| Order::Wait);
         let lost = l.bridge.figures();

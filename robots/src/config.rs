@@ -393,7 +393,11 @@ mod tests {
     #[test]
     fn a_bridge_namespace_goes_in_front_of_every_key() {
         let text = LAB
-            .replacen("bridge_namespace = \"/\"", "bridge_namespace = \"/limo3\"", 1)
+            .replacen(
+                "bridge_namespace = \"/\"",
+                "bridge_namespace = \"/limo3\"",
+                1,
+            )
             .replacen("\nnamespace = \"/limo3\"\n", "\nnamespace = \"/\"\n", 1);
         let f = RobotsFile::from_toml(&text).unwrap();
         let t = f.robot(3).unwrap().topics().unwrap();
@@ -432,7 +436,10 @@ mod tests {
         assert!(e.contains("motion_hz"), "{e}");
         let e = bad("namespace = \"/limo3\"", "namespace = \"limo3\"");
         assert!(e.contains("must start with `/`"), "{e}");
-        let e = bad("estop = \"/estop\"", "estop = \"/estop\"\nstart_timeout = -1.0");
+        let e = bad(
+            "estop = \"/estop\"",
+            "estop = \"/estop\"\nstart_timeout = -1.0",
+        );
         assert!(e.contains("start_timeout = -1"), "{e}");
     }
 }

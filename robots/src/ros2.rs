@@ -158,16 +158,16 @@ impl Transport {
                 // As the bridge does: the namespace without its `/`, then the name without its
                 // `/`; under `/`, the name alone. The root topic `/` has no key.
                 if bare.is_empty() {
-                    return Err(NameError(format!("topic `{name}`: the root is not a topic")));
+                    return Err(NameError(format!(
+                        "topic `{name}`: the root is not a topic"
+                    )));
                 }
                 Ok(match bridge_namespace.trim_start_matches('/') {
                     "" => bare.to_string(),
                     ns => format!("{ns}/{bare}"),
                 })
             }
-            Transport::RmwZenoh { domain } => {
-                Ok(format!("{domain}/{bare}/{}/{}", ty.dds, ty.hash))
-            }
+            Transport::RmwZenoh { domain } => Ok(format!("{domain}/{bare}/{}/{}", ty.dds, ty.hash)),
         }
     }
 
@@ -497,7 +497,10 @@ mod tests {
             "limo3/vrpn_mocap/limo3/pose"
         );
         // Every topic is routed, the namespace's own included: it is added, never taken off.
-        assert_eq!(ns.key("/limo3/cmd_vel", &TWIST).unwrap(), "limo3/limo3/cmd_vel");
+        assert_eq!(
+            ns.key("/limo3/cmd_vel", &TWIST).unwrap(),
+            "limo3/limo3/cmd_vel"
+        );
         let deep = Transport::Ros2Dds {
             bridge_namespace: "/lab/limo3".into(),
         };

@@ -596,7 +596,11 @@ fn a_robot_without_a_command_subscriber_is_refused_with_its_topic() {
     let theirs = std::fs::read_to_string(dir.join("robots.toml")).unwrap();
     let mine = theirs
         .replacen("topic = \"cmd_vel\"", "topic = \"cmd_vel_nobody\"", 1)
-        .replacen("estop = \"/estop\"", "estop = \"/estop\"\nstart_timeout = 4.0", 1);
+        .replacen(
+            "estop = \"/estop\"",
+            "estop = \"/estop\"\nstart_timeout = 4.0",
+            1,
+        );
     assert_ne!(mine, theirs);
     let file = dir.join("robots-unrouted.toml");
     std::fs::write(&file, mine).unwrap();
@@ -609,7 +613,10 @@ fn a_robot_without_a_command_subscriber_is_refused_with_its_topic() {
     let status = wait(run, Duration::from_secs(60));
     let took = t0.elapsed();
     let summary = stop_fake(fake, &dir);
-    assert!(!status.success(), "a run with no command subscriber starts: {status}");
+    assert!(
+        !status.success(),
+        "a run with no command subscriber starts: {status}"
+    );
     let err = std::fs::read_to_string(&log).unwrap();
     assert!(
         err.contains("no subscriber of robot limo3's command topic /limo3/cmd_vel_nobody (Zenoh key limo3/cmd_vel_nobody)")

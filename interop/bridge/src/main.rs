@@ -72,7 +72,10 @@ fn config(args: &Args) -> Result<Config, String> {
     let json = |v: &dyn ToJson| v.to_json();
     let mut entries: Vec<(&str, String)> = vec![
         ("mode", json(&args.mode)),
-        ("scouting/multicast/enabled", args.multicast_scouting.to_string()),
+        (
+            "scouting/multicast/enabled",
+            args.multicast_scouting.to_string(),
+        ),
         // As the bridge: publications carry timestamps (a TRANSIENT_LOCAL topic's publication
         // cache needs them), the admin space is on, and plugins may be loaded.
         ("timestamping/enabled", "true".into()),
