@@ -222,7 +222,9 @@ impl RosNode {
             .map_err(|e| format!("cannot watch the subscribers of {topic} ({selector}): {e}"))?;
         self.subscribers.push(sub);
         // The subscriber's history comes in the background; a query awaited here makes what is
-        // known already known before the first command goes out.
+        // known already known before the first command goes out. (A token that goes between
+        // the query's answer and its reading here would stay counted: the robot plant starts
+        // right after, so that is a driver stopping within milliseconds of the plant's start.)
         let replies = self
             .session
             .liveliness()
