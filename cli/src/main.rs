@@ -355,6 +355,16 @@ struct CompareArgs {
     /// Sweep any scenario field, e.g. --sweep event.s.v=0.25,0.5,1.0.
     #[arg(long, value_name = "KEY=V1,V2,...", value_parser = compare::Sweep::from_str)]
     sweep: Option<compare::Sweep>,
+    /// A row per controller instead of event against time: ocbf-event, ocbf-time,
+    /// full-throttle, each optionally with +shield, e.g. --controllers
+    /// ocbf-event,ocbf-time,full-throttle,full-throttle+shield.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_parser = mergebed_sim::controllers::ControllerSpec::from_str,
+        conflicts_with_all = ["alpha", "sweep"]
+    )]
+    controllers: Vec<mergebed_sim::controllers::ControllerSpec>,
     /// Also write each run's per-sample rows, QP trace and plots (samples.csv,
     /// qp_trace.jsonl, plots/: tens of MB per run); without it each run keeps its report,
     /// summary, vehicles.csv and events.csv.
@@ -515,11 +525,15 @@ fn compare_cmd(a: CompareArgs) -> Result<(), Fail> {
         scenario,
         alpha: alphas,
         sweep,
+        controllers,
         trace,
         common: args,
     } = a;
     let (path, alphas, args) = (scenario.as_path(), alphas.as_slice(), &args);
     let scenario = load_scenario(Some(path), args)?;
+    if !controllers.is_empty() {
+        return compare_controllers(path, &scenario, &controllers, trace, args);
+    }
     let sweep = sweep.or_else(|| {
         (!alphas.is_empty()).then(|| compare::Sweep {
             key: "control.alpha".into(),
@@ -589,6 +603,44 @@ fn compare_cmd(a: CompareArgs) -> Result<(), Fail> {
     std::fs::write(base.join("summary.md"), &table)?;
     let ratios = serde_json::to_string_pretty(&compare::ratios(key, &pairs))?;
     std::fs::write(base.join("ratios.json"), ratios + "\n")?;
+    println!("{table}");
+    println!("run folder: {} ({wall:.1} s wall)", base.display());
+    Ok(())
+}
+
+/// `compare --controllers`: a run per controller on the scenario's traffic, a folder each, and
+/// the table.
+fn compare_controllers(
+    path: &Path,
+    scenario: &Scenario,
+    specs: &[mergebed_sim::controllers::ControllerSpec],
+    trace: bool,
+    args: &ScenarioArgs,
+) -> Result<(), Fail> {
+    use mergebed_sim::controllers;
+    let base = args
+        .out
+        .clone()
+        .unwrap_or_else(|| default_out(scenario, "controllers"));
+    let started = std::time::Instant::now();
+    eprintln!(
+        "running {} simulations (one per controller)...",
+        specs.len()
+    );
+    let runs = controllers::run(scenario, specs, trace)
+        .map_err(|e| Fail(format!("{}: --controllers: {e}", path.display())))?;
+    let wall = started.elapsed().as_secs_f64();
+    for (c, data) in specs.iter().zip(&runs) {
+        let dir = base.join(c.folder());
+        if trace {
+            output::write_run(&dir, data)?;
+        } else {
+            output::write_run_brief(&dir, data)?;
+        }
+    }
+    let table = controllers::table(specs, &runs);
+    std::fs::create_dir_all(&base)?;
+    std::fs::write(base.join("summary.md"), &table)?;
     println!("{table}");
     println!("run folder: {} ({wall:.1} s wall)", base.display());
     Ok(())

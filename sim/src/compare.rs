@@ -79,28 +79,17 @@ pub fn scenarios_for(
 /// Runs every (value, mode) pair, two at a time (one per core). The samples are always kept
 /// (Fig. 5 needs them); the QP trace only when `qp_trace`.
 pub fn run(scenarios: &[(String, Scenario)], qp_trace: bool) -> Vec<Pair> {
-    let jobs: Vec<(usize, Mode)> = (0..scenarios.len())
-        .flat_map(|i| [(i, Mode::Event), (i, Mode::Time)])
-        .collect();
-    let mut results: Vec<Option<RunData>> = (0..jobs.len()).map(|_| None).collect();
-    let workers = std::thread::available_parallelism()
-        .map_or(2, |n| n.get())
-        .min(jobs.len().max(1));
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let slots = std::sync::Mutex::new(&mut results);
-    std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| loop {
-                let j = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let Some(&(i, mode)) = jobs.get(j) else { break };
+    let jobs: Vec<(&Scenario, SimOptions)> = scenarios
+        .iter()
+        .flat_map(|(_, s)| {
+            [Mode::Event, Mode::Time].map(|mode| {
                 let mut opts = SimOptions::new(mode);
                 opts.keep_qp_trace = qp_trace;
-                let data = bus::run(&scenarios[i].1, &opts);
-                slots.lock().expect("no panics while holding")[j] = Some(data);
-            });
-        }
-    });
-    let mut it = results.into_iter().map(|r| r.expect("every job ran"));
+                (s, opts)
+            })
+        })
+        .collect();
+    let mut it = run_all(&jobs).into_iter();
     scenarios
         .iter()
         .map(|(value, _)| Pair {
@@ -111,11 +100,38 @@ pub fn run(scenarios: &[(String, Scenario)], qp_trace: bool) -> Vec<Pair> {
         .collect()
 }
 
-fn f(v: Option<f64>, d: usize) -> String {
+/// Runs every job on the in-memory bus, as many at a time as there are cores; the results in
+/// the jobs' order (each run is deterministic, so the order they finish in changes nothing).
+pub fn run_all(jobs: &[(&Scenario, SimOptions)]) -> Vec<RunData> {
+    let mut results: Vec<Option<RunData>> = (0..jobs.len()).map(|_| None).collect();
+    let workers = std::thread::available_parallelism()
+        .map_or(2, |n| n.get())
+        .min(jobs.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let slots = std::sync::Mutex::new(&mut results);
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| loop {
+                let j = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some((scenario, opts)) = jobs.get(j) else {
+                    break;
+                };
+                let data = bus::run(scenario, opts);
+                slots.lock().expect("no panics while holding")[j] = Some(data);
+            });
+        }
+    });
+    results
+        .into_iter()
+        .map(|r| r.expect("every job ran"))
+        .collect()
+}
+
+pub(crate) fn f(v: Option<f64>, d: usize) -> String {
     v.map_or("-".into(), |x| format!("{x:.d$}"))
 }
 
-fn pct(a: u64, b: u64) -> String {
+pub(crate) fn pct(a: u64, b: u64) -> String {
     if b == 0 {
         "-".into()
     } else {
@@ -123,7 +139,7 @@ fn pct(a: u64, b: u64) -> String {
     }
 }
 
-fn share(a: u64, b: u64) -> String {
+pub(crate) fn share(a: u64, b: u64) -> String {
     if b == 0 {
         "-".into()
     } else {
@@ -132,7 +148,7 @@ fn share(a: u64, b: u64) -> String {
 }
 
 /// `3 (1 + 2)`: all violations (controller + unavoidable).
-fn violations(r: &Report) -> String {
+pub(crate) fn violations(r: &Report) -> String {
     format!(
         "{} ({} + {})",
         r.safety.violations, r.safety.violations_controller, r.safety.violations_unavoidable

@@ -544,3 +544,78 @@ fn the_shield_keeps_a_full_throttle_controller_from_colliding() {
         );
     }
 }
+
+/// `compare --controllers`: a row per controller on the same traffic, each from its own run
+/// folder's report; a name that is no controller is refused naming the choices.
+#[test]
+fn compare_puts_controllers_side_by_side() {
+    let dir = temp_dir("compare-controllers");
+    let out = Command::new(mergebed_bin())
+        .args([
+            "compare",
+            scenario_path("lab-5-robots.toml").to_str().unwrap(),
+        ])
+        .args([
+            "--controllers",
+            "ocbf-event,ocbf-time,full-throttle+shield",
+            "--out",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = std::fs::read_to_string(dir.join("summary.md")).unwrap();
+    let rows = table_rows(&table);
+    assert_eq!(rows.len(), 3, "{table}");
+    let report = |folder: &str| -> serde_json::Value {
+        let text = std::fs::read_to_string(dir.join(folder).join("report.json")).unwrap();
+        serde_json::from_str(&text).unwrap()
+    };
+    for (name, folder, mode) in [
+        ("ocbf-event", "ocbf-event", "event"),
+        ("ocbf-time", "ocbf-time", "time"),
+        ("full-throttle+shield", "full-throttle-shield", "time"),
+    ] {
+        let r = report(folder);
+        assert_eq!(r["mode"], mode, "{name}");
+        let row = &rows[name];
+        let v2i = r["messages"]["command"]["sent"].as_u64().unwrap()
+            + r["messages"]["state"]["sent"].as_u64().unwrap()
+            + r["messages"]["neighbour"]["sent"].as_u64().unwrap()
+            + r["messages"]["index"]["sent"].as_u64().unwrap();
+        let cell = &row["V2I messages sent"];
+        assert!(
+            cell.starts_with(&format!("{v2i} (")),
+            "{name}: {cell} vs {v2i}"
+        );
+        assert_eq!(row["completed"], r["completed"].to_string(), "{name}");
+    }
+    let ft = report("full-throttle-shield");
+    assert_eq!(ft["params"]["control"]["kind"], "full-throttle");
+    assert_eq!(ft["qp_solved"], 0);
+    assert_eq!(rows["full-throttle+shield"]["QPs solved"], "-");
+    assert!(ft["shield"]["commands"].as_u64().unwrap() > 0);
+    assert!(
+        rows["full-throttle+shield"]["shield: changed / commands (max, mean change)"]
+            .contains(&format!("/ {} (", ft["shield"]["commands"]))
+    );
+    // The paper's saving, read off the rows.
+    let qps = |name: &str| rows[name]["QPs solved"].parse::<u64>().unwrap();
+    assert!(qps("ocbf-event") < qps("ocbf-time"), "{table}");
+
+    let bad = Command::new(mergebed_bin())
+        .args([
+            "compare",
+            scenario_path("lab-5-robots.toml").to_str().unwrap(),
+        ])
+        .args(["--controllers", "ocbf-event,mpc"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("`mpc` is not a controller"), "{err}");
+}
