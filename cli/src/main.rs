@@ -11,7 +11,7 @@ use mergebed_net::launcher::{self, Launch, SecureRun};
 use mergebed_net::roles::{self, RoleArgs};
 use mergebed_net::secure::{certs, Identity, Policy};
 use mergebed_net::{threads, NetArgs};
-use mergebed_protocol::Clock;
+use mergebed_protocol::{Clock, Mode};
 use mergebed_record::replay::Rebatch;
 use mergebed_run::{margins, output};
 use mergebed_sim::bus::{self, SimOptions};
@@ -492,6 +492,11 @@ fn sim(a: &SimArgs) -> Result<(), Fail> {
     scenario
         .check_plants(plants)
         .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
+    for m in mode.list() {
+        scenario
+            .check_mode(m)
+            .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
+    }
     let base = args
         .out
         .clone()
@@ -533,6 +538,15 @@ fn compare_cmd(a: CompareArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
     if !controllers.is_empty() {
         return compare_controllers(path, &scenario, &controllers, trace, args);
+    }
+    // Event against time: the controller must run in both.
+    for m in [Mode::Event, Mode::Time] {
+        scenario.check_mode(m).map_err(|e| {
+            Fail(format!(
+                "{}: {e} (or compare controllers with --controllers)",
+                path.display()
+            ))
+        })?;
     }
     let sweep = sweep.or_else(|| {
         (!alphas.is_empty()).then(|| compare::Sweep {
@@ -717,10 +731,15 @@ fn run_cmd(a: RunArgs) -> Result<(), Fail> {
     } else {
         plants
     };
-    scenario.check_plants(plants.max(1)).map_err(|e| {
-        let origin = path.map_or("embedded default".into(), |p| p.display().to_string());
-        Fail(format!("{origin}: {e}"))
-    })?;
+    let origin = path.map_or("embedded default".into(), |p| p.display().to_string());
+    scenario
+        .check_plants(plants.max(1))
+        .map_err(|e| Fail(format!("{origin}: {e}")))?;
+    for m in mode.list() {
+        scenario
+            .check_mode(m)
+            .map_err(|e| Fail(format!("{origin}: {e}")))?;
+    }
     let base = args
         .out
         .clone()

@@ -80,7 +80,7 @@ impl Model {
             verify_qp: s.control.verify_qp,
             rows: s.control.rows,
             controller: s.control.kind,
-            shield: s.control.shield.unwrap_or(false),
+            shield: s.control.shield,
             s: s.event.s,
             cascade: s.event.cascade,
             guard_margin: match s.event.cascade {

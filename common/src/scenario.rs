@@ -103,9 +103,10 @@ pub struct ControlSpec {
     #[serde(default, skip_serializing_if = "ControllerKind::is_default")]
     pub kind: ControllerKind,
     /// Pass every command through the braking-aware rows before it reaches the plant (the
-    /// closest control that keeps them; common/src/shield.rs). Off unless given.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub shield: Option<bool>,
+    /// closest control that keeps them; common/src/shield.rs). Off unless given; written out
+    /// only when on, so `shield = false` is the same scenario (and hash) as none.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub shield: bool,
 }
 
 /// Which controller drives the vehicles.
@@ -676,6 +677,21 @@ impl Scenario {
                 format!(
                     "\"when-safe\" needs one plant that sees every body (the run has {plants}): use \"as-scheduled\" or one plant"
                 ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuses a controller that cannot run in `mode`. Full throttle decides on the Delta grid,
+    /// and an event-triggered lockstep run stops only at sensing instants: it would decide at
+    /// a fraction of its instants, and differently in realtime.
+    pub fn check_mode(&self, mode: mergebed_protocol::Mode) -> Result<(), ScenarioError> {
+        if self.control.kind == ControllerKind::FullThrottle
+            && mode == mergebed_protocol::Mode::Event
+        {
+            return Err(err(
+                "control.kind",
+                "\"full-throttle\" decides on the Delta grid: run it with --mode time".to_string(),
             ));
         }
         Ok(())

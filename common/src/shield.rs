@@ -104,6 +104,14 @@ impl Shield {
             }
         }
         let (lo, hi, empty) = input.u_interval(TOLERANCE);
+        // A row that is no number (an overflow on absurd inputs) bounds nothing it could be
+        // trusted with: brake.
+        let broken = input
+            .cbf
+            .iter()
+            .flatten()
+            .any(|b| !b.a.is_finite() || !b.r.is_finite());
+        let empty = empty || broken;
         let (lo, hi) = (lo.max(m.u_min), hi.min(m.u_max));
         let u = if !u_cmd.is_finite() || empty || lo > hi + TOLERANCE {
             m.u_min

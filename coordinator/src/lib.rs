@@ -27,7 +27,7 @@ use mergebed_common::model::Model;
 use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::queue::{Place, PlaceChange, QueueTable};
 use mergebed_common::role::{Now, Role};
-use mergebed_common::scenario::XV;
+use mergebed_common::scenario::{ControllerKind, XV};
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::{Tick, Timebase};
 use mergebed_protocol::wire::{
@@ -210,7 +210,9 @@ impl Coordinator {
             measured: BTreeMap::new(),
             undelivered: BTreeMap::new(),
             anchors: BTreeMap::new(),
-            go_to_everyone: false,
+            // Skipping a vehicle's Go needs the vehicle's own trigger rule, which the coordinator
+            // knows for OCBF only: any other controller decides at every instant.
+            go_to_everyone: model.controller != ControllerKind::Ocbf,
             edge: Edge::new(model.network.clone(), &[Channel::State]),
             fill_in: model.network.fill_in && mode == Mode::Event,
             report_seq: BTreeMap::new(),

@@ -450,6 +450,8 @@ struct Agent {
     /// The most processes it runs at once (`--max-processes`).
     max_processes: usize,
     budget: RequestBudget,
+    /// When it last said on stderr that it refuses requests over the rate.
+    budget_said: Option<tokio::time::Instant>,
     exe: PathBuf,
     session: Session,
     /// A secure agent's credentials (`host-<name>` of the run's set).
@@ -492,6 +494,14 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
         );
     }
     let mut config = session_config(&args.net, secure.as_ref(), args.lease_s)?;
+    // Nothing larger than a request is read whole: zenoh's own limit (1 GiB by default) would
+    // let a peer make the agent hold one that large before the size check refuses it.
+    config
+        .insert_json5(
+            "transport/link/rx/max_message_size",
+            &(MAX_REQUEST_BYTES + (1 << 20)).to_string(),
+        )
+        .map_err(|e| format!("zenoh configuration: {e}"))?;
     if !args.net.connect.is_empty() {
         // An agent waits for its launcher as long as it takes (it may start first), and comes
         // back by itself after a cut.
@@ -558,6 +568,7 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
         work,
         max_processes: args.max_processes,
         budget: RequestBudget::new(),
+        budget_said: None,
         exe,
         session: session.clone(),
         secure,
@@ -609,14 +620,32 @@ impl Agent {
     /// Answers one request.
     async fn answer(&mut self, query: zenoh::query::Query) {
         let now = tokio::time::Instant::now();
-        let reply = match query.payload().map(|p| p.to_bytes()) {
-            _ if !self.budget.take(now) => HostReply::Refused {
+        if !self.budget.take(now) {
+            // Refused before the payload is even looked at; said on stderr once a second at
+            // most, so a flood cannot flood the log too.
+            if self
+                .budget_said
+                .is_none_or(|t| now >= t + Duration::from_secs(1))
+            {
+                self.budget_said = Some(now);
+                eprintln!(
+                    "host {}: refusing requests over its rate ({REQUEST_BURST} at once, \
+                     {REQUEST_RATE_PER_S} a second)",
+                    self.name
+                );
+            }
+            let reply = HostReply::Refused {
                 reason: format!(
                     "too many requests: host {} answers at most {REQUEST_BURST} at once and \
                      {REQUEST_RATE_PER_S} a second after that",
                     self.name
                 ),
-            },
+            };
+            let json = serde_json::to_vec(&reply).expect("replies serialize");
+            let _ = query.reply(query.key_expr().clone(), json).await;
+            return;
+        }
+        let reply = match query.payload().map(|p| p.to_bytes()) {
             None => HostReply::Refused {
                 reason: "malformed request: no payload (a JSON host request is expected)".into(),
             },
@@ -790,7 +819,7 @@ impl Agent {
 
         // Everything is checked: only now is anything written, into a fresh private folder.
         if let Err(e) = self.lay_out(&files, &req) {
-            let _ = std::fs::remove_dir_all(&files.dir);
+            self.clean_up(&files);
             return Err(e);
         }
         let common = RoleArgs {
@@ -819,7 +848,7 @@ impl Agent {
                     for mut r in running {
                         let _ = r.child.kill().await;
                     }
-                    let _ = std::fs::remove_dir_all(&files.dir);
+                    self.clean_up(&files);
                     return Err(format!("cannot start the {} process: {e}", p.name()));
                 }
             }
@@ -915,6 +944,17 @@ impl Agent {
         workdir::private_dir(&files.recordings)?;
         workdir::write_new(&files.scenario, req.scenario.as_bytes(), 0o600)?;
         self.write_credentials(files, &req.credentials)
+    }
+
+    /// Removes a run's folder (only a marked run folder: never one the agent did not make), and
+    /// says so if it cannot: its keys stay on disk until the agent starts again.
+    fn clean_up(&self, files: &RunFiles) {
+        if let Err(e) = workdir::remove_run_folder(&files.dir) {
+            eprintln!(
+                "host {}: error: {e}; it is removed when the agent starts again",
+                self.name
+            );
+        }
     }
 
     /// Lays out a secure run's certificates folder for the processes: the CA and manifest of
@@ -1048,15 +1088,7 @@ impl Agent {
         }
         if s.running.is_empty() {
             let s = self.serving.take().expect("serving");
-            if let Err(e) = std::fs::remove_dir_all(&s.files.dir) {
-                eprintln!(
-                    "host {}: error: cannot remove run {}'s files ({}: {e}); its keys may be left \
-                     on disk until the agent starts again",
-                    self.name,
-                    s.run_id,
-                    s.files.dir.display()
-                );
-            }
+            self.clean_up(&s.files);
             eprintln!("host {}: run {} is over", self.name, s.run_id);
             self.history.push_back((s.run_id, s.exits));
             while self.history.len() > HISTORY {

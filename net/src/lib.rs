@@ -147,6 +147,15 @@ pub fn session_config(
         set(&mut config, "scouting/delay", "0")?;
     }
     if let Some(secure) = secure {
+        if let Some(path) = &net.zenoh_config {
+            // A file could listen, or make the session a router, where `configure` cannot see
+            // it: the refusal to listen and the access rules would be bypassed.
+            return Err(format!(
+                "--zenoh-config {} cannot be combined with --secure: a secure session's links \
+                 are set by --listen and --connect only",
+                path.display()
+            ));
+        }
         secure.configure(&mut config, &net.listen, &net.connect)?;
     }
     Ok(config)

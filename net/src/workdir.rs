@@ -8,9 +8,14 @@
 //! - the default folder is under the user's own runtime or state folder, never a predictable
 //!   name in a world-writable one ([`default_work`]);
 //! - a folder owned by another user, writable by group or others, or a symlink, is refused
-//!   ([`WorkDir::open`]), and one the agent makes is mode 0700;
+//!   ([`WorkDir::open`]), and so is one below a folder that another user could change (each
+//!   ancestor of its real path must be this user's or root's, and writable by others only with
+//!   the sticky bit, as `/tmp` is); one the agent makes is mode 0700;
 //! - a run's folder is made fresh (mode 0700) after any old one was removed, and a failure to
 //!   remove is an error, not a folder reused; files are created new (`O_EXCL`, `O_NOFOLLOW`);
+//! - an agent removes only folders it made: each run folder holds a marker ([`MARKER`]) from
+//!   its first moment, and a folder of the run's name without one is refused, never removed
+//!   (`--work ~` must not cost the user a folder named like a run id);
 //! - an exclusive lock (`<work>/.lock`) keeps a second agent out, and the runs' folders left
 //!   by an agent that was killed (its keys among them) are removed when the next one starts.
 
@@ -22,6 +27,40 @@ use std::path::{Path, PathBuf};
 
 /// The lock file that keeps a second agent out of a work folder.
 const LOCK: &str = ".lock";
+
+/// The file that marks a folder as a run folder an agent made (and may remove).
+pub const MARKER: &str = ".mergebed-run";
+
+/// Whether `dir` is a run folder an agent made: a real folder holding the marker.
+fn is_run_folder(dir: &Path) -> bool {
+    std::fs::symlink_metadata(dir).is_ok_and(|m| m.is_dir())
+        && std::fs::symlink_metadata(dir.join(MARKER)).is_ok_and(|m| m.is_file())
+}
+
+/// Refuses `dir` if another user could replace it or anything above it: every ancestor of its
+/// real path must belong to this user or root, and be writable by others only if sticky.
+fn check_ancestors(dir: &Path) -> Result<(), String> {
+    // SAFETY: geteuid(2) has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    let mut at = dir.parent();
+    while let Some(a) = at {
+        let meta = std::fs::symlink_metadata(a).map_err(|e| format!("{}: {e}", a.display()))?;
+        let mode = meta.permissions().mode();
+        let open = mode & 0o022 != 0 && mode & 0o1000 == 0;
+        if (meta.uid() != me && meta.uid() != 0) || open {
+            return Err(format!(
+                "work folder {}: {} (uid {}, mode {:04o}) could be changed by another user: \
+                 give a --work below folders only this user or root can change",
+                dir.display(),
+                a.display(),
+                meta.uid(),
+                mode & 0o7777
+            ));
+        }
+        at = a.parent();
+    }
+    Ok(())
+}
 
 /// Where an agent named `name` works without `--work`: `$XDG_RUNTIME_DIR/mergebed/host-<name>`
 /// when the user has a runtime folder (private, per login, on tmpfs), else
@@ -102,6 +141,10 @@ impl WorkDir {
                 .map_err(|e| format!("work folder {}: {e}", path.display()))?;
         }
         check_private(path, "work folder")?;
+        // From here on the real path: no component of it can be swapped by another user.
+        let path = &std::fs::canonicalize(path)
+            .map_err(|e| format!("work folder {}: {e}", path.display()))?;
+        check_ancestors(path)?;
         let lock_path = path.join(LOCK);
         let lock = OpenOptions::new()
             .read(true)
@@ -127,9 +170,9 @@ impl WorkDir {
         for entry in entries {
             let entry = entry.map_err(|e| format!("work folder {}: {e}", path.display()))?;
             let name = entry.file_name().to_string_lossy().into_owned();
-            let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
-            // Only what an agent makes: a folder named by a run id.
-            if is_dir && mergebed_protocol::names::check_run_id(&name).is_ok() {
+            // Only what an agent made: a folder named by a run id, holding the marker.
+            if mergebed_protocol::names::check_run_id(&name).is_ok() && is_run_folder(&entry.path())
+            {
                 std::fs::remove_dir_all(entry.path()).map_err(|e| {
                     format!(
                         "cannot remove {}, left by an earlier agent (it may hold a run's keys): {e}",
@@ -153,16 +196,36 @@ impl WorkDir {
     }
 }
 
-/// Makes a run's folder `dir` anew, mode 0700: whatever was at that name is removed first (a
-/// symlink as a link, never followed), and a failure to remove is an error.
+/// Makes a run's folder `dir` anew, mode 0700, marked as a run folder: an old run folder at
+/// that name is removed first, and a failure to remove is an error. Anything else at that name
+/// (a folder the agent did not make, a file, a symlink) is refused and left as it is.
 pub fn fresh_dir(dir: &Path) -> Result<(), String> {
-    match std::fs::symlink_metadata(dir) {
-        Ok(meta) if meta.is_dir() => std::fs::remove_dir_all(dir),
-        Ok(_) => std::fs::remove_file(dir),
-        Err(_) => Ok(()),
+    if is_run_folder(dir) {
+        std::fs::remove_dir_all(dir)
+            .map_err(|e| format!("cannot remove the old {}: {e}", dir.display()))?;
+    } else if std::fs::symlink_metadata(dir).is_ok() {
+        return Err(format!(
+            "{} exists and is no run folder of an agent's (no {MARKER} in it): refused, it is \
+             left as it is",
+            dir.display()
+        ));
     }
-    .map_err(|e| format!("cannot remove the old {}: {e}", dir.display()))?;
-    private_dir(dir)
+    private_dir(dir)?;
+    write_new(&dir.join(MARKER), b"", 0o600)
+}
+
+/// Removes a run folder an agent made (marked), keys and all; anything else at `dir` is left
+/// alone. Nothing there is fine; a failure to remove is an error naming the folder.
+pub fn remove_run_folder(dir: &Path) -> Result<(), String> {
+    if !is_run_folder(dir) {
+        return Ok(());
+    }
+    std::fs::remove_dir_all(dir).map_err(|e| {
+        format!(
+            "cannot remove {} (it may hold the run's keys): {e}",
+            dir.display()
+        )
+    })
 }
 
 /// Makes one folder (it must not exist), mode 0700.
@@ -212,15 +275,23 @@ mod tests {
         let e = WorkDir::open(&work).unwrap_err();
         assert!(e.contains("in use by another agent"), "{e}");
         drop(held);
-        // A killed agent's run folder (its keys) goes when the next one starts; files that are
-        // no run's stay.
+        // A killed agent's run folder (its keys) goes when the next one starts; files and
+        // folders it did not make stay, whatever their names.
+        fresh_dir(&work.join("run-1")).unwrap();
         std::fs::create_dir_all(work.join("run-1/certs")).unwrap();
         std::fs::write(work.join("run-1/certs/vehicle-1.key"), "key").unwrap();
         std::fs::write(work.join("notes.txt"), "mine").unwrap();
+        std::fs::create_dir_all(work.join("Documents")).unwrap();
+        std::fs::write(work.join("Documents/thesis.tex"), "mine").unwrap();
         let (_held, removed) = WorkDir::open(&work).unwrap();
         assert_eq!(removed, ["run-1"]);
         assert!(!work.join("run-1").exists());
         assert!(work.join("notes.txt").exists());
+        assert!(work.join("Documents/thesis.tex").exists());
+        // Nor does a run named like the user's folder remove it.
+        let e = fresh_dir(&work.join("Documents")).unwrap_err();
+        assert!(e.contains("is no run folder"), "{e}");
+        assert!(work.join("Documents/thesis.tex").exists());
         std::fs::remove_dir_all(&base).unwrap();
     }
 
@@ -236,6 +307,10 @@ mod tests {
         std::os::unix::fs::symlink(&open, &link).unwrap();
         let e = WorkDir::open(&link).unwrap_err();
         assert!(e.contains("is a symbolic link"), "{e}");
+        // A private folder below one that others may write (and that is not sticky).
+        let below = open.join("w");
+        let e = WorkDir::open(&below).unwrap_err();
+        assert!(e.contains("could be changed by another user"), "{e}");
         std::fs::remove_dir_all(&base).unwrap();
     }
 
@@ -246,25 +321,30 @@ mod tests {
         let victim = base.join("victim");
         std::fs::write(&victim, "victim").unwrap();
         let run = base.join("run");
-        std::fs::create_dir_all(&run).unwrap();
-        std::os::unix::fs::symlink(&victim, run.join("scenario.toml")).unwrap();
-        // The old run folder and its planted link go; the new folder is empty and private.
         fresh_dir(&run).unwrap();
+        std::os::unix::fs::symlink(&victim, run.join("scenario.toml")).unwrap();
+        // The old run folder and its planted link go; the new folder is private, with only
+        // its marker.
+        fresh_dir(&run).unwrap();
+        assert_eq!(std::fs::read_dir(&run).unwrap().count(), 1);
         write_new(&run.join("scenario.toml"), b"scenario", 0o644).unwrap();
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "victim");
         std::os::unix::fs::symlink(&victim, run.join("link")).unwrap();
         assert!(write_new(&run.join("link"), b"x", 0o644).is_err());
         assert!(write_new(&run.join("scenario.toml"), b"x", 0o644).is_err());
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "victim");
-        // A run folder that is itself a link is removed as a link.
+        // A run folder that is a link (even to a marked folder) is refused, never followed.
         let elsewhere = base.join("elsewhere");
-        std::fs::create_dir_all(&elsewhere).unwrap();
+        fresh_dir(&elsewhere).unwrap();
         std::fs::write(elsewhere.join("keep"), "keep").unwrap();
         let linked = base.join("linked-run");
         std::os::unix::fs::symlink(&elsewhere, &linked).unwrap();
-        fresh_dir(&linked).unwrap();
+        assert!(fresh_dir(&linked).is_err());
         assert!(elsewhere.join("keep").exists());
-        assert!(std::fs::symlink_metadata(&linked).unwrap().is_dir());
+        assert!(std::fs::symlink_metadata(&linked)
+            .unwrap()
+            .file_type()
+            .is_symlink());
         std::fs::remove_dir_all(&base).unwrap();
     }
 

@@ -83,9 +83,10 @@ struct Body {
 }
 
 impl Body {
-    /// At rest and commanded to stay there: it will never reach its exit.
-    fn parked(&self) -> bool {
-        self.state.v <= 0.0 && self.commanded <= 0.0
+    /// At rest (within `v_noise`: a robot's speed is its motion capture's estimate, never
+    /// exactly 0) and commanded to stay there: it will never reach its exit.
+    fn parked(&self, v_noise: f64) -> bool {
+        self.state.v <= v_noise && self.commanded <= 0.0
     }
 }
 
@@ -369,10 +370,9 @@ impl Plant {
     fn all_done(&self) -> bool {
         let stopped = |v: &VehicleId| self.robots.get(v).is_some_and(|r| r.stopped);
         let settled = self.pending.is_empty()
-            && self
-                .bodies
-                .iter()
-                .all(|(v, b)| b.retired || (b.orphaned && b.parked()) || stopped(v));
+            && self.bodies.iter().all(|(v, b)| {
+                b.retired || (b.orphaned && b.parked(self.model.noise.v)) || stopped(v)
+            });
         settled || self.stalled()
     }
 
@@ -1105,7 +1105,7 @@ mod tests {
         let s = scenario(&["plant.lost_fallback=\"brake\""]);
         let mut p = lockstep_plant(&s, Mode::Event);
         run_to_the_end(&mut p, &[2]);
-        assert!(p.bodies[&2].parked() && !p.bodies[&2].retired);
+        assert!(p.bodies[&2].parked(0.0) && !p.bodies[&2].retired);
     }
 
     #[test]

@@ -390,7 +390,7 @@ pub fn report(p: &RunParts) -> Report {
         faults: p.faults.clone(),
         robots: p.robots.clone(),
         qp_verify: p.qp_verify,
-        shield: p.scenario.control.shield.unwrap_or(false).then(|| {
+        shield: p.scenario.control.shield.then(|| {
             let mut all = mergebed_common::shield::ShieldCounts::default();
             for c in p.vehicles.values() {
                 all.merge(&c.shield);

@@ -65,6 +65,7 @@ impl RunSpec {
             return Err("plants must be at least 1".into());
         }
         scenario.check_plants(plants).map_err(|e| e.to_string())?;
+        scenario.check_mode(mode).map_err(|e| e.to_string())?;
         Ok(RunSpec {
             model: Model::from_scenario(&scenario),
             schedule: arrivals::schedule(&scenario),

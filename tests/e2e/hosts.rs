@@ -1777,12 +1777,13 @@ async fn an_agent_refuses_what_is_over_its_bounds() {
     let r = reason(&spawn_of("r", &million, vec![Process::Vehicle { id: 1 }])).await;
     assert!(r.contains("more than 5000 vehicles"), "{r}");
     assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
-    // 1.5 MiB of scenario (a comment), then 9 MiB of request.
+    // 1.5 MiB of scenario (a comment), then a request of over 8 MiB.
     let mut big = spawn_request("r", vec![Process::Vehicle { id: 1 }]);
     big.scenario = format!("{}\n#{}\n", lab.to_toml(), "x".repeat(3 << 19));
     let r = reason(&HostRequest::Spawn(big)).await;
     assert!(r.contains("an agent takes at most 1048576"), "{r}");
-    let r = refused(ask(&session, &name, vec![b' '; 9 << 20]).await);
+    // Just over the agent's bound (zenoh itself drops anything past 9 MiB on the agent's links).
+    let r = refused(ask(&session, &name, vec![b' '; (8 << 20) + 1000]).await);
     assert!(r.contains("reads at most 8388608"), "{r}");
     // A run id that would read as an option on the children's command lines.
     let r = reason(&spawn_of(

@@ -619,3 +619,50 @@ fn compare_puts_controllers_side_by_side() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("`mpc` is not a controller"), "{err}");
 }
+
+/// A controller with its own rule is given every instant its run stops at: in lockstep the
+/// coordinator skips a vehicle's `Go` only by OCBF's rule, so for any other controller it sends
+/// it every instant. Full throttle decides on the Delta grid, which only a time-driven run
+/// stops at: it is refused with `--mode event`, naming the field and the fix.
+#[test]
+fn a_non_ocbf_controller_decides_by_its_own_rule_and_needs_its_grid() {
+    let s = load("lab-5-robots.toml")
+        .with_overrides(&["control.kind=full-throttle".into()])
+        .unwrap();
+    let e = s.check_mode(Mode::Event).unwrap_err().to_string();
+    assert!(
+        e.contains("control.kind") && e.contains("--mode time"),
+        "{e}"
+    );
+    let out = Command::new(mergebed_bin())
+        .args(["sim", scenario_path("lab-5-robots.toml").to_str().unwrap()])
+        .args([
+            "--controller",
+            "full-throttle",
+            "--mode",
+            "both",
+            "--no-record",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("decides on the Delta grid"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // On its grid: one command per Delta instant from entry to the merging point, per vehicle.
+    let time = bus::run(&s, &quick(Mode::Time)).report;
+    let delta = s.control.delta_t;
+    let expected: f64 = time
+        .per_vehicle
+        .iter()
+        .filter_map(|v| v.travel_time)
+        .map(|t| (t / delta).floor())
+        .sum();
+    let sent = time.messages.command.sent as f64;
+    assert!(
+        (sent - expected).abs() <= 2.0 * time.vehicles as f64,
+        "{sent} commands, {expected} Delta instants"
+    );
+}
