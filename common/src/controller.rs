@@ -14,7 +14,7 @@
 //! each neighbour update against the box its current QP guards).
 
 use crate::dynamics::State;
-use crate::ocbf::QpRecord;
+use crate::ocbf::{Neighbours, QpRecord};
 use crate::qp::{QpStatus, QpVerify};
 use crate::queue::Place;
 use crate::report::EventCounts;
@@ -45,6 +45,21 @@ impl Situation {
     /// The own measured state.
     pub fn me(&self) -> State {
         State::new(self.own.x, self.own.v)
+    }
+
+    /// The neighbours' latest reported states, as the OCBF rows and the shield take them.
+    pub fn neighbours(&self) -> Neighbours {
+        Neighbours {
+            leader: self.leader.map(|(_, s)| s),
+            merge: self.merge.map(|(_, s)| s),
+        }
+    }
+
+    /// It already reported the measurement it decides on (past the merging point, a body no
+    /// longer measured has nothing new to report).
+    pub fn reported_this_measurement(&self) -> bool {
+        self.last_report
+            .is_some_and(|(tick, _)| tick == self.own.tick)
     }
 
     /// Its place names a leader or a merge neighbour it has no report of.

@@ -236,7 +236,8 @@ pub fn private_dir(dir: &Path) -> Result<(), String> {
         .map_err(|e| format!("{}: {e}", dir.display()))
 }
 
-/// Writes a new file, mode `mode`: never through a symlink, never over an existing file.
+/// Writes a new file, mode `mode`, to disk: never through a symlink, never over an existing
+/// file (the agent's run files, a certificate set's keys).
 pub fn write_new(path: &Path, bytes: &[u8], mode: u32) -> Result<(), String> {
     let mut f = OpenOptions::new()
         .write(true)
@@ -246,6 +247,7 @@ pub fn write_new(path: &Path, bytes: &[u8], mode: u32) -> Result<(), String> {
         .open(path)
         .map_err(|e| format!("{}: {e}", path.display()))?;
     f.write_all(bytes)
+        .and_then(|_| f.sync_all())
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 

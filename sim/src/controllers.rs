@@ -28,11 +28,19 @@ impl std::str::FromStr for ControllerSpec {
             Some(b) => (b, true),
             None => (name, false),
         };
-        let (kind, mode) = match base {
-            "ocbf-event" => (ControllerKind::Ocbf, Mode::Event),
-            "ocbf-time" => (ControllerKind::Ocbf, Mode::Time),
-            // It reports on the Delta grid, as time-driven control does.
-            "full-throttle" => (ControllerKind::FullThrottle, Mode::Time),
+        // OCBF runs in either mode (`ocbf-event`, `ocbf-time`); full throttle decides on the
+        // Delta grid, so only time-driven (`Scenario::check_mode`).
+        let ocbf = ControllerKind::Ocbf.name();
+        let (kind, mode) = match base.split_once('-') {
+            Some((k, m)) if k == ocbf && m == Mode::Event.name() => {
+                (ControllerKind::Ocbf, Mode::Event)
+            }
+            Some((k, m)) if k == ocbf && m == Mode::Time.name() => {
+                (ControllerKind::Ocbf, Mode::Time)
+            }
+            _ if base == ControllerKind::FullThrottle.name() => {
+                (ControllerKind::FullThrottle, Mode::Time)
+            }
             _ => {
                 return Err(format!(
                     "`{name}` is not a controller: ocbf-event, ocbf-time or full-throttle, each \

@@ -35,8 +35,7 @@ impl Controller for FullThrottle {
             entry: entry as u64,
             ..EventCounts::default()
         };
-        let reported_this = s.last_report.is_some_and(|(tick, _)| tick == s.own.tick);
-        if !(due || entry) || (s.departed && reported_this) {
+        if !(due || entry) || (s.departed && s.reported_this_measurement()) {
             return Decision {
                 events,
                 ..Decision::default()

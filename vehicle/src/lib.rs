@@ -595,14 +595,10 @@ impl Vehicle {
         if let Some(u) = decision.command {
             let u = match &self.shield {
                 Some(shield) => {
-                    let nb = mergebed_common::ocbf::Neighbours {
-                        leader: self.leader.map(|(_, s)| s),
-                        merge: self.merge.map(|(_, s)| s),
-                    };
                     let shielded = if situation.neighbour_unheard() {
                         shield.brake(u)
                     } else {
-                        shield.filter(u, situation.me(), &nb)
+                        shield.filter(u, situation.me(), &situation.neighbours())
                     };
                     self.counters.shield.add(&shielded);
                     shielded.u

@@ -25,7 +25,7 @@ use mergebed_common::controller::{Controller, Decision, Situation, Solve};
 use mergebed_common::dynamics::State;
 use mergebed_common::event::{own_trigger, StateBox};
 use mergebed_common::model::Model;
-use mergebed_common::ocbf::{decide_event, decide_time_driven, in_safe_set, Neighbours};
+use mergebed_common::ocbf::{decide_event, decide_time_driven, in_safe_set};
 use mergebed_common::qp::{QpStatus, QpVerify, Solver};
 use mergebed_common::reference::Reference;
 use mergebed_common::report::EventCounts;
@@ -156,7 +156,7 @@ impl Ocbf {
             entry: t.entry as u64,
             ..EventCounts::default()
         };
-        if s.departed && s.last_report.is_some_and(|(tick, _)| tick == s.own.tick) {
+        if s.departed && s.reported_this_measurement() {
             // Past the merging point, a body no longer measured has nothing new to report.
             return Decision {
                 events,
@@ -198,10 +198,7 @@ impl Ocbf {
             (model.u_min, model.u_max),
             (model.v_min, model.v_max),
         );
-        let nb = Neighbours {
-            leader: s.leader.map(|(_, st)| st),
-            merge: s.merge.map(|(_, st)| st),
-        };
+        let nb = s.neighbours();
         let decision = match self.mode {
             Mode::Event => decide_event(&mut self.solver, me, &nb, target, model),
             Mode::Time => decide_time_driven(&mut self.solver, me, &nb, target, model),

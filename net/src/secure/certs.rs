@@ -24,14 +24,13 @@
 //! starts, or a machine that holds only its agent's files, included).
 
 use super::policy::{Identity, Policy};
+use crate::workdir::write_new;
 use mergebed_protocol::VehicleId;
 use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose as Eku, IsCa, Issuer,
     KeyPair, KeyUsagePurpose as Ku,
 };
 use serde::{Deserialize, Serialize};
-use std::io::Write;
-use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use time::{Duration, OffsetDateTime};
 
@@ -175,19 +174,6 @@ fn validity(p: &mut CertificateParams, now: OffsetDateTime, days: u32) {
 fn rfc3339(t: OffsetDateTime) -> String {
     t.format(&time::format_description::well_known::Rfc3339)
         .unwrap_or_else(|_| t.to_string())
-}
-
-/// Writes a new file (never replacing one) with `mode`.
-fn write_new(path: &Path, bytes: &[u8], mode: u32) -> Result<(), String> {
-    let mut f = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .mode(mode)
-        .open(path)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// Checks that `router` may be the router of a run of `policy`.
