@@ -49,9 +49,10 @@ struct ScenarioArgs {
     /// (`qp_verify` in report.json; the same as --set control.verify_qp=true).
     #[arg(long)]
     verify_qp: bool,
-    /// The vehicles' controller: ocbf (the paper's, event-triggered or time-driven by --mode)
-    /// or full-throttle (always u_max: deliberately unsafe, for the shield); the same as --set
-    /// control.kind=KIND.
+    /// The vehicles' controller: ocbf (the paper's, event-triggered or time-driven by --mode),
+    /// full-throttle (always u_max: deliberately unsafe, for the shield) or external (an outside
+    /// process answers each decision over Zenoh: `mergebed run` only; see python/); the same as
+    /// --set control.kind=KIND.
     #[arg(long, value_name = "KIND")]
     controller: Option<String>,
     /// Pass every command through the braking-aware CBF rows (the closest control that keeps
@@ -497,6 +498,9 @@ fn sim(a: &SimArgs) -> Result<(), Fail> {
             .check_mode(m)
             .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
     }
+    scenario
+        .check_clock(Clock::Sim)
+        .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
     let base = args
         .out
         .clone()
@@ -536,6 +540,9 @@ fn compare_cmd(a: CompareArgs) -> Result<(), Fail> {
     } = a;
     let (path, alphas, args) = (scenario.as_path(), alphas.as_slice(), &args);
     let scenario = load_scenario(Some(path), args)?;
+    scenario
+        .check_clock(Clock::Sim)
+        .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
     if !controllers.is_empty() {
         return compare_controllers(path, &scenario, &controllers, trace, args);
     }

@@ -7,7 +7,8 @@
 //! - [`cbf`], [`qp`]: the CBF/CLF rows and the clarabel QP; [`event`]: event-triggered worst cases
 //!   and event detection; [`ocbf`]: one time-driven or event-triggered OCBF decision.
 //! - [`controller`]: the `Controller` trait, what a vehicle's controller sees and decides;
-//!   [`shield`]: any controller's commands through the braking-aware rows.
+//!   [`shield`]: any controller's commands through the braking-aware rows; [`external`]: the
+//!   JSON schema of a controller that answers over Zenoh.
 //! - [`queue`]: the FIFO queue table; [`safety`]: the ground-truth safety monitor;
 //!   [`metrics`]: effort, fuel, percentiles.
 //! - [`arrivals`]: the seeded arrival schedule and which plant owns which vehicle;
@@ -24,6 +25,7 @@ pub mod cbf;
 pub mod controller;
 pub mod dynamics;
 pub mod event;
+pub mod external;
 pub mod insertion;
 pub mod metrics;
 pub mod model;

@@ -4,7 +4,8 @@ use crate::dynamics::State;
 use crate::event::StateBox;
 use crate::network::NetworkModel;
 use crate::scenario::{
-    Cascade, CbfRows, ControllerKind, Insertion, LostFallback, Minima, QpBackend, Scenario, XV,
+    Cascade, CbfRows, ControllerKind, ExternalSpec, Insertion, LostFallback, Minima, QpBackend,
+    Scenario, XV,
 };
 use mergebed_protocol::timebase::Timebase;
 use serde::{Deserialize, Serialize};
@@ -35,6 +36,9 @@ pub struct Model {
     pub controller: ControllerKind,
     /// Commands pass through the braking-aware rows (`control.shield`).
     pub shield: bool,
+    /// `control.external`: lockstep reply timeout and realtime reply deadline, s.
+    pub external_timeout_s: f64,
+    pub external_deadline_s: f64,
     /// Event box half-widths.
     pub s: XV,
     /// When neighbour reports trigger a re-solve.
@@ -81,6 +85,15 @@ impl Model {
             rows: s.control.rows,
             controller: s.control.kind,
             shield: s.control.shield,
+            external_timeout_s: s
+                .control
+                .external
+                .map_or(ExternalSpec::DEFAULT_TIMEOUT_S, |e| e.timeout_s),
+            external_deadline_s: s
+                .control
+                .external
+                .and_then(|e| e.deadline_s)
+                .unwrap_or(s.control.delta_t),
             s: s.event.s,
             cascade: s.event.cascade,
             guard_margin: match s.event.cascade {

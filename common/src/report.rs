@@ -32,11 +32,12 @@ impl EventCounts {
     }
 }
 
-/// A fault the run went through: today, a vehicle process lost (killed, frozen, or cut off for
-/// longer than the lease).
+/// A fault the run went through: a vehicle process lost (killed, frozen, or cut off for longer
+/// than the lease), a vehicle's external controller gone, a robot stopped by its bridge.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Fault {
-    /// `vehicle_lost`; for a robot, what its bridge's guard tripped on: `robot_watchdog`,
+    /// `vehicle_lost`; `controller_lost` (an external controller that did not answer); for a
+    /// robot, what its bridge's guard tripped on: `robot_watchdog`,
     /// `robot_stale_pose`, `robot_off_track`, `robot_estop`, `robot_controller_lost`.
     pub kind: String,
     pub vehicle: VehicleId,
@@ -323,6 +324,10 @@ pub struct Report {
     /// With `control.shield`: how often the shield changed a command, and by how much.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield: Option<ShieldFigures>,
+    /// With `control.kind = "external"`: the vehicles' queries to their controllers and what
+    /// came of them (replies taken, refused by reason, late, unanswered).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub external: Option<crate::external::ExternalCounts>,
     /// The run's physical robots, if any (`mergebed run --robots`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub robots: Vec<RobotFigures>,

@@ -107,6 +107,33 @@ pub struct ControlSpec {
     /// only when on, so `shield = false` is the same scenario (and hash) as none.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub shield: bool,
+    /// `kind = "external"`: how long a vehicle waits for its controller's replies. Written out
+    /// only when given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub external: Option<ExternalSpec>,
+}
+
+/// `[control.external]`: the waits of a vehicle whose controller answers over Zenoh
+/// (PROTOCOL.md, "External controllers").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExternalSpec {
+    /// Lockstep: how long a vehicle waits for a reply before its controller counts as lost (the
+    /// run waits with it, so that it stays deterministic), s.
+    #[serde(default = "ExternalSpec::default_timeout_s")]
+    pub timeout_s: f64,
+    /// Realtime: a reply later than this is late (counted; the vehicle holds its control), s.
+    /// Default: control.delta_t.
+    #[serde(default)]
+    pub deadline_s: Option<f64>,
+}
+
+impl ExternalSpec {
+    pub const DEFAULT_TIMEOUT_S: f64 = 10.0;
+
+    fn default_timeout_s() -> f64 {
+        ExternalSpec::DEFAULT_TIMEOUT_S
+    }
 }
 
 /// Which controller drives the vehicles.
@@ -118,6 +145,9 @@ pub enum ControllerKind {
     Ocbf,
     /// Always u_max, reporting every Delta: a deliberately unsafe controller, for the shield.
     FullThrottle,
+    /// An outside process decides, one Zenoh query per decision (PROTOCOL.md, "External
+    /// controllers"; `python/` holds a package to write one in).
+    External,
 }
 
 impl ControllerKind {
@@ -126,6 +156,7 @@ impl ControllerKind {
         match self {
             ControllerKind::Ocbf => "ocbf",
             ControllerKind::FullThrottle => "full-throttle",
+            ControllerKind::External => "external",
         }
     }
 
@@ -411,7 +442,7 @@ impl ChannelsSpec {
             Channel::State => self.state.as_ref(),
             Channel::Neighbour => self.neighbour.as_ref(),
             Channel::Index => self.index.as_ref(),
-            Channel::Sync => None,
+            Channel::Sync | Channel::Control => None,
         }
     }
 }
@@ -697,6 +728,20 @@ impl Scenario {
         Ok(())
     }
 
+    /// Refuses a controller that cannot run on `clock`: an external controller answers over
+    /// Zenoh, which `sim` and `compare` (every role in one process, no session) do not open.
+    pub fn check_clock(&self, clock: mergebed_protocol::Clock) -> Result<(), ScenarioError> {
+        if self.control.kind == ControllerKind::External && clock == mergebed_protocol::Clock::Sim {
+            return Err(err(
+                "control.kind",
+                "\"external\" answers over Zenoh: run it with `mergebed run` (sim and compare \
+                 keep every role in one process, with no Zenoh session)"
+                    .to_string(),
+            ));
+        }
+        Ok(())
+    }
+
     /// A stable hash of the effective scenario (hex SHA-256 of its canonical TOML).
     pub fn hash(&self) -> String {
         use sha2::{Digest, Sha256};
@@ -809,6 +854,22 @@ impl ScenarioSpec {
         positive("control.lambda", c.lambda)?;
         positive("control.c3", c.c3)?;
         positive("control.delta_t", c.delta_t)?;
+        if let Some(e) = &c.external {
+            if !(e.timeout_s.is_finite() && (0.001..=3600.0).contains(&e.timeout_s)) {
+                return Err(err(
+                    "control.external.timeout_s",
+                    format!("must be between 0.001 and 3600 s, got {}", e.timeout_s),
+                ));
+            }
+            if let Some(d) = e.deadline_s {
+                if !(d.is_finite() && (0.0001..=60.0).contains(&d)) {
+                    return Err(err(
+                        "control.external.deadline_s",
+                        format!("must be between 0.0001 and 60 s, got {d}"),
+                    ));
+                }
+            }
+        }
         if c.rows == CbfRows::BrakingAware && l.v_min != 0.0 {
             return Err(err(
                 "control.rows",

@@ -223,6 +223,9 @@ pub struct Link {
     /// once (see [`Link::publish`]). Keys used once per process (figures) are not declared.
     declared: Mutex<HashMap<String, KeyExpr<'static>>>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    /// Where what comes of a vehicle's control queries goes, and how long each may take (see
+    /// [`Link::ask`]).
+    queries: Option<(mpsc::UnboundedSender<Incoming>, std::time::Duration)>,
 }
 
 impl Link {
@@ -233,7 +236,18 @@ impl Link {
             counts: Arc::new(Mutex::new(MessageCounts::default())),
             declared: Mutex::new(HashMap::new()),
             _subscribers: Vec::new(),
+            queries: None,
         }
+    }
+
+    /// Sends what comes of each control query the role asks to `tx`, as an input on the
+    /// control channel, within `timeout` (`control.external`).
+    pub fn answer_queries_to(
+        &mut self,
+        tx: &mpsc::UnboundedSender<Incoming>,
+        timeout: std::time::Duration,
+    ) {
+        self.queries = Some((tx.clone(), timeout));
     }
 
     /// Subscribes to `keys`; every sample goes, in arrival order, to `tx`. The callback only
@@ -295,6 +309,9 @@ impl Link {
     /// holds no route for (the receivers subscribe to `command/*`, say, not to `command/5`), so it
     /// would match it against every subscription of the run again for each message.
     pub async fn publish(&self, message: &Message) -> Result<(), String> {
+        if let Message::ControlQuery(q) = message {
+            return self.ask(q).await;
+        }
         let bytes = wire::encode(message);
         let key = self.declare(self.keys.of(message)).await?;
         self.counts
@@ -307,6 +324,65 @@ impl Link {
             .congestion_control(CongestionControl::Block)
             .await
             .map_err(|e| format!("cannot publish on {key}: {e}"))
+    }
+
+    /// Sends a vehicle's decision query to its external controller (a Zenoh query on
+    /// `control/<vid>`, the JSON body as its payload) and, from a task of its own so that the
+    /// role's loop goes on, hands what came of it back as a [`ControlReply`] input: the first
+    /// reply; [`ReplyOutcome::NoController`] when the query ended with none (nobody serves the
+    /// key); [`ReplyOutcome::Late`] when none came within the timeout.
+    ///
+    /// [`ControlReply`]: mergebed_protocol::wire::ControlReply
+    /// [`ReplyOutcome::NoController`]: mergebed_protocol::wire::ReplyOutcome::NoController
+    /// [`ReplyOutcome::Late`]: mergebed_protocol::wire::ReplyOutcome::Late
+    async fn ask(&self, q: &mergebed_protocol::wire::ControlQuery) -> Result<(), String> {
+        use mergebed_protocol::wire::{ControlReply, ReplyOutcome};
+        let Some((tx, timeout)) = self.queries.clone() else {
+            return Err(format!(
+                "vehicle {} asked its external controller, but this process has no reply path",
+                q.vehicle
+            ));
+        };
+        let key = self
+            .declare(self.keys.of(&Message::ControlQuery(q.clone())))
+            .await?;
+        self.counts
+            .lock()
+            .expect("counts lock")
+            .get_mut(Channel::Control)
+            .count_sent(q.body.len());
+        // Zenoh's own timeout only bounds the query's life: the wait for its first reply is
+        // ours, so that a query that ended (no controller) tells apart from a late one.
+        let replies = self
+            .session
+            .get(key.clone())
+            .payload(q.body.clone())
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .target(zenoh::query::QueryTarget::BestMatching)
+            .timeout(timeout + std::time::Duration::from_secs(1))
+            .await
+            .map_err(|e| format!("cannot query {key}: {e}"))?;
+        let (vehicle, decision, tick) = (q.vehicle, q.decision, q.tick);
+        tokio::spawn(async move {
+            let outcome = match tokio::time::timeout(timeout, replies.recv_async()).await {
+                Err(_) => ReplyOutcome::Late,
+                Ok(Err(_)) => ReplyOutcome::NoController,
+                Ok(Ok(reply)) => match reply.result() {
+                    Ok(sample) => ReplyOutcome::Reply(sample.payload().to_bytes().into_owned()),
+                    Err(e) => ReplyOutcome::Error(
+                        String::from_utf8_lossy(&e.payload().to_bytes()).into_owned(),
+                    ),
+                },
+            };
+            let reply = Message::ControlReply(ControlReply {
+                vehicle,
+                decision,
+                tick,
+                outcome,
+            });
+            let _ = tx.send(Incoming::Payload(Channel::Control, wire::encode(&reply)));
+        });
+        Ok(())
     }
 
     /// `key`, declared on this link's session (once; later calls find it).

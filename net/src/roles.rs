@@ -6,7 +6,7 @@ use crate::args;
 use crate::secure::{Identity, Secure};
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::role::{Call, Now, Role};
-use mergebed_common::scenario::Scenario;
+use mergebed_common::scenario::{ControllerKind, Scenario};
 use mergebed_protocol::keys::{Keys, Member};
 use mergebed_protocol::wire::Message;
 use mergebed_protocol::{Clock, Mode, Rejection, VehicleId};
@@ -103,6 +103,13 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
     let scenario = load(args)?;
     let spec = RunSpec::new(scenario, args.mode, args.clock, args.plants)
         .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
+    if args.secure.is_some() && spec.model.controller == ControllerKind::External {
+        return Err(
+            "control.kind = \"external\" cannot run with --secure yet: a certificate set has \
+             no identity for an outside controller (PROTOCOL.md, \"External controllers\")"
+                .into(),
+        );
+    }
     let secure = match &args.secure {
         Some(dir) => {
             let s = Secure::load(dir, Identity::of(member))?;
@@ -227,6 +234,43 @@ async fn wait_for(ctx: &mut Ctx, expected: &BTreeSet<String>, timeout: f64) -> R
     Ok(())
 }
 
+/// An external controller's vehicle joins only once its controller answers: it asks with an
+/// empty query (a probe, PROTOCOL.md "External controllers") until a reply comes, so that a run
+/// never starts with a controller missing (a lockstep run would then differ from one where it
+/// was there).
+async fn wait_for_controller(link: &Link, vehicle: VehicleId, timeout: f64) -> Result<(), String> {
+    let key = format!("{}/control/{vehicle}", link.keys.root());
+    let started = Instant::now();
+    let mut hinted = false;
+    loop {
+        let replies = link
+            .session
+            .get(&key)
+            .target(zenoh::query::QueryTarget::BestMatching)
+            .timeout(Duration::from_secs(1))
+            .await
+            .map_err(|e| format!("cannot query {key}: {e}"))?;
+        if let Ok(reply) = replies.recv_async().await {
+            if reply.result().is_ok() {
+                return Ok(());
+            }
+        }
+        let waited = started.elapsed().as_secs_f64();
+        if waited >= timeout {
+            return Err(format!(
+                "vehicle {vehicle}: no external controller answered on {key} within {timeout} s \
+                 (start one, e.g. `python -m mergebed_controller --connect ENDPOINT \
+                 python/examples/ocbf_time.py`; README, \"Your own controller\")"
+            ));
+        }
+        if !hinted && waited >= 2.0 {
+            hinted = true;
+            eprintln!("vehicle {vehicle}: waiting for an external controller on {key}");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 /// The one loop of every role process: subscribe, announce itself, (wait for the run,) then feed
 /// the role every input in arrival order and publish what it answers, until it is done or the
 /// process is told to stop; then write and publish its figures. With `--record` every call and
@@ -256,6 +300,18 @@ where
     )?;
     let tx = ctx.tx.clone();
     ctx.link.subscribe(&setup.inputs, &tx).await?;
+    if matches!(setup.member, Member::Vehicle(_))
+        && ctx.spec.model.controller == ControllerKind::External
+    {
+        let m = &ctx.spec.model;
+        let wait = if args.clock.is_lockstep() {
+            m.external_timeout_s
+        } else {
+            m.external_deadline_s / args.speed
+        };
+        ctx.link
+            .answer_queries_to(&tx, Duration::from_secs_f64(wait));
+    }
     if setup.joining.watch_peers || setup.joining.wait_for_everyone {
         ctx.link.watch_liveliness(&tx).await?;
     }
@@ -269,6 +325,11 @@ where
             ctx.link.declare_alive(setup.member).await?
         }
         None => {
+            if let (Member::Vehicle(v), ControllerKind::External) =
+                (setup.member, ctx.spec.model.controller)
+            {
+                wait_for_controller(&ctx.link, v, args.start_timeout).await?;
+            }
             let token = ctx.link.declare_alive(setup.member).await?;
             if setup.joining.wait_for_everyone {
                 let expected = everyone(&ctx);

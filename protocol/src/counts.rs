@@ -40,6 +40,11 @@ impl ChannelCount {
         }
     }
 
+    /// Nothing travelled on it.
+    pub fn is_empty(&self) -> bool {
+        *self == ChannelCount::default()
+    }
+
     pub fn count_sent(&mut self, bytes: usize) {
         self.sent += 1;
         self.bytes += bytes as u64;
@@ -63,6 +68,10 @@ pub struct MessageCounts {
     pub neighbour: ChannelCount,
     pub index: ChannelCount,
     pub sync: ChannelCount,
+    /// External controllers' queries (sent) and replies (received); absent from a run with
+    /// none, so that such a run's report is what it always was.
+    #[serde(default, skip_serializing_if = "ChannelCount::is_empty")]
+    pub control: ChannelCount,
 }
 
 impl MessageCounts {
@@ -74,6 +83,7 @@ impl MessageCounts {
             Channel::Neighbour => &mut self.neighbour,
             Channel::Index => &mut self.index,
             Channel::Sync => &mut self.sync,
+            Channel::Control => &mut self.control,
         }
     }
 
@@ -85,6 +95,7 @@ impl MessageCounts {
             Channel::Neighbour => &self.neighbour,
             Channel::Index => &self.index,
             Channel::Sync => &self.sync,
+            Channel::Control => &self.control,
         }
     }
 
@@ -103,13 +114,18 @@ impl MessageCounts {
         total
     }
 
-    /// V2I traffic a controller causes (everything but measurements and sync).
+    /// V2I traffic a controller causes (everything but measurements and sync; nor `control`:
+    /// a vehicle's queries to its own controller stay on board).
     pub fn v2i_sent(&self) -> u64 {
         self.command.sent + self.state.sent + self.neighbour.sent + self.index.sent
     }
 
-    /// Every channel with its contract name, in contract order.
+    /// Every channel with its contract name, in contract order (`control` only when a run
+    /// used it).
     pub fn by_name(&self) -> impl Iterator<Item = (&'static str, &ChannelCount)> {
-        Channel::ALL.into_iter().map(|c| (c.name(), self.get(c)))
+        Channel::ALL
+            .into_iter()
+            .filter(|&c| c != Channel::Control || !self.control.is_empty())
+            .map(|c| (c.name(), self.get(c)))
     }
 }

@@ -17,16 +17,20 @@ pub enum Channel {
     Neighbour,
     Index,
     Sync,
+    /// A vehicle's queries to its external controller (`control.kind = "external"`) and their
+    /// replies: Zenoh queries on `control/<vid>`, never publications.
+    Control,
 }
 
 impl Channel {
-    pub const ALL: [Channel; 6] = [
+    pub const ALL: [Channel; 7] = [
         Channel::Measurement,
         Channel::Command,
         Channel::State,
         Channel::Neighbour,
         Channel::Index,
         Channel::Sync,
+        Channel::Control,
     ];
 
     pub fn name(self) -> &'static str {
@@ -37,6 +41,7 @@ impl Channel {
             Channel::Neighbour => "neighbour",
             Channel::Index => "index",
             Channel::Sync => "sync",
+            Channel::Control => "control",
         }
     }
 
@@ -48,6 +53,7 @@ impl Channel {
             Message::NeighbourUpdate(_) => Channel::Neighbour,
             Message::Index(_) => Channel::Index,
             Message::Sync(_) => Channel::Sync,
+            Message::ControlQuery(_) | Message::ControlReply(_) => Channel::Control,
         }
     }
 }
@@ -127,6 +133,8 @@ impl Keys {
             Message::Sync(Sync::Go { vehicle, .. }) => format!("{r}/sync/go/{vehicle}"),
             Message::Sync(Sync::Done { .. }) => format!("{r}/sync/done"),
             Message::Sync(Sync::End { .. }) => format!("{r}/sync/end"),
+            Message::ControlQuery(q) => format!("{r}/control/{}", q.vehicle),
+            Message::ControlReply(q) => format!("{r}/control/{}", q.vehicle),
         }
     }
 
@@ -135,6 +143,11 @@ impl Keys {
         let rest = key.strip_prefix(&self.root)?.strip_prefix('/')?;
         let first = rest.split('/').next()?;
         Channel::ALL.iter().copied().find(|c| c.name() == first)
+    }
+
+    /// What an external controller serves: every vehicle's decision queries of this run.
+    pub fn control_all(&self) -> String {
+        format!("{}/control/*", self.root)
     }
 
     /// Everything a channel carries in this run (for subscribers and monitors).

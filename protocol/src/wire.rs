@@ -139,10 +139,50 @@ pub enum Message {
     NeighbourUpdate(NeighbourUpdate),
     Index(IndexUpdate),
     Sync(Sync),
+    ControlQuery(ControlQuery),
+    ControlReply(ControlReply),
 }
 
 /// Number of message kinds this version knows.
-pub const KINDS: u32 = 6;
+pub const KINDS: u32 = 8;
+
+/// Vehicle -> its external controller: decide. The driver sends `body` (JSON, the schema of
+/// docs/schemas/controller-query.schema.json) as the payload of a Zenoh query on
+/// `control/<vid>`; it is never published.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControlQuery {
+    pub vehicle: VehicleId,
+    /// The vehicle's decision count, from 1: the reply must name it.
+    pub decision: u32,
+    /// The instant decided at.
+    pub tick: Tick,
+    pub body: String,
+}
+
+/// What came of a [`ControlQuery`], as the vehicle's driver saw it: the controller's reply
+/// (JSON, docs/schemas/controller-reply.schema.json, parsed and checked by the vehicle) or why
+/// there is none. The driver hands it to the vehicle as an input, so a recording holds it and a
+/// replay gives the vehicle the same replies.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControlReply {
+    pub vehicle: VehicleId,
+    pub decision: u32,
+    /// The query's instant.
+    pub tick: Tick,
+    pub outcome: ReplyOutcome,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ReplyOutcome {
+    /// The first reply's payload (any bytes: the vehicle judges them).
+    Reply(Vec<u8>),
+    /// The query ended with no reply: no controller serves this vehicle's key.
+    NoController,
+    /// No reply within the scenario's timeout (`control.external`).
+    Late,
+    /// The controller answered with an error reply (its payload, as text).
+    Error(String),
+}
 
 #[derive(Serialize, Deserialize)]
 struct Envelope<'a> {
@@ -150,10 +190,15 @@ struct Envelope<'a> {
     message: std::borrow::Cow<'a, Message>,
 }
 
+/// The most a payload may make the decoder take: a length prefix claiming more (a string or a
+/// list) is refused before anything is allocated, so a forged prefix cannot exhaust memory.
+pub const DECODE_LIMIT: usize = 16 * 1024 * 1024;
+
 fn config() -> impl bincode::config::Config {
     bincode::config::standard()
         .with_little_endian()
         .with_fixed_int_encoding()
+        .with_limit::<DECODE_LIMIT>()
 }
 
 /// Why a payload was rejected.
@@ -255,7 +300,10 @@ fn check_numbers(message: &Message) -> Result<(), DecodeError> {
         Message::NeighbourUpdate(n) => all([n.t, n.x, n.v]),
         Message::Sync(Sync::Instant { measured, .. }) => measured.iter().all(measurement),
         Message::Sync(Sync::Go { own: Some(m), .. }) => measurement(m),
-        Message::Index(_) | Message::Sync(_) => true,
+        Message::Index(_)
+        | Message::Sync(_)
+        | Message::ControlQuery(_)
+        | Message::ControlReply(_) => true,
     };
     if finite {
         Ok(())
@@ -325,6 +373,18 @@ mod tests {
                     stamp_us: 0,
                 }],
                 finished: false,
+            }),
+            Message::ControlQuery(ControlQuery {
+                vehicle: 2,
+                decision: 7,
+                tick: 12,
+                body: "{}".into(),
+            }),
+            Message::ControlReply(ControlReply {
+                vehicle: 2,
+                decision: 7,
+                tick: 12,
+                outcome: ReplyOutcome::Reply(b"{\"u\": 1}".to_vec()),
             }),
         ]
     }

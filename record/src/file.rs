@@ -201,6 +201,8 @@ pub fn tick_of(m: &Message) -> Tick {
             | Sync::Done { tick, .. }
             | Sync::End { tick },
         ) => *tick,
+        Message::ControlQuery(x) => x.tick,
+        Message::ControlReply(x) => x.tick,
     }
 }
 
@@ -230,6 +232,10 @@ fn wire_schema(c: Channel) -> (&'static str, &'static str) {
         Channel::Sync => (
             "mergebed.Sync",
             "u16 version, u32 kind=5, u32 sub-kind (0 Instant, 1 Go, 2 Decided, 3 Done, 4 End), then its fields (PROTOCOL.md)",
+        ),
+        Channel::Control => (
+            "mergebed.Control",
+            "u16 version, u32 kind=6 (ControlQuery: vehicle u32, decision u32, tick u64, body string) or 7 (ControlReply: vehicle u32, decision u32, tick u64, outcome u32 (0 Reply bytes, 1 NoController, 2 Late, 3 Error string)) (PROTOCOL.md)",
         ),
     }
 }

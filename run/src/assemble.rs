@@ -6,6 +6,7 @@ use crate::figures::{ProcessFigures, RoleFigures};
 use crate::output::{RunData, SampleRow};
 use crate::truth::TruthMerger;
 use mergebed_common::arrivals::Arrival;
+use mergebed_common::external::ExternalCounts;
 use mergebed_common::metrics::percentile;
 use mergebed_common::model::Model;
 use mergebed_common::network::{NetworkCounts, FAULTABLE};
@@ -14,7 +15,7 @@ use mergebed_common::report::{
     Report, RobotFigures, SafetyFigures, Timing,
 };
 use mergebed_common::safety::{SafetySummary, ViolationClass};
-use mergebed_common::scenario::Scenario;
+use mergebed_common::scenario::{ControllerKind, Scenario};
 use mergebed_coordinator::CoordinatorCounters;
 use mergebed_plant::BodyFigures;
 use mergebed_protocol::counts::MessageCounts;
@@ -93,6 +94,7 @@ pub fn from_roles(
     let mut network = NetworkCounts::default();
     let mut robots = Vec::new();
     let mut qp_verify: Option<mergebed_common::qp::QpVerify> = None;
+    let mut controller_losses = Vec::new();
     for role in roles {
         match role {
             RoleFigures::Plant(p) => {
@@ -115,6 +117,7 @@ pub fn from_roles(
                     qp_verify.get_or_insert_with(Default::default).add(q);
                 }
                 qp_us.extend(v.solve_us);
+                controller_losses.extend(v.controller_losses.iter().map(|l| (v.id, *l)));
                 if info.keep_traces {
                     qp_trace.extend(v.trace);
                 }
@@ -142,8 +145,18 @@ pub fn from_roles(
             merger.watch(*v, p.from_s, p.to_s);
         }
     }
+    // Each time an external controller did not answer, from then until it answered again (or
+    // the body crossed).
+    controller_losses.sort_by_key(|(v, l)| (l.detected_tick, *v));
+    for (v, l) in &controller_losses {
+        let from = model.timebase.time(l.detected_tick);
+        let to = l.back_tick.map_or(crossing(*v), |t| model.timebase.time(t));
+        merger.watch(*v, from, to.max(from));
+    }
     merger.observe_all(&model);
-    let (loss_windows, partition_windows) = merger.windows.split_at(coordinator.losses.len());
+    let (loss_windows, rest) = merger.windows.split_at(coordinator.losses.len());
+    let cut_off: usize = partitions.iter().map(|p| p.vehicles.len()).sum();
+    let (partition_windows, controller_windows) = rest.split_at(cut_off);
     let mut partition_windows = partition_windows.iter();
     let partitions = partitions
         .iter()
@@ -209,6 +222,21 @@ pub fn from_roles(
             min_b_others: w.others,
         })
         .collect();
+    for ((v, l), w) in controller_losses.iter().zip(controller_windows) {
+        faults.push(Fault {
+            kind: "controller_lost".into(),
+            vehicle: *v,
+            detected_t: w.from,
+            last_report_t: None,
+            back_t: l.back_tick.map(|t| model.timebase.time(t)),
+            fallback: Some(model.lost_fallback),
+            detail: None,
+            until_t: w.to,
+            min_b_rear: w.own_rear,
+            min_b_merge: w.own_merge,
+            min_b_others: w.others,
+        });
+    }
     // A robot its bridge stopped: a fault of its own kind (its margins are in the run's).
     robots.sort_by_key(|r: &RobotFigures| r.vehicle);
     for r in &robots {
@@ -396,6 +424,13 @@ pub fn report(p: &RunParts) -> Report {
                 all.merge(&c.shield);
             }
             mergebed_common::report::ShieldFigures::of(&all)
+        }),
+        external: (p.scenario.control.kind == ControllerKind::External).then(|| {
+            let mut all = ExternalCounts::default();
+            for c in p.vehicles.values() {
+                all.add(&c.external);
+            }
+            all
         }),
         network: p.network.clone(),
         out_of_order_crossings: p.coordinator.out_of_order_crossings,

@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 /// The role's own figures.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
+// One per process, built once at its end and moved: the size of the largest is no cost.
+#[allow(clippy::large_enum_variant)]
 pub enum RoleFigures {
     Plant(PlantFigures),
     Coordinator(CoordinatorFigures),

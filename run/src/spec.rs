@@ -66,6 +66,7 @@ impl RunSpec {
         }
         scenario.check_plants(plants).map_err(|e| e.to_string())?;
         scenario.check_mode(mode).map_err(|e| e.to_string())?;
+        scenario.check_clock(clock).map_err(|e| e.to_string())?;
         Ok(RunSpec {
             model: Model::from_scenario(&scenario),
             schedule: arrivals::schedule(&scenario),

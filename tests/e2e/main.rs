@@ -6,6 +6,7 @@
 mod build;
 mod hosts;
 mod network;
+mod python;
 mod record;
 mod report;
 mod robots;

@@ -21,9 +21,11 @@
 pub mod full_throttle;
 mod grid;
 pub mod ocbf;
+pub mod remote;
 
 use mergebed_common::controller::{Controller, Decision, Situation, Solve};
 use mergebed_common::dynamics::State;
+use mergebed_common::external::{ControllerLoss, Entry, ExternalCounts};
 use mergebed_common::model::Model;
 use mergebed_common::network::{Admit, Edge, NetworkCounts};
 use mergebed_common::ocbf::QpRecord;
@@ -36,9 +38,10 @@ use mergebed_common::shield::{Shield, ShieldCounts};
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{
-    Command, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
+    Command, ControlReply, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
 };
 use mergebed_protocol::{Clock, Mode, Neighbour, Rejection, VehicleId};
+use remote::Remote;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -83,6 +86,13 @@ pub struct VehicleCounters {
     /// `control.shield`: the commands it passed and what it changed.
     #[serde(default)]
     pub shield: ShieldCounts,
+    /// `control.kind = "external"`: its queries and what came of them (absent otherwise).
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub external: ExternalCounts,
+}
+
+fn is_default<T: Default + PartialEq>(t: &T) -> bool {
+    *t == T::default()
 }
 
 /// What a vehicle measured, handed over at the end of the run.
@@ -99,6 +109,9 @@ pub struct VehicleFigures {
     /// With `control.verify_qp`: where the exact solver and clarabel disagreed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub qp_verify: Option<QpVerify>,
+    /// `control.kind = "external"`: the times no controller answered.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub controller_losses: Vec<ControllerLoss>,
 }
 
 /// One line of the QP trace.
@@ -130,15 +143,33 @@ struct Received {
     index_updates: u32,
 }
 
+/// Who decides: a controller in this process, or one that answers over Zenoh.
+enum Decider {
+    Local(Box<dyn Controller>),
+    Remote(Box<Remote>),
+}
+
+impl Decider {
+    /// The local controller, which the role keeps informed of each input as it comes (a
+    /// remote one learns all of it in each query).
+    fn local(&mut self) -> Option<&mut (dyn Controller + 'static)> {
+        match self {
+            Decider::Local(c) => Some(c.as_mut()),
+            Decider::Remote(_) => None,
+        }
+    }
+}
+
 pub struct Vehicle {
     id: VehicleId,
     mode: Mode,
     lockstep: bool,
-    controller: Box<dyn Controller>,
+    model: Model,
+    decider: Decider,
     /// `control.shield`: every command through the braking-aware rows.
     shield: Option<Shield>,
-    /// The time of the first own measurement taken: its entry.
-    entered_at: Option<f64>,
+    /// The first own measurement taken: its entry.
+    entry: Option<Measurement>,
     place: Option<Place>,
     own: Option<Measurement>,
     /// Lockstep: the tick of the latest own measurement that reached the process (taken or not:
@@ -186,6 +217,16 @@ impl Vehicle {
             ControllerKind::FullThrottle => {
                 Box::new(full_throttle::FullThrottle::new(clock, &model))
             }
+            ControllerKind::External => {
+                let remote = Remote::new(mode, clock, &model);
+                return Vehicle::with_decider(
+                    id,
+                    mode,
+                    clock,
+                    model,
+                    Decider::Remote(Box::new(remote)),
+                );
+            }
         };
         Vehicle::with_controller(id, mode, clock, model, controller)
     }
@@ -198,6 +239,16 @@ impl Vehicle {
         model: Model,
         controller: Box<dyn Controller>,
     ) -> Vehicle {
+        Vehicle::with_decider(id, mode, clock, model, Decider::Local(controller))
+    }
+
+    fn with_decider(
+        id: VehicleId,
+        mode: Mode,
+        clock: Clock,
+        model: Model,
+        decider: Decider,
+    ) -> Vehicle {
         let edge = Edge::new(
             model.network.clone(),
             &[Channel::Measurement, Channel::Neighbour, Channel::Index],
@@ -207,8 +258,8 @@ impl Vehicle {
             mode,
             lockstep: clock.is_lockstep(),
             shield: model.shield.then(|| Shield::new(&model)),
-            controller,
-            entered_at: None,
+            decider,
+            entry: None,
             place: None,
             own: None,
             arrived_own: None,
@@ -232,6 +283,7 @@ impl Vehicle {
             keep_trace: true,
             solve_us: Vec::new(),
             observed: 0,
+            model,
         }
     }
 
@@ -293,6 +345,7 @@ impl Vehicle {
             Message::Sync(Sync::End { .. }) => {
                 self.finished = true;
             }
+            Message::ControlReply(r) => self.on_control_reply(r, &mut out)?,
             _ => return Err(Rejection::Unexpected),
         }
         if self.lockstep {
@@ -375,6 +428,10 @@ impl Vehicle {
     /// Realtime: decides on everything taken since the last decision (nothing in lockstep).
     fn decide_pending(&mut self) -> Vec<Message> {
         let mut out = Vec::new();
+        if self.awaiting_reply() {
+            // What came meanwhile is decided on once the answer is in.
+            return out;
+        }
         if let Some(tick) = self.pending_tick.take() {
             self.decide(tick, &mut out);
         }
@@ -406,8 +463,10 @@ impl Vehicle {
             return Err(Rejection::Stale);
         }
         self.check_decided_on_own();
-        self.entered_at.get_or_insert(m.t);
-        self.controller.on_measurement(m);
+        self.entry.get_or_insert(*m);
+        if let Some(c) = self.decider.local() {
+            c.on_measurement(m);
+        }
         if m.departed {
             self.departed = true;
         }
@@ -424,9 +483,11 @@ impl Vehicle {
         }
         let undecided = self.decided_tick.is_none_or(|t| t < prev.tick);
         let anchor = self.last_report.map(|(_, s)| s);
+        let me = State::new(prev.x, prev.v);
         let trigger = self
-            .controller
-            .missed(prev.tick, State::new(prev.x, prev.v), anchor);
+            .decider
+            .local()
+            .is_some_and(|c| c.missed(prev.tick, me, anchor));
         if undecided && trigger {
             self.counters.missed_events += 1;
         }
@@ -460,7 +521,9 @@ impl Vehicle {
             }
             _ => return Err(Rejection::NotANeighbour(n.about)),
         }
-        self.controller.on_neighbour(n.neighbour, state, missed);
+        if let Some(c) = self.decider.local() {
+            c.on_neighbour(n.neighbour, state, missed);
+        }
         Ok(())
     }
 
@@ -492,8 +555,10 @@ impl Vehicle {
             Neighbour::Leader => self.leader = None,
             Neighbour::Merge => self.merge = None,
         }
-        self.controller.on_neighbour_forgotten(n.neighbour);
-        self.controller.on_relation_changed();
+        if let Some(c) = self.decider.local() {
+            c.on_neighbour_forgotten(n.neighbour);
+            c.on_relation_changed();
+        }
         self.counters.relations_adopted += 1;
         self.place = Some(place);
     }
@@ -519,16 +584,22 @@ impl Vehicle {
         };
         if let Some(old) = self.place {
             if old.leader != new.leader || old.merge != new.merge {
-                self.controller.on_relation_changed();
+                if let Some(c) = self.decider.local() {
+                    c.on_relation_changed();
+                }
             }
         }
         if self.leader.is_some_and(|(id, _)| Some(id) != new.leader) {
             self.leader = None;
-            self.controller.on_neighbour_forgotten(Neighbour::Leader);
+            if let Some(c) = self.decider.local() {
+                c.on_neighbour_forgotten(Neighbour::Leader);
+            }
         }
         if self.merge.is_some_and(|(id, _)| Some(id) != new.merge) {
             self.merge = None;
-            self.controller.on_neighbour_forgotten(Neighbour::Merge);
+            if let Some(c) = self.decider.local() {
+                c.on_neighbour_forgotten(Neighbour::Merge);
+            }
         }
         self.place = Some(new);
         Ok(())
@@ -564,12 +635,49 @@ impl Vehicle {
         }
         let before = (self.counters.reports, self.counters.commands);
         self.decide(b.tick, out);
+        if self.awaiting_reply() {
+            // An external controller's answer completes the instant (`on_control_reply`).
+            return;
+        }
+        self.decided(b.tick, before, out);
+    }
+
+    /// Lockstep: the instant `tick` is decided, with the reports and commands sent since
+    /// `before`.
+    fn decided(&mut self, tick: Tick, before: (u64, u64), out: &mut Vec<Message>) {
         out.push(Message::Sync(Sync::Decided {
             vehicle: self.id,
-            tick: b.tick,
+            tick,
             reports: (self.counters.reports - before.0) as u32,
             commands: (self.counters.commands - before.1) as u32,
         }));
+    }
+
+    /// A query to an external controller is out.
+    fn awaiting_reply(&self) -> bool {
+        matches!(&self.decider, Decider::Remote(r) if r.is_awaiting())
+    }
+
+    /// What came of the query out: apply its decision at the instant it was asked for (in
+    /// lockstep, that instant is then decided).
+    fn on_control_reply(
+        &mut self,
+        reply: &ControlReply,
+        out: &mut Vec<Message>,
+    ) -> Result<(), Rejection> {
+        let Decider::Remote(remote) = &mut self.decider else {
+            return Err(Rejection::Unexpected);
+        };
+        let (asked, decision) = remote.answer(self.id, reply, &self.model)?;
+        if self.finished {
+            return Ok(());
+        }
+        let before = (self.counters.reports, self.counters.commands);
+        self.apply(asked.tick, &asked.situation, decision, out);
+        if self.lockstep {
+            self.decided(asked.tick, before, out);
+        }
+        Ok(())
     }
 
     /// Hands the controller what the vehicle knows at instant `tick`, and sends and counts what
@@ -590,7 +698,32 @@ impl Vehicle {
             last_report: self.last_report,
             departed: self.departed,
         };
-        let decision = self.controller.decide(&situation);
+        let decision = match &mut self.decider {
+            Decider::Local(c) => c.decide(&situation),
+            Decider::Remote(remote) => {
+                let entry = self.entry.map(|e| Entry {
+                    t: e.t,
+                    x: e.x,
+                    v: e.v,
+                });
+                let q = remote.ask(self.id, &situation, entry, self.u);
+                out.push(Message::ControlQuery(q));
+                return;
+            }
+        };
+        self.apply(tick, &situation, decision, out);
+    }
+
+    /// Counts a decision, and sends what it says: its command (through the shield, if on)
+    /// and its report.
+    fn apply(
+        &mut self,
+        tick: Tick,
+        situation: &Situation,
+        decision: Decision,
+        out: &mut Vec<Message>,
+    ) {
+        let own = situation.own;
         self.count(tick, &own, &decision);
         if let Some(u) = decision.command {
             let u = match &self.shield {
@@ -632,11 +765,16 @@ impl Vehicle {
             QpStatus::Infeasible => {
                 c.qp_infeasible += 1;
                 let deciding = records.iter().find(|r| r.decides);
-                let by = deciding
-                    .and_then(|r| r.input.blocking())
-                    .unwrap_or_else(|| "numerical".to_string());
+                let by = match deciding {
+                    Some(r) => r
+                        .input
+                        .blocking()
+                        .unwrap_or_else(|| "numerical".to_string()),
+                    // An external controller said only that its QP was infeasible.
+                    None => "external".to_string(),
+                };
                 *c.infeasible_by_constraint.entry(by).or_default() += 1;
-                let entered = self.entered_at.unwrap_or(own.t);
+                let entered = self.entry.map_or(own.t, |e| e.t);
                 let phase = if own.t - entered < 1.0 {
                     "first_second"
                 } else {
@@ -728,13 +866,21 @@ impl Role for Vehicle {
     }
 
     fn figures(&mut self) -> VehicleFigures {
+        let mut counters = self.counters.clone();
+        if let Decider::Remote(r) = &self.decider {
+            counters.external = r.counts.clone();
+        }
         VehicleFigures {
             id: self.id,
-            counters: self.counters.clone(),
+            counters,
             solve_us: self.solve_us.clone(),
             trace: std::mem::take(&mut self.trace),
             network: self.edge.counts().clone(),
-            qp_verify: self.controller.qp_verify(),
+            qp_verify: self.decider.local().and_then(|c| c.qp_verify()),
+            controller_losses: match &self.decider {
+                Decider::Remote(r) => r.losses.clone(),
+                Decider::Local(_) => Vec::new(),
+            },
         }
     }
 }

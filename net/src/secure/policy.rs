@@ -622,6 +622,8 @@ mod tests {
             Message::Sync(Sync::End { .. }) => plants
                 .chain(p.vehicles().iter().map(|v| Identity::Vehicle(*v)))
                 .collect(),
+            // Queries, never publications (and a secure run has no external controller yet).
+            Message::ControlQuery(_) | Message::ControlReply(_) => BTreeSet::new(),
         };
         r.insert(Identity::Monitor);
         r

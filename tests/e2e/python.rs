@@ -1,0 +1,312 @@
+//! External controllers over real Zenoh: the Python package in `python/` (its runner, the
+//! paper's time-driven OCBF written with cvxopt, and a controller that answers badly on
+//! purpose) against `mergebed run`. The Python environment is made here, from PyPI, into the
+//! target folder, keyed by python/requirements.txt and the interpreter's version: the README's
+//! test command needs nothing installed before it but python3.
+
+use crate::support::{endpoint, free_port, load, report, scenario_path, start_run, temp_dir, wait};
+use mergebed_protocol::Mode;
+use mergebed_sim::bus::{self, SimOptions};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The virtual environment with python/requirements.txt, made once (pip from PyPI) and reused.
+fn venv_python() -> PathBuf {
+    static MADE: Mutex<Option<PathBuf>> = Mutex::new(None);
+    let mut made = MADE.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(p) = made.as_ref() {
+        return p.clone();
+    }
+    let requirements = repo().join("python/requirements.txt");
+    let version = Command::new("python3")
+        .arg("-V")
+        .output()
+        .expect("python3 is needed for the external-controller tests");
+    let key = {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        std::fs::read(&requirements).unwrap().hash(&mut h);
+        version.stdout.hash(&mut h);
+        format!("{:016x}", h.finish())
+    };
+    let dir = repo().join(format!("target/python-venv-{key}"));
+    let python = dir.join("bin/python");
+    if !dir.join(".complete").exists() {
+        let _ = std::fs::remove_dir_all(&dir);
+        let t0 = Instant::now();
+        let ok = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&dir)
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "python3 -m venv {}", dir.display());
+        let ok = Command::new(&python)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "-q",
+                "--disable-pip-version-check",
+                "-r",
+            ])
+            .arg(&requirements)
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "pip install -r {}", requirements.display());
+        std::fs::write(dir.join(".complete"), "").unwrap();
+        eprintln!(
+            "python: made {} in {:.0} s",
+            dir.display(),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    *made = Some(python.clone());
+    python
+}
+
+/// `python -m mergebed_controller --connect ENDPOINT FILE` (its output to `log`).
+fn start_controller(file: &Path, port: u16, log: &Path) -> Child {
+    let out = std::fs::File::create(log).unwrap();
+    Command::new(venv_python())
+        .args(["-m", "mergebed_controller", "--connect", &endpoint(port)])
+        .arg(file)
+        .env("PYTHONPATH", repo().join("python"))
+        .stdin(Stdio::null())
+        .stdout(out.try_clone().unwrap())
+        .stderr(out)
+        .spawn()
+        .expect("start the Python controller")
+}
+
+/// Stops the controller (SIGTERM: it prints what it served) and returns its output.
+fn stop_controller(mut c: Child, log: &Path) -> String {
+    let _ = Command::new("kill")
+        .args(["-TERM", &c.id().to_string()])
+        .status();
+    let t0 = Instant::now();
+    while c.try_wait().unwrap().is_none() {
+        if t0.elapsed() > Duration::from_secs(10) {
+            let _ = c.kill();
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::fs::read_to_string(log).unwrap_or_default()
+}
+
+/// samples.csv as (tick, vehicle) -> u.
+fn controls(csv: &str) -> BTreeMap<(u64, u32), f64> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (tick, vehicle, u) = (col("tick"), col("vehicle"), col("u"));
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (
+                (f[tick].parse().unwrap(), f[vehicle].parse().unwrap()),
+                f[u].parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// The paper's time-driven OCBF in Python (cvxopt), serving every vehicle of a lockstep lab-5
+/// run over real Zenoh, decides as mergebed's own time-driven controller does: the same
+/// completions, violations, QPs and reports, and the same control (within 1e-3) at 99% of the
+/// samples or more. This checks docs/model.md (the Python is written from it) and the external
+/// path at once.
+#[test]
+fn python_time_driven_ocbf_decides_as_mergebeds_own() {
+    let dir = temp_dir("python-ocbf");
+    let port = free_port();
+    let run = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &dir.join("run"),
+        &[
+            "--mode",
+            "time",
+            "--controller",
+            "external",
+            "--no-record",
+            "--listen",
+            &endpoint(port),
+        ],
+    );
+    let log = dir.join("controller.log");
+    let controller = start_controller(&repo().join("python/examples/ocbf_time.py"), port, &log);
+    let status = wait(run, Duration::from_secs(240));
+    let served = stop_controller(controller, &log);
+    assert!(status.success(), "{served}");
+    assert!(served.contains("served"), "{served}");
+
+    let got = report(&dir.join("run"));
+    let mut opts = SimOptions::new(Mode::Time);
+    opts.keep_traces = true;
+    let own = bus::run(&load("lab-5-robots.toml"), &opts);
+    let want = serde_json::to_value(&own.report).unwrap();
+    for key in ["vehicles", "completed", "qp_solved", "qp_infeasible"] {
+        assert_eq!(got[key], want[key], "{key}");
+    }
+    for key in [
+        "violations",
+        "violations_controller",
+        "violations_unavoidable",
+    ] {
+        assert_eq!(got["safety"][key], want["safety"][key], "safety.{key}");
+    }
+    assert_eq!(
+        got["messages"]["state"]["sent"], want["messages"]["state"]["sent"],
+        "reports (V2I up)"
+    );
+    let ext = &got["external"];
+    assert!(ext["queries"].as_u64().unwrap() > 0, "{ext}");
+    assert_eq!(ext["queries"], ext["replies"], "{ext}");
+    assert_eq!(ext["unanswered"], 0, "{ext}");
+    assert!(ext["refused"].as_object().unwrap().is_empty(), "{ext}");
+
+    let python = controls(&std::fs::read_to_string(dir.join("run/samples.csv")).unwrap());
+    let mergebed: BTreeMap<(u64, u32), f64> = own
+        .samples
+        .iter()
+        .map(|s| ((s.tick, s.vehicle), s.u))
+        .collect();
+    let (mut same, mut total, mut worst) = (0usize, 0usize, 0.0f64);
+    for (k, u) in &mergebed {
+        let Some(p) = python.get(k) else { continue };
+        total += 1;
+        let d = (u - p).abs();
+        worst = worst.max(d);
+        same += (d <= 1e-3) as usize;
+    }
+    assert!(
+        total >= mergebed.len() * 9 / 10,
+        "{total} of {}",
+        mergebed.len()
+    );
+    let share = same as f64 / total as f64;
+    eprintln!("python OCBF: {same}/{total} controls within 1e-3 (worst {worst:.2e})");
+    assert!(share >= 0.99, "{same}/{total} within 1e-3, worst {worst}");
+}
+
+/// A controller that answers badly on purpose (NaN, out of bounds, another vehicle's, an old
+/// decision, not JSON, an error) at most decisions: every bad reply is refused and counted by
+/// its reason, no such value reaches a plant (every applied control is finite and within the
+/// bounds), and the run still completes.
+#[test]
+fn bad_replies_are_refused_by_reason_and_never_reach_the_plant() {
+    let dir = temp_dir("python-bad");
+    let port = free_port();
+    let run = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &dir.join("run"),
+        &[
+            "--mode",
+            "time",
+            "--controller",
+            "external",
+            "--no-record",
+            "--listen",
+            &endpoint(port),
+        ],
+    );
+    let log = dir.join("controller.log");
+    let controller = start_controller(&repo().join("python/tests/bad_replies.py"), port, &log);
+    let status = wait(run, Duration::from_secs(240));
+    let served = stop_controller(controller, &log);
+    assert!(status.success(), "{served}");
+    let got = report(&dir.join("run"));
+    assert_eq!(got["completed"], got["vehicles"]);
+    let refused = got["external"]["refused"].as_object().unwrap();
+    for reason in [
+        "not_finite",
+        "out_of_bounds",
+        "not_mine",
+        "old_decision",
+        "malformed",
+        "schema",
+        "error",
+    ] {
+        assert!(
+            refused.get(reason).and_then(|n| n.as_u64()).unwrap_or(0) > 0,
+            "{reason} not counted: {refused:?}"
+        );
+    }
+    let (u_min, u_max) = (-2.0, 2.0);
+    let applied = controls(&std::fs::read_to_string(dir.join("run/samples.csv")).unwrap());
+    assert!(!applied.is_empty());
+    for ((tick, v), u) in &applied {
+        assert!(
+            u.is_finite() && (u_min..=u_max).contains(u),
+            "vehicle {v} at tick {tick} held u = {u}"
+        );
+    }
+}
+
+/// The controller goes away mid-run: each vehicle still deciding sees no controller, which is a
+/// `controller_lost` fault in the report, and its body follows `plant.lost_fallback`.
+#[test]
+fn a_controller_that_goes_away_is_a_fault_and_the_fallback_takes_over() {
+    let dir = temp_dir("python-gone");
+    let port = free_port();
+    let run = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &dir.join("run"),
+        &[
+            "--mode",
+            "time",
+            "--clock",
+            "realtime",
+            "--speed",
+            "2",
+            "--controller",
+            "external",
+            "--set",
+            "plant.lost_fallback=\"hold-speed\"",
+            "--no-record",
+            "--listen",
+            &endpoint(port),
+        ],
+    );
+    let log = dir.join("controller.log");
+    let controller = start_controller(&repo().join("python/examples/ocbf_time.py"), port, &log);
+    // Lab-5 lasts about 9 s of simulated time: leave the controller 3 s of wall time (6 s
+    // simulated, the run starts once every vehicle's controller answered).
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(&log)
+        .unwrap_or_default()
+        .contains("serving")
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "controller never started"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    let served = stop_controller(controller, &log);
+    let status = wait(run, Duration::from_secs(240));
+    assert!(status.success(), "{served}");
+    let got = report(&dir.join("run"));
+    let faults: Vec<&serde_json::Value> = got["faults"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|f| f["kind"] == "controller_lost")
+        .collect();
+    assert!(!faults.is_empty(), "{}", got["faults"]);
+    for f in &faults {
+        assert_eq!(f["fallback"], "hold-speed", "{f}");
+        assert!(f["back_t"].is_null(), "{f}");
+    }
+    assert!(got["external"]["unanswered"].as_u64().unwrap() > 0);
+}
