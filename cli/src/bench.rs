@@ -17,6 +17,10 @@
 //!   realtime event-triggered QPs against lockstep's.
 //! - `sweep`: `mergebed compare` of table1-paper over 4 and over 20 alphas as child processes:
 //!   wall time, bytes written, and the QP solve time in those runs.
+//! - `external` (only when asked for: it needs Python with python/requirements.txt, `--python`):
+//!   lockstep lab-5, time-driven, with the Python OCBF of python/examples/ocbf_time.py serving
+//!   every vehicle over loopback, against the same run with mergebed's own controller: the
+//!   query round trip p50 and p99 and simulated seconds per wall second.
 
 use mergebed_common::metrics::percentile;
 use mergebed_common::report::Report;
@@ -52,6 +56,7 @@ pub enum Part {
     Realtime,
     Dense,
     Sweep,
+    External,
 }
 
 impl Part {
@@ -66,8 +71,9 @@ impl FromStr for Part {
             "realtime" => Ok(Part::Realtime),
             "dense" => Ok(Part::Dense),
             "sweep" => Ok(Part::Sweep),
+            "external" => Ok(Part::External),
             _ => Err(format!(
-                "unknown bench part `{s}`: use lockstep, realtime, dense or sweep"
+                "unknown bench part `{s}`: use lockstep, realtime, dense, sweep or external"
             )),
         }
     }
@@ -87,6 +93,8 @@ pub struct Bench {
     pub out: PathBuf,
     /// Give up on one run after this many wall seconds.
     pub timeout: f64,
+    /// The Python of the `external` part (with python/requirements.txt installed).
+    pub python: PathBuf,
 }
 
 /// What the CPU and memory of one process of a run came to (its last sample).
@@ -246,11 +254,63 @@ fn scenario(text: &str, origin: &str, set: &[String]) -> Result<Scenario, String
 impl Bench {
     /// Runs one case with `--per-process` vehicles per process: [`Bench::run_hosted`].
     fn run(&self, name: &str, s: &Scenario, mode: &str, clock: &str) -> Result<Measured, String> {
-        self.run_hosted(name, s, mode, clock, self.per_process)
+        self.run_hosted(name, s, mode, clock, self.per_process, &[], None)
+    }
+
+    /// Lockstep lab-5, time-driven, with the Python OCBF as every vehicle's controller: the
+    /// controller is started first, on the run's router endpoint, and stopped after the run.
+    fn run_external(&self, s: &Scenario, example: &str) -> Result<Measured, String> {
+        let python_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../python");
+        let example = python_dir.join("examples").join(example);
+        let name = format!(
+            "external-lab5-{}",
+            example.file_stem().unwrap_or_default().to_string_lossy()
+        );
+        if !example.exists() {
+            return Err(format!(
+                "bench external: {} is missing (run the bench from a clone of the repository)",
+                example.display()
+            ));
+        }
+        let port = mergebed_net::free_port()?;
+        let log_path = self.out.join(format!("{name}.log"));
+        std::fs::create_dir_all(&self.out).map_err(|e| e.to_string())?;
+        let log = std::fs::File::create(&log_path).map_err(|e| e.to_string())?;
+        let mut controller = Command::new(&self.python)
+            .args(["-m", "mergebed_controller", "--connect"])
+            .arg(format!("tcp/127.0.0.1:{port}"))
+            .arg(&example)
+            .env("PYTHONPATH", &python_dir)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().map_err(|e| e.to_string())?)
+            .stderr(log)
+            .spawn()
+            .map_err(|e| {
+                format!(
+                    "bench external: cannot start {}: {e}",
+                    self.python.display()
+                )
+            })?;
+        let run = self.run_hosted(
+            &name,
+            s,
+            "time",
+            "lockstep",
+            1,
+            &["--controller", "external"],
+            Some(port),
+        );
+        let _ = Command::new("kill")
+            .args(["-TERM", &controller.id().to_string()])
+            .status();
+        let _ = controller.wait();
+        run.map_err(|e| format!("{e} (the controller's output: {})", log_path.display()))
     }
 
     /// Runs one case: `mergebed run` of `s` at speed 1 in a child process, `per_process`
     /// vehicles per process, sampled until it ends.
+    // The run's settings, each as its `mergebed run` flag.
+    #[allow(clippy::too_many_arguments)]
     fn run_hosted(
         &self,
         name: &str,
@@ -258,6 +318,8 @@ impl Bench {
         mode: &str,
         clock: &str,
         per_process: u32,
+        extra: &[&str],
+        port: Option<u16>,
     ) -> Result<Measured, String> {
         let (dir, file) = case_input(&self.out, name, s)?;
         let log = dir.join("stderr.log");
@@ -278,9 +340,13 @@ impl Bench {
             .args(["--per-process", &per_process.to_string()])
             .args(self.place.iter().flat_map(|p| ["--place", p.as_str()]))
             .args(["--timeout", &self.timeout.to_string(), "--no-record"])
+            .args(extra)
             .args([
                 "--listen",
-                &format!("tcp/127.0.0.1:{}", mergebed_net::free_port()?),
+                &format!(
+                    "tcp/127.0.0.1:{}",
+                    port.map_or_else(mergebed_net::free_port, Ok)?
+                ),
             ])
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -552,6 +618,65 @@ pub fn run(b: &Bench) -> Result<Value, String> {
         }
         out.insert("sweep".into(), Value::Object(sweep_json));
     }
+    if b.parts.contains(&Part::External) {
+        let lab = scenario(LAB5, "lab-5-robots", &[])?;
+        let own = b.run_hosted(
+            "external-baseline-lab5",
+            &lab,
+            "time",
+            "lockstep",
+            1,
+            &[],
+            None,
+        )?;
+        // The path's own cost, with a controller that computes next to nothing; then the
+        // paper's OCBF in Python, whose cvxopt solves are most of its round trip.
+        let path = b.run_external(&lab, "hold_gap.py")?;
+        let ext = b.run_external(&lab, "ocbf_time.py")?;
+        let rtt = |m: &Measured| {
+            let t = &m.report.timing;
+            format!(
+                "{} / {} ms ({} queries)",
+                f(t.control_rtt_ms_p50, 3),
+                f(t.control_rtt_ms_p99, 3),
+                m.report.external.as_ref().map_or(0, |e| e.queries)
+            )
+        };
+        table.row(
+            "external path (python/examples/hold_gap.py), lockstep lab-5: query round trip p50 / p99",
+            rtt(&path),
+            "p50 <= 0.3 ms",
+        );
+        table.row(
+            "external Python OCBF (cvxopt), lockstep lab-5: query round trip p50 / p99",
+            rtt(&ext),
+            "-",
+        );
+        let t = &ext.report.timing;
+        table.row(
+            "external controller, lockstep lab-5: simulated s per wall s (mergebed's own OCBF, same run)",
+            format!(
+                "{:.1}x ({:.1}x with its own)",
+                ext.sim_per_wall(),
+                own.sim_per_wall()
+            ),
+            ">= 5x",
+        );
+        out.insert(
+            "external".into(),
+            json!({
+                "path_rtt_ms_p50": path.report.timing.control_rtt_ms_p50,
+                "path_rtt_ms_p99": path.report.timing.control_rtt_ms_p99,
+                "rtt_ms_p50": t.control_rtt_ms_p50,
+                "rtt_ms_p99": t.control_rtt_ms_p99,
+                "queries": ext.report.external.as_ref().map(|e| e.queries),
+                "sim_per_wall": ext.sim_per_wall(),
+                "own_sim_per_wall": own.sim_per_wall(),
+                "completed": ext.report.completed,
+                "qp_solved": ext.report.qp_solved,
+            }),
+        );
+    }
     let value = Value::Object(out);
     let file = b.out.join("bench.json");
     let text = serde_json::to_string_pretty(&value).expect("bench json") + "\n";
@@ -656,7 +781,7 @@ fn crowd_case(
     } else {
         "realtime-crowd".to_string()
     };
-    let m = b.run_hosted(&name, crowd, "event", "realtime", per_process)?;
+    let m = b.run_hosted(&name, crowd, "event", "realtime", per_process, &[], None)?;
     let label = deployment(per_process);
     let title = |what: &str| format!("realtime crowd ({label}): {what}");
     let r = &m.report;

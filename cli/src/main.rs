@@ -273,7 +273,8 @@ struct CertsArgs {
 /// `mergebed bench`'s options.
 #[derive(Args)]
 struct BenchArgs {
-    /// Only these parts (repeatable): lockstep, realtime, dense, sweep. Default: all.
+    /// Only these parts (repeatable): lockstep, realtime, dense, sweep, external. Default: all
+    /// but external (which needs --python).
     #[arg(long, value_delimiter = ',', value_parser = bench::Part::from_str)]
     only: Vec<bench::Part>,
     /// Vehicles per process in every run (as `run --per-process`).
@@ -297,6 +298,10 @@ struct BenchArgs {
     /// Give up on one run after this many wall seconds.
     #[arg(long, default_value = "1200", value_parser = args::seconds)]
     timeout: f64,
+    /// The Python for `--only external`, with python/requirements.txt installed (the e2e tests
+    /// make one under target/python-venv-*).
+    #[arg(long, default_value = "python3")]
+    python: PathBuf,
 }
 
 /// `mergebed coordinator`'s options.
@@ -724,7 +729,17 @@ fn run_cmd(a: RunArgs) -> Result<(), Fail> {
         Clock::Lockstep
     });
     let outside_plants = outside.plants()?;
-    let scenario = load_scenario(path, args)?;
+    let mut scenario = load_scenario(path, args)?;
+    if outside.robots.is_some() && scenario.control.shield.is_none() {
+        // Robots are bodies that can be hurt: the shield guards whatever controller drives them.
+        scenario = scenario
+            .with_overrides(&["control.shield=true".to_string()])
+            .map_err(|e| Fail(e.to_string()))?;
+        eprintln!(
+            "robots: the shield is on (the default with --robots; --set control.shield=false \
+             turns it off)"
+        );
+    }
     // Robots (or outside plants) for every vehicle: nothing is left to simulate.
     let outside_vehicles: std::collections::BTreeSet<u32> = outside_plants
         .iter()
@@ -1050,6 +1065,7 @@ fn main() -> ExitCode {
             quick,
             out,
             timeout,
+            python,
         }) => {
             let parts = if only.is_empty() {
                 bench::Part::ALL.to_vec()
@@ -1067,6 +1083,7 @@ fn main() -> ExitCode {
                 quick,
                 out: out.unwrap_or_else(bench::default_out),
                 timeout,
+                python,
             };
             bench::run(&b).map(|_| ()).map_err(Fail)
         }

@@ -84,7 +84,7 @@ impl Model {
             verify_qp: s.control.verify_qp,
             rows: s.control.rows,
             controller: s.control.kind,
-            shield: s.control.shield,
+            shield: s.control.shield.unwrap_or(false),
             external_timeout_s: s
                 .control
                 .external

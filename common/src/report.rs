@@ -237,6 +237,11 @@ pub struct Timing {
     pub latency_ms_p99: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tick_lateness_ms_p99: Option<f64>,
+    /// External controllers: a query's round trip (vehicle asks, the answer is in), ms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_rtt_ms_p50: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_rtt_ms_p99: Option<f64>,
     /// Wall-clock duration of the run, s.
     pub wall_s: f64,
 }

@@ -103,10 +103,11 @@ pub struct ControlSpec {
     #[serde(default, skip_serializing_if = "ControllerKind::is_default")]
     pub kind: ControllerKind,
     /// Pass every command through the braking-aware rows before it reaches the plant (the
-    /// closest control that keeps them; common/src/shield.rs). Off unless given; written out
-    /// only when on, so `shield = false` is the same scenario (and hash) as none.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub shield: bool,
+    /// closest control that keeps them; common/src/shield.rs). Unset: off, except in a run with
+    /// robots (`run --robots`), where it is on unless the scenario says `shield = false`.
+    /// Written out only when given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield: Option<bool>,
     /// `kind = "external"`: how long a vehicle waits for its controller's replies. Written out
     /// only when given.
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -226,6 +226,8 @@ pub struct Link {
     /// Where what comes of a vehicle's control queries goes, and how long each may take (see
     /// [`Link::ask`]).
     queries: Option<(mpsc::UnboundedSender<Incoming>, std::time::Duration)>,
+    /// Each control query's round trip, ms.
+    control_rtt_ms: Arc<Mutex<Vec<f64>>>,
 }
 
 impl Link {
@@ -237,6 +239,7 @@ impl Link {
             declared: Mutex::new(HashMap::new()),
             _subscribers: Vec::new(),
             queries: None,
+            control_rtt_ms: Arc::new(Mutex::new(Vec::new())),
         }
     }
 
@@ -363,6 +366,8 @@ impl Link {
             .await
             .map_err(|e| format!("cannot query {key}: {e}"))?;
         let (vehicle, decision, tick) = (q.vehicle, q.decision, q.tick);
+        let rtt = self.control_rtt_ms.clone();
+        let asked = std::time::Instant::now();
         tokio::spawn(async move {
             let outcome = match tokio::time::timeout(timeout, replies.recv_async()).await {
                 Err(_) => ReplyOutcome::Late,
@@ -374,6 +379,9 @@ impl Link {
                     ),
                 },
             };
+            rtt.lock()
+                .expect("rtt lock")
+                .push(asked.elapsed().as_secs_f64() * 1e3);
             let reply = Message::ControlReply(ControlReply {
                 vehicle,
                 decision,
@@ -452,6 +460,11 @@ impl Link {
             .expect("counts lock")
             .get_mut(channel)
             .count_rejected(why);
+    }
+
+    /// Each control query's round trip so far, ms.
+    pub fn control_rtt_ms(&self) -> Vec<f64> {
+        self.control_rtt_ms.lock().expect("rtt lock").clone()
     }
 
     pub fn counts(&self) -> MessageCounts {

@@ -103,13 +103,6 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
     let scenario = load(args)?;
     let spec = RunSpec::new(scenario, args.mode, args.clock, args.plants)
         .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
-    if args.secure.is_some() && spec.model.controller == ControllerKind::External {
-        return Err(
-            "control.kind = \"external\" cannot run with --secure yet: a certificate set has \
-             no identity for an outside controller (PROTOCOL.md, \"External controllers\")"
-                .into(),
-        );
-    }
     let secure = match &args.secure {
         Some(dir) => {
             let s = Secure::load(dir, Identity::of(member))?;
@@ -239,7 +232,7 @@ async fn wait_for(ctx: &mut Ctx, expected: &BTreeSet<String>, timeout: f64) -> R
 /// never starts with a controller missing (a lockstep run would then differ from one where it
 /// was there).
 async fn wait_for_controller(link: &Link, vehicle: VehicleId, timeout: f64) -> Result<(), String> {
-    let key = format!("{}/control/{vehicle}", link.keys.root());
+    let key = link.keys.control(vehicle);
     let started = Instant::now();
     let mut hinted = false;
     loop {
@@ -410,6 +403,7 @@ where
         member,
         counts: link.counts(),
         lateness_ms,
+        control_rtt_ms: link.control_rtt_ms(),
         role: role.figures().into(),
         run: Some(RunStamp {
             run_id: args.run_id.clone(),

@@ -145,6 +145,11 @@ impl Keys {
         Channel::ALL.iter().copied().find(|c| c.name() == first)
     }
 
+    /// Vehicle `vehicle`'s decision queries to its external controller.
+    pub fn control(&self, vehicle: VehicleId) -> String {
+        format!("{}/control/{vehicle}", self.root)
+    }
+
     /// What an external controller serves: every vehicle's decision queries of this run.
     pub fn control_all(&self) -> String {
         format!("{}/control/*", self.root)

@@ -1,6 +1,7 @@
 """The runner: serves a controller class to the vehicles of a run over Zenoh.
 
     python -m mergebed_controller --connect tcp/127.0.0.1:7447 [--run RUN] FILE.py
+    python -m mergebed_controller --secure CERTS --connect tls/localhost:7447 FILE.py
 
 FILE.py defines one subclass of mergebed_controller.Controller (or names it ``CONTROLLER``).
 The runner declares a queryable on ``mergebed/<run>/control/*`` (every run's by default) and
@@ -113,6 +114,32 @@ class Server:
         )
 
 
+def secure_config(conf: zenoh.Config, certs: Path, connect: list[str], run: str):
+    """Mutual TLS with the set's `controller` certificate; the set's run id and vehicles."""
+    try:
+        manifest = json.loads((certs / "manifest.json").read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--secure {certs}: no certificate set here ({e})")
+    files = {i["name"]: i for i in manifest.get("identities", [])}
+    if "controller" not in files:
+        raise SystemExit(f"--secure {certs}: the set has no `controller` identity: make a new "
+                         "one with this mergebed (`mergebed certs`)")
+    for e in connect:
+        if not e.startswith("tls/"):
+            raise SystemExit(f"--connect {e}: a secure run's links are tls/HOST:PORT")
+    if run not in ("*", manifest["run_id"]):
+        raise SystemExit(f"--run {run}: the certificates are for run {manifest['run_id']}")
+    tls = "transport/link/tls"
+    me = files["controller"]
+    conf.insert_json5("transport/link/protocols", '["tls"]')
+    conf.insert_json5(f"{tls}/root_ca_certificate", json.dumps(str(certs / manifest["ca"])))
+    conf.insert_json5(f"{tls}/enable_mtls", "true")
+    conf.insert_json5(f"{tls}/verify_name_on_connect", "true")
+    conf.insert_json5(f"{tls}/connect_certificate", json.dumps(str(certs / me["cert"])))
+    conf.insert_json5(f"{tls}/connect_private_key", json.dumps(str(certs / me["key"])))
+    return manifest["run_id"], [int(v) for v in manifest["vehicles"]]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mergebed_controller", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -121,6 +148,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="the run's Zenoh router, e.g. tcp/127.0.0.1:7447 (repeatable)")
     ap.add_argument("--run", default="*", help="the run id to serve (default: any run)")
     ap.add_argument("--vehicles", help="serve only these vehicles, e.g. 1,3 (default: all)")
+    ap.add_argument("--secure", type=Path, metavar="DIR",
+                    help="a secure run's certificate set (`mergebed certs`, or the run folder's "
+                         "certs/): mutual TLS as its `controller` identity, whose rights are "
+                         "the vehicles' decision queries only; the run id is the set's")
     a = ap.parse_args(argv)
     if not a.connect:
         ap.error("give --connect ENDPOINT (the launcher's --listen endpoint)")
@@ -130,21 +161,30 @@ def main(argv: list[str] | None = None) -> int:
     server = Server(cls, parse_vehicles(a.vehicles))
 
     conf = zenoh.Config()
+    vehicles = None
+    if a.secure is not None:
+        a.run, vehicles = secure_config(conf, a.secure, a.connect, a.run)
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps(a.connect))
     conf.insert_json5("connect/timeout_ms", "30000")
     conf.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(conf)
-    key = f"mergebed/{a.run}/control/*"
-    queryable = session.declare_queryable(key, server.handle)
-    print(f"serving {cls.__name__} on {key}", flush=True)
+    if vehicles is None:
+        keys = [f"mergebed/{a.run}/control/*"]
+    else:
+        # A secure run's rules allow this identity each vehicle's key, not a wildcard over them.
+        wanted = server.vehicles if server.vehicles is not None else set(vehicles)
+        keys = [f"mergebed/{a.run}/control/{v}" for v in sorted(wanted & set(vehicles))]
+    queryables = [session.declare_queryable(k, server.handle) for k in keys]
+    print(f"serving {cls.__name__} on {', '.join(keys)}", flush=True)
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     while not stop.wait(0.2):
         pass
-    queryable.undeclare()
+    for q in queryables:
+        q.undeclare()
     session.close()
     print(server.summary(), flush=True)
     return 0

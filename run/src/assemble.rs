@@ -64,12 +64,18 @@ pub struct RunParts {
 pub fn from_processes(info: &RunInfo, processes: Vec<ProcessFigures>) -> RunData {
     let messages = MessageCounts::sum(processes.iter().map(|p| &p.counts));
     let mut lateness_ms = Vec::new();
+    let mut rtt_ms = Vec::new();
     let mut roles = Vec::with_capacity(processes.len());
     for p in processes {
         lateness_ms.extend(p.lateness_ms);
+        rtt_ms.extend(p.control_rtt_ms);
         roles.push(p.role);
     }
-    from_roles(info, roles, messages, lateness_ms)
+    let mut data = from_roles(info, roles, messages, lateness_ms);
+    rtt_ms.sort_by(f64::total_cmp);
+    data.report.timing.control_rtt_ms_p50 = percentile(&rtt_ms, 50.0);
+    data.report.timing.control_rtt_ms_p99 = percentile(&rtt_ms, 99.0);
+    data
 }
 
 /// One run from its roles' figures and the message counts of the whole run.
@@ -418,7 +424,7 @@ pub fn report(p: &RunParts) -> Report {
         faults: p.faults.clone(),
         robots: p.robots.clone(),
         qp_verify: p.qp_verify,
-        shield: p.scenario.control.shield.then(|| {
+        shield: p.scenario.control.shield.unwrap_or(false).then(|| {
             let mut all = mergebed_common::shield::ShieldCounts::default();
             for c in p.vehicles.values() {
                 all.merge(&c.shield);
@@ -444,6 +450,8 @@ pub fn report(p: &RunParts) -> Report {
             latency_ms_p50: ms(&p.latency_ms, 50.0),
             latency_ms_p99: ms(&p.latency_ms, 99.0),
             tick_lateness_ms_p99: ms(&p.lateness_ms, 99.0),
+            control_rtt_ms_p50: None,
+            control_rtt_ms_p99: None,
             wall_s: p.wall_s,
         },
     }

@@ -31,6 +31,9 @@ pub struct ProcessFigures {
     /// Realtime: how late each wall-clock tick fired, ms (plants only).
     #[serde(default)]
     pub lateness_ms: Vec<f64>,
+    /// An external controller's vehicle: each query's round trip (asked to answered), ms.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub control_rtt_ms: Vec<f64>,
     pub role: RoleFigures,
     /// Which run these figures are of, so that figures gathered by hand (`mergebed report`) can
     /// be checked to belong together. Absent in figures of an outside process that omits it.

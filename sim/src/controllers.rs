@@ -65,10 +65,13 @@ impl ControllerSpec {
 
     /// The scenario with this controller, validated.
     pub fn scenario(&self, base: &Scenario) -> Result<Scenario, ScenarioError> {
-        base.with_overrides(&[
-            format!("control.kind={}", self.kind.name()),
-            format!("control.shield={}", self.shield),
-        ])
+        let mut set = vec![format!("control.kind={}", self.kind.name())];
+        // Only where it changes something: an unset shield stays unset (the same scenario and
+        // hash as the file's).
+        if base.control.shield.unwrap_or(false) != self.shield {
+            set.push(format!("control.shield={}", self.shield));
+        }
+        base.with_overrides(&set)
     }
 }
 

@@ -137,7 +137,6 @@ fn python_time_driven_ocbf_decides_as_mergebeds_own() {
             "time",
             "--controller",
             "external",
-            "--no-record",
             "--listen",
             &endpoint(port),
         ],
@@ -148,6 +147,16 @@ fn python_time_driven_ocbf_decides_as_mergebeds_own() {
     let served = stop_controller(controller, &log);
     assert!(status.success(), "{served}");
     assert!(served.contains("served"), "{served}");
+    // The recording holds the replies: a replay gives each vehicle the same ones, and it
+    // decides the same, with no controller running.
+    let replay = Command::new(crate::support::mergebed_bin())
+        .arg("replay")
+        .arg(dir.join("run/run.mcap"))
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&replay.stdout);
+    assert!(replay.status.success(), "{said}");
+    assert!(said.contains("no difference in 7 member(s)"), "{said}");
 
     let got = report(&dir.join("run"));
     let mut opts = SimOptions::new(Mode::Time);
@@ -173,6 +182,11 @@ fn python_time_driven_ocbf_decides_as_mergebeds_own() {
     assert_eq!(ext["queries"], ext["replies"], "{ext}");
     assert_eq!(ext["unanswered"], 0, "{ext}");
     assert!(ext["refused"].as_object().unwrap().is_empty(), "{ext}");
+
+    let schema = crate::record::schema("report.schema.json");
+    let wrong = crate::record::violations(&schema, &got);
+    assert!(wrong.is_empty(), "{wrong:?}");
+    assert!(got["timing"]["control_rtt_ms_p50"].as_f64().unwrap() > 0.0);
 
     let python = controls(&std::fs::read_to_string(dir.join("run/samples.csv")).unwrap());
     let mergebed: BTreeMap<(u64, u32), f64> = own
@@ -309,4 +323,185 @@ fn a_controller_that_goes_away_is_a_fault_and_the_fallback_takes_over() {
         assert!(f["back_t"].is_null(), "{f}");
     }
     assert!(got["external"]["unanswered"].as_u64().unwrap() > 0);
+}
+
+/// The minimal non-OCBF example (python/examples/hold_gap.py) runs through the shield: every
+/// vehicle completes, and the report counts what the shield did to its commands.
+#[test]
+fn the_minimal_python_baseline_runs_shielded() {
+    let dir = temp_dir("python-hold-gap");
+    let port = free_port();
+    let run = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &dir.join("run"),
+        &[
+            "--mode",
+            "time",
+            "--controller",
+            "external",
+            "--shield",
+            "--no-record",
+            "--listen",
+            &endpoint(port),
+        ],
+    );
+    let log = dir.join("controller.log");
+    let controller = start_controller(&repo().join("python/examples/hold_gap.py"), port, &log);
+    let status = wait(run, Duration::from_secs(240));
+    let served = stop_controller(controller, &log);
+    assert!(status.success(), "{served}");
+    let got = report(&dir.join("run"));
+    assert_eq!(got["completed"], got["vehicles"]);
+    assert!(
+        got["shield"]["commands"].as_u64().unwrap() > 0,
+        "{}",
+        got["shield"]
+    );
+    assert_eq!(got["external"]["queries"], got["external"]["replies"]);
+}
+
+/// A query as a vehicle builds it follows docs/schemas/controller-query.schema.json, and a
+/// reply the Python package writes follows controller-reply.schema.json.
+#[test]
+fn queries_and_replies_follow_their_json_schemas() {
+    use mergebed_common::controller::Situation;
+    use mergebed_common::dynamics::State;
+    use mergebed_common::external::{ControllerModel, Entry, Query};
+    use mergebed_common::model::Model;
+    use mergebed_common::queue::Place;
+    use mergebed_protocol::wire::Measurement;
+    use mergebed_protocol::{Clock, Road};
+    let m = Model::from_scenario(&load("lab-5-robots.toml"));
+    let cm = ControllerModel::of(&m);
+    let own = Measurement {
+        vehicle: 4,
+        road: Road::Merge,
+        tick: 30,
+        t: 0.5,
+        x: 0.4,
+        v: 0.6,
+        departed: false,
+        stamp_us: 0,
+    };
+    let full = Situation {
+        tick: 30,
+        own,
+        place: Some(Place {
+            index: 3,
+            leader: Some(3),
+            merge: Some(2),
+        }),
+        leader: Some((3, State::new(0.9, 0.5))),
+        merge: Some((2, State::new(1.2, 0.7))),
+        last_report: Some((28, State::new(0.39, 0.6))),
+        departed: false,
+    };
+    let empty = Situation {
+        place: None,
+        leader: None,
+        merge: None,
+        last_report: None,
+        ..full
+    };
+    let schema = crate::record::schema("controller-query.schema.json");
+    for (s, entry) in [
+        (
+            full,
+            Some(Entry {
+                t: 0.2,
+                x: 0.0,
+                v: 0.6,
+            }),
+        ),
+        (empty, None),
+    ] {
+        let q = Query::new(4, 9, Mode::Event, Clock::Realtime, &s, entry, -0.5, &cm).to_json();
+        let v: serde_json::Value = serde_json::from_str(&q).unwrap();
+        let wrong = crate::record::violations(&schema, &v);
+        assert!(wrong.is_empty(), "{wrong:?}: {q}");
+    }
+    let reply = Command::new(venv_python())
+        .args([
+            "-c",
+            "from mergebed_controller import *\n\
+             q = parse_query(open(0, 'rb').read())\n\
+             print(encode_reply(q, Reply(u=0.25, report=True, qp='solved')).decode())",
+        ])
+        .env("PYTHONPATH", repo().join("python"))
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .and_then(|mut c| {
+            use std::io::Write;
+            let q = Query::new(4, 9, Mode::Time, Clock::Lockstep, &full, None, 0.0, &cm);
+            c.stdin.take().unwrap().write_all(q.to_json().as_bytes())?;
+            c.wait_with_output()
+        })
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&reply.stdout).unwrap();
+    let wrong =
+        crate::record::violations(&crate::record::schema("controller-reply.schema.json"), &v);
+    assert!(wrong.is_empty(), "{wrong:?}: {v}");
+    assert_eq!(
+        (v["vehicle"].as_u64(), v["decision"].as_u64()),
+        (Some(4), Some(9))
+    );
+}
+
+/// A secure run (mutual TLS, the router's access rules) with the Python controller under its
+/// own identity, `controller`, whose only rights are the vehicles' decision queries: the run
+/// decides as the insecure one does, and the router refused nothing.
+#[test]
+fn a_secure_run_takes_the_python_controller_under_its_own_identity() {
+    let dir = temp_dir("python-secure");
+    let port = free_port();
+    let out = dir.join("run");
+    let run = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &out,
+        &[
+            "--mode",
+            "time",
+            "--controller",
+            "external",
+            "--no-record",
+            "--secure",
+            "--listen",
+            &format!("tls/localhost:{port}"),
+        ],
+    );
+    // `--secure` alone makes the set in the run folder before it starts anything.
+    let manifest = out.join("certs/manifest.json");
+    let t0 = Instant::now();
+    while !manifest.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no certificate set");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let log = dir.join("controller.log");
+    let file = std::fs::File::create(&log).unwrap();
+    let controller = Command::new(venv_python())
+        .args(["-m", "mergebed_controller", "--secure"])
+        .arg(out.join("certs"))
+        .args(["--connect", &format!("tls/localhost:{port}")])
+        .arg(repo().join("python/examples/ocbf_time.py"))
+        .env("PYTHONPATH", repo().join("python"))
+        .stdin(Stdio::null())
+        .stdout(file.try_clone().unwrap())
+        .stderr(file)
+        .spawn()
+        .unwrap();
+    let status = wait(run, Duration::from_secs(240));
+    let served = stop_controller(controller, &log);
+    assert!(status.success(), "{served}");
+    let got = report(&out);
+    let own = crate::support::sim_report("lab-5-robots.toml", Mode::Time);
+    assert_eq!(got["completed"], own["completed"]);
+    assert_eq!(got["qp_solved"], own["qp_solved"], "mergebed's own QPs");
+    assert_eq!(got["external"]["queries"], got["external"]["replies"]);
+    assert!(
+        crate::support::refused(&got).is_empty(),
+        "{:?}",
+        crate::support::refused(&got)
+    );
 }

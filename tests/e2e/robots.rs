@@ -139,6 +139,13 @@ fn assert_completed_safely(r: &Value, robot: &Value) {
     assert_schema(r);
     assert_eq!(r["completed"], 5, "{}", r["per_vehicle"]);
     assert_eq!(r["safety"]["violations"], 0, "{}", r["safety"]);
+    // With robots the shield is on unless the scenario says otherwise.
+    assert_eq!(r["params"]["control"]["shield"], true);
+    assert!(
+        r["shield"]["commands"].as_u64().unwrap() > 0,
+        "{}",
+        r["shield"]
+    );
     let robots = r["robots"].as_array().expect("robots in the report");
     assert_eq!(robots.len(), 1);
     let me = &robots[0];

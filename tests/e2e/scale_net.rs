@@ -248,7 +248,8 @@ fn the_bench_runs_on_a_tiny_setting_and_prints_its_figures() {
         .output()
         .unwrap();
     assert_eq!(bad.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("lockstep, realtime, dense or sweep"));
+    assert!(String::from_utf8_lossy(&bad.stderr)
+        .contains("lockstep, realtime, dense, sweep or external"));
 }
 
 /// The bench's sweep part times `mergebed compare` over 4 and 20 points as a user runs it, and

@@ -779,8 +779,9 @@ async fn a_monitor_counts_every_message_and_cannot_publish() {
     )
     .await;
     let seen = seen.lock().unwrap().clone();
+    // (`control` is absent from a run without external controllers: 0 sent.)
     for c in Channel::ALL {
-        let sent = r["messages"][c.name()]["sent"].as_u64().unwrap();
+        let sent = r["messages"][c.name()]["sent"].as_u64().unwrap_or(0);
         assert_eq!(seen.get(&c).copied().unwrap_or(0), sent, "{c}");
     }
     // Everyone's liveliness token (coordinator, plant, five vehicles), not the meddler's.

@@ -38,11 +38,14 @@ pub enum Identity {
     Host(String),
     /// Sees every key of the run, publishes nothing.
     Monitor,
+    /// An external controller (`control.kind = "external"`): answers the vehicles' decision
+    /// queries (`control/<vid>`) and nothing else.
+    Controller,
 }
 
 impl Identity {
     /// The certificate's common name: `launcher`, `coordinator`, `plant-<p>`, `vehicle-<i>`,
-    /// `host-<name>`, `monitor`.
+    /// `host-<name>`, `monitor`, `controller`.
     pub fn name(&self) -> String {
         match self {
             Identity::Launcher => "launcher".into(),
@@ -51,6 +54,7 @@ impl Identity {
             Identity::Vehicle(v) => format!("vehicle-{v}"),
             Identity::Host(h) => format!("host-{h}"),
             Identity::Monitor => "monitor".into(),
+            Identity::Controller => "controller".into(),
         }
     }
 
@@ -64,6 +68,7 @@ impl Identity {
             "launcher" => Some(Identity::Launcher),
             "coordinator" => Some(Identity::Coordinator),
             "monitor" => Some(Identity::Monitor),
+            "controller" => Some(Identity::Controller),
             _ => match s.split_once('-') {
                 Some(("plant", n)) => number(n).map(Identity::Plant),
                 Some(("vehicle", n)) => number(n).filter(|v| *v >= 1).map(Identity::Vehicle),
@@ -74,7 +79,7 @@ impl Identity {
         parsed.ok_or_else(|| {
             format!(
                 "`{s}` is not an identity (launcher, coordinator, plant-<p>, vehicle-<i>, \
-                 host-<name>, monitor)"
+                 host-<name>, monitor, controller)"
             )
         })
     }
@@ -258,6 +263,7 @@ impl Policy {
         ids.extend(self.vehicles.iter().map(|v| Identity::Vehicle(*v)));
         ids.extend(self.hosts.iter().cloned().map(Identity::Host));
         ids.push(Identity::Monitor);
+        ids.push(Identity::Controller);
         ids
     }
 
@@ -268,6 +274,7 @@ impl Policy {
             Identity::Vehicle(v) => self.vehicles.binary_search(v).is_ok(),
             Identity::Host(h) => self.hosts.contains(h),
             Identity::Launcher | Identity::Coordinator | Identity::Monitor => true,
+            Identity::Controller => true,
         }
     }
 
@@ -326,12 +333,23 @@ impl Policy {
             }
         };
         match identity {
-            Identity::Vehicle(v) => role(
-                Member::Vehicle(*v),
-                k.vehicle_outputs(*v),
-                k.vehicle_inputs(*v),
-                vec![],
-            ),
+            // A vehicle may also ask its own external controller (`control/<vid>`).
+            Identity::Vehicle(v) => {
+                let mut r = role(
+                    Member::Vehicle(*v),
+                    k.vehicle_outputs(*v),
+                    k.vehicle_inputs(*v),
+                    vec![],
+                );
+                r.ask.push(k.control(*v));
+                r
+            }
+            // An external controller answers the vehicles' decision queries, one key per
+            // vehicle of the run: it publishes, subscribes to and watches nothing.
+            Identity::Controller => Rights {
+                answer: self.vehicles.iter().map(|v| k.control(*v)).collect(),
+                ..Rights::default()
+            },
             Identity::Plant(p) => {
                 let owned = self.owned_by(*p);
                 role(
@@ -738,6 +756,41 @@ mod tests {
         }
     }
 
+    #[test]
+    fn the_controller_answers_the_vehicles_queries_and_nothing_else() {
+        let p = lab();
+        let c = p.rights(&Identity::Controller);
+        assert!(c.publish.is_empty() && c.subscribe.is_empty() && c.watch.is_empty());
+        assert!(c.token.is_none() && c.ask.is_empty());
+        for v in 1..=5 {
+            let key = format!("mergebed/lab1/control/{v}");
+            assert!(may(&c.answer, &key), "{key}");
+            // Each vehicle asks its own controller key only.
+            for w in 1..=5 {
+                assert_eq!(may(&p.rights(&Identity::Vehicle(w)).ask, &key), v == w);
+            }
+        }
+        for key in [
+            "mergebed/lab1/control/6",
+            "mergebed/other/control/1",
+            "mergebed/lab1/command/1",
+            "mergebed/lab1/delivered/vehicle/1",
+        ] {
+            assert!(!may(&c.answer, key), "{key}");
+        }
+        // Nobody else may answer a control query.
+        for who in p.identities() {
+            if who != Identity::Controller {
+                assert!(
+                    !may(&p.rights(&who).answer, "mergebed/lab1/control/1"),
+                    "{who}"
+                );
+            }
+        }
+        assert_eq!(Identity::parse("controller"), Ok(Identity::Controller));
+        assert!(!Identity::Controller.can_route());
+    }
+
     fn may(rights: &[String], key: &str) -> bool {
         rights.iter().any(|r| includes(r, key))
     }
@@ -802,9 +855,10 @@ mod tests {
                 "{who}"
             );
         }
-        // Every role process may ask for the delivery of its own figures only.
+        // Every role process may ask for the delivery of its own figures only (and a vehicle
+        // its own external controller).
         let v2 = p.rights(&Identity::Vehicle(2));
-        assert_eq!(v2.ask, vec![k.delivered(Member::Vehicle(2))]);
+        assert_eq!(v2.ask, vec![k.delivered(Member::Vehicle(2)), k.control(2)]);
         assert!(!may(&v2.ask, &k.delivered(Member::Vehicle(3))));
     }
 
