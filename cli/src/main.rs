@@ -50,9 +50,10 @@ struct ScenarioArgs {
     #[arg(long)]
     verify_qp: bool,
     /// The vehicles' controller: ocbf (the paper's, event-triggered or time-driven by --mode),
-    /// full-throttle (always u_max: deliberately unsafe, for the shield) or external (an outside
-    /// process answers each decision over Zenoh: `mergebed run` only; see python/); the same as
-    /// --set control.kind=KIND.
+    /// full-throttle (always u_max: deliberately unsafe, for the shield), idm (the intelligent
+    /// driver model on the vehicle's own sensor, no V2I: a human-like baseline) or external (an
+    /// outside process answers each decision over Zenoh: `mergebed run` only; see python/); the
+    /// same as --set control.kind=KIND.
     #[arg(long, value_name = "KIND")]
     controller: Option<String>,
     /// Pass every command through the braking-aware CBF rows (the closest control that keeps
@@ -362,8 +363,8 @@ struct CompareArgs {
     #[arg(long, value_name = "KEY=V1,V2,...", value_parser = compare::Sweep::from_str)]
     sweep: Option<compare::Sweep>,
     /// A row per controller instead of event against time: ocbf-event, ocbf-time,
-    /// full-throttle, each optionally with +shield, e.g. --controllers
-    /// ocbf-event,ocbf-time,full-throttle,full-throttle+shield.
+    /// full-throttle, idm, each optionally with +shield, e.g. --controllers
+    /// ocbf-event,ocbf-time,idm,full-throttle+shield.
     #[arg(
         long,
         value_delimiter = ',',
@@ -730,7 +731,10 @@ fn run_cmd(a: RunArgs) -> Result<(), Fail> {
     });
     let outside_plants = outside.plants()?;
     let mut scenario = load_scenario(path, args)?;
-    if outside.robots.is_some() && scenario.control.shield.is_none() {
+    if outside.robots.is_some()
+        && scenario.control.shield.is_none()
+        && scenario.control.kind != mergebed_common::scenario::ControllerKind::Idm
+    {
         // Robots are bodies that can be hurt: the shield guards whatever controller drives them.
         scenario = scenario
             .with_overrides(&["control.shield=true".to_string()])

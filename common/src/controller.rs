@@ -19,7 +19,7 @@ use crate::qp::{QpStatus, QpVerify};
 use crate::queue::Place;
 use crate::report::EventCounts;
 use mergebed_protocol::timebase::Tick;
-use mergebed_protocol::wire::Measurement;
+use mergebed_protocol::wire::{Measurement, Sensed};
 use mergebed_protocol::{Neighbour, VehicleId};
 
 /// What the vehicle knows at a decision point.
@@ -39,6 +39,9 @@ pub struct Situation {
     /// Past the merging point: nothing is controlled any more (the plant cruises the body); a
     /// controller may still report, since followers may use the vehicle as a neighbour.
     pub departed: bool,
+    /// What its own sensor saw with the measurement decided on (`control.kind = "idm"` only:
+    /// the plant sends none otherwise).
+    pub sensed: Option<Sensed>,
 }
 
 impl Situation {

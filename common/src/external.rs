@@ -499,6 +499,7 @@ mod tests {
             merge: Some((2, State::new(1.5, 0.6))),
             last_report: None,
             departed: false,
+            sensed: None,
         };
         let entry = Some(Entry {
             t: 0.1,

@@ -12,7 +12,8 @@
 //! - [`queue`]: the FIFO queue table; [`safety`]: the ground-truth safety monitor;
 //!   [`metrics`]: effort, fuel, percentiles.
 //! - [`arrivals`]: the seeded arrival schedule and which plant owns which vehicle;
-//!   [`insertion`]: when a held-back entry is viable;
+//!   [`insertion`]: when a held-back entry is viable; [`sensor`]: what a vehicle's own sensor
+//!   sees (`idm`);
 //!   [`noise`]: seeded measurement noise; [`network`]: the emulated network (loss, delay,
 //!   partitions), applied by each receiving role.
 //! - [`role`]: the one interface every role state machine offers its drivers.
@@ -39,4 +40,5 @@ pub mod report;
 pub mod role;
 pub mod safety;
 pub mod scenario;
+pub mod sensor;
 pub mod shield;

@@ -36,6 +36,8 @@ pub struct Model {
     pub controller: ControllerKind,
     /// Commands pass through the braking-aware rows (`control.shield`).
     pub shield: bool,
+    /// `control.kind = "idm"`: its parameters (defaults filled in).
+    pub idm: IdmParams,
     /// `control.external`: lockstep reply timeout and realtime reply deadline, s.
     pub external_timeout_s: f64,
     pub external_deadline_s: f64,
@@ -62,6 +64,45 @@ pub struct Model {
     pub network: NetworkModel,
 }
 
+/// The intelligent driver model's parameters (vehicle/src/idm.rs; `[control.idm]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct IdmParams {
+    pub v0: f64,
+    pub t_headway: f64,
+    pub s0: f64,
+    pub a: f64,
+    pub b: f64,
+    pub exponent: f64,
+    pub range: f64,
+}
+
+impl IdmParams {
+    /// Treiber, Hennecke and Helbing (2000), Table I: a = 0.73 m/s^2, b = 1.67 m/s^2, delta = 4
+    /// (their T = 1.6 s, s0 = 2 m and v0 = 120 km/h are the scenario's phi, delta and v_max
+    /// here, its own headway and limits).
+    pub const TREIBER_A: f64 = 0.73;
+    pub const TREIBER_B: f64 = 1.67;
+    pub const TREIBER_S0: f64 = 2.0;
+
+    fn of(s: &Scenario) -> IdmParams {
+        let spec = s.control.idm.unwrap_or_default();
+        let s0 = if s.safety.delta > 0.0 {
+            s.safety.delta
+        } else {
+            IdmParams::TREIBER_S0
+        };
+        IdmParams {
+            v0: spec.v0.unwrap_or(s.limits.v_max),
+            t_headway: spec.t_headway.unwrap_or(s.safety.phi),
+            s0: spec.s0.unwrap_or(s0),
+            a: spec.a.unwrap_or(IdmParams::TREIBER_A.min(s.limits.u_max)),
+            b: spec.b.unwrap_or(IdmParams::TREIBER_B.min(-s.limits.u_min)),
+            exponent: spec.exponent.unwrap_or(4.0),
+            range: spec.range.unwrap_or(s.road.length),
+        }
+    }
+}
+
 impl Model {
     pub fn from_scenario(s: &Scenario) -> Model {
         let timebase =
@@ -85,6 +126,7 @@ impl Model {
             rows: s.control.rows,
             controller: s.control.kind,
             shield: s.control.shield.unwrap_or(false),
+            idm: IdmParams::of(s),
             external_timeout_s: s
                 .control
                 .external

@@ -172,7 +172,10 @@ fn subject(message: &Message) -> Option<(VehicleId, Tick)> {
         Message::StateReport(r) => Some((r.vehicle, r.tick)),
         Message::NeighbourUpdate(n) => Some((n.to, n.tick)),
         Message::Index(i) => Some((i.vehicle, i.tick)),
-        Message::Sync(_) | Message::ControlQuery(_) | Message::ControlReply(_) => None,
+        Message::Sync(_)
+        | Message::ControlQuery(_)
+        | Message::ControlReply(_)
+        | Message::Sensed(_) => None,
     }
 }
 

@@ -23,6 +23,15 @@ impl NoiseSource {
         }
     }
 
+    /// A vehicle's sensor noise (`control.kind = "idm"`): its own stream, so that the
+    /// measurements of a run with a sensor are those of the same run without one.
+    pub fn sensor(seed: u64, vehicle: VehicleId, bound: XV) -> NoiseSource {
+        NoiseSource {
+            rng: ChaCha8Rng::seed_from_u64(stream_seed(seed, 2000 + vehicle as u64)),
+            bound,
+        }
+    }
+
     fn draw(&mut self, bound: f64) -> f64 {
         if bound > 0.0 {
             self.rng.random_range(-bound..=bound)

@@ -112,6 +112,36 @@ pub struct ControlSpec {
     /// only when given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub external: Option<ExternalSpec>,
+    /// `kind = "idm"`: the intelligent driver model's parameters, each optional (defaults in
+    /// `Model::idm`). Written out only when given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub idm: Option<IdmSpec>,
+}
+
+/// `[control.idm]` (vehicle/src/idm.rs has the model and the sources of the defaults).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdmSpec {
+    /// Desired speed v0, m/s (default limits.v_max).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub v0: Option<f64>,
+    /// Time headway T, s (default safety.phi).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t_headway: Option<f64>,
+    /// Standstill distance s0, m (default safety.delta, or 2 m when that is 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub s0: Option<f64>,
+    /// Maximum acceleration a and comfortable deceleration b, m/s^2 (defaults 0.73 and 1.67).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub a: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub b: Option<f64>,
+    /// Acceleration exponent delta (default 4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exponent: Option<f64>,
+    /// How far the sensor sees, m (default road.length).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range: Option<f64>,
 }
 
 /// `[control.external]`: the waits of a vehicle whose controller answers over Zenoh
@@ -149,6 +179,9 @@ pub enum ControllerKind {
     /// An outside process decides, one Zenoh query per decision (PROTOCOL.md, "External
     /// controllers"; `python/` holds a package to write one in).
     External,
+    /// The intelligent driver model on the vehicle's own sensor (a gap and a speed, no V2I):
+    /// a human-like baseline (vehicle/src/idm.rs).
+    Idm,
 }
 
 impl ControllerKind {
@@ -158,6 +191,7 @@ impl ControllerKind {
             ControllerKind::Ocbf => "ocbf",
             ControllerKind::FullThrottle => "full-throttle",
             ControllerKind::External => "external",
+            ControllerKind::Idm => "idm",
         }
     }
 
@@ -443,7 +477,7 @@ impl ChannelsSpec {
             Channel::State => self.state.as_ref(),
             Channel::Neighbour => self.neighbour.as_ref(),
             Channel::Index => self.index.as_ref(),
-            Channel::Sync | Channel::Control => None,
+            Channel::Sync | Channel::Control | Channel::Sensor => None,
         }
     }
 }
@@ -703,6 +737,14 @@ impl Scenario {
 
     /// Checks that the scenario can run with `plants` plant processes.
     pub fn check_plants(&self, plants: u32) -> Result<(), ScenarioError> {
+        if plants > 1 && self.control.kind == ControllerKind::Idm {
+            return Err(err(
+                "control.kind",
+                format!(
+                    "\"idm\" senses the bodies around a vehicle through the plant, which needs one plant that holds every body (the run has {plants})"
+                ),
+            ));
+        }
         if plants > 1 && self.arrivals.insertion == Insertion::WhenSafe {
             return Err(err(
                 "arrivals.insertion",
@@ -718,12 +760,16 @@ impl Scenario {
     /// and an event-triggered lockstep run stops only at sensing instants: it would decide at
     /// a fraction of its instants, and differently in realtime.
     pub fn check_mode(&self, mode: mergebed_protocol::Mode) -> Result<(), ScenarioError> {
-        if self.control.kind == ControllerKind::FullThrottle
+        let kind = self.control.kind;
+        if matches!(kind, ControllerKind::FullThrottle | ControllerKind::Idm)
             && mode == mergebed_protocol::Mode::Event
         {
             return Err(err(
                 "control.kind",
-                "\"full-throttle\" decides on the Delta grid: run it with --mode time".to_string(),
+                format!(
+                    "\"{}\" decides on the Delta grid: run it with --mode time",
+                    kind.name()
+                ),
             ));
         }
         Ok(())
@@ -868,6 +914,27 @@ impl ScenarioSpec {
                         "control.external.deadline_s",
                         format!("must be between 0.0001 and 60 s, got {d}"),
                     ));
+                }
+            }
+        }
+        if c.kind == ControllerKind::Idm && c.shield == Some(true) {
+            return Err(err(
+                "control.shield",
+                "the shield guards the neighbours whose V2I reports the vehicle holds, and an \"idm\" vehicle is sent none (it has a sensor, not V2I): its shield would brake for ever".to_string(),
+            ));
+        }
+        if let Some(i) = &c.idm {
+            for (name, value) in [
+                ("v0", i.v0),
+                ("t_headway", i.t_headway),
+                ("s0", i.s0),
+                ("a", i.a),
+                ("b", i.b),
+                ("exponent", i.exponent),
+                ("range", i.range),
+            ] {
+                if let Some(v) = value {
+                    positive(&format!("control.idm.{name}"), v)?;
                 }
             }
         }

@@ -33,10 +33,11 @@ use mergebed_common::queue::QueueTable;
 use mergebed_common::report::RobotFigures;
 use mergebed_common::role::{Now, Observation, Role, TruthBody};
 use mergebed_common::safety::TruthSample;
-use mergebed_common::scenario::{Insertion, LostFallback};
+use mergebed_common::scenario::{ControllerKind, Insertion, LostFallback};
+use mergebed_common::sensor::{self, Seen};
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
-use mergebed_protocol::wire::{Command, Measurement, Message, Sync};
+use mergebed_protocol::wire::{Command, Echo, Measurement, Message, Sensed, Sync};
 use mergebed_protocol::{Clock, Mode, PlantId, Rejection, Road, VehicleId};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
@@ -69,6 +70,8 @@ struct Body {
     t_cross: Option<f64>,
     acc: Accumulator,
     noise: NoiseSource,
+    /// `control.kind = "idm"`: its sensor's noise.
+    sensor_noise: NoiseSource,
     retired: bool,
     /// Measured at least once as departed: it retires only then, so the coordinator, which
     /// counts a crossing from the first departed measurement, always sees it cross (an
@@ -360,6 +363,7 @@ impl Plant {
                 t_cross: None,
                 acc: Accumulator::default(),
                 noise: NoiseSource::new(self.seed, a.vehicle, self.model.noise),
+                sensor_noise: NoiseSource::sensor(self.seed, a.vehicle, self.model.noise),
                 retired: false,
                 measured_departed: false,
                 orphaned,
@@ -541,7 +545,52 @@ impl Plant {
             }
             measured.push(m);
         }
+        if self.model.controller == ControllerKind::Idm {
+            self.sense(tick, &measured, out);
+        }
         measured
+    }
+
+    /// `idm`: each measured vehicle's sensor reading (`mergebed_common::sensor`), from the true
+    /// states of every body of this plant (an `idm` run has one plant), each echo with the
+    /// measurement noise; sent beside the measurement, in either clock.
+    fn sense(&mut self, tick: Tick, measured: &[Measurement], out: &mut Vec<Message>) {
+        let (length, range) = (self.model.length, self.model.idm.range);
+        let seen: Vec<Seen> = self
+            .bodies
+            .iter()
+            .filter(|(_, b)| !b.retired)
+            .map(|(id, b)| Seen {
+                vehicle: *id,
+                road: b.road,
+                state: b.state,
+                departed: b.t_cross.is_some(),
+            })
+            .collect();
+        // Past the merging point nothing is controlled: no reading is of use.
+        for m in measured.iter().filter(|m| !m.departed) {
+            let Some(me) = seen.iter().find(|s| s.vehicle == m.vehicle) else {
+                continue;
+            };
+            let (ahead, beside) = sensor::echoes(me, &seen, length, range);
+            let body = self.bodies.get_mut(&m.vehicle).expect("a measured body");
+            let mut noisy = |e: Option<Echo>| {
+                e.map(|e| {
+                    let n = body.sensor_noise.measure(State::new(e.gap, e.v));
+                    Echo {
+                        gap: n.x,
+                        v: n.v.max(0.0),
+                    }
+                })
+            };
+            let (ahead, beside) = (noisy(ahead), noisy(beside));
+            out.push(Message::Sensed(Sensed {
+                vehicle: m.vehicle,
+                tick,
+                ahead,
+                beside,
+            }));
+        }
     }
 
     fn emit_instant(&mut self, out: &mut Vec<Message>) {

@@ -72,6 +72,9 @@ pub struct MessageCounts {
     /// none, so that such a run's report is what it always was.
     #[serde(default, skip_serializing_if = "ChannelCount::is_empty")]
     pub control: ChannelCount,
+    /// The plants' sensor readings for `idm` vehicles; absent from a run with none.
+    #[serde(default, skip_serializing_if = "ChannelCount::is_empty")]
+    pub sensor: ChannelCount,
 }
 
 impl MessageCounts {
@@ -84,6 +87,7 @@ impl MessageCounts {
             Channel::Index => &mut self.index,
             Channel::Sync => &mut self.sync,
             Channel::Control => &mut self.control,
+            Channel::Sensor => &mut self.sensor,
         }
     }
 
@@ -96,6 +100,7 @@ impl MessageCounts {
             Channel::Index => &self.index,
             Channel::Sync => &self.sync,
             Channel::Control => &self.control,
+            Channel::Sensor => &self.sensor,
         }
     }
 
@@ -120,12 +125,14 @@ impl MessageCounts {
         self.command.sent + self.state.sent + self.neighbour.sent + self.index.sent
     }
 
-    /// Every channel with its contract name, in contract order (`control` only when a run
-    /// used it).
+    /// Every channel with its contract name, in contract order (`control` and `sensor` only
+    /// when a run used them).
     pub fn by_name(&self) -> impl Iterator<Item = (&'static str, &ChannelCount)> {
         Channel::ALL
             .into_iter()
-            .filter(|&c| c != Channel::Control || !self.control.is_empty())
+            .filter(|&c| {
+                !matches!(c, Channel::Control | Channel::Sensor) || !self.get(c).is_empty()
+            })
             .map(|c| (c.name(), self.get(c)))
     }
 }

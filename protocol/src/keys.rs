@@ -20,10 +20,12 @@ pub enum Channel {
     /// A vehicle's queries to its external controller (`control.kind = "external"`) and their
     /// replies: Zenoh queries on `control/<vid>`, never publications.
     Control,
+    /// A vehicle's own sensor (`control.kind = "idm"`), plant -> vehicle: not V2I.
+    Sensor,
 }
 
 impl Channel {
-    pub const ALL: [Channel; 7] = [
+    pub const ALL: [Channel; 8] = [
         Channel::Measurement,
         Channel::Command,
         Channel::State,
@@ -31,6 +33,7 @@ impl Channel {
         Channel::Index,
         Channel::Sync,
         Channel::Control,
+        Channel::Sensor,
     ];
 
     pub fn name(self) -> &'static str {
@@ -42,6 +45,7 @@ impl Channel {
             Channel::Index => "index",
             Channel::Sync => "sync",
             Channel::Control => "control",
+            Channel::Sensor => "sensor",
         }
     }
 
@@ -54,6 +58,7 @@ impl Channel {
             Message::Index(_) => Channel::Index,
             Message::Sync(_) => Channel::Sync,
             Message::ControlQuery(_) | Message::ControlReply(_) => Channel::Control,
+            Message::Sensed(_) => Channel::Sensor,
         }
     }
 }
@@ -135,6 +140,7 @@ impl Keys {
             Message::Sync(Sync::End { .. }) => format!("{r}/sync/end"),
             Message::ControlQuery(q) => format!("{r}/control/{}", q.vehicle),
             Message::ControlReply(q) => format!("{r}/control/{}", q.vehicle),
+            Message::Sensed(s) => format!("{r}/sensor/{}", s.vehicle),
         }
     }
 
@@ -170,6 +176,7 @@ impl Keys {
         let r = &self.root;
         vec![
             format!("{r}/measurement/{vehicle}"),
+            format!("{r}/sensor/{vehicle}"),
             format!("{r}/neighbour/{vehicle}"),
             format!("{r}/index/{vehicle}"),
             format!("{r}/sync/go/{vehicle}"),
@@ -218,7 +225,7 @@ impl Keys {
         let r = &self.root;
         let mut keys: Vec<String> = owned
             .iter()
-            .map(|v| format!("{r}/measurement/{v}"))
+            .flat_map(|v| [format!("{r}/measurement/{v}"), format!("{r}/sensor/{v}")])
             .collect();
         keys.push(format!("{r}/sync/instant/{plant}"));
         keys

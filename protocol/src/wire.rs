@@ -141,10 +141,30 @@ pub enum Message {
     Sync(Sync),
     ControlQuery(ControlQuery),
     ControlReply(ControlReply),
+    Sensed(Sensed),
 }
 
 /// Number of message kinds this version knows.
-pub const KINDS: u32 = 8;
+pub const KINDS: u32 = 9;
+
+/// Plant -> vehicle (`control.kind = "idm"`): what the vehicle's own sensor sees at the sensing
+/// tick `tick` (the tick of the measurement it comes with): the body in front on its lane and
+/// the nearest vehicle closer to the merging point on the other road, each as a gap and a speed
+/// (with the measurement noise). Not V2I: a radar's reading.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Sensed {
+    pub vehicle: VehicleId,
+    pub tick: Tick,
+    pub ahead: Option<Echo>,
+    pub beside: Option<Echo>,
+}
+
+/// One body a sensor sees: how far in front (m, point to point) and how fast (m/s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Echo {
+    pub gap: f64,
+    pub v: f64,
+}
 
 /// Vehicle -> its external controller: decide. The driver sends `body` (JSON, the schema of
 /// docs/schemas/controller-query.schema.json) as the payload of a Zenoh query on
@@ -300,6 +320,10 @@ fn check_numbers(message: &Message) -> Result<(), DecodeError> {
         Message::NeighbourUpdate(n) => all([n.t, n.x, n.v]),
         Message::Sync(Sync::Instant { measured, .. }) => measured.iter().all(measurement),
         Message::Sync(Sync::Go { own: Some(m), .. }) => measurement(m),
+        Message::Sensed(s) => [s.ahead, s.beside]
+            .iter()
+            .flatten()
+            .all(|e| e.gap.is_finite() && e.v.is_finite()),
         Message::Index(_)
         | Message::Sync(_)
         | Message::ControlQuery(_)
@@ -386,6 +410,12 @@ mod tests {
                 tick: 12,
                 outcome: ReplyOutcome::Reply(b"{\"u\": 1}".to_vec()),
             }),
+            Message::Sensed(Sensed {
+                vehicle: 2,
+                tick: 12,
+                ahead: Some(Echo { gap: 1.5, v: 0.5 }),
+                beside: None,
+            }),
         ]
     }
 
@@ -422,6 +452,21 @@ mod tests {
         assert_eq!((report.len(), update.len()), (46, 54));
         assert_eq!(&report[18..22], &9u32.to_le_bytes());
         assert_eq!(&update[26..30], &4u32.to_le_bytes());
+    }
+
+    #[test]
+    fn sensed_sizes_are_the_documented_ones() {
+        let size = |ahead: Option<Echo>, beside: Option<Echo>| {
+            encode(&Message::Sensed(Sensed {
+                vehicle: 1,
+                tick: 2,
+                ahead,
+                beside,
+            }))
+            .len()
+        };
+        let e = Some(Echo { gap: 1.0, v: 0.5 });
+        assert_eq!((size(None, None), size(e, None), size(e, e)), (20, 36, 52));
     }
 
     #[test]

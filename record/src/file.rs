@@ -203,6 +203,7 @@ pub fn tick_of(m: &Message) -> Tick {
         ) => *tick,
         Message::ControlQuery(x) => x.tick,
         Message::ControlReply(x) => x.tick,
+        Message::Sensed(x) => x.tick,
     }
 }
 
@@ -232,6 +233,10 @@ fn wire_schema(c: Channel) -> (&'static str, &'static str) {
         Channel::Sync => (
             "mergebed.Sync",
             "u16 version, u32 kind=5, u32 sub-kind (0 Instant, 1 Go, 2 Decided, 3 Done, 4 End), then its fields (PROTOCOL.md)",
+        ),
+        Channel::Sensor => (
+            "mergebed.Sensed",
+            "u16 version, u32 kind=8, vehicle u32, tick u64, ahead Option<(gap f64, v f64)>, beside Option<(gap f64, v f64)> (PROTOCOL.md)",
         ),
         Channel::Control => (
             "mergebed.Control",

@@ -11,7 +11,7 @@ use mergebed_run::output::RunData;
 use std::fmt::Write as _;
 
 /// One row: a controller, the mode it runs in, shielded or not. Written `ocbf-event`,
-/// `ocbf-time`, `full-throttle`, each optionally with `+shield`.
+/// `ocbf-time`, `full-throttle`, `idm`, each optionally with `+shield`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControllerSpec {
     pub name: String,
@@ -28,8 +28,8 @@ impl std::str::FromStr for ControllerSpec {
             Some(b) => (b, true),
             None => (name, false),
         };
-        // OCBF runs in either mode (`ocbf-event`, `ocbf-time`); full throttle decides on the
-        // Delta grid, so only time-driven (`Scenario::check_mode`).
+        // OCBF runs in either mode (`ocbf-event`, `ocbf-time`); full throttle and IDM decide
+        // on the Delta grid, so only time-driven (`Scenario::check_mode`).
         let ocbf = ControllerKind::Ocbf.name();
         let (kind, mode) = match base.split_once('-') {
             Some((k, m)) if k == ocbf && m == Mode::Event.name() => {
@@ -41,10 +41,11 @@ impl std::str::FromStr for ControllerSpec {
             _ if base == ControllerKind::FullThrottle.name() => {
                 (ControllerKind::FullThrottle, Mode::Time)
             }
+            _ if base == ControllerKind::Idm.name() => (ControllerKind::Idm, Mode::Time),
             _ => {
                 return Err(format!(
-                    "`{name}` is not a controller: ocbf-event, ocbf-time or full-throttle, each \
-                     optionally with +shield"
+                    "`{name}` is not a controller: ocbf-event, ocbf-time, full-throttle or idm, \
+                     each optionally with +shield"
                 ))
             }
         };

@@ -395,6 +395,7 @@ fn queries_and_replies_follow_their_json_schemas() {
         merge: Some((2, State::new(1.2, 0.7))),
         last_report: Some((28, State::new(0.39, 0.6))),
         departed: false,
+        sensed: None,
     };
     let empty = Situation {
         place: None,

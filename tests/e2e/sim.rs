@@ -666,3 +666,31 @@ fn a_non_ocbf_controller_decides_by_its_own_rule_and_needs_its_grid() {
         "{sent} commands, {expected} Delta instants"
     );
 }
+
+/// The IDM baseline on table1-paper (time-driven grid, the vehicle's own sensor, no V2I): every
+/// vehicle crosses, none by the controller's fault, and it is refused with the shield, which
+/// needs V2I reports it never sends.
+#[test]
+fn the_idm_baseline_drives_on_its_sensor_alone() {
+    let s = load("table1-paper.toml")
+        .with_overrides(&["control.kind=\"idm\"".to_string()])
+        .unwrap();
+    let r = serde_json::to_value(bus::run(&s, &quick(Mode::Time)).report).unwrap();
+    assert_eq!(r["completed"], r["vehicles"]);
+    assert_eq!(r["safety"]["violations_controller"], 0, "{}", r["safety"]);
+    assert_eq!(r["messages"]["state"]["sent"], 0);
+    assert_eq!(r["messages"]["neighbour"]["sent"], 0);
+    assert!(r["messages"]["sensor"]["sent"].as_u64().unwrap() > 0);
+    assert_eq!(r["qp_solved"], 0);
+    let e = load("table1-paper.toml")
+        .with_overrides(&[
+            "control.kind=\"idm\"".to_string(),
+            "control.shield=true".to_string(),
+        ])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("control.shield") && e.contains("idm"), "{e}");
+    let e = s.check_mode(Mode::Event).unwrap_err().to_string();
+    assert!(e.contains("--mode time"), "{e}");
+    assert!(s.check_plants(2).is_err());
+}

@@ -66,6 +66,40 @@ fn lockstep_run_equals_sim_in_both_modes() {
     }
 }
 
+/// The IDM baseline over Zenoh: its sensor readings travel from the plant beside the
+/// measurements (not inside the coordinator's `Go`), and the lockstep barrier waits for them, so
+/// the run decides exactly as `sim` does; no vehicle reports (it has a sensor, not V2I).
+#[test]
+fn an_idm_lockstep_run_equals_sim_and_sends_no_reports() {
+    let dir = temp_dir("lockstep-idm");
+    let port = free_port();
+    let child = start_run(
+        &scenario_path("lab-5-robots.toml"),
+        &dir,
+        &[
+            "--mode",
+            "time",
+            "--controller",
+            "idm",
+            "--no-record",
+            "--listen",
+            &endpoint(port),
+        ],
+    );
+    assert!(wait(child, Duration::from_secs(120)).success());
+    let got = report(&dir);
+    let s = crate::support::load("lab-5-robots.toml")
+        .with_overrides(&["control.kind=\"idm\"".to_string()])
+        .unwrap();
+    let want =
+        serde_json::to_value(mergebed_sim::bus::run(&s, &crate::support::quick(Mode::Time)).report)
+            .unwrap();
+    assert_eq!(comparable(got.clone()), comparable(want));
+    assert_eq!(got["completed"], 5);
+    assert_eq!(got["messages"]["state"]["sent"], 0);
+    assert!(got["messages"]["sensor"]["sent"].as_u64().unwrap() > 0);
+}
+
 /// `--place coordinator=launcher` (and `plant=launcher`): roles as tasks of the launcher, on
 /// its router session. The same decisions as `sim` in both modes, a recording that replays with
 /// every member in it, and, interrupted, their figures kept like any process's.

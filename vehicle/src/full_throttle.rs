@@ -81,6 +81,7 @@ mod tests {
             merge: None,
             last_report: last.map(|t| (t, State::new(1.0, 0.5))),
             departed,
+            sensed: None,
         };
         let d = c.decide(&at(2, false, None));
         assert_eq!(

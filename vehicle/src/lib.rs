@@ -20,6 +20,7 @@
 
 pub mod full_throttle;
 mod grid;
+pub mod idm;
 pub mod ocbf;
 pub mod remote;
 
@@ -38,7 +39,8 @@ use mergebed_common::shield::{Shield, ShieldCounts};
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{
-    Command, ControlReply, IndexUpdate, Measurement, Message, NeighbourUpdate, StateReport, Sync,
+    Command, ControlReply, IndexUpdate, Measurement, Message, NeighbourUpdate, Sensed, StateReport,
+    Sync,
 };
 use mergebed_protocol::{Clock, Mode, Neighbour, Rejection, VehicleId};
 use remote::Remote;
@@ -175,6 +177,10 @@ pub struct Vehicle {
     /// Lockstep: the tick of the latest own measurement that reached the process (taken or not:
     /// barriers wait for arrivals, the emulated network decides what is taken).
     arrived_own: Option<Tick>,
+    /// `idm`: its sensor's latest reading, which a lockstep decision waits for (the plant sends
+    /// it beside the measurement, not inside the coordinator's `Go`).
+    sensed: Option<Sensed>,
+    needs_sensor: bool,
     /// The emulated network on the measurement, neighbour and index channels.
     edge: Edge,
     /// Realtime: the latest instant of any input that arrived (held inputs come due by it).
@@ -217,6 +223,7 @@ impl Vehicle {
             ControllerKind::FullThrottle => {
                 Box::new(full_throttle::FullThrottle::new(clock, &model))
             }
+            ControllerKind::Idm => Box::new(idm::Idm::new(clock, &model)),
             ControllerKind::External => {
                 let remote = Remote::new(mode, clock, &model);
                 return Vehicle::with_decider(
@@ -263,6 +270,8 @@ impl Vehicle {
             place: None,
             own: None,
             arrived_own: None,
+            sensed: None,
+            needs_sensor: model.controller == ControllerKind::Idm,
             edge,
             clock: 0,
             leader: None,
@@ -346,6 +355,15 @@ impl Vehicle {
                 self.finished = true;
             }
             Message::ControlReply(r) => self.on_control_reply(r, &mut out)?,
+            Message::Sensed(s) => {
+                if s.vehicle != self.id {
+                    return Err(Rejection::NotMine(s.vehicle));
+                }
+                if self.sensed.is_some_and(|o| o.tick >= s.tick) {
+                    return Err(Rejection::Stale);
+                }
+                self.sensed = Some(*s);
+            }
             _ => return Err(Rejection::Unexpected),
         }
         if self.lockstep {
@@ -608,7 +626,10 @@ impl Vehicle {
     fn try_release(&mut self, out: &mut Vec<Message>) {
         let Some(b) = self.barrier else { return };
         let r = self.received;
-        let measured = self.arrived_own.is_some_and(|t| t >= b.measurement);
+        let measured = self.arrived_own.is_some_and(|t| t >= b.measurement)
+            && (!self.needs_sensor
+                || self.departed
+                || self.sensed.is_some_and(|s| s.tick >= b.measurement));
         let updates = if b.neighbour_updates > 0 || b.index_updates > 0 {
             r.tick == b.tick
                 && r.neighbour_updates >= b.neighbour_updates
@@ -697,6 +718,10 @@ impl Vehicle {
             merge: self.merge,
             last_report: self.last_report,
             departed: self.departed,
+            // The latest reading (lockstep: of the measurement decided on, which the barrier
+            // waited for; realtime: it may trail the measurement by a sensing period, as a
+            // real sensor loop's would).
+            sensed: self.sensed,
         };
         let decision = match &mut self.decider {
             Decider::Local(c) => c.decide(&situation),
@@ -995,6 +1020,51 @@ mod tests {
             out.extend(v.handle(m, None).unwrap());
         }
         out
+    }
+
+    #[test]
+    fn an_idm_vehicle_decides_in_lockstep_only_with_its_sensor_reading_and_never_reports() {
+        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml"))
+            .unwrap()
+            .with_overrides(&["control.kind=\"idm\"".to_string()])
+            .unwrap();
+        let sensed = |tick, gap: f64| {
+            Message::Sensed(Sensed {
+                vehicle: 2,
+                tick,
+                ahead: Some(mergebed_protocol::wire::Echo { gap, v: 0.2 }),
+                beside: None,
+            })
+        };
+        for sensed_first in [false, true] {
+            let mut v = Vehicle::new(2, Mode::Time, Clock::Lockstep, Model::from_scenario(&s));
+            let mut inputs = vec![index(0, 1, Some(1)), meas(2, 0, 0.0, 0.5), go(0, 0, 0, 1)];
+            if sensed_first {
+                inputs.insert(0, sensed(0, 0.3));
+                let out = feed(&mut v, &inputs);
+                assert_eq!(kinds(&out), ["C", "D0/1"]);
+                let Message::Command(c) = &out[0] else {
+                    unreachable!()
+                };
+                // 0.3 m behind a slower robot: the IDM brakes.
+                assert!(c.u < 0.0, "{}", c.u);
+            } else {
+                assert!(
+                    feed(&mut v, &inputs).is_empty(),
+                    "no decision without the reading"
+                );
+                assert_eq!(kinds(&feed(&mut v, &[sensed(0, 0.3)])), ["C", "D0/1"]);
+            }
+            // Another vehicle's reading, or an old one, is refused.
+            let other = Message::Sensed(Sensed {
+                vehicle: 3,
+                tick: 2,
+                ahead: None,
+                beside: None,
+            });
+            assert_eq!(v.handle(&other, None), Err(Rejection::NotMine(3)));
+            assert_eq!(v.handle(&sensed(0, 1.0), None), Err(Rejection::Stale));
+        }
     }
 
     #[test]

@@ -326,6 +326,7 @@ mod tests {
             merge: None,
             last_report,
             departed: false,
+            sensed: None,
         }
     }
 

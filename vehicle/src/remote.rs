@@ -213,6 +213,7 @@ mod tests {
             merge: None,
             last_report: None,
             departed: false,
+            sensed: None,
         }
     }
 

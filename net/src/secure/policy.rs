@@ -571,15 +571,22 @@ mod tests {
                 commands: vec![],
             }),
             Message::Sync(Sync::End { tick: 1 }),
+            Message::Sensed(mergebed_protocol::wire::Sensed {
+                vehicle: v,
+                tick: 1,
+                ahead: None,
+                beside: None,
+            }),
         ]
     }
 
     /// Who sends a message, by the protocol (PROTOCOL.md's key table).
     fn sender(p: &Policy, m: &Message) -> Identity {
         match m {
-            Message::Measurement(x) => {
+            Message::Measurement(mergebed_protocol::wire::Measurement { vehicle, .. })
+            | Message::Sensed(mergebed_protocol::wire::Sensed { vehicle, .. }) => {
                 let owner = (0..p.plants())
-                    .find(|q| p.owned_by(*q).contains(&x.vehicle))
+                    .find(|q| p.owned_by(*q).contains(vehicle))
                     .unwrap();
                 Identity::Plant(owner)
             }
@@ -642,6 +649,7 @@ mod tests {
                 .collect(),
             // Queries, never publications (and a secure run has no external controller yet).
             Message::ControlQuery(_) | Message::ControlReply(_) => BTreeSet::new(),
+            Message::Sensed(s) => [Identity::Vehicle(s.vehicle)].into(),
         };
         r.insert(Identity::Monitor);
         r
