@@ -350,7 +350,7 @@ pub fn check_reply(
         // JSON has no NaN or infinity, but Python's json.dumps writes them as bare words:
         // name what was meant rather than call it malformed.
         let text = String::from_utf8_lossy(bytes);
-        if ["NaN", "Infinity"].iter().any(|w| text.contains(w)) {
+        if e.is_syntax() && ["NaN", "Infinity"].iter().any(|w| text.contains(w)) {
             Refusal::NotFinite
         } else {
             Refusal::Malformed(e.to_string())

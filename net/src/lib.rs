@@ -368,20 +368,34 @@ impl Link {
         let (vehicle, decision, tick) = (q.vehicle, q.decision, q.tick);
         let rtt = self.control_rtt_ms.clone();
         let asked = std::time::Instant::now();
+        let wait = if q.brief {
+            timeout.min(BRIEF_WAIT)
+        } else {
+            timeout
+        };
         tokio::spawn(async move {
-            let outcome = match tokio::time::timeout(timeout, replies.recv_async()).await {
+            use mergebed_protocol::wire::MAX_REPLY;
+            let outcome = match tokio::time::timeout(wait, replies.recv_async()).await {
                 Err(_) => ReplyOutcome::Late,
                 Ok(Err(_)) => ReplyOutcome::NoController,
-                Ok(Ok(reply)) => match reply.result() {
-                    Ok(sample) => ReplyOutcome::Reply(sample.payload().to_bytes().into_owned()),
-                    Err(e) => ReplyOutcome::Error(
-                        String::from_utf8_lossy(&e.payload().to_bytes()).into_owned(),
-                    ),
-                },
+                Ok(Ok(reply)) => {
+                    let payload = match reply.result() {
+                        Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                        Err(e) => Err(e.payload().to_bytes().into_owned()),
+                    };
+                    // Only answers are round trips (not the waits that ended without one).
+                    rtt.lock()
+                        .expect("rtt lock")
+                        .push(asked.elapsed().as_secs_f64() * 1e3);
+                    match payload {
+                        Ok(b) | Err(b) if b.len() > MAX_REPLY => {
+                            ReplyOutcome::TooLarge(b.len() as u64)
+                        }
+                        Ok(b) => ReplyOutcome::Reply(b),
+                        Err(b) => ReplyOutcome::Error(String::from_utf8_lossy(&b).into_owned()),
+                    }
+                }
             };
-            rtt.lock()
-                .expect("rtt lock")
-                .push(asked.elapsed().as_secs_f64() * 1e3);
             let reply = Message::ControlReply(ControlReply {
                 vehicle,
                 decision,
@@ -505,6 +519,10 @@ impl Link {
         Ok(())
     }
 }
+
+/// How long a vehicle waits for its external controller while it is lost (see
+/// [`mergebed_protocol::wire::ControlQuery::brief`]).
+pub const BRIEF_WAIT: std::time::Duration = std::time::Duration::from_millis(200);
 
 /// How long a process waits for the answer to its delivery query.
 pub const DELIVERY_WAIT: std::time::Duration = std::time::Duration::from_secs(2);

@@ -567,8 +567,10 @@ impl Plant {
                 departed: b.t_cross.is_some(),
             })
             .collect();
-        // Past the merging point nothing is controlled: no reading is of use.
-        for m in measured.iter().filter(|m| !m.departed) {
+        // Past the merging point too: nothing is controlled there, but a vehicle's lockstep
+        // barrier waits for the reading of every measurement, and a measurement may be lost on
+        // the way (the emulated network) while its reading comes.
+        for m in measured {
             let Some(me) = seen.iter().find(|s| s.vehicle == m.vehicle) else {
                 continue;
             };

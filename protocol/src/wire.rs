@@ -177,6 +177,10 @@ pub struct ControlQuery {
     /// The instant decided at.
     pub tick: Tick,
     pub body: String,
+    /// The controller is lost (a fault is open): wait briefly, so that a controller that
+    /// declared its key but no longer answers does not hold a lockstep run the full timeout at
+    /// every instant (`net::Link::ask`).
+    pub brief: bool,
 }
 
 /// What came of a [`ControlQuery`], as the vehicle's driver saw it: the controller's reply
@@ -200,9 +204,16 @@ pub enum ReplyOutcome {
     NoController,
     /// No reply within the scenario's timeout (`control.external`).
     Late,
-    /// The controller answered with an error reply (its payload, as text).
+    /// The controller answered with an error reply (its payload, as text, at most
+    /// [`MAX_REPLY`] bytes of it).
     Error(String),
+    /// A reply (or error) of this many bytes, over [`MAX_REPLY`]: not handed on.
+    TooLarge(u64),
 }
+
+/// The largest reply a vehicle takes from its external controller, bytes (a decision is a few
+/// hundred).
+pub const MAX_REPLY: usize = 64 * 1024;
 
 #[derive(Serialize, Deserialize)]
 struct Envelope<'a> {
@@ -403,6 +414,7 @@ mod tests {
                 decision: 7,
                 tick: 12,
                 body: "{}".into(),
+                brief: false,
             }),
             Message::ControlReply(ControlReply {
                 vehicle: 2,

@@ -6,7 +6,8 @@ than the safe headway. No QP, no CBF: a few lines to start from.
 - rear end: if x_leader - x < phi v + delta + margin, brake at u_min;
 - merge: the same against the merge neighbour, with the merging headway phi x v / L.
 
-It decides on the Delta grid and reports at each decision (its followers need its state).
+It decides at entry and then once per Delta period (the first decision of each), and reports at
+each decision (its followers need its state).
 Unsafe by design on dense traffic (the margin is fixed, not a barrier): run it with
 ``control.shield = true`` to see the shield at work.
 """
@@ -19,10 +20,14 @@ MARGIN = 0.1  # m
 
 
 class HoldGap(Controller):
+    last_slot = None
+
     def decide(self, q: Query) -> Reply:
         m = self.model
-        if q.tick % m.qp_every != 0 and q.decision > 1:
+        slot = q.tick // m.qp_every
+        if self.last_slot is not None and slot <= self.last_slot:
             return Reply()
+        self.last_slot = slot
         if q.own.departed:
             return Reply(report=q.last_report is None or q.last_report.tick != q.own.tick)
         x, v = q.own.x, q.own.v

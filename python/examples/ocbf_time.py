@@ -107,6 +107,12 @@ def solve(q: Query, reference: Reference, m) -> tuple[float, str]:
     if lo > hi + 1e-9:
         return m.u_min, "infeasible"
     err = q.own.v - v_ref
+    if hi - lo <= 1e-9:
+        # A single point (within the tolerance): it is the answer; cvxopt would choke on it.
+        c, rhs = 2.0 * err, -m.c3 * err * err
+        lam = getattr(m, "lambda")
+        free = u_ref if c * u_ref - rhs <= 0.0 else (u_ref + 2 * lam * c * rhs) / (1 + 2 * lam * c * c)
+        return min(max(free, lo), hi), "solved"
     G = [[-lg, 0.0] for lg, _ in cbf] + [[2.0 * err, -1.0], [1.0, 0.0], [-1.0, 0.0]]
     h = [r for _, r in cbf] + [-m.c3 * err * err, m.u_max, -m.u_min]
     lam = getattr(m, "lambda")  # a Python keyword, so not m.lambda
@@ -121,6 +127,11 @@ def solve(q: Query, reference: Reference, m) -> tuple[float, str]:
 class OcbfTime(Controller):
     def __init__(self, vehicle, model) -> None:
         super().__init__(vehicle, model)
+        if model.rows != "paper":
+            raise ValueError(
+                f"examples/ocbf_time.py writes the paper's rows only; this run has "
+                f"control.rows = {model.rows!r}"
+            )
         self.reference: Reference | None = None
         self.last_slot: int | None = None
 

@@ -90,7 +90,9 @@ class Server:
             q = parse_query(payload)
             with self.lock:
                 c = self.controllers.get((run, vehicle))
-                if c is None:
+                # Decision 1 is a vehicle's first: a new run under the same id (a certificate
+                # set used again) starts afresh.
+                if c is None or q.decision == 1:
                     c = self.cls(vehicle, q.model)
                     self.controllers[(run, vehicle)] = c
                 started = time.perf_counter()

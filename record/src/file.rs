@@ -240,7 +240,7 @@ fn wire_schema(c: Channel) -> (&'static str, &'static str) {
         ),
         Channel::Control => (
             "mergebed.Control",
-            "u16 version, u32 kind=6 (ControlQuery: vehicle u32, decision u32, tick u64, body string) or 7 (ControlReply: vehicle u32, decision u32, tick u64, outcome u32 (0 Reply bytes, 1 NoController, 2 Late, 3 Error string)) (PROTOCOL.md)",
+            "u16 version, u32 kind=6 (ControlQuery: vehicle u32, decision u32, tick u64, body string, brief u8) or 7 (ControlReply: vehicle u32, decision u32, tick u64, outcome u32 (0 Reply bytes, 1 NoController, 2 Late, 3 Error string, 4 TooLarge u64)) (PROTOCOL.md)",
         ),
     }
 }

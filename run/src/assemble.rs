@@ -210,38 +210,39 @@ pub fn from_roles(
         unheard_neighbour: vehicles.values().map(|c| c.unheard_neighbour).sum(),
         superseded: coordinator.superseded,
     };
+    // A vehicle without its process or its controller: the body follows the fallback; its
+    // margins are those of the window watched for it.
+    let lost = |kind: &str, vehicle, w: &crate::truth::MarginWindow, last_report_t, back_t| Fault {
+        kind: kind.into(),
+        vehicle,
+        detected_t: w.from,
+        last_report_t,
+        back_t,
+        fallback: Some(model.lost_fallback),
+        detail: None,
+        until_t: w.to,
+        min_b_rear: w.own_rear,
+        min_b_merge: w.own_merge,
+        min_b_others: w.others,
+    };
     let mut faults: Vec<Fault> = coordinator
         .losses
         .iter()
         .zip(loss_windows)
-        .map(|(l, w)| Fault {
-            kind: "vehicle_lost".into(),
-            vehicle: l.vehicle,
-            detected_t: w.from,
-            last_report_t: l.last_report_tick.map(|t| model.timebase.time(t)),
-            back_t: l.back_tick.map(|t| model.timebase.time(t)),
-            fallback: Some(model.lost_fallback),
-            detail: None,
-            until_t: w.to,
-            min_b_rear: w.own_rear,
-            min_b_merge: w.own_merge,
-            min_b_others: w.others,
+        .map(|(l, w)| {
+            let time = |t: Option<u64>| t.map(|t| model.timebase.time(t));
+            lost(
+                "vehicle_lost",
+                l.vehicle,
+                w,
+                time(l.last_report_tick),
+                time(l.back_tick),
+            )
         })
         .collect();
     for ((v, l), w) in controller_losses.iter().zip(controller_windows) {
-        faults.push(Fault {
-            kind: "controller_lost".into(),
-            vehicle: *v,
-            detected_t: w.from,
-            last_report_t: None,
-            back_t: l.back_tick.map(|t| model.timebase.time(t)),
-            fallback: Some(model.lost_fallback),
-            detail: None,
-            until_t: w.to,
-            min_b_rear: w.own_rear,
-            min_b_merge: w.own_merge,
-            min_b_others: w.others,
-        });
+        let back_t = l.back_tick.map(|t| model.timebase.time(t));
+        faults.push(lost("controller_lost", *v, w, None, back_t));
     }
     // A robot its bridge stopped: a fault of its own kind (its margins are in the run's).
     robots.sort_by_key(|r: &RobotFigures| r.vehicle);

@@ -103,6 +103,31 @@ fn stop_controller(mut c: Child, log: &Path) -> String {
     std::fs::read_to_string(log).unwrap_or_default()
 }
 
+/// `mergebed run` of lab-5, time-driven, in lockstep unless `extra` says otherwise, every vehicle
+/// under the Python controller in `file` (relative to the repository); `extra`: more run flags.
+/// Fails the test if the run fails; returns its folder and what the controller printed.
+fn lab5_under(dir: &Path, file: &str, extra: &[&str]) -> (PathBuf, String) {
+    let port = free_port();
+    let listen = endpoint(port);
+    let mut flags = vec![
+        "--mode",
+        "time",
+        "--controller",
+        "external",
+        "--listen",
+        &listen,
+    ];
+    flags.extend_from_slice(extra);
+    let out = dir.join("run");
+    let run = start_run(&scenario_path("lab-5-robots.toml"), &out, &flags);
+    let log = dir.join("controller.log");
+    let controller = start_controller(&repo().join(file), port, &log);
+    let status = wait(run, Duration::from_secs(240));
+    let served = stop_controller(controller, &log);
+    assert!(status.success(), "{served}");
+    (out, served)
+}
+
 /// samples.csv as (tick, vehicle) -> u.
 fn controls(csv: &str) -> BTreeMap<(u64, u32), f64> {
     let mut lines = csv.lines();
@@ -128,37 +153,20 @@ fn controls(csv: &str) -> BTreeMap<(u64, u32), f64> {
 #[test]
 fn python_time_driven_ocbf_decides_as_mergebeds_own() {
     let dir = temp_dir("python-ocbf");
-    let port = free_port();
-    let run = start_run(
-        &scenario_path("lab-5-robots.toml"),
-        &dir.join("run"),
-        &[
-            "--mode",
-            "time",
-            "--controller",
-            "external",
-            "--listen",
-            &endpoint(port),
-        ],
-    );
-    let log = dir.join("controller.log");
-    let controller = start_controller(&repo().join("python/examples/ocbf_time.py"), port, &log);
-    let status = wait(run, Duration::from_secs(240));
-    let served = stop_controller(controller, &log);
-    assert!(status.success(), "{served}");
+    let (out, served) = lab5_under(&dir, "python/examples/ocbf_time.py", &[]);
     assert!(served.contains("served"), "{served}");
     // The recording holds the replies: a replay gives each vehicle the same ones, and it
     // decides the same, with no controller running.
     let replay = Command::new(crate::support::mergebed_bin())
         .arg("replay")
-        .arg(dir.join("run/run.mcap"))
+        .arg(out.join("run.mcap"))
         .output()
         .unwrap();
     let said = String::from_utf8_lossy(&replay.stdout);
     assert!(replay.status.success(), "{said}");
     assert!(said.contains("no difference in 7 member(s)"), "{said}");
 
-    let got = report(&dir.join("run"));
+    let got = report(&out);
     let mut opts = SimOptions::new(Mode::Time);
     opts.keep_traces = true;
     let own = bus::run(&load("lab-5-robots.toml"), &opts);
@@ -188,7 +196,7 @@ fn python_time_driven_ocbf_decides_as_mergebeds_own() {
     assert!(wrong.is_empty(), "{wrong:?}");
     assert!(got["timing"]["control_rtt_ms_p50"].as_f64().unwrap() > 0.0);
 
-    let python = controls(&std::fs::read_to_string(dir.join("run/samples.csv")).unwrap());
+    let python = controls(&std::fs::read_to_string(out.join("samples.csv")).unwrap());
     let mergebed: BTreeMap<(u64, u32), f64> = own
         .samples
         .iter()
@@ -219,26 +227,8 @@ fn python_time_driven_ocbf_decides_as_mergebeds_own() {
 #[test]
 fn bad_replies_are_refused_by_reason_and_never_reach_the_plant() {
     let dir = temp_dir("python-bad");
-    let port = free_port();
-    let run = start_run(
-        &scenario_path("lab-5-robots.toml"),
-        &dir.join("run"),
-        &[
-            "--mode",
-            "time",
-            "--controller",
-            "external",
-            "--no-record",
-            "--listen",
-            &endpoint(port),
-        ],
-    );
-    let log = dir.join("controller.log");
-    let controller = start_controller(&repo().join("python/tests/bad_replies.py"), port, &log);
-    let status = wait(run, Duration::from_secs(240));
-    let served = stop_controller(controller, &log);
-    assert!(status.success(), "{served}");
-    let got = report(&dir.join("run"));
+    let (out, _) = lab5_under(&dir, "python/tests/bad_replies.py", &["--no-record"]);
+    let got = report(&out);
     assert_eq!(got["completed"], got["vehicles"]);
     let refused = got["external"]["refused"].as_object().unwrap();
     for reason in [
@@ -256,7 +246,7 @@ fn bad_replies_are_refused_by_reason_and_never_reach_the_plant() {
         );
     }
     let (u_min, u_max) = (-2.0, 2.0);
-    let applied = controls(&std::fs::read_to_string(dir.join("run/samples.csv")).unwrap());
+    let applied = controls(&std::fs::read_to_string(out.join("samples.csv")).unwrap());
     assert!(!applied.is_empty());
     for ((tick, v), u) in &applied {
         assert!(
@@ -330,27 +320,12 @@ fn a_controller_that_goes_away_is_a_fault_and_the_fallback_takes_over() {
 #[test]
 fn the_minimal_python_baseline_runs_shielded() {
     let dir = temp_dir("python-hold-gap");
-    let port = free_port();
-    let run = start_run(
-        &scenario_path("lab-5-robots.toml"),
-        &dir.join("run"),
-        &[
-            "--mode",
-            "time",
-            "--controller",
-            "external",
-            "--shield",
-            "--no-record",
-            "--listen",
-            &endpoint(port),
-        ],
+    let (out, _) = lab5_under(
+        &dir,
+        "python/examples/hold_gap.py",
+        &["--shield", "--no-record"],
     );
-    let log = dir.join("controller.log");
-    let controller = start_controller(&repo().join("python/examples/hold_gap.py"), port, &log);
-    let status = wait(run, Duration::from_secs(240));
-    let served = stop_controller(controller, &log);
-    assert!(status.success(), "{served}");
-    let got = report(&dir.join("run"));
+    let got = report(&out);
     assert_eq!(got["completed"], got["vehicles"]);
     assert!(
         got["shield"]["commands"].as_u64().unwrap() > 0,

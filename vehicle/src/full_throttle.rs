@@ -5,37 +5,29 @@
 //! It reports at entry and on the Delta grid, as time-driven control does, so that its followers
 //! (and their shields) know where it is; past the merging point it only reports.
 
-use crate::grid::DeltaGrid;
+use crate::grid::EntryAndGrid;
 use mergebed_common::controller::{Controller, Decision, Situation};
 use mergebed_common::model::Model;
-use mergebed_common::report::EventCounts;
 use mergebed_protocol::Clock;
 
 pub struct FullThrottle {
     model: Model,
-    grid: DeltaGrid,
-    entered: bool,
+    when: EntryAndGrid,
 }
 
 impl FullThrottle {
     pub fn new(clock: Clock, model: &Model) -> FullThrottle {
         FullThrottle {
             model: model.clone(),
-            grid: DeltaGrid::new(clock),
-            entered: false,
+            when: EntryAndGrid::new(clock),
         }
     }
 }
 
 impl Controller for FullThrottle {
     fn decide(&mut self, s: &Situation) -> Decision {
-        let due = self.grid.due(s.tick, &self.model);
-        let entry = !std::mem::replace(&mut self.entered, true);
-        let events = EventCounts {
-            entry: entry as u64,
-            ..EventCounts::default()
-        };
-        if !(due || entry) || (s.departed && s.reported_this_measurement()) {
+        let (decides, events) = self.when.at(s.tick, &self.model);
+        if !decides || (s.departed && s.reported_this_measurement()) {
             return Decision {
                 events,
                 ..Decision::default()

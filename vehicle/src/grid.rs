@@ -6,6 +6,7 @@
 
 use mergebed_common::event::own_trigger;
 use mergebed_common::model::Model;
+use mergebed_common::report::EventCounts;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::{Clock, Mode};
 
@@ -37,5 +38,32 @@ impl DeltaGrid {
             self.last_slot = Some(slot);
         }
         due
+    }
+}
+
+/// When a controller that decides at entry and on the Delta grid decides (full throttle, IDM).
+#[derive(Debug, Clone, Default)]
+pub struct EntryAndGrid {
+    grid: DeltaGrid,
+    entered: bool,
+}
+
+impl EntryAndGrid {
+    pub fn new(clock: Clock) -> EntryAndGrid {
+        EntryAndGrid {
+            grid: DeltaGrid::new(clock),
+            entered: false,
+        }
+    }
+
+    /// Whether to decide at `tick`, and the events counted there (the first call is the entry).
+    pub fn at(&mut self, tick: Tick, model: &Model) -> (bool, EventCounts) {
+        let due = self.grid.due(tick, model);
+        let entry = !std::mem::replace(&mut self.entered, true);
+        let events = EventCounts {
+            entry: entry as u64,
+            ..EventCounts::default()
+        };
+        (due || entry, events)
     }
 }

@@ -18,25 +18,22 @@
 //! a = 0.73 and b = 1.67 m/s^2 (Treiber's highway values, capped at u_max and |u_min|),
 //! delta = 4.
 
-use crate::grid::DeltaGrid;
+use crate::grid::EntryAndGrid;
 use mergebed_common::controller::{Controller, Decision, Situation};
 use mergebed_common::model::{IdmParams, Model};
-use mergebed_common::report::EventCounts;
 use mergebed_protocol::wire::Echo;
 use mergebed_protocol::Clock;
 
 pub struct Idm {
     model: Model,
-    grid: DeltaGrid,
-    entered: bool,
+    when: EntryAndGrid,
 }
 
 impl Idm {
     pub fn new(clock: Clock, model: &Model) -> Idm {
         Idm {
             model: model.clone(),
-            grid: DeltaGrid::new(clock),
-            entered: false,
+            when: EntryAndGrid::new(clock),
         }
     }
 }
@@ -63,21 +60,22 @@ fn nearer(a: Option<Echo>, b: Option<Echo>) -> Option<Echo> {
 
 impl Controller for Idm {
     fn decide(&mut self, s: &Situation) -> Decision {
-        let due = self.grid.due(s.tick, &self.model);
-        let entry = !std::mem::replace(&mut self.entered, true);
-        let events = EventCounts {
-            entry: entry as u64,
-            ..EventCounts::default()
-        };
-        if !(due || entry) || s.departed {
+        let (decides, events) = self.when.at(s.tick, &self.model);
+        if !decides || s.departed {
             return Decision {
                 events,
                 ..Decision::default()
             };
         }
         let m = &self.model;
-        let leader = s.sensed.and_then(|x| nearer(x.ahead, x.beside));
-        let u = acceleration(&m.idm, s.own.v, leader).clamp(m.u_min, m.u_max);
+        // No reading yet (realtime: it comes on its own key and may trail the first
+        // measurement; or a plant that sends none): it does not drive blind, it slows at the
+        // comfortable deceleration until it sees.
+        let u = match s.sensed {
+            Some(x) => acceleration(&m.idm, s.own.v, nearer(x.ahead, x.beside)),
+            None => -m.idm.b,
+        }
+        .clamp(m.u_min, m.u_max);
         Decision {
             command: Some(u),
             events,
@@ -94,6 +92,48 @@ mod tests {
     fn params() -> IdmParams {
         let s = Scenario::from_toml(include_str!("../../scenarios/table1-paper.toml")).unwrap();
         Model::from_scenario(&s).idm
+    }
+
+    #[test]
+    fn with_no_reading_it_slows_at_the_comfortable_deceleration() {
+        use mergebed_protocol::wire::{Measurement, Sensed};
+        use mergebed_protocol::Road;
+        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let m = Model::from_scenario(&s);
+        let mut c = Idm::new(Clock::Realtime, &m);
+        let mut at = Situation {
+            tick: 2,
+            own: Measurement {
+                vehicle: 1,
+                road: Road::Main,
+                tick: 2,
+                t: 0.03,
+                x: 0.1,
+                v: 0.5,
+                departed: false,
+                stamp_us: 0,
+            },
+            place: None,
+            leader: None,
+            merge: None,
+            last_report: None,
+            departed: false,
+            sensed: None,
+        };
+        let d = c.decide(&at);
+        assert_eq!(
+            (d.command, d.report, d.events.entry),
+            (Some(-m.idm.b), false, 1)
+        );
+        // Seeing an empty road, it speeds up (the next Delta period).
+        at.tick = 6;
+        at.sensed = Some(Sensed {
+            vehicle: 1,
+            tick: 6,
+            ahead: None,
+            beside: None,
+        });
+        assert!(c.decide(&at).command.unwrap() > 0.0);
     }
 
     #[test]

@@ -627,9 +627,7 @@ impl Vehicle {
         let Some(b) = self.barrier else { return };
         let r = self.received;
         let measured = self.arrived_own.is_some_and(|t| t >= b.measurement)
-            && (!self.needs_sensor
-                || self.departed
-                || self.sensed.is_some_and(|s| s.tick >= b.measurement));
+            && (!self.needs_sensor || self.sensed.is_some_and(|s| s.tick >= b.measurement));
         let updates = if b.neighbour_updates > 0 || b.index_updates > 0 {
             r.tick == b.tick
                 && r.neighbour_updates >= b.neighbour_updates

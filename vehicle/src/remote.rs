@@ -98,6 +98,7 @@ impl Remote {
             decision: self.decisions,
             tick: s.tick,
             body,
+            brief: self.losses.last().is_some_and(|l| l.back_tick.is_none()),
         }
     }
 
@@ -140,6 +141,10 @@ impl Remote {
             },
             ReplyOutcome::Error(_) => {
                 self.refuse("error");
+                Decision::default()
+            }
+            ReplyOutcome::TooLarge(_) => {
+                self.refuse("too_large");
                 Decision::default()
             }
             ReplyOutcome::Late if !self.clock.is_lockstep() => {
@@ -299,8 +304,9 @@ mod tests {
             .answer(2, &reply(q.decision, ReplyOutcome::NoController), &m)
             .unwrap();
         assert_eq!(d.command, Some(m.u_min));
-        // Still gone: nothing new is commanded, the fault stays one.
+        // Still gone: it asks briefly, nothing new is commanded, the fault stays one.
         let q = r.ask(2, &situation(10), None, m.u_min);
+        assert!(q.brief);
         let (_, d) = r
             .answer(2, &reply(q.decision, ReplyOutcome::NoController), &m)
             .unwrap();
@@ -316,6 +322,14 @@ mod tests {
             }]
         );
         assert_eq!(r.counts.unanswered, 2);
+        // Back: full waits again; a reply too large to hand on is refused by its own reason.
+        let q = r.ask(2, &situation(14), None, 1.0);
+        assert!(!q.brief);
+        let (_, d) = r
+            .answer(2, &reply(q.decision, ReplyOutcome::TooLarge(1 << 20)), &m)
+            .unwrap();
+        assert_eq!(d, Decision::default());
+        assert_eq!(r.counts.refused.get("too_large"), Some(&1));
         // Lockstep: a late reply is a lost controller too.
         let mut r = Remote::new(Mode::Time, Clock::Lockstep, &m);
         let q = r.ask(2, &situation(6), None, 0.3);

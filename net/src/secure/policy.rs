@@ -647,7 +647,7 @@ mod tests {
             Message::Sync(Sync::End { .. }) => plants
                 .chain(p.vehicles().iter().map(|v| Identity::Vehicle(*v)))
                 .collect(),
-            // Queries, never publications (and a secure run has no external controller yet).
+            // Queries, never publications (the `controller` identity's rights cover them).
             Message::ControlQuery(_) | Message::ControlReply(_) => BTreeSet::new(),
             Message::Sensed(s) => [Identity::Vehicle(s.vehicle)].into(),
         };
