@@ -80,6 +80,7 @@ impl FromStr for Part {
 }
 
 /// What to bench.
+#[derive(Debug, Clone)]
 pub struct Bench {
     pub parts: Vec<Part>,
     pub per_process: u32,
@@ -686,6 +687,72 @@ pub fn run(b: &Bench) -> Result<Value, String> {
     println!("{}", table.text);
     println!("bench.json: {}", file.display());
     Ok(value)
+}
+
+/// Runs the bench `repeat` times, each into `out/run-<i>`, then prints each figure of
+/// `bench.json` (every number in it, by its path) with its median and spread over the runs, and
+/// writes them to `out/repeated.json` and `out/repeated.md`: the machine's speed drifts within
+/// an hour, so one run's figure says little on its own.
+pub fn run_repeated(b: &Bench, repeat: u32) -> Result<Value, String> {
+    if repeat <= 1 {
+        return run(b);
+    }
+    let mut runs = Vec::new();
+    for i in 1..=repeat {
+        eprintln!("bench: run {i} of {repeat}");
+        let mut one = b.clone();
+        one.out = b.out.join(format!("run-{i}"));
+        runs.push(run(&one)?);
+    }
+    let mut figures: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for v in &runs {
+        numbers("", v, &mut figures);
+    }
+    let mut text = format!("| figure ({repeat} runs) | median | min | max |\n|---|---|---|---|\n");
+    let mut out = serde_json::Map::new();
+    for (path, values) in &figures {
+        let mut sorted = values.clone();
+        sorted.sort_by(f64::total_cmp);
+        let median = percentile(&sorted, 50.0).unwrap_or(f64::NAN);
+        let (min, max) = (sorted[0], sorted[sorted.len() - 1]);
+        let _ = writeln!(text, "| {path} | {median:.4} | {min:.4} | {max:.4} |");
+        out.insert(
+            path.clone(),
+            json!({"median": median, "min": min, "max": max, "values": values}),
+        );
+    }
+    let value = Value::Object(out);
+    std::fs::create_dir_all(&b.out).map_err(|e| format!("{}: {e}", b.out.display()))?;
+    let file = b.out.join("repeated.json");
+    let json_text = serde_json::to_string_pretty(&value).expect("bench json") + "\n";
+    std::fs::write(&file, json_text).map_err(|e| format!("{}: {e}", file.display()))?;
+    let md = b.out.join("repeated.md");
+    std::fs::write(&md, &text).map_err(|e| format!("{}: {e}", md.display()))?;
+    println!("{text}");
+    println!("repeated.json: {}", file.display());
+    Ok(value)
+}
+
+/// Every number under `v`, by its dotted path (`lockstep.lab5.sim_per_wall`).
+fn numbers(path: &str, v: &Value, into: &mut BTreeMap<String, Vec<f64>>) {
+    match v {
+        Value::Number(n) => {
+            if let Some(x) = n.as_f64() {
+                into.entry(path.to_string()).or_default().push(x);
+            }
+        }
+        Value::Object(map) => {
+            for (k, x) in map {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                numbers(&p, x, into);
+            }
+        }
+        _ => {}
+    }
 }
 
 /// A fresh folder for case `name` under `out`, holding `s` as `input.toml`: (folder, file).

@@ -303,6 +303,10 @@ struct BenchArgs {
     /// make one under target/python-venv-*).
     #[arg(long, default_value = "python3")]
     python: PathBuf,
+    /// Run every part this many times and print each figure's median and spread (repeated.md,
+    /// repeated.json beside each run's folder run-<i>).
+    #[arg(long, default_value = "1", value_parser = clap::value_parser!(u32).range(1..=20))]
+    repeat: u32,
 }
 
 /// `mergebed coordinator`'s options.
@@ -1070,6 +1074,7 @@ fn main() -> ExitCode {
             out,
             timeout,
             python,
+            repeat,
         }) => {
             let parts = if only.is_empty() {
                 bench::Part::ALL.to_vec()
@@ -1089,7 +1094,7 @@ fn main() -> ExitCode {
                 timeout,
                 python,
             };
-            bench::run(&b).map(|_| ()).map_err(Fail)
+            bench::run_repeated(&b, repeat).map(|_| ()).map_err(Fail)
         }
         Command::Report(ReportArgs {
             figures,

@@ -252,6 +252,47 @@ fn the_bench_runs_on_a_tiny_setting_and_prints_its_figures() {
         .contains("lockstep, realtime, dense, sweep or external"));
 }
 
+/// `bench --repeat N` runs every part N times and gives each figure's median and spread.
+#[test]
+fn the_bench_repeats_and_gives_each_figures_median_and_spread() {
+    let dir = temp_dir("bench-repeat");
+    let out = Command::new(mergebed_bin())
+        .args([
+            "bench", "--only", "lockstep", "--quick", "--repeat", "2", "--out",
+        ])
+        .arg(&*dir)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}");
+    let v: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("repeated.json")).unwrap()).unwrap();
+    assert!(
+        stdout.contains("| figure (2 runs) | median | min | max |"),
+        "{stdout}"
+    );
+    let f = &v["lockstep.lab5.sim_per_wall"];
+    let values: Vec<f64> = f["values"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(values.len(), 2, "{f}");
+    let (min, max, median) = (
+        f["min"].as_f64().unwrap(),
+        f["max"].as_f64().unwrap(),
+        f["median"].as_f64().unwrap(),
+    );
+    assert!(min <= median && median <= max, "{f}");
+    assert!(values.iter().all(|x| (min..=max).contains(x)), "{f}");
+    for i in [1, 2] {
+        assert!(dir.join(format!("run-{i}/bench.json")).exists());
+    }
+    assert!(dir.join("repeated.md").exists());
+}
+
 /// The bench's sweep part times `mergebed compare` over 4 and 20 points as a user runs it, and
 /// counts what it wrote (reports, not traces).
 #[test]
