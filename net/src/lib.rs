@@ -339,7 +339,6 @@ impl Link {
     /// [`ReplyOutcome::NoController`]: mergebed_protocol::wire::ReplyOutcome::NoController
     /// [`ReplyOutcome::Late`]: mergebed_protocol::wire::ReplyOutcome::Late
     async fn ask(&self, q: &mergebed_protocol::wire::ControlQuery) -> Result<(), String> {
-        use mergebed_protocol::wire::{ControlReply, ReplyOutcome};
         let Some((tx, timeout)) = self.queries.clone() else {
             return Err(format!(
                 "vehicle {} asked its external controller, but this process has no reply path",
@@ -354,57 +353,35 @@ impl Link {
             .expect("counts lock")
             .get_mut(Channel::Control)
             .count_sent(q.body.len());
-        // Zenoh's own timeout only bounds the query's life: the wait for its first reply is
-        // ours, so that a query that ended (no controller) tells apart from a late one.
-        let replies = self
-            .session
-            .get(key.clone())
-            .payload(q.body.clone())
-            .consolidation(zenoh::query::ConsolidationMode::None)
-            .target(zenoh::query::QueryTarget::BestMatching)
-            .timeout(timeout + std::time::Duration::from_secs(1))
-            .await
-            .map_err(|e| format!("cannot query {key}: {e}"))?;
-        let (vehicle, decision, tick) = (q.vehicle, q.decision, q.tick);
-        let rtt = self.control_rtt_ms.clone();
-        let asked = std::time::Instant::now();
         let wait = if q.brief {
             timeout.min(BRIEF_WAIT)
         } else {
             timeout
         };
-        tokio::spawn(async move {
-            use mergebed_protocol::wire::MAX_REPLY;
-            let outcome = match tokio::time::timeout(wait, replies.recv_async()).await {
-                Err(_) => ReplyOutcome::Late,
-                Ok(Err(_)) => ReplyOutcome::NoController,
-                Ok(Ok(reply)) => {
-                    let payload = match reply.result() {
-                        Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
-                        Err(e) => Err(e.payload().to_bytes().into_owned()),
-                    };
-                    // Only answers are round trips (not the waits that ended without one).
-                    rtt.lock()
-                        .expect("rtt lock")
-                        .push(asked.elapsed().as_secs_f64() * 1e3);
-                    match payload {
-                        Ok(b) | Err(b) if b.len() > MAX_REPLY => {
-                            ReplyOutcome::TooLarge(b.len() as u64)
-                        }
-                        Ok(b) => ReplyOutcome::Reply(b),
-                        Err(b) => ReplyOutcome::Error(String::from_utf8_lossy(&b).into_owned()),
-                    }
-                }
-            };
-            let reply = Message::ControlReply(ControlReply {
-                vehicle,
-                decision,
-                tick,
-                outcome,
-            });
-            let _ = tx.send(Incoming::Payload(Channel::Control, wire::encode(&reply)));
-        });
-        Ok(())
+        // The reply is handed on from zenoh's own thread, in the query's callback (no task to
+        // wake on the way); when zenoh drops the callback, the query is over, and if no reply
+        // came the guard says why: the query ended before its timeout (nobody serves the key),
+        // or it timed out.
+        let answer = Answer {
+            tx,
+            vehicle: q.vehicle,
+            decision: q.decision,
+            tick: q.tick,
+            asked: std::time::Instant::now(),
+            wait,
+            rtt: self.control_rtt_ms.clone(),
+            sent: false,
+        };
+        let answer = Mutex::new(answer);
+        self.session
+            .get(key.clone())
+            .payload(q.body.clone())
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .target(zenoh::query::QueryTarget::BestMatching)
+            .timeout(wait)
+            .callback(move |reply| answer.lock().expect("answer lock").take(&reply))
+            .await
+            .map_err(|e| format!("cannot query {key}: {e}"))
     }
 
     /// `key`, declared on this link's session (once; later calls find it).
@@ -517,6 +494,79 @@ impl Link {
         let _ = tokio::task::spawn_blocking(move || deliver_figures(&session, &keys, member, json))
             .await;
         Ok(())
+    }
+}
+
+/// What came of one control query, handed to the role as a [`ControlReply`] input: the first
+/// reply ([`Answer::take`]), or, when the query ends without one ([`Drop`]), why.
+///
+/// [`ControlReply`]: mergebed_protocol::wire::ControlReply
+struct Answer {
+    tx: mpsc::UnboundedSender<Incoming>,
+    vehicle: mergebed_protocol::VehicleId,
+    decision: u32,
+    tick: mergebed_protocol::timebase::Tick,
+    asked: std::time::Instant,
+    wait: std::time::Duration,
+    rtt: Arc<Mutex<Vec<f64>>>,
+    sent: bool,
+}
+
+impl Answer {
+    fn send(&mut self, outcome: mergebed_protocol::wire::ReplyOutcome) {
+        use mergebed_protocol::wire::ControlReply;
+        self.sent = true;
+        let reply = Message::ControlReply(ControlReply {
+            vehicle: self.vehicle,
+            decision: self.decision,
+            tick: self.tick,
+            outcome,
+        });
+        let _ = self
+            .tx
+            .send(Incoming::Payload(Channel::Control, wire::encode(&reply)));
+    }
+
+    /// The first reply is the answer (a later one, from a second controller, is not taken).
+    fn take(&mut self, reply: &zenoh::query::Reply) {
+        use mergebed_protocol::wire::{ReplyOutcome, MAX_REPLY};
+        if self.sent {
+            return;
+        }
+        // Only answers are round trips (not the waits that ended without one).
+        self.rtt
+            .lock()
+            .expect("rtt lock")
+            .push(self.asked.elapsed().as_secs_f64() * 1e3);
+        let outcome = match reply.result() {
+            Ok(sample) if sample.payload().len() > MAX_REPLY => {
+                ReplyOutcome::TooLarge(sample.payload().len() as u64)
+            }
+            Err(e) if e.payload().len() > MAX_REPLY => {
+                ReplyOutcome::TooLarge(e.payload().len() as u64)
+            }
+            Ok(sample) => ReplyOutcome::Reply(sample.payload().to_bytes().into_owned()),
+            Err(e) => {
+                ReplyOutcome::Error(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned())
+            }
+        };
+        self.send(outcome);
+    }
+}
+
+impl Drop for Answer {
+    fn drop(&mut self) {
+        use mergebed_protocol::wire::ReplyOutcome;
+        if !self.sent {
+            // zenoh ends a query with no queryable at once, and one nobody answered at its
+            // timeout.
+            let outcome = if self.asked.elapsed() >= self.wait.mul_f64(0.9) {
+                ReplyOutcome::Late
+            } else {
+                ReplyOutcome::NoController
+            };
+            self.send(outcome);
+        }
     }
 }
 
