@@ -285,6 +285,16 @@ impl LostFallback {
             LostFallback::Brake => "brake",
         }
     }
+
+    /// The control a body without its decider gets (`None`: its last command stays), for a
+    /// vehicle process lost (the plant's watchdog) or an external controller lost (the vehicle).
+    pub fn command(self, u_min: f64) -> Option<f64> {
+        match self {
+            LostFallback::HoldSpeed => Some(0.0),
+            LostFallback::HoldCommand => None,
+            LostFallback::Brake => Some(u_min),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

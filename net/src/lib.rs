@@ -330,8 +330,9 @@ impl Link {
     }
 
     /// Sends a vehicle's decision query to its external controller (a Zenoh query on
-    /// `control/<vid>`, the JSON body as its payload) and, from a task of its own so that the
-    /// role's loop goes on, hands what came of it back as a [`ControlReply`] input: the first
+    /// `control/<vid>`, the JSON body as its payload) and, from the query's callback, so that
+    /// the role's loop goes on meanwhile, hands what came of it back as a [`ControlReply`]
+    /// input ([`Answer`]): the first
     /// reply; [`ReplyOutcome::NoController`] when the query ended with none (nobody serves the
     /// key); [`ReplyOutcome::Late`] when none came within the timeout.
     ///
@@ -345,9 +346,7 @@ impl Link {
                 q.vehicle
             ));
         };
-        let key = self
-            .declare(self.keys.of(&Message::ControlQuery(q.clone())))
-            .await?;
+        let key = self.declare(self.keys.control(q.vehicle)).await?;
         self.counts
             .lock()
             .expect("counts lock")

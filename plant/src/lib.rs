@@ -33,7 +33,7 @@ use mergebed_common::queue::QueueTable;
 use mergebed_common::report::RobotFigures;
 use mergebed_common::role::{Now, Observation, Role, TruthBody};
 use mergebed_common::safety::TruthSample;
-use mergebed_common::scenario::{ControllerKind, Insertion, LostFallback};
+use mergebed_common::scenario::{ControllerKind, Insertion};
 use mergebed_common::sensor::{self, Seen};
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
@@ -390,11 +390,7 @@ impl Plant {
 
     /// What the watchdog of a lost vehicle's body commands (`None`: its last command stays).
     fn watchdog_command(&self) -> Option<f64> {
-        match self.model.lost_fallback {
-            LostFallback::HoldSpeed => Some(0.0),
-            LostFallback::HoldCommand => None,
-            LostFallback::Brake => Some(self.model.u_min),
-        }
+        self.model.lost_fallback.command(self.model.u_min)
     }
 
     /// The process of an owned vehicle went away (liveliness).

@@ -138,8 +138,8 @@ impl Keys {
             Message::Sync(Sync::Go { vehicle, .. }) => format!("{r}/sync/go/{vehicle}"),
             Message::Sync(Sync::Done { .. }) => format!("{r}/sync/done"),
             Message::Sync(Sync::End { .. }) => format!("{r}/sync/end"),
-            Message::ControlQuery(q) => format!("{r}/control/{}", q.vehicle),
-            Message::ControlReply(q) => format!("{r}/control/{}", q.vehicle),
+            Message::ControlQuery(q) => self.control(q.vehicle),
+            Message::ControlReply(q) => self.control(q.vehicle),
             Message::Sensed(s) => format!("{r}/sensor/{}", s.vehicle),
         }
     }
@@ -154,11 +154,6 @@ impl Keys {
     /// Vehicle `vehicle`'s decision queries to its external controller.
     pub fn control(&self, vehicle: VehicleId) -> String {
         format!("{}/control/{vehicle}", self.root)
-    }
-
-    /// What an external controller serves: every vehicle's decision queries of this run.
-    pub fn control_all(&self) -> String {
-        format!("{}/control/*", self.root)
     }
 
     /// Everything a channel carries in this run (for subscribers and monitors).

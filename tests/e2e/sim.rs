@@ -324,16 +324,20 @@ fn table_rows(table: &str) -> BTreeMap<String, BTreeMap<String, String>> {
         .collect()
 }
 
-#[test]
-fn compare_writes_the_table_and_every_run_folder() {
-    let dir = temp_dir("compare");
+/// `mergebed compare` of lab-5 with `args`, into `dir`, which must succeed; its table (summary.md)
+/// and the table's rows by their first cell.
+fn compare_lab5(
+    args: &[&str],
+    dir: &std::path::Path,
+) -> (String, BTreeMap<String, BTreeMap<String, String>>) {
     let out = Command::new(mergebed_bin())
         .args([
             "compare",
             scenario_path("lab-5-robots.toml").to_str().unwrap(),
         ])
-        .args(["--alpha", "0.05,0.1", "--trace", "--out"])
-        .arg(&dir)
+        .args(args)
+        .arg("--out")
+        .arg(dir)
         .output()
         .unwrap();
     assert!(
@@ -343,6 +347,13 @@ fn compare_writes_the_table_and_every_run_folder() {
     );
     let table = std::fs::read_to_string(dir.join("summary.md")).unwrap();
     let rows = table_rows(&table);
+    (table, rows)
+}
+
+#[test]
+fn compare_writes_the_table_and_every_run_folder() {
+    let dir = temp_dir("compare");
+    let (table, rows) = compare_lab5(&["--alpha", "0.05,0.1", "--trace"], &dir);
     assert_eq!(rows.len(), 2, "{table}");
     for alpha in ["0.05", "0.1"] {
         for mode in ["event", "time"] {
@@ -550,26 +561,10 @@ fn the_shield_keeps_a_full_throttle_controller_from_colliding() {
 #[test]
 fn compare_puts_controllers_side_by_side() {
     let dir = temp_dir("compare-controllers");
-    let out = Command::new(mergebed_bin())
-        .args([
-            "compare",
-            scenario_path("lab-5-robots.toml").to_str().unwrap(),
-        ])
-        .args([
-            "--controllers",
-            "ocbf-event,ocbf-time,full-throttle+shield",
-            "--out",
-        ])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let (table, rows) = compare_lab5(
+        &["--controllers", "ocbf-event,ocbf-time,full-throttle+shield"],
+        &dir,
     );
-    let table = std::fs::read_to_string(dir.join("summary.md")).unwrap();
-    let rows = table_rows(&table);
     assert_eq!(rows.len(), 3, "{table}");
     let report = |folder: &str| -> serde_json::Value {
         let text = std::fs::read_to_string(dir.join(folder).join("report.json")).unwrap();

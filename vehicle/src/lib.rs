@@ -180,7 +180,6 @@ pub struct Vehicle {
     /// `idm`: its sensor's latest reading, which a lockstep decision waits for (the plant sends
     /// it beside the measurement, not inside the coordinator's `Go`).
     sensed: Option<Sensed>,
-    needs_sensor: bool,
     /// The emulated network on the measurement, neighbour and index channels.
     edge: Edge,
     /// Realtime: the latest instant of any input that arrived (held inputs come due by it).
@@ -271,7 +270,6 @@ impl Vehicle {
             own: None,
             arrived_own: None,
             sensed: None,
-            needs_sensor: model.controller == ControllerKind::Idm,
             edge,
             clock: 0,
             leader: None,
@@ -627,7 +625,8 @@ impl Vehicle {
         let Some(b) = self.barrier else { return };
         let r = self.received;
         let measured = self.arrived_own.is_some_and(|t| t >= b.measurement)
-            && (!self.needs_sensor || self.sensed.is_some_and(|s| s.tick >= b.measurement));
+            && (self.model.controller != ControllerKind::Idm
+                || self.sensed.is_some_and(|s| s.tick >= b.measurement));
         let updates = if b.neighbour_updates > 0 || b.index_updates > 0 {
             r.tick == b.tick
                 && r.neighbour_updates >= b.neighbour_updates

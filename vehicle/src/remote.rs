@@ -22,7 +22,6 @@ use mergebed_common::external::{
     check_reply, ControllerLoss, ControllerModel, Entry, ExternalCounts, Query,
 };
 use mergebed_common::model::Model;
-use mergebed_common::scenario::LostFallback;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{ControlQuery, ControlReply, ReplyOutcome};
 use mergebed_protocol::{Clock, Mode, Rejection, VehicleId};
@@ -39,8 +38,6 @@ pub struct Remote {
     model: ControllerModel,
     mode: Mode,
     clock: Clock,
-    u_min: f64,
-    fallback: LostFallback,
     decisions: u32,
     awaiting: Option<Awaiting>,
     pub counts: ExternalCounts,
@@ -53,8 +50,6 @@ impl Remote {
             model: ControllerModel::of(model),
             mode,
             clock,
-            u_min: model.u_min,
-            fallback: model.lost_fallback,
             decisions: 0,
             awaiting: None,
             counts: ExternalCounts::default(),
@@ -98,7 +93,7 @@ impl Remote {
             decision: self.decisions,
             tick: s.tick,
             body,
-            brief: self.losses.last().is_some_and(|l| l.back_tick.is_none()),
+            brief: self.open_loss().is_some(),
         }
     }
 
@@ -120,7 +115,7 @@ impl Remote {
             ReplyOutcome::Reply(bytes) => match check_reply(bytes, vehicle, a.decision, m) {
                 Ok(reply) => {
                     self.counts.replies += 1;
-                    if let Some(open) = self.losses.last_mut().filter(|l| l.back_tick.is_none()) {
+                    if let Some(open) = self.open_loss() {
                         open.back_tick = Some(a.tick);
                     }
                     Decision {
@@ -153,7 +148,7 @@ impl Remote {
             }
             ReplyOutcome::Late | ReplyOutcome::NoController => {
                 self.counts.unanswered += 1;
-                self.lost(a.tick)
+                self.lost(a.tick, m)
             }
         };
         Ok((a, decision))
@@ -163,10 +158,15 @@ impl Remote {
         *self.counts.refused.entry(reason.to_string()).or_default() += 1;
     }
 
+    /// The fault in progress: the controller has not answered since.
+    fn open_loss(&mut self) -> Option<&mut ControllerLoss> {
+        self.losses.last_mut().filter(|l| l.back_tick.is_none())
+    }
+
     /// No controller answered at `tick`: a fault begins (unless one is open), and the body
     /// follows `plant.lost_fallback`.
-    fn lost(&mut self, tick: Tick) -> Decision {
-        if self.losses.last().is_some_and(|l| l.back_tick.is_none()) {
+    fn lost(&mut self, tick: Tick, m: &Model) -> Decision {
+        if self.open_loss().is_some() {
             return Decision::default();
         }
         self.losses.push(ControllerLoss {
@@ -174,11 +174,7 @@ impl Remote {
             back_tick: None,
         });
         Decision {
-            command: match self.fallback {
-                LostFallback::HoldSpeed => Some(0.0),
-                LostFallback::HoldCommand => None,
-                LostFallback::Brake => Some(self.u_min),
-            },
+            command: m.lost_fallback.command(m.u_min),
             ..Decision::default()
         }
     }
