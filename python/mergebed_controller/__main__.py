@@ -131,14 +131,23 @@ def secure_config(conf: zenoh.Config, certs: Path, connect: list[str], run: str)
             raise SystemExit(f"--connect {e}: a secure run's links are tls/HOST:PORT")
     if run not in ("*", manifest["run_id"]):
         raise SystemExit(f"--run {run}: the certificates are for run {manifest['run_id']}")
-    tls = "transport/link/tls"
     me = files["controller"]
+
+    def inside(name: str) -> str:
+        # The manifest names files of its own folder: a name that would leave it (a path, an
+        # absolute one, `..`) is a planted set, not one `mergebed certs` wrote.
+        if not name or name in (".", "..") or "/" in name or "\\" in name:
+            raise SystemExit(f"--secure {certs}: manifest.json names {name!r}, not a file of the set")
+        return str(certs / name)
+
+    ca, cert, key = inside(manifest["ca"]), inside(me["cert"]), inside(me["key"])
+    tls = "transport/link/tls"
     conf.insert_json5("transport/link/protocols", '["tls"]')
-    conf.insert_json5(f"{tls}/root_ca_certificate", json.dumps(str(certs / manifest["ca"])))
+    conf.insert_json5(f"{tls}/root_ca_certificate", json.dumps(ca))
     conf.insert_json5(f"{tls}/enable_mtls", "true")
     conf.insert_json5(f"{tls}/verify_name_on_connect", "true")
-    conf.insert_json5(f"{tls}/connect_certificate", json.dumps(str(certs / me["cert"])))
-    conf.insert_json5(f"{tls}/connect_private_key", json.dumps(str(certs / me["key"])))
+    conf.insert_json5(f"{tls}/connect_certificate", json.dumps(cert))
+    conf.insert_json5(f"{tls}/connect_private_key", json.dumps(key))
     return manifest["run_id"], [int(v) for v in manifest["vehicles"]]
 
 

@@ -481,3 +481,49 @@ fn a_secure_run_takes_the_python_controller_under_its_own_identity() {
         crate::support::refused(&got)
     );
 }
+
+/// The runner takes its files from the set's own folder only: a manifest edited to point at a
+/// file elsewhere (another run's key, a file of the user's) is refused before anything connects,
+/// naming the file and the name, as `Manifest::read` refuses it for mergebed's own roles.
+#[test]
+fn the_runner_refuses_a_planted_manifest() {
+    let dir = temp_dir("python-planted");
+    let set = dir.join("certs");
+    let o = Command::new(crate::support::mergebed_bin())
+        .args(["certs", "--run-id", "planted", "--scenario"])
+        .arg(scenario_path("lab-5-robots.toml"))
+        .arg("--out")
+        .arg(&set)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let path = set.join("manifest.json");
+    let good = std::fs::read_to_string(&path).unwrap();
+    for (from, to) in [
+        ("\"ca\": \"ca.pem\"", "\"ca\": \"../ca.pem\""),
+        ("\"key\": \"controller.key\"", "\"key\": \"/etc/passwd\""),
+        (
+            "\"cert\": \"controller.pem\"",
+            "\"cert\": \"sub/controller.pem\"",
+        ),
+    ] {
+        assert!(good.contains(from), "{from} in {good}");
+        std::fs::write(&path, good.replace(from, to)).unwrap();
+        let out = Command::new(venv_python())
+            .args(["-m", "mergebed_controller", "--secure"])
+            .arg(&set)
+            .args(["--connect", "tls/localhost:1"])
+            .arg(repo().join("python/examples/hold_gap.py"))
+            .env("PYTHONPATH", repo().join("python"))
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        let (_, name) = to.split_once(": ").unwrap();
+        assert!(!out.status.success(), "{to}: {err}");
+        assert!(
+            err.contains("manifest.json") && err.contains(name.trim_matches('"')),
+            "{to}: {err}"
+        );
+    }
+}

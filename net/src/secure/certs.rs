@@ -125,7 +125,31 @@ impl Manifest {
         m.policy().map_err(|e| format!("{}: {e}", path.display()))?;
         m.router_identity()
             .map_err(|e| format!("{}: {e}", path.display()))?;
+        m.files_inside()
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         Ok(m)
+    }
+
+    /// Every file the manifest names is a plain file name of the set's own folder. A name that
+    /// would leave it (a path, an absolute one, `..`) is a planted set, not one `mergebed certs`
+    /// wrote: it could point a role at another run's key, or at a file of the user's it should
+    /// never read.
+    fn files_inside(&self) -> Result<(), String> {
+        let names = std::iter::once(("ca", &self.ca)).chain(
+            self.identities
+                .iter()
+                .flat_map(|f| [("cert", &f.cert), ("key", &f.key)]),
+        );
+        for (field, name) in names {
+            let plain =
+                !name.is_empty() && name != "." && name != ".." && !name.contains(['/', '\\']);
+            if !plain {
+                return Err(format!(
+                    "{field} {name:?} is not a file name of the set's folder"
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// The set's router, checked: a router-capable identity of the run, and the one identity
@@ -400,6 +424,36 @@ mod tests {
         );
         std::fs::write(dir.join(MANIFEST), "{\"format\": 1}").unwrap();
         assert!(Manifest::read(&dir).unwrap_err().contains("manifest.json"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_manifest_naming_files_outside_its_folder_is_refused() {
+        let policy = Policy::split("r3", &[1], 1, &[], &[]).unwrap();
+        let dir = temp("outside");
+        issue(&policy, &Identity::Launcher, &["127.0.0.1".into()], 1, &dir).unwrap();
+        let path = dir.join(MANIFEST);
+        let good = std::fs::read_to_string(&path).unwrap();
+        assert!(Manifest::read(&dir).is_ok());
+        for (from, field) in [
+            ("\"ca\": \"ca.pem\"", "ca"),
+            ("\"cert\": \"vehicle-1.pem\"", "cert"),
+            ("\"key\": \"vehicle-1.key\"", "key"),
+        ] {
+            assert!(good.contains(from), "{from} in {good}");
+            let (name, _) = from.split_once(':').unwrap();
+            for bad in ["../ca.pem", "/etc/passwd", "a/b", "..", "", "a\\\\b"] {
+                let planted = good.replace(from, &format!("{name}: \"{bad}\""));
+                std::fs::write(&path, planted).unwrap();
+                let e = Manifest::read(&dir).unwrap_err();
+                assert!(
+                    e.contains("manifest.json")
+                        && e.contains(field)
+                        && e.contains("not a file name"),
+                    "{field} = {bad:?}: {e}"
+                );
+            }
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
