@@ -32,8 +32,7 @@ for t2 in "${gaps[@]}"; do
     python3 - "$dir/run/report.json" "$t2" "$mode" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))
-m = r["messages"]
-v2i = sum(m[c]["sent"] for c in ("state", "neighbour", "index"))
+v2i = r["v2i_sent"]
 lat = max((x["lateral_error_m"]["p99"] or 0) for x in r.get("robots", [])) * 1000
 b2 = r["safety"]["min_b_merge"]
 s = r["safety"]

@@ -10,9 +10,6 @@ import pathlib
 import sys
 from collections import defaultdict
 
-V2I = ("command", "state", "neighbour", "index")
-
-
 def main(out: pathlib.Path) -> None:
     rows = defaultdict(lambda: defaultdict(float))
     seeds = defaultdict(set)
@@ -32,7 +29,7 @@ def main(out: pathlib.Path) -> None:
         a["controller"] += r["safety"]["violations_controller"]
         a["unavoidable"] += r["safety"]["violations_unavoidable"]
         a["travel"] += r["travel_time_avg"] or 0.0
-        a["v2i"] += sum(r["messages"][k]["sent"] for k in V2I)
+        a["v2i"] += r["v2i_sent"]
         a["incomplete"] += r["vehicles"] - r["completed"]
     print("| scenario (seeds) | rows | mode | QPs | infeasible (share) | by constraint | first second / later | inside the safe set | violations controller + unavoidable | travel time (s) | V2I messages | not completed |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")

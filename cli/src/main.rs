@@ -23,11 +23,24 @@ use std::str::FromStr;
 /// The embedded default scenario: the paper's 5-robot lab experiment.
 pub const DEFAULT_SCENARIO: &str = include_str!("../../scenarios/lab-5-robots.toml");
 
+/// What `--help` says of the exit codes (and README.md, "Exit codes").
+const EXIT_CODES: &str = "Exit codes: 0 completed; 1 `replay`: the replay decided otherwise \
+than the recording; 2 failed (the error is printed); 3 interrupted (Ctrl-C, a signal or \
+--timeout: the partial results were written and the report says interrupted)";
+
+/// The exit codes, as [`EXIT_CODES`] says.
+mod exit {
+    pub const DIFFERS: u8 = 1;
+    pub const FAILED: u8 = 2;
+    pub const INTERRUPTED: u8 = 3;
+}
+
 #[derive(Parser)]
 #[command(
     name = "mergebed",
     version,
-    about = "Event-triggered CBF merging test bed over Zenoh"
+    about = "Event-triggered CBF merging test bed over Zenoh",
+    after_help = EXIT_CODES
 )]
 struct Cli {
     #[command(subcommand)]
@@ -99,6 +112,7 @@ enum Command {
     Sim(SimArgs),
     /// Run a scenario as real processes over Zenoh (coordinator, plant(s), one process per
     /// vehicle) and collect their figures. No SCENARIO: the embedded 5-robot lab scenario.
+    #[command(after_help = EXIT_CODES)]
     Run(RunArgs),
     /// A machine's agent: joins a launcher's network and runs the role processes a launcher
     /// (`mergebed run --hosts NAME`) assigns to this machine, reports their exits and figures
@@ -115,6 +129,7 @@ enum Command {
     Report(ReportArgs),
     /// Replay a recording: feed each role's recorded inputs to a fresh state machine and check
     /// that it decides the same (prints the first difference; exit code 1 if there is one).
+    #[command(after_help = EXIT_CODES)]
     Replay(ReplayArgs),
     /// Make a run's certificate set for `--secure`: a run CA and one certificate and key per
     /// identity (coordinator, plant-<p>, vehicle-<i>, host-<name>, launcher, monitor).
@@ -453,7 +468,7 @@ struct RunArgs {
     net: NetArgs,
 }
 
-/// A user-facing error: printed as is, exit code 2.
+/// A user-facing error: printed as is, exit code [`exit::FAILED`].
 struct Fail(String);
 
 impl<E: std::fmt::Display> From<E> for Fail {
@@ -687,7 +702,9 @@ fn runtime() -> Result<tokio::runtime::Runtime, Fail> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_cmd(a: RunArgs) -> Result<(), Fail> {
+/// `mergebed run`: [`ExitCode::SUCCESS`] when every run completed, [`exit::INTERRUPTED`] when
+/// one was interrupted (its partial results written; the runs after it are not started).
+fn run_cmd(a: RunArgs) -> Result<ExitCode, Fail> {
     let RunArgs {
         scenario,
         mode,
@@ -807,12 +824,11 @@ fn run_cmd(a: RunArgs) -> Result<(), Fail> {
             println!("recording: {}", file.display());
         }
         if done.interrupted {
-            return Err(Fail(
-                "the run was interrupted; partial figures were written".into(),
-            ));
+            eprintln!("the run was interrupted; partial figures were written");
+            return Ok(ExitCode::from(exit::INTERRUPTED));
         }
     }
-    Ok(())
+    Ok(ExitCode::SUCCESS)
 }
 
 /// `run --robots`, `--external-plant`.
@@ -961,7 +977,7 @@ fn replay(path: &Path, vehicle: Option<u32>) -> Result<ExitCode, Fail> {
     let r = mergebed_record::replay::replay(path, vehicle).map_err(Fail)?;
     print!("{}", r.text());
     Ok(if r.differs() {
-        ExitCode::from(1)
+        ExitCode::from(exit::DIFFERS)
     } else {
         ExitCode::SUCCESS
     })
@@ -1064,7 +1080,10 @@ fn main() -> ExitCode {
     // A client process: all of zenoh's work is on one thread, which the role's task may share.
     let client = zenoh == Some(threads::Use::Client);
     let result = match cli.command {
-        Command::Run(a) => run_cmd(a),
+        Command::Run(a) => match run_cmd(a) {
+            Ok(code) => return code,
+            Err(e) => Err(e),
+        },
         Command::Bench(BenchArgs {
             only,
             per_process,
@@ -1139,7 +1158,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(Fail(message)) => {
             eprintln!("error: {message}");
-            ExitCode::from(2)
+            ExitCode::from(exit::FAILED)
         }
     }
 }

@@ -311,6 +311,11 @@ pub struct Report {
     pub qp_aux: u64,
     pub events: EventCounts,
     pub messages: MessageCounts,
+    /// The V2I messages the controllers caused, summed over the channels that carry them
+    /// ([`MessageCounts::v2i_sent`]: command, state, neighbour and index): the figure Table I
+    /// compares, so that a script need not pick the channels itself.
+    #[serde(default)]
+    pub v2i_sent: u64,
     pub safety: SafetyFigures,
     /// Entries held back by `when-safe` insertion.
     pub insertion: InsertionFigures,

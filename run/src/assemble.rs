@@ -402,6 +402,7 @@ pub fn report(p: &RunParts) -> Report {
         qp_aux: sum(|c| c.qp_aux),
         events,
         messages: p.messages.clone(),
+        v2i_sent: p.messages.v2i_sent(),
         insertion: InsertionFigures {
             delayed: per_vehicle
                 .iter()

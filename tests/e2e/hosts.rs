@@ -933,7 +933,11 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
     let code = tokio::task::spawn_blocking(move || wait(first, Duration::from_secs(40)))
         .await
         .unwrap();
-    assert!(!code.success(), "an interrupted run exits non-zero");
+    assert_eq!(
+        code.code(),
+        Some(crate::support::INTERRUPTED),
+        "an interrupted run exits 3"
+    );
     assert_eq!(
         report(&first_out)["interrupted"],
         true,

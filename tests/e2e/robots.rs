@@ -372,7 +372,11 @@ fn a_killed_bridge_leaves_the_robot_to_its_own_timeout() {
     assert_eq!(robot["v"].as_f64().unwrap(), 0.0, "{robot}");
     // The run cannot finish without its robot plant: it ends at once with what it measured.
     let status = wait(run, Duration::from_secs(30));
-    assert!(!status.success(), "an interrupted run says so: {status}");
+    assert_eq!(
+        status.code(),
+        Some(crate::support::INTERRUPTED),
+        "an interrupted run says so: {status}"
+    );
     let r = report(&out);
     assert_eq!(r["interrupted"], true);
 }
@@ -564,7 +568,11 @@ fn a_run_stopped_early_stops_the_robot_and_says_so() {
     // The robot brakes through its drive's lag: at rest well within a second.
     std::thread::sleep(Duration::from_millis(1500));
     let summary = stop_fake(fake, &dir);
-    assert!(!status.success(), "an interrupted run says so: {status}");
+    assert_eq!(
+        status.code(),
+        Some(crate::support::INTERRUPTED),
+        "an interrupted run says so: {status}"
+    );
     let r = report(&out);
     assert_eq!(r["interrupted"], true);
     assert_schema(&r);

@@ -379,6 +379,23 @@ fn compare_writes_the_table_and_every_run_folder() {
                 td
             };
             assert_eq!(cell, report["qp_solved"].to_string(), "{row:?}");
+            // So do its V2I counts: report.json's `v2i_sent`, the four channels the controllers
+            // cause (the plant's measurements and the barrier's sync are not V2I).
+            let sent = |c: &str| report["messages"][c]["sent"].as_u64().unwrap();
+            let v2i = report["v2i_sent"].as_u64().unwrap();
+            assert_eq!(
+                v2i,
+                sent("command") + sent("state") + sent("neighbour") + sent("index")
+            );
+            assert!(v2i > 0 && sent("sync") > 0);
+            let v2i_cells = &row["V2I messages sent"];
+            let (et, td) = v2i_cells.split_once(" / ").unwrap();
+            let cell = if mode == "event" {
+                et.split_whitespace().next().unwrap()
+            } else {
+                td
+            };
+            assert_eq!(cell, v2i.to_string(), "{row:?}");
             for f in [
                 "summary.md",
                 "vehicles.csv",

@@ -488,7 +488,11 @@ async fn interrupted_realtime_run(dir: &Path, extra: &[&str]) -> serde_json::Val
     let status = tokio::task::spawn_blocking(move || wait(child, Duration::from_secs(60)))
         .await
         .unwrap();
-    assert!(!status.success(), "an interrupted run exits non-zero");
+    assert_eq!(
+        status.code(),
+        Some(crate::support::INTERRUPTED),
+        "an interrupted run exits 3"
+    );
     session.close().await.unwrap();
     let r = report(dir);
     assert_eq!(r["interrupted"], true);

@@ -12,6 +12,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// The `mergebed` binary cargo built for this test run.
+/// The exit code of a run that was interrupted (`mergebed --help`, "Exit codes"); an error is 2.
+pub const INTERRUPTED: i32 = 3;
+
 pub fn mergebed_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_mergebed"))
 }
