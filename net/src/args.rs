@@ -1,6 +1,7 @@
 //! Command-line values checked once, where they are parsed, for every command that takes them
 //! (so `run`, `sim` and the role processes can never disagree on what is valid).
 
+pub use mergebed_protocol::members::Placed;
 use mergebed_protocol::{Clock, Mode};
 use std::str::FromStr;
 
@@ -160,16 +161,6 @@ pub const LOCAL: &str = "local";
 /// session.
 pub const LAUNCHER: &str = "launcher";
 
-/// What `--place` puts somewhere.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Placed {
-    Coordinator,
-    /// `plant`: every plant; `plant-P`: plant P.
-    Plant(Option<u32>),
-    /// `vehicle-I`.
-    Vehicle(u32),
-}
-
 /// One `--place ROLE=HOST` item: `coordinator`, `plant`, `plant-P` or `vehicle-I` on a host of
 /// `--hosts` or on `local`.
 pub fn place(s: &str) -> Result<(Placed, String), String> {
@@ -178,19 +169,9 @@ pub fn place(s: &str) -> Result<(Placed, String), String> {
     };
     let (role, host) = s.split_once('=').ok_or_else(bad)?;
     let (role, host) = (role.trim(), host.trim());
-    let number = |x: &str| x.parse::<u32>().map_err(|_| bad());
-    let placed = match role {
-        "coordinator" => Placed::Coordinator,
-        "plant" => Placed::Plant(None),
-        _ => match role.split_once('-') {
-            Some(("plant", p)) => Placed::Plant(Some(number(p)?)),
-            Some(("vehicle", v)) => match number(v)? {
-                0 => return Err(format!("`{s}`: vehicles are numbered from 1")),
-                v => Placed::Vehicle(v),
-            },
-            _ => return Err(bad()),
-        },
-    };
+    let placed: Placed = role
+        .parse()
+        .map_err(|e| format!("`{s}`: {e}, e.g. plant=b,vehicle-3=local"))?;
     let host = if host == LOCAL {
         LOCAL.to_string()
     } else if host == LAUNCHER {
@@ -209,13 +190,7 @@ pub fn place(s: &str) -> Result<(Placed, String), String> {
 
 /// A `--place` item as `place` reads it.
 pub fn place_text(what: &Placed, host: &str) -> String {
-    let role = match what {
-        Placed::Coordinator => "coordinator".to_string(),
-        Placed::Plant(None) => "plant".to_string(),
-        Placed::Plant(Some(p)) => format!("plant-{p}"),
-        Placed::Vehicle(v) => format!("vehicle-{v}"),
-    };
-    format!("{role}={host}")
+    format!("{what}={host}")
 }
 
 #[cfg(test)]
@@ -272,6 +247,8 @@ mod tests {
             "plant",
             "=b",
             "vehicle-0=b",
+            "plant-01=b",
+            "vehicle-+3=b",
             "vehicle=b",
             "robot-1=b",
             "plant-x=b",

@@ -33,6 +33,7 @@ use mergebed_protocol::host::{
     HOST_PROTOCOL, NOT_CONFIRMED,
 };
 use mergebed_protocol::keys::{HostKeys, Keys, Member};
+use mergebed_protocol::members::FileName;
 use mergebed_protocol::names;
 use mergebed_protocol::wire::PROTOCOL_VERSION;
 use mergebed_protocol::{Clock, Mode};
@@ -121,7 +122,7 @@ fn read_recording(member: Member, path: &Path) -> Option<Recording> {
 
 /// Where a member's recording is, in a recordings folder (as the launcher names them).
 pub fn recording_file(dir: &Path, member: Member) -> PathBuf {
-    dir.join(format!("{}-{}.mcap", member.role(), member.number()))
+    dir.join(format!("{}.mcap", FileName(member)))
 }
 
 /// Every path an agent touches for one run: one folder in its work folder, named by the run

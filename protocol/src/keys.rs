@@ -69,42 +69,8 @@ impl fmt::Display for Channel {
     }
 }
 
-/// A process of a run, as its liveliness token and figures key name it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub enum Member {
-    Coordinator,
-    Plant(PlantId),
-    Vehicle(VehicleId),
-}
-
-impl Member {
-    /// The role's name in keys: `coordinator`, `plant`, `vehicle`.
-    pub fn role(self) -> &'static str {
-        match self {
-            Member::Coordinator => "coordinator",
-            Member::Plant(_) => "plant",
-            Member::Vehicle(_) => "vehicle",
-        }
-    }
-
-    /// The instance number in keys (the coordinator is `0`).
-    pub fn number(self) -> u32 {
-        match self {
-            Member::Coordinator => 0,
-            Member::Plant(p) => p,
-            Member::Vehicle(v) => v,
-        }
-    }
-}
-
-impl fmt::Display for Member {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Member::Coordinator => f.write_str("coordinator"),
-            other => write!(f, "{} {}", other.role(), other.number()),
-        }
-    }
-}
+use crate::members::KeyName;
+pub use crate::members::Member;
 
 /// The key expressions of one run: the only place keys are built or parsed.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -246,7 +212,7 @@ impl Keys {
 
     /// The liveliness token of a process.
     pub fn liveliness(&self, member: Member) -> String {
-        format!("{}/alive/{}/{}", self.root, member.role(), member.number())
+        format!("{}/alive/{}", self.root, KeyName(member))
     }
 
     /// Every liveliness token of this run.
@@ -257,14 +223,7 @@ impl Keys {
     /// The process a liveliness key of this run belongs to.
     pub fn member_of_token(&self, key: &str) -> Option<Member> {
         let rest = key.strip_prefix(&self.root)?.strip_prefix("/alive/")?;
-        let (role, number) = rest.split_once('/')?;
-        let n: u32 = number.parse().ok()?;
-        match role {
-            "coordinator" if n == 0 => Some(Member::Coordinator),
-            "plant" => Some(Member::Plant(n)),
-            "vehicle" => Some(Member::Vehicle(n)),
-            _ => None,
-        }
+        rest.parse::<KeyName>().ok().map(|k| k.0)
     }
 
     /// The vehicle a liveliness key of this run belongs to, if it is a vehicle's.
@@ -277,12 +236,7 @@ impl Keys {
 
     /// Where a process publishes its figures at the end of a run.
     pub fn figures(&self, member: Member) -> String {
-        format!(
-            "{}/figures/{}/{}",
-            self.root,
-            member.role(),
-            member.number()
-        )
+        format!("{}/figures/{}", self.root, KeyName(member))
     }
 
     /// Every figures key of this run.
@@ -295,12 +249,7 @@ impl Keys {
     /// `mergebed collect` answers `received` or `missing`; with nobody on the key the router
     /// answers with no reply.
     pub fn delivered(&self, member: Member) -> String {
-        format!(
-            "{}/delivered/{}/{}",
-            self.root,
-            member.role(),
-            member.number()
-        )
+        format!("{}/delivered/{}", self.root, KeyName(member))
     }
 
     /// Every delivery key of this run.
@@ -317,12 +266,7 @@ impl Keys {
     /// Where a process started with `--monitor` publishes what its role observed (JSON, for a
     /// live view; not part of the V2I protocol and never counted).
     pub fn monitor(&self, member: Member) -> String {
-        format!(
-            "{}/monitor/{}/{}",
-            self.root,
-            member.role(),
-            member.number()
-        )
+        format!("{}/monitor/{}", self.root, KeyName(member))
     }
 
     /// Every monitor key of this run.

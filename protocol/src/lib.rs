@@ -5,6 +5,7 @@
 //! - [`timebase`]: the integer instant grid every clock shares.
 //! - [`wire`]: the messages and their one encoding (bincode 2, fixed-width little endian).
 //! - [`keys`]: the key expressions of a run and the channel of each message.
+//! - [`members`]: a run's members and their text forms (key, file, identity, placement).
 //! - [`names`]: run ids and host names, which become key chunks and file names.
 //! - [`rejection`]: why a process refuses an input; [`counts`]: per-channel message accounting.
 
@@ -12,6 +13,7 @@ pub mod counts;
 pub mod host;
 pub mod ids;
 pub mod keys;
+pub mod members;
 pub mod names;
 pub mod rejection;
 pub mod timebase;

@@ -20,6 +20,7 @@
 use super::feed::{self, Entry};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::keys::{Channel, Keys, Member};
+use mergebed_protocol::members::KeyName;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{self, Message, Sync};
 use mergebed_protocol::{Clock, Mode, PlantId, VehicleId};
@@ -166,19 +167,14 @@ fn parse_owners(text: &str) -> Option<BTreeMap<VehicleId, PlantId>> {
 }
 
 /// `vehicle/3`, `plant/0`, `coordinator/0`: a member as recordings name it (as its keys do).
+/// A member as a recording names it (its key form, `vehicle/3`).
 pub fn member_name(m: Member) -> String {
-    format!("{}/{}", m.role(), m.number())
+    KeyName(m).to_string()
 }
 
+/// The member a recording's `member` or `sender` text names, if it is one.
 pub fn parse_member(s: &str) -> Option<Member> {
-    let (role, n) = s.split_once('/')?;
-    let n: u32 = n.parse().ok()?;
-    match role {
-        "coordinator" if n == 0 => Some(Member::Coordinator),
-        "plant" => Some(Member::Plant(n)),
-        "vehicle" => Some(Member::Vehicle(n)),
-        _ => None,
-    }
+    s.parse::<KeyName>().ok().map(|k| k.0)
 }
 
 /// The topic of a member's feed.

@@ -17,6 +17,7 @@ use foxglove::messages::{
 };
 use foxglove::Encode;
 use mergebed_common::model::Model;
+use mergebed_protocol::members::{KeyName, Member};
 use mergebed_protocol::Road;
 use std::borrow::Cow;
 
@@ -202,7 +203,7 @@ impl Scene {
             entities.push(SceneEntity {
                 timestamp: stamp(t),
                 frame_id: "world".into(),
-                id: format!("vehicle/{}", r.vehicle),
+                id: KeyName(Member::Vehicle(r.vehicle)).to_string(),
                 cubes: vec![CubePrimitive {
                     pose: Some(pose(s * 0.2)),
                     size: Some(Vector3 {

@@ -6,6 +6,7 @@ use mergebed_coordinator::CoordinatorFigures;
 use mergebed_plant::PlantFigures;
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::keys::Member;
+use mergebed_protocol::members::FileName;
 use mergebed_protocol::{Clock, Mode};
 use mergebed_vehicle::VehicleFigures;
 use serde::{Deserialize, Serialize};
@@ -60,7 +61,7 @@ impl ProcessFigures {
 
     /// The file name of `member`'s figures (`coordinator-0.json`, `plant-<p>.json`, ...).
     pub fn file_name_of(member: Member) -> String {
-        format!("{}-{}.json", member.role(), member.number())
+        format!("{}.json", FileName(member))
     }
 }
 

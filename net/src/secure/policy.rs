@@ -21,6 +21,7 @@
 //! the run's launcher token; only `launcher` may ask them anything.
 
 use mergebed_protocol::keys::{Channel, HostKeys, Keys, Member};
+use mergebed_protocol::members::IdentityName;
 use mergebed_protocol::{PlantId, VehicleId};
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, BTreeSet};
@@ -49,9 +50,9 @@ impl Identity {
     pub fn name(&self) -> String {
         match self {
             Identity::Launcher => "launcher".into(),
-            Identity::Coordinator => "coordinator".into(),
-            Identity::Plant(p) => format!("plant-{p}"),
-            Identity::Vehicle(v) => format!("vehicle-{v}"),
+            Identity::Coordinator => IdentityName(Member::Coordinator).to_string(),
+            Identity::Plant(p) => IdentityName(Member::Plant(*p)).to_string(),
+            Identity::Vehicle(v) => IdentityName(Member::Vehicle(*v)).to_string(),
             Identity::Host(h) => format!("host-{h}"),
             Identity::Monitor => "monitor".into(),
             Identity::Controller => "controller".into(),
@@ -59,20 +60,13 @@ impl Identity {
     }
 
     pub fn parse(s: &str) -> Result<Identity, String> {
-        let number = |n: &str| {
-            n.parse::<u32>()
-                .ok()
-                .filter(|_| !n.starts_with('+') && (n == "0" || !n.starts_with('0')))
-        };
         let parsed = match s {
             "launcher" => Some(Identity::Launcher),
-            "coordinator" => Some(Identity::Coordinator),
             "monitor" => Some(Identity::Monitor),
             "controller" => Some(Identity::Controller),
-            _ => match s.split_once('-') {
-                Some(("plant", n)) => number(n).map(Identity::Plant),
-                Some(("vehicle", n)) => number(n).filter(|v| *v >= 1).map(Identity::Vehicle),
-                Some(("host", h)) if host_name_ok(h) => Some(Identity::Host(h.to_string())),
+            _ => match (s.parse::<IdentityName>(), s.split_once('-')) {
+                (Ok(IdentityName(member)), _) => Some(Identity::of(member)),
+                (_, Some(("host", h))) if host_name_ok(h) => Some(Identity::Host(h.to_string())),
                 _ => None,
             },
         };
