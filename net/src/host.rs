@@ -25,36 +25,33 @@
 //! machine, and it says so when it starts.
 
 use super::{session_config, NetArgs};
+use crate::host_client::request_digest;
+use crate::process_line::{child_endpoints, recording_file, ProcessLine, STOP_GRACE};
+use crate::roles::RoleArgs;
 use crate::secure::{certs, Identity, Secure};
 use crate::workdir::{self, WorkDir};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::host::{
     Credential, HostReply, HostRequest, Process, ProcessExit, Recording, SpawnRequest, CONFIRMED,
-    HOST_PROTOCOL, NOT_CONFIRMED,
+    HOST_PROTOCOL,
 };
 use mergebed_protocol::keys::{HostKeys, Keys, Member};
-use mergebed_protocol::members::FileName;
 use mergebed_protocol::names;
 use mergebed_protocol::wire::PROTOCOL_VERSION;
-use mergebed_protocol::{Clock, Mode};
+use mergebed_protocol::Clock;
 use mergebed_run::figures::{self, ProcessFigures};
 use mergebed_run::spec::RunSpec;
-use sha2::{Digest, Sha256};
 use std::collections::{BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use tokio::process::{Child, Command};
+use tokio::process::Child;
 use tokio::sync::mpsc;
 use zenoh::sample::SampleKind;
 use zenoh::Session;
 
 /// How long an agent waits for the launcher to confirm a request.
 const CONFIRM_WAIT: Duration = Duration::from_secs(3);
-
-/// How long a stopped process has, after SIGTERM, to write its figures before SIGKILL.
-pub const STOP_GRACE: Duration = Duration::from_secs(5);
 
 /// Runs whose exits an agent keeps for a launcher's `status` request after they ended.
 const HISTORY: usize = 8;
@@ -120,11 +117,6 @@ fn read_recording(member: Member, path: &Path) -> Option<Recording> {
     })
 }
 
-/// Where a member's recording is, in a recordings folder (as the launcher names them).
-pub fn recording_file(dir: &Path, member: Member) -> PathBuf {
-    dir.join(format!("{}.mcap", FileName(member)))
-}
-
 /// Every path an agent touches for one run: one folder in its work folder, named by the run
 /// id, and what is inside it. Only [`RunFiles::new`] makes one, after the run id was checked
 /// to be a name and the joined folder was checked to be directly inside the work folder, so no
@@ -174,168 +166,6 @@ impl RunFiles {
         }
         files
     }
-}
-
-/// What every role process of a run is told on its command line, wherever it runs: the launcher
-/// starts its own processes and an agent those of its host from the same arguments.
-pub(crate) struct RoleArgs<'a> {
-    pub run_id: &'a str,
-    pub scenario_file: &'a Path,
-    pub mode: Mode,
-    pub clock: Clock,
-    pub speed: f64,
-    pub plants: u32,
-    pub figures_dir: &'a Path,
-    pub connect: &'a [String],
-    /// The run's certificates folder (`--secure`).
-    pub secure: Option<&'a Path>,
-    pub monitor: bool,
-}
-
-impl RoleArgs<'_> {
-    pub fn to_args(&self) -> Vec<String> {
-        let mut args: Vec<String> = vec![
-            "--run-id".into(),
-            self.run_id.to_string(),
-            "--scenario".into(),
-            self.scenario_file.display().to_string(),
-            "--mode".into(),
-            self.mode.name().into(),
-            "--clock".into(),
-            self.clock.name().into(),
-            "--speed".into(),
-            self.speed.to_string(),
-            "--plants".into(),
-            self.plants.to_string(),
-            "--figures".into(),
-            self.figures_dir.display().to_string(),
-        ];
-        for e in self.connect {
-            args.push("--connect".into());
-            args.push(e.clone());
-        }
-        if let Some(dir) = self.secure {
-            args.push("--secure".into());
-            args.push(dir.display().to_string());
-        }
-        if self.monitor {
-            args.push("--monitor".into());
-        }
-        args
-    }
-}
-
-/// How a [`Process`] of a host request becomes a `mergebed` command line.
-pub(crate) trait ProcessLine {
-    /// Where it records in the recordings folder `dir`.
-    fn recording(&self, dir: &Path) -> PathBuf;
-    /// The `mergebed` subcommand and its own arguments.
-    fn command(&self) -> (&'static str, Vec<String>);
-    /// Its command line after the program.
-    fn argv(&self, args: &[String], recordings: Option<&Path>) -> Vec<String>;
-    /// The command that starts it.
-    fn start_command(
-        &self,
-        exe: &Path,
-        args: &[String],
-        recordings: Option<&Path>,
-        stderr: Stdio,
-    ) -> Command;
-}
-
-impl ProcessLine for Process {
-    /// Where it records in the recordings folder `dir`: its member's file; a `vehicles` process
-    /// records each vehicle into its own through the {id} path.
-    fn recording(&self, dir: &Path) -> PathBuf {
-        match self {
-            Process::Vehicles { .. } => {
-                dir.join(format!("vehicle-{}.mcap", super::roles::RECORD_ID))
-            }
-            other => recording_file(dir, other.members()[0]),
-        }
-    }
-
-    /// The `mergebed` subcommand and its own arguments.
-    fn command(&self) -> (&'static str, Vec<String>) {
-        match self {
-            Process::Coordinator => ("coordinator", vec![]),
-            Process::Plant { id, vehicles } => {
-                let mut own = vec!["--id".into(), id.to_string()];
-                if let Some(v) = vehicles {
-                    let mut v = v.clone();
-                    v.sort_unstable();
-                    own.push("--vehicles".into());
-                    own.push(
-                        v.iter()
-                            .map(|v| v.to_string())
-                            .collect::<Vec<_>>()
-                            .join(","),
-                    );
-                }
-                ("plant", own)
-            }
-            Process::Vehicle { id } => ("vehicle", vec!["--id".into(), id.to_string()]),
-            Process::Vehicles { ids } => {
-                let mut ids = ids.clone();
-                ids.sort_unstable();
-                (
-                    "vehicles",
-                    vec!["--ids".into(), crate::args::ids_text(&ids)],
-                )
-            }
-        }
-    }
-
-    /// Its command line after the program: `<subcommand> <args> <its own> [--record FILE
-    /// --record-bare]` (recording into `recordings` when given). A role the launcher runs inside
-    /// itself is parsed from the same words.
-    fn argv(&self, args: &[String], recordings: Option<&Path>) -> Vec<String> {
-        let (sub, own) = self.command();
-        let mut argv = vec![sub.to_string()];
-        argv.extend(args.iter().cloned());
-        argv.extend(own);
-        if let Some(dir) = recordings {
-            argv.push("--record".into());
-            argv.push(self.recording(dir).display().to_string());
-            argv.push("--record-bare".into());
-        }
-        argv
-    }
-
-    /// The command that starts it: `exe` with [`ProcessLine::argv`] ([`child_command`]).
-    fn start_command(
-        &self,
-        exe: &Path,
-        args: &[String],
-        recordings: Option<&Path>,
-        stderr: Stdio,
-    ) -> Command {
-        child_command(exe, &self.argv(args, recordings), stderr)
-    }
-}
-
-/// A `mergebed` child process with arguments `argv`: stdin and stdout closed, and told to stop
-/// (SIGTERM: it writes what it measured and exits) if its parent dies, even by SIGKILL,
-/// instead of running on as an orphan.
-pub(crate) fn child_command(exe: &Path, argv: &[String], stderr: Stdio) -> Command {
-    let mut cmd = Command::new(exe);
-    cmd.args(argv);
-    super::threads::for_child(&mut cmd);
-    cmd.stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(stderr)
-        .kill_on_drop(true);
-    // SAFETY: prctl(2) only sets an attribute of the child being started; no allocation or
-    // lock is touched between fork and exec.
-    unsafe {
-        cmd.pre_exec(|| {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
-    cmd
 }
 
 /// Every check an agent makes before it starts anything; the run's validated scenario.
@@ -462,14 +292,6 @@ struct Agent {
     history: VecDeque<(String, Vec<ProcessExit>)>,
 }
 
-/// The digest a launcher confirms a request by: SHA-256 of its JSON bytes, as sent, in hex.
-pub fn request_digest(json: &[u8]) -> String {
-    Sha256::digest(json)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
-
 /// `mergebed host`: serves runs until told to stop (Ctrl-C or SIGTERM), then stops what it
 /// started.
 pub async fn agent(args: HostArgs) -> Result<(), String> {
@@ -558,7 +380,7 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
     eprintln!("host {}: ready", args.name);
     let (tx, mut rx) = mpsc::unbounded_channel();
     let connect = if args.net.connect.is_empty() {
-        super::launcher::child_endpoints(&args.net.listen)
+        child_endpoints(&args.net.listen)
     } else {
         args.net.connect.clone()
     };
@@ -823,18 +645,15 @@ impl Agent {
             self.clean_up(&files);
             return Err(e);
         }
-        let common = RoleArgs {
-            run_id: &req.run_id,
-            scenario_file: &files.scenario,
-            mode: req.mode,
-            clock: req.clock,
-            speed: req.speed,
-            plants: req.plants,
-            figures_dir: &files.figures,
-            connect: &self.connect,
-            secure: self.secure.as_ref().map(|_| files.certs.as_path()),
-            monitor: req.monitor,
-        }
+        let common = RoleArgs::of_run(
+            &req.run_id,
+            &files.scenario,
+            (req.mode, req.clock, req.speed, req.plants),
+            &files.figures,
+            &self.connect,
+            self.secure.as_ref().map(|_| files.certs.as_path()),
+            req.monitor,
+        )
         .to_args();
         let mut running = Vec::new();
         for p in &req.processes {
@@ -1099,136 +918,10 @@ impl Agent {
     }
 }
 
-/// The host requests a launcher sent (their digests): what it confirms when an agent asks.
-#[derive(Clone, Default)]
-pub struct SentRequests(Arc<Mutex<BTreeSet<String>>>);
-
-impl SentRequests {
-    fn note(&self, json: &[u8]) {
-        self.0
-            .lock()
-            .expect("sent lock")
-            .insert(request_digest(json));
-    }
-
-    fn has(&self, digest: &str) -> bool {
-        self.0.lock().expect("sent lock").contains(digest)
-    }
-
-    /// Answers the agents' confirmation queries of run `run_keys` for as long as the returned
-    /// queryable lives.
-    pub async fn confirm(
-        &self,
-        session: &Session,
-        run_keys: &Keys,
-    ) -> Result<zenoh::query::Queryable<()>, String> {
-        let sent = self.clone();
-        let key = run_keys.launcher_confirm();
-        session
-            .declare_queryable(&key)
-            .callback(move |query| {
-                use zenoh::Wait;
-                let digest = query
-                    .payload()
-                    .map(|p| String::from_utf8_lossy(&p.to_bytes()).into_owned());
-                let answer = if digest.is_some_and(|d| sent.has(&d)) {
-                    CONFIRMED
-                } else {
-                    NOT_CONFIRMED
-                };
-                let _ = query.reply(query.key_expr().clone(), answer).wait();
-            })
-            .await
-            .map_err(|e| format!("cannot declare {key}: {e}"))
-    }
-}
-
-/// Sends one request to host `name` and waits (at most `timeout`) for its reply; `sent` keeps
-/// its digest, so that the launcher confirms it when the agent asks.
-pub async fn ask(
-    session: &Session,
-    name: &str,
-    request: &HostRequest,
-    sent: &SentRequests,
-    timeout: Duration,
-) -> Result<HostReply, String> {
-    let key = HostKeys::new(name).request();
-    let json = serde_json::to_vec(request).expect("requests serialize");
-    sent.note(&json);
-    let replies = session
-        .get(&key)
-        .payload(json)
-        .timeout(timeout)
-        .await
-        .map_err(|e| format!("host {name}: cannot send the request: {e}"))?;
-    match replies.recv_async().await {
-        Ok(reply) => match reply.result() {
-            Ok(sample) => serde_json::from_slice(&sample.payload().to_bytes())
-                .map_err(|e| format!("host {name}: a reply that does not parse: {e}")),
-            Err(e) => Err(format!(
-                "host {name}: an error reply: {}",
-                String::from_utf8_lossy(&e.payload().to_bytes())
-            )),
-        },
-        Err(_) => Err(format!(
-            "host {name}: no reply within {} s",
-            timeout.as_secs_f64()
-        )),
-    }
-}
-
-/// Waits (at most `timeout`) until every host of `names` has its token up.
-pub async fn wait_for_hosts(
-    session: &Session,
-    names: &[String],
-    timeout: Duration,
-) -> Result<(), String> {
-    let (tx, mut rx) = mpsc::unbounded_channel();
-    // Each host's own token (in a secure run, the launcher may watch those only).
-    let mut _subs = Vec::new();
-    for name in names {
-        let tx = tx.clone();
-        let sub = session
-            .liveliness()
-            .declare_subscriber(HostKeys::new(name).alive())
-            .history(true)
-            .callback(move |sample| {
-                if let Some(name) = HostKeys::name_of_token(sample.key_expr().as_str()) {
-                    let _ = tx.send((name.to_string(), sample.kind() == SampleKind::Put));
-                }
-            })
-            .await
-            .map_err(|e| format!("cannot watch host {name}: {e}"))?;
-        _subs.push(sub);
-    }
-    drop(tx);
-    let wanted: BTreeSet<String> = names.iter().cloned().collect();
-    let mut up = BTreeSet::new();
-    let deadline = tokio::time::Instant::now() + timeout;
-    while !wanted.is_subset(&up) {
-        match tokio::time::timeout_at(deadline, rx.recv()).await {
-            Ok(Some((name, true))) => {
-                up.insert(name);
-            }
-            Ok(Some((name, false))) => {
-                up.remove(&name);
-            }
-            Ok(None) | Err(_) => {
-                let missing: Vec<&str> = wanted.difference(&up).map(String::as_str).collect();
-                return Err(format!(
-                    "--hosts: no agent of {} joined within {} s (start `mergebed host --connect ENDPOINT --name NAME` on each, with ENDPOINT an address of this launcher's --listen)",
-                    missing.join(", "),
-                    timeout.as_secs_f64()
-                ));
-            }
-        }
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mergebed_protocol::Mode;
 
     #[test]
     fn the_request_budget_allows_a_burst_then_the_rate() {

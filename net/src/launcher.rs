@@ -13,10 +13,12 @@
 //! to start its share before it starts its own, and takes each remote process's exit report
 //! (with its figures) as it takes a local child's exit, so the run folder is the same.
 
-use super::host::{self, ProcessLine};
 use super::{open_session, NetArgs};
 use crate::args::{Placed, LAUNCHER, LOCAL};
+use crate::host_client;
 use crate::live::Live;
+use crate::process_line::{self, child_endpoints, ProcessLine};
+use crate::roles::RoleArgs;
 use crate::secure::{certs, denials, Identity, Policy, Secure};
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
@@ -384,7 +386,7 @@ fn record_exit(
             problems.push(format!("a recording of {}, which it is not", rec.member));
             continue;
         }
-        let file = host::recording_file(recordings_dir, rec.member);
+        let file = process_line::recording_file(recordings_dir, rec.member);
         let written = rec.bytes().and_then(|b| {
             std::fs::create_dir_all(recordings_dir)
                 .and_then(|_| std::fs::write(&file, b))
@@ -504,14 +506,6 @@ fn list_arg(vehicles: &[VehicleId]) -> String {
         .map(|v| v.to_string())
         .collect::<Vec<_>>()
         .join(",")
-}
-
-/// Where the children connect: the launcher's listen endpoints, with wildcard hosts made local.
-pub(super) fn child_endpoints(listen: &[String]) -> Vec<String> {
-    listen
-        .iter()
-        .map(|e| e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]"))
-        .collect()
 }
 
 fn run_id(s: &Scenario, mode: Mode) -> String {
@@ -748,7 +742,7 @@ impl Supervisor {
             }
             HostsWait::Reporting { until } if now >= until => {
                 self.hosts = HostsWait::Stopping {
-                    until: now + host::STOP_GRACE + ASK_TIMEOUT,
+                    until: now + process_line::STOP_GRACE + ASK_TIMEOUT,
                 };
                 HostsStep::Stop(self.pending_hosts())
             }
@@ -776,7 +770,7 @@ impl Supervisor {
 struct Watch<'a> {
     session: &'a zenoh::Session,
     id: &'a str,
-    sent: &'a host::SentRequests,
+    sent: &'a host_client::SentRequests,
     remote_tx: tokio::sync::mpsc::UnboundedSender<RemoteEvent>,
     figures_dir: &'a Path,
     recordings_dir: &'a Path,
@@ -793,7 +787,7 @@ impl Watch<'_> {
             let sent = self.sent.clone();
             tokio::spawn(async move {
                 if let Ok(HostReply::Status { exits, .. }) =
-                    host::ask(&session, &h, &request, &sent, ASK_TIMEOUT).await
+                    host_client::ask(&session, &h, &request, &sent, ASK_TIMEOUT).await
                 {
                     for e in exits {
                         let _ = tx.send(RemoteEvent::Exit(e));
@@ -1061,7 +1055,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     } else {
         Some(super::inbox::FiguresInbox::open(&session, &id, Some(externals.clone())).await?)
     };
-    let sent = host::SentRequests::default();
+    let sent = host_client::SentRequests::default();
     let _confirm = if l.hosts.is_empty() {
         None
     } else {
@@ -1109,18 +1103,15 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
 
     let exe =
         std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
-    let common = host::RoleArgs {
-        run_id: &id,
-        scenario_file: &scenario_file,
-        mode: l.mode,
-        clock: l.clock,
-        speed: l.speed,
-        plants: l.total_plants(),
-        figures_dir: &figures_dir,
-        connect: &children_connect,
-        secure: secure.as_ref().map(|s| s.dir()),
-        monitor: live.is_some(),
-    }
+    let common = RoleArgs::of_run(
+        &id,
+        &scenario_file,
+        (l.mode, l.clock, l.speed, l.total_plants()),
+        &figures_dir,
+        &children_connect,
+        secure.as_ref().map(|s| s.dir()),
+        live.is_some(),
+    )
     .to_args();
     // The hosts are asked first, so that a refusal stops the run before anything starts here.
     let Plan {
@@ -1131,7 +1122,8 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     let mut _remote_watch = Vec::new();
     if !l.hosts.is_empty() {
         _remote_watch = watch_hosts(&session, &id, &l.hosts, remote_tx.clone()).await?;
-        host::wait_for_hosts(&session, &l.hosts, Duration::from_secs_f64(l.hosts_timeout)).await?;
+        host_client::wait_for_hosts(&session, &l.hosts, Duration::from_secs_f64(l.hosts_timeout))
+            .await?;
         // A secure run hands each process its own identity's certificate.
         let credentials =
             |processes: &[Process]| -> Result<Vec<mergebed_protocol::host::Credential>, String> {
@@ -1177,7 +1169,9 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 .map(|(p, _)| p.clone())
                 .collect();
             let refusal =
-                match host::ask(&session, h, &request(mine.clone())?, &sent, ASK_TIMEOUT).await {
+                match host_client::ask(&session, h, &request(mine.clone())?, &sent, ASK_TIMEOUT)
+                    .await
+                {
                     Ok(HostReply::Accepted { .. }) => None,
                     Ok(HostReply::Refused { reason }) => {
                         Some(format!("host {h} refused the run: {reason}"))
@@ -1190,7 +1184,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
             if let Some(why) = refusal {
                 for done in &accepted {
                     let stop = HostRequest::Stop { run_id: id.clone() };
-                    let _ = host::ask(&session, done, &stop, &sent, ASK_TIMEOUT).await;
+                    let _ = host_client::ask(&session, done, &stop, &sent, ASK_TIMEOUT).await;
                 }
                 return Err(why);
             }
@@ -1254,7 +1248,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
                 } else {
                     Stdio::inherit()
                 };
-                let child = host::child_command(&exe, &argv, stderr)
+                let child = process_line::child_command(&exe, &argv, stderr)
                     .spawn()
                     .map_err(|e| format!("cannot start the robots process: {e}"))?;
                 children.push((format!("robots (plant {p}, vehicles {list})"), child));
@@ -1383,7 +1377,7 @@ fn finish(
         );
         let mut inputs: Vec<PathBuf> = members
             .into_iter()
-            .map(|m| host::recording_file(&recordings_dir, m))
+            .map(|m| process_line::recording_file(&recordings_dir, m))
             .collect();
         inputs.retain(|p| p.exists());
         let warnings = merge::merge(path, &inputs, &header, &spec.model, &data)?;
@@ -1503,7 +1497,7 @@ mod tests {
             HostsStep::Stop(hosts) => assert_eq!(hosts, ["c"]),
             _ => panic!("the hosts are told to stop what still runs"),
         }
-        let t2 = t1 + host::STOP_GRACE + ASK_TIMEOUT;
+        let t2 = t1 + process_line::STOP_GRACE + ASK_TIMEOUT;
         assert!(matches!(sup.hosts_step(t2 - ms), HostsStep::Wait));
         assert!(sup.failed.is_empty());
         assert!(matches!(sup.hosts_step(t2), HostsStep::GiveUp));

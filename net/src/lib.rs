@@ -7,7 +7,9 @@
 //!   back. It counts, per channel, what it sends and receives (and rejects), and at the end
 //!   writes its figures (a JSON file for a local launcher, and a publication on `figures/` for a
 //!   remote one);
-//! - [`launcher`]: `mergebed run`; [`host`]: the host agent; [`threads`]: thread budgets;
+//! - [`launcher`]: `mergebed run`, with [`host_client`], its side of the host agents;
+//!   [`host`]: the host agent; [`process_line`]: a role process's command line, the one both
+//!   write; [`threads`]: thread budgets;
 //!   [`inbox`], [`collect`]: figures gathered over Zenoh;
 //! - [`robots`], [`ros`], [`fake_robots`]: ROS 2 robots as a plant's bodies;
 //! - [`secure`]: the certificate set, the access rules, mutual TLS; [`linger`]: the links'
@@ -18,10 +20,12 @@ pub mod args;
 pub mod collect;
 pub mod fake_robots;
 pub mod host;
+pub mod host_client;
 pub mod inbox;
 pub mod launcher;
 pub mod linger;
 pub mod live;
+pub mod process_line;
 pub mod robots;
 pub mod roles;
 pub mod ros;
@@ -64,6 +68,24 @@ pub struct NetArgs {
 }
 
 impl NetArgs {
+    /// The command line these arguments are parsed from.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args = Vec::new();
+        for e in &self.listen {
+            args.extend(["--listen".into(), e.clone()]);
+        }
+        for e in &self.connect {
+            args.extend(["--connect".into(), e.clone()]);
+        }
+        if let Some(file) = &self.zenoh_config {
+            args.extend(["--zenoh-config".into(), file.display().to_string()]);
+        }
+        if self.scouting {
+            args.push("--scouting".into());
+        }
+        args
+    }
+
     /// How a process with these arguments uses zenoh: as a client only when it neither listens
     /// nor takes its mode from a configuration file.
     pub fn threads(&self) -> threads::Use {

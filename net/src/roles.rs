@@ -15,9 +15,12 @@ use mergebed_record::tap::Tap;
 use mergebed_run::figures::{ProcessFigures, RoleFigures, RunStamp};
 use mergebed_run::spec::{self, Joining, RunSpec};
 use std::collections::BTreeSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
+
+/// How long a role process waits for its run to start, by default (`--start-timeout`).
+pub const DEFAULT_START_TIMEOUT_S: f64 = 120.0;
 
 /// What every role process needs to join a run.
 #[derive(Debug, Clone, clap::Args)]
@@ -47,7 +50,7 @@ pub struct RoleArgs {
     #[arg(long)]
     pub figures: Option<PathBuf>,
     /// Give up if the run has not started after this many seconds.
-    #[arg(long, default_value = "120", value_parser = args::seconds)]
+    #[arg(long, default_value_t = DEFAULT_START_TIMEOUT_S, value_parser = args::seconds)]
     pub start_timeout: f64,
     /// Record this process's calls and messages into this MCAP file (`mergebed replay` reads it).
     #[arg(long, value_name = "FILE.mcap")]
@@ -66,6 +69,87 @@ pub struct RoleArgs {
     pub secure: Option<PathBuf>,
     #[command(flatten)]
     pub net: NetArgs,
+}
+
+impl RoleArgs {
+    /// What a launcher or an agent tells each role process of a run: `(mode, clock, speed,
+    /// plants)` as the run has them, the run's scenario file and figures folder, where to
+    /// connect, the certificate set of a secure run, and whether to feed a live view. The rest
+    /// (`--set`, records) stays at the defaults: the scenario file already holds the overrides,
+    /// and each process's recording is its own, added by its process line).
+    pub fn of_run(
+        run_id: &str,
+        scenario: &Path,
+        (mode, clock, speed, plants): (Mode, Clock, f64, u32),
+        figures: &Path,
+        connect: &[String],
+        secure: Option<&Path>,
+        monitor: bool,
+    ) -> RoleArgs {
+        RoleArgs {
+            run_id: run_id.to_string(),
+            scenario: scenario.to_path_buf(),
+            set: Vec::new(),
+            mode,
+            clock,
+            speed,
+            plants,
+            figures: Some(figures.to_path_buf()),
+            start_timeout: DEFAULT_START_TIMEOUT_S,
+            record: None,
+            record_bare: false,
+            monitor,
+            secure: secure.map(Path::to_path_buf),
+            net: NetArgs {
+                connect: connect.to_vec(),
+                ..NetArgs::default()
+            },
+        }
+    }
+
+    /// The command line these arguments are parsed from (after the subcommand): the one way a
+    /// launcher or a host agent tells a role process what to join, so what it writes is what the
+    /// process reads (a test parses it back).
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args: Vec<String> = vec![
+            "--run-id".into(),
+            self.run_id.clone(),
+            "--scenario".into(),
+            self.scenario.display().to_string(),
+        ];
+        for s in &self.set {
+            args.extend(["--set".into(), s.clone()]);
+        }
+        args.extend([
+            "--mode".into(),
+            self.mode.name().into(),
+            "--clock".into(),
+            self.clock.name().into(),
+            "--speed".into(),
+            self.speed.to_string(),
+            "--plants".into(),
+            self.plants.to_string(),
+            "--start-timeout".into(),
+            self.start_timeout.to_string(),
+        ]);
+        if let Some(dir) = &self.figures {
+            args.extend(["--figures".into(), dir.display().to_string()]);
+        }
+        if let Some(file) = &self.record {
+            args.extend(["--record".into(), file.display().to_string()]);
+        }
+        if self.record_bare {
+            args.push("--record-bare".into());
+        }
+        if self.monitor {
+            args.push("--monitor".into());
+        }
+        if let Some(dir) = &self.secure {
+            args.extend(["--secure".into(), dir.display().to_string()]);
+        }
+        args.extend(self.net.to_args());
+        args
+    }
 }
 
 /// A role process's view of its run.
@@ -631,5 +715,51 @@ pub async fn vehicles(args: RoleArgs, ids: Vec<VehicleId>) -> Result<(), String>
     } else {
         failed.sort();
         Err(failed.join("; "))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    #[command(no_binary_name = true)]
+    struct Line {
+        #[command(flatten)]
+        role: RoleArgs,
+    }
+
+    #[test]
+    fn a_role_reads_back_the_command_line_it_is_given() {
+        let given = RoleArgs {
+            run_id: "lab-event-1-ab".into(),
+            scenario: "/tmp/run dir/scenario.toml".into(),
+            set: vec!["control.alpha=0.25".into(), "road.length=60".into()],
+            mode: Mode::Time,
+            clock: Clock::Realtime,
+            speed: 2.5,
+            plants: 3,
+            figures: Some("/tmp/run dir/figures".into()),
+            start_timeout: 30.5,
+            record: Some("/tmp/r/vehicle-{id}.mcap".into()),
+            record_bare: true,
+            monitor: true,
+            secure: Some("/tmp/certs".into()),
+            net: NetArgs {
+                listen: vec![],
+                connect: vec!["tcp/127.0.0.1:7447".into(), "tls/localhost:7448".into()],
+                zenoh_config: Some("/tmp/z.json5".into()),
+                scouting: true,
+            },
+        };
+        let read = Line::try_parse_from(given.to_args()).unwrap().role;
+        assert_eq!(format!("{read:?}"), format!("{given:?}"));
+        // The defaults, and a bare line, too.
+        let bare = Line::try_parse_from(["--run-id", "r", "--scenario", "s.toml"])
+            .unwrap()
+            .role;
+        let again = Line::try_parse_from(bare.to_args()).unwrap().role;
+        assert_eq!(format!("{again:?}"), format!("{bare:?}"));
     }
 }

@@ -1940,13 +1940,14 @@ async fn an_agent_never_writes_through_another_users_folder() {
         .declare_token(keys.launcher())
         .await
         .unwrap();
-    let sent = mergebed_net::host::SentRequests::default();
+    let sent = mergebed_net::host_client::SentRequests::default();
     let _confirm = sent.confirm(&session, &keys).await.unwrap();
     let lab = load("lab-5-robots.toml");
     let spawn = spawn_of("evil", &lab, vec![Process::Vehicle { id: 1 }]);
-    let reply = mergebed_net::host::ask(&session, "b", &spawn, &sent, Duration::from_secs(10))
-        .await
-        .unwrap();
+    let reply =
+        mergebed_net::host_client::ask(&session, "b", &spawn, &sent, Duration::from_secs(10))
+            .await
+            .unwrap();
     assert!(matches!(reply, HostReply::Accepted { .. }), "{reply:?}");
     let written = work.join("evil/scenario.toml");
     assert_eq!(std::fs::read_to_string(&written).unwrap(), lab.to_toml());
@@ -1961,9 +1962,10 @@ async fn an_agent_never_writes_through_another_users_folder() {
     let stop = HostRequest::Stop {
         run_id: "evil".into(),
     };
-    let reply = mergebed_net::host::ask(&session, "b", &stop, &sent, Duration::from_secs(10))
-        .await
-        .unwrap();
+    let reply =
+        mergebed_net::host_client::ask(&session, "b", &stop, &sent, Duration::from_secs(10))
+            .await
+            .unwrap();
     assert!(matches!(reply, HostReply::Stopping { .. }), "{reply:?}");
     log.wait_for("run evil is over", Duration::from_secs(30));
     assert!(!work.join("evil").exists(), "the run's folder outlived it");
