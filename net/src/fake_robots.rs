@@ -15,11 +15,12 @@
 
 use super::ros::{unix_now, RosNode, RosPublisher};
 use super::NetArgs;
-use mergebed_common::arrivals;
+use mergebed_common::arrivals::{self, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::scenario::Scenario;
 use mergebed_robots::bridge::RunUp;
 use mergebed_robots::command;
+use mergebed_robots::config::{FakeSpec, RobotsFile};
 use mergebed_robots::fake::{FakeRobot, Frame, State};
 
 use mergebed_robots::msgs::{Header, Odometry, Time};
@@ -173,16 +174,11 @@ impl Sim {
     }
 }
 
-/// `mergebed fake-robots`.
+/// `mergebed fake-robots`, in phases: the scenario and the robots file ([`read`]), the fakes on
+/// the robots' network ([`Fakes::open`]), the loop that steps them on the wall clock and
+/// publishes what their sensors give ([`Fakes::step`], [`Fakes::publish`]), and the summary.
 pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
-    let text = std::fs::read_to_string(&args.scenario)
-        .map_err(|e| format!("cannot read scenario file {}: {e}", args.scenario.display()))?;
-    let scenario = Scenario::from_toml(&text)
-        .and_then(|s| s.with_overrides(&args.set))
-        .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
-    let model = Model::from_scenario(&scenario);
-    let schedule = arrivals::schedule(&scenario);
-    let (file, track) = super::robots::load(&args.config, &model, &schedule)?;
+    let (file, track, schedule) = read(&args)?;
     let Some(fake) = file.fake.clone() else {
         return Err(format!(
             "{}: no [fake] part: it says what `mergebed fake-robots` simulates",
@@ -205,94 +201,8 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
     } else {
         args.net.clone()
     };
-    let mut node =
-        RosNode::open(&file.zenoh, &net, file.transport.transport(), "fake_robots").await?;
-
-    let mut sims = Vec::new();
-    let mut pose_out: Vec<Arc<RosPublisher>> = Vec::new();
-    let mut odometry_out: Vec<Option<Arc<RosPublisher>>> = Vec::new();
-    let shared: Arc<Mutex<Vec<Sim>>> = Arc::new(Mutex::new(Vec::new()));
-    for (i, r) in file.robots.iter().enumerate() {
-        let a = schedule
-            .iter()
-            .find(|a| a.vehicle == r.vehicle)
-            .expect("load checked it");
-        let road = RoadName::from(a.road);
-        let behind = RunUp::to_arrive(a.t, a.v0, r.run_up).distance();
-        let (p, heading) = track.road(road).at(-behind);
-        let start = State {
-            x: p[0],
-            y: p[1],
-            yaw: heading,
-            v: 0.0,
-            steer: 0.0,
-        };
-        let seed = fake.seed ^ (u64::from(r.vehicle) << 32);
-        sims.push(Sim {
-            robot: FakeRobot::new(fake.body, fake.sensors, start, seed),
-            name: r.name.clone(),
-            vehicle: r.vehicle,
-            queue: VecDeque::new(),
-            commands: 0,
-            last_command_speed: None,
-            poses: 0,
-            first_moved: None,
-            v_max: 0.0,
-            blackout: args
-                .blackouts
-                .iter()
-                .find(|b| b.robot == r.name)
-                .map(|b| (b.after, b.duration)),
-            start,
-            make: (fake.body, fake.sensors, seed),
-            road,
-            parked_since: None,
-            carried_back: 0,
-        });
-        let topics = r.topics()?;
-        pose_out.push(
-            node.publisher(&topics.pose, &ros2::POSE_STAMPED, r.pose.qos.reliability())
-                .await?,
-        );
-        odometry_out.push(match (&topics.odometry, &r.odometry) {
-            (Some(t), Some(o)) => Some(
-                node.publisher(t, &ros2::ODOMETRY, o.qos.reliability())
-                    .await?,
-            ),
-            _ => None,
-        });
-        let kind = r.command.kind;
-        let s = shared.clone();
-        node.subscribe(
-            &topics.command,
-            kind.msg_type(),
-            r.command.qos.reliability(),
-            move |bytes| {
-                // A driver drops what it cannot read, as a ROS node does.
-                if let Ok(cmd) = command::decode(kind, bytes) {
-                    let mut s = s.lock().expect("robots lock");
-                    let sim = &mut s[i];
-                    sim.robot.command(unix_now(), cmd);
-                    sim.commands += 1;
-                    sim.last_command_speed = Some(cmd.speed);
-                }
-            },
-        )
-        .await?;
-        // As a robot behind a real zenoh-bridge-ros2dds shows it: the bridge's route token
-        // for the command topic, which the run waits for before it starts.
-        node.declare_bridge_route(&topics.command, kind.msg_type())
-            .await?;
-    }
-    *shared.lock().expect("robots lock") = sims;
-    let estop = match &file.estop {
-        Some(t) => Some(
-            node.publisher(t, &ros2::EMPTY, Reliability::Reliable)
-                .await?,
-        ),
-        None => None,
-    };
-    if args.estop_after.is_some() && estop.is_none() {
+    let fakes = Fakes::open(&args, &file, &track, &schedule, &fake, &net).await?;
+    if args.estop_after.is_some() && fakes.estop.is_none() {
         return Err("--estop-after: the robots file names no estop topic".into());
     }
     eprintln!(
@@ -323,63 +233,15 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
         if end.is_some_and(|e| now >= e) {
             break;
         }
-        let mut publish: Vec<(usize, Frame)> = Vec::new();
-        let mut odometry: Vec<(usize, f64)> = Vec::new();
-        let first_moved;
-        {
-            let mut s = shared.lock().expect("robots lock");
-            for (i, sim) in s.iter_mut().enumerate() {
-                sim.robot.step(last, now - last);
-                sim.carry_back_if_done(now, &track);
-                let st = sim.robot.state();
-                if st.v > 0.0 && sim.first_moved.is_none() {
-                    sim.first_moved = Some(now);
-                }
-                sim.v_max = sim.v_max.max(st.v);
-                if let Some(f) = sim.robot.mocap(now) {
-                    let dark = match (sim.blackout, sim.first_moved) {
-                        (Some((after, dur)), Some(m)) => now >= m + after && now < m + after + dur,
-                        _ => false,
-                    };
-                    if !dark {
-                        sim.queue.push_back(f);
-                    }
-                }
-                while sim.queue.front().is_some_and(|f| f.published <= now) {
-                    publish.push((i, sim.queue.pop_front().expect("front")));
-                    sim.poses += 1;
-                }
-                if now >= next_odometry {
-                    odometry.push((i, sim.robot.odometry_speed()));
-                }
-            }
-            first_moved = s.iter().filter_map(|s| s.first_moved).reduce(f64::min);
-        }
-        if now >= next_odometry {
+        let odometry_due = now >= next_odometry;
+        let seen = fakes.step(&track, last, now, odometry_due);
+        if odometry_due {
             next_odometry = now + 0.02;
         }
         last = now;
-        for (i, f) in publish {
-            let r = &file.robots[i];
-            let msg = f.pose_stamped(&r.frame_in(&file));
-            let _ = pose_out[i].put(mergebed_robots::cdr::encode(&msg)).await;
-        }
-        for (i, v) in odometry {
-            if let Some(p) = &odometry_out[i] {
-                let mut msg = Odometry {
-                    header: Header {
-                        stamp: Time::from_secs(now),
-                        frame_id: "odom".into(),
-                    },
-                    child_frame_id: "base_link".into(),
-                    ..Odometry::default()
-                };
-                msg.twist.twist.linear.x = v;
-                let _ = p.put(mergebed_robots::cdr::encode(&msg)).await;
-            }
-        }
+        fakes.publish(&file, now, &seen).await;
         if let (Some(after), Some(moved), Some(p), false) =
-            (args.estop_after, first_moved, &estop, estop_sent)
+            (args.estop_after, seen.first_moved, &fakes.estop, estop_sent)
         {
             if now >= moved + after {
                 // std_msgs/msg/Empty: one byte of padding member after the header.
@@ -389,34 +251,240 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
             }
         }
     }
-    let now = unix_now();
-    let summaries: Vec<FakeSummary> = shared
-        .lock()
-        .expect("robots lock")
-        .iter()
-        .map(|s| {
-            let st = s.robot.state();
-            FakeSummary {
-                name: s.name.clone(),
-                vehicle: s.vehicle,
-                commands: s.commands,
-                poses: s.poses,
-                first_moved: s.first_moved.map(|t| t - started),
-                v_max: s.v_max,
-                x: st.x,
-                y: st.y,
-                v: st.v,
-                timed_out: s.robot.timed_out(now),
-                silent_s: s.robot.silent_for(now),
-                last_command_speed: s.last_command_speed,
-                carried_back: s.carried_back,
-            }
-        })
-        .collect();
+    let summaries = fakes.summaries(started, unix_now());
     if let Some(path) = &args.summary {
         let json = serde_json::to_vec_pretty(&summaries).expect("summaries serialize");
         std::fs::write(path, json).map_err(|e| format!("{}: {e}", path.display()))?;
     }
-    super::close(&node.session).await;
+    super::close(&fakes.node.session).await;
     Ok(())
+}
+
+/// The scenario (with `--set`), the robots file checked against it, and its schedule.
+fn read(args: &FakeRobotsArgs) -> Result<(RobotsFile, Track, Vec<Arrival>), String> {
+    let text = std::fs::read_to_string(&args.scenario)
+        .map_err(|e| format!("cannot read scenario file {}: {e}", args.scenario.display()))?;
+    let scenario = Scenario::from_toml(&text)
+        .and_then(|s| s.with_overrides(&args.set))
+        .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
+    let model = Model::from_scenario(&scenario);
+    let schedule = arrivals::schedule(&scenario);
+    let (file, track) = super::robots::load(&args.config, &model, &schedule)?;
+    Ok((file, track, schedule))
+}
+
+/// The fake robots on the robots' network: each one's simulation (shared with its command
+/// subscription), its pose and odometry publishers, and the e-stop publisher.
+struct Fakes {
+    node: RosNode,
+    sims: Arc<Mutex<Vec<Sim>>>,
+    pose_out: Vec<Arc<RosPublisher>>,
+    odometry_out: Vec<Option<Arc<RosPublisher>>>,
+    estop: Option<Arc<RosPublisher>>,
+}
+
+/// What one step of the fakes gave: the motion capture frames now published (by robot), the
+/// odometry speeds due (by robot), and when the first robot first moved.
+struct Seen {
+    frames: Vec<(usize, Frame)>,
+    odometry: Vec<(usize, f64)>,
+    first_moved: Option<f64>,
+}
+
+impl Fakes {
+    /// Each robot at rest where its bridge expects it (its run-up distance behind its road's
+    /// origin), its topics declared as a robot behind zenoh-bridge-ros2dds shows them.
+    async fn open(
+        args: &FakeRobotsArgs,
+        file: &RobotsFile,
+        track: &Track,
+        schedule: &[Arrival],
+        fake: &FakeSpec,
+        net: &NetArgs,
+    ) -> Result<Fakes, String> {
+        let mut node =
+            RosNode::open(&file.zenoh, net, file.transport.transport(), "fake_robots").await?;
+        let mut sims = Vec::new();
+        let mut pose_out: Vec<Arc<RosPublisher>> = Vec::new();
+        let mut odometry_out: Vec<Option<Arc<RosPublisher>>> = Vec::new();
+        let shared: Arc<Mutex<Vec<Sim>>> = Arc::new(Mutex::new(Vec::new()));
+        for (i, r) in file.robots.iter().enumerate() {
+            let a = schedule
+                .iter()
+                .find(|a| a.vehicle == r.vehicle)
+                .expect("load checked it");
+            let road = RoadName::from(a.road);
+            let behind = RunUp::to_arrive(a.t, a.v0, r.run_up).distance();
+            let (p, heading) = track.road(road).at(-behind);
+            let start = State {
+                x: p[0],
+                y: p[1],
+                yaw: heading,
+                v: 0.0,
+                steer: 0.0,
+            };
+            let seed = fake.seed ^ (u64::from(r.vehicle) << 32);
+            sims.push(Sim {
+                robot: FakeRobot::new(fake.body, fake.sensors, start, seed),
+                name: r.name.clone(),
+                vehicle: r.vehicle,
+                queue: VecDeque::new(),
+                commands: 0,
+                last_command_speed: None,
+                poses: 0,
+                first_moved: None,
+                v_max: 0.0,
+                blackout: args
+                    .blackouts
+                    .iter()
+                    .find(|b| b.robot == r.name)
+                    .map(|b| (b.after, b.duration)),
+                start,
+                make: (fake.body, fake.sensors, seed),
+                road,
+                parked_since: None,
+                carried_back: 0,
+            });
+            let topics = r.topics()?;
+            pose_out.push(
+                node.publisher(&topics.pose, &ros2::POSE_STAMPED, r.pose.qos.reliability())
+                    .await?,
+            );
+            odometry_out.push(match (&topics.odometry, &r.odometry) {
+                (Some(t), Some(o)) => Some(
+                    node.publisher(t, &ros2::ODOMETRY, o.qos.reliability())
+                        .await?,
+                ),
+                _ => None,
+            });
+            let kind = r.command.kind;
+            let s = shared.clone();
+            node.subscribe(
+                &topics.command,
+                kind.msg_type(),
+                r.command.qos.reliability(),
+                move |bytes| {
+                    // A driver drops what it cannot read, as a ROS node does.
+                    if let Ok(cmd) = command::decode(kind, bytes) {
+                        let mut s = s.lock().expect("robots lock");
+                        let sim = &mut s[i];
+                        sim.robot.command(unix_now(), cmd);
+                        sim.commands += 1;
+                        sim.last_command_speed = Some(cmd.speed);
+                    }
+                },
+            )
+            .await?;
+            // As a robot behind a real zenoh-bridge-ros2dds shows it: the bridge's route token
+            // for the command topic, which the run waits for before it starts.
+            node.declare_bridge_route(&topics.command, kind.msg_type())
+                .await?;
+        }
+        *shared.lock().expect("robots lock") = sims;
+        let estop = match &file.estop {
+            Some(t) => Some(
+                node.publisher(t, &ros2::EMPTY, Reliability::Reliable)
+                    .await?,
+            ),
+            None => None,
+        };
+        Ok(Fakes {
+            node,
+            sims: shared,
+            pose_out,
+            odometry_out,
+            estop,
+        })
+    }
+
+    /// Steps every robot from `last` to `now`: its motion, a carry back once its run is over,
+    /// its motion capture (dark in a blackout) and, when `odometry_due`, its odometry.
+    fn step(&self, track: &Track, last: f64, now: f64, odometry_due: bool) -> Seen {
+        let mut frames: Vec<(usize, Frame)> = Vec::new();
+        let mut odometry: Vec<(usize, f64)> = Vec::new();
+        let mut s = self.sims.lock().expect("robots lock");
+        for (i, sim) in s.iter_mut().enumerate() {
+            sim.robot.step(last, now - last);
+            sim.carry_back_if_done(now, track);
+            let st = sim.robot.state();
+            if st.v > 0.0 && sim.first_moved.is_none() {
+                sim.first_moved = Some(now);
+            }
+            sim.v_max = sim.v_max.max(st.v);
+            if let Some(f) = sim.robot.mocap(now) {
+                let dark = match (sim.blackout, sim.first_moved) {
+                    (Some((after, dur)), Some(m)) => now >= m + after && now < m + after + dur,
+                    _ => false,
+                };
+                if !dark {
+                    sim.queue.push_back(f);
+                }
+            }
+            while sim.queue.front().is_some_and(|f| f.published <= now) {
+                frames.push((i, sim.queue.pop_front().expect("front")));
+                sim.poses += 1;
+            }
+            if odometry_due {
+                odometry.push((i, sim.robot.odometry_speed()));
+            }
+        }
+        let first_moved = s.iter().filter_map(|s| s.first_moved).reduce(f64::min);
+        Seen {
+            frames,
+            odometry,
+            first_moved,
+        }
+    }
+
+    /// Publishes a step's frames (PoseStamped in each robot's mocap frame) and odometry.
+    async fn publish(&self, file: &RobotsFile, now: f64, seen: &Seen) {
+        for (i, f) in &seen.frames {
+            let r = &file.robots[*i];
+            let msg = f.pose_stamped(&r.frame_in(file));
+            let _ = self.pose_out[*i]
+                .put(mergebed_robots::cdr::encode(&msg))
+                .await;
+        }
+        for (i, v) in &seen.odometry {
+            if let Some(p) = &self.odometry_out[*i] {
+                let mut msg = Odometry {
+                    header: Header {
+                        stamp: Time::from_secs(now),
+                        frame_id: "odom".into(),
+                    },
+                    child_frame_id: "base_link".into(),
+                    ..Odometry::default()
+                };
+                msg.twist.twist.linear.x = *v;
+                let _ = p.put(mergebed_robots::cdr::encode(&msg)).await;
+            }
+        }
+    }
+
+    /// What happened to each robot (`--summary`), times from `started`.
+    fn summaries(&self, started: f64, now: f64) -> Vec<FakeSummary> {
+        self.sims
+            .lock()
+            .expect("robots lock")
+            .iter()
+            .map(|s| {
+                let st = s.robot.state();
+                FakeSummary {
+                    name: s.name.clone(),
+                    vehicle: s.vehicle,
+                    commands: s.commands,
+                    poses: s.poses,
+                    first_moved: s.first_moved.map(|t| t - started),
+                    v_max: s.v_max,
+                    x: st.x,
+                    y: st.y,
+                    v: st.v,
+                    timed_out: s.robot.timed_out(now),
+                    silent_s: s.robot.silent_for(now),
+                    last_command_speed: s.last_command_speed,
+                    carried_back: s.carried_back,
+                }
+            })
+            .collect()
+    }
 }

@@ -351,7 +351,10 @@ fn no_subscriber(r: &Robot) -> String {
     why
 }
 
-/// `mergebed robots`.
+/// `mergebed robots`, in phases: the robots' bridges beside the plant ([`bridges_of`]), the
+/// robots' ROS 2 node with every topic wired ([`open_node`]), a motion loop per robot
+/// ([`motion_loops`]), the lead-in that holds the run's start until every robot is routed and in
+/// place ([`lead_in`]), then the plant's loop; zero velocity on every way out.
 pub async fn robots(args: RobotsArgs) -> Result<(), String> {
     let p = &args.plant;
     if p.role.clock.is_lockstep() {
@@ -369,9 +372,53 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
     let (prepared, owned) = roles::prepare_plant(&p.role, p.id, &p.vehicles)?;
     let model = prepared.spec.model.clone();
     let (file, track) = load(&args.config, &model, &prepared.spec.schedule)?;
+    let mut plant = prepared.spec.plant(p.id, owned.clone());
+    let bridges = bridges_of(&args, &file, track, &owned, &model, &mut plant)?;
+    let (node, outlets) = open_node(&args, &file, &bridges).await?;
+    let _guard = StopOnDrop(
+        outlets.iter().map(|o| o.publisher.clone()).collect(),
+        outlets.iter().map(Outlet::stop_sample).collect(),
+    );
+    say_where_they_wait(&file, &owned, &bridges);
+    let running = Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let loops = motion_loops(&outlets, &bridges, &running);
+    let lead = lead_in(&file, &owned, &bridges, p.role.start_timeout);
+    let role = RobotPlant {
+        plant,
+        bridges: bridges.clone(),
+        shown: BTreeMap::new(),
+    };
+    let result = roles::serve_robot_plant(p.role.clone(), p.id, owned, prepared, role, lead).await;
+
+    // Zero velocity, whatever happened.
+    running.store(false, std::sync::atomic::Ordering::Relaxed);
+    for l in &loops {
+        l.abort();
+    }
+    for _ in 0..LAST_STOPS {
+        for o in &outlets {
+            let _ = o.publisher.put(o.stop_sample()).await;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    super::close(&node.session).await;
+    result
+}
+
+/// Every robot of the file as a body of `plant` and a bridge: each must be a vehicle this plant
+/// owns; it retires where its road (or the scenario's exit) ends, short of its stopping distance.
+fn bridges_of(
+    args: &RobotsArgs,
+    file: &RobotsFile,
+    track: Track,
+    owned: &[Arrival],
+    model: &Model,
+    plant: &mut Plant,
+) -> Result<Arc<Mutex<Bridges>>, String> {
     let owned_ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
+    let mut robots = BTreeMap::new();
     for r in &file.robots {
-        if !owned_ids.contains(&r.vehicle) {
+        let Some(a) = owned.iter().find(|a| a.vehicle == r.vehicle) else {
             return Err(format!(
                 "{}: robot {} is vehicle {}, which this plant does not own (it owns {owned_ids:?}: \
                  give --vehicles)",
@@ -379,18 +426,10 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
                 r.name,
                 r.vehicle
             ));
-        }
-    }
-    let mut plant = prepared.spec.plant(p.id, owned.clone());
-    let mut robots = BTreeMap::new();
-    for r in &file.robots {
-        let a = owned
-            .iter()
-            .find(|a| a.vehicle == r.vehicle)
-            .expect("owned");
+        };
         let road = track.road(RoadName::from(a.road));
         let retire_at =
-            (model.length + model.exit_length).min(road.length() - braking_distance(&model));
+            (model.length + model.exit_length).min(road.length() - braking_distance(model));
         plant.add_robot(r.vehicle, retire_at)?;
         let command_topic = r.topics()?.command;
         let command_key = file
@@ -401,7 +440,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         robots.insert(
             r.vehicle,
             Robot {
-                bridge: bridge_of(&file, r, a, &model, p.role.mode),
+                bridge: bridge_of(file, r, a, model, args.plant.role.mode),
                 order: Order::Wait,
                 command_topic,
                 command_key,
@@ -409,15 +448,23 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             },
         );
     }
-    let bridges = Arc::new(Mutex::new(Bridges { track, robots }));
+    Ok(Arc::new(Mutex::new(Bridges { track, robots })))
+}
 
-    // The robots' side.
+/// The robots' side: a ROS 2 node on the robots' Zenoh network, each robot's pose (and
+/// odometry) into its bridge, a watch on who subscribes to its command topic, its command
+/// publisher, and the e-stop topic.
+async fn open_node(
+    args: &RobotsArgs,
+    file: &RobotsFile,
+    bridges: &Arc<Mutex<Bridges>>,
+) -> Result<(RosNode, Vec<Outlet>), String> {
     let overrides = NetArgs {
         connect: args.ros_connect.clone(),
         listen: args.ros_listen.clone(),
         ..NetArgs::default()
     };
-    let node_name = format!("mergebed_robots_{}", p.id);
+    let node_name = format!("mergebed_robots_{}", args.plant.id);
     let mut node = RosNode::open(
         &file.zenoh,
         &overrides,
@@ -515,16 +562,16 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         )
         .await?;
     }
-    let _guard = StopOnDrop(
-        outlets.iter().map(|o| o.publisher.clone()).collect(),
-        outlets.iter().map(Outlet::stop_sample).collect(),
-    );
+    Ok((node, outlets))
+}
+
+/// Tells the user where each robot must wait, and how it will run up.
+fn say_where_they_wait(file: &RobotsFile, owned: &[Arrival], bridges: &Mutex<Bridges>) {
+    let b = bridges.lock().expect("bridges lock");
     for r in &file.robots {
-        let a = owned
-            .iter()
-            .find(|a| a.vehicle == r.vehicle)
-            .expect("owned");
-        let b = bridges.lock().expect("bridges lock");
+        let Some(a) = owned.iter().find(|a| a.vehicle == r.vehicle) else {
+            continue;
+        };
         let run_up = RunUp::to_arrive(a.t, a.v0, r.run_up);
         let (start, heading) = b.track.road(RoadName::from(a.road)).at(0.0);
         eprintln!(
@@ -540,11 +587,16 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             a.v0
         );
     }
+}
 
-    // The motion loops: one per robot at its own rate, from now until the end.
-    let running = Arc::new(std::sync::atomic::AtomicBool::new(true));
+/// The motion loops: one per robot at its own rate, until `running` goes false.
+fn motion_loops(
+    outlets: &[Outlet],
+    bridges: &Arc<Mutex<Bridges>>,
+    running: &Arc<std::sync::atomic::AtomicBool>,
+) -> Vec<tokio::task::JoinHandle<()>> {
     let mut loops = Vec::new();
-    for o in &outlets {
+    for o in outlets {
         let (b, running) = (bridges.clone(), running.clone());
         let (v, publisher, kind, frame_id) =
             (o.vehicle, o.publisher.clone(), o.kind, o.frame_id.clone());
@@ -566,10 +618,20 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             }
         }));
     }
+    loops
+}
 
-    // The lead-in: once everyone else is up, the run's t = 0 is set `lead` seconds ahead and
-    // every robot's run-up scheduled against it.
-    let lead = lead_s(&file, &owned);
+/// The lead-in: once everyone else is up, it waits (at most the file's start timeout, else
+/// `start_timeout`) until every robot's command topic has a subscriber and its motion capture
+/// sees it where it must wait, then sets the run's t = 0 `lead` seconds ahead and schedules every
+/// robot's run-up against it.
+fn lead_in(
+    file: &RobotsFile,
+    owned: &[Arrival],
+    bridges: &Arc<Mutex<Bridges>>,
+    start_timeout: f64,
+) -> Lead {
+    let lead = lead_s(file, owned);
     let runups: Vec<(VehicleId, f64, f64, f64)> = file
         .robots
         .iter()
@@ -579,38 +641,19 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         })
         .collect();
     let b = bridges.clone();
-    let wait_s = file.start_timeout.unwrap_or(p.role.start_timeout);
+    let wait_s = file.start_timeout.unwrap_or(start_timeout);
     let via = match file.transport.transport() {
         ros2::Transport::Ros2Dds { .. } => Via::Bridge,
         ros2::Transport::RmwZenoh { .. } => Via::RmwZenoh,
     };
-    let lead_in: Lead = Box::new(move || {
+    Box::new(move || {
         Box::pin(async move {
             // No robot is driven before its motion capture sees it where it must wait, nor
             // before something on the robots' network takes its commands.
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(wait_s);
             let mut told = String::new();
             loop {
-                let (unrouted, not_ready): (Vec<String>, Vec<(String, String)>) = {
-                    let b = b.lock().expect("bridges lock");
-                    let unrouted = runups
-                        .iter()
-                        .filter_map(|(v, ..)| {
-                            let r = b.robots.get(v)?;
-                            (!r.bridge.command_subscriber()).then(|| no_subscriber(r))
-                        })
-                        .collect();
-                    let not_ready = runups
-                        .iter()
-                        .filter_map(|(v, t, v0, accel)| {
-                            let r = b.robots.get(v)?;
-                            let run_up = RunUp::to_arrive(*t, *v0, *accel);
-                            let why = r.bridge.not_at_start(&run_up)?;
-                            Some((r.bridge.setup().name.clone(), why))
-                        })
-                        .collect();
-                    (unrouted, not_ready)
-                };
+                let (unrouted, not_ready) = not_yet(&b, &runups);
                 if unrouted.is_empty() && not_ready.is_empty() {
                     break;
                 }
@@ -660,26 +703,31 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
             tokio::time::sleep(Duration::from_secs_f64(lead.max(0.0))).await;
             Ok(())
         })
-    });
-    let role = RobotPlant {
-        plant,
-        bridges: bridges.clone(),
-        shown: BTreeMap::new(),
-    };
-    let result =
-        roles::serve_robot_plant(p.role.clone(), p.id, owned, prepared, role, lead_in).await;
+    })
+}
 
-    // Zero velocity, whatever happened.
-    running.store(false, std::sync::atomic::Ordering::Relaxed);
-    for l in &loops {
-        l.abort();
-    }
-    for _ in 0..LAST_STOPS {
-        for o in &outlets {
-            let _ = o.publisher.put(o.stop_sample()).await;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    super::close(&node.session).await;
-    result
+/// What still holds the start: the robots whose command topic has no subscriber (why, for
+/// each), and those not where they must wait (name, why).
+fn not_yet(
+    bridges: &Mutex<Bridges>,
+    runups: &[(VehicleId, f64, f64, f64)],
+) -> (Vec<String>, Vec<(String, String)>) {
+    let b = bridges.lock().expect("bridges lock");
+    let unrouted = runups
+        .iter()
+        .filter_map(|(v, ..)| {
+            let r = b.robots.get(v)?;
+            (!r.bridge.command_subscriber()).then(|| no_subscriber(r))
+        })
+        .collect();
+    let not_ready = runups
+        .iter()
+        .filter_map(|(v, t, v0, accel)| {
+            let r = b.robots.get(v)?;
+            let run_up = RunUp::to_arrive(*t, *v0, *accel);
+            let why = r.bridge.not_at_start(&run_up)?;
+            Some((r.bridge.setup().name.clone(), why))
+        })
+        .collect();
+    (unrouted, not_ready)
 }
