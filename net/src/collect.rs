@@ -27,77 +27,13 @@ pub struct Gathered {
 /// copied) and a file that does not parse are warnings.
 pub fn from_figures(dir: &Path, scenario: &Scenario) -> Result<Gathered, String> {
     let shown = dir.display();
-    let paths = figures::files_in(dir).map_err(|e| format!("cannot read {shown}: {e}"))?;
-    let mut warnings = Vec::new();
-    let mut by_member: BTreeMap<Member, (PathBuf, ProcessFigures)> = BTreeMap::new();
-    for path in paths {
-        let figures = match figures::read_file(&path) {
-            Ok(f) => f,
-            Err(e) => {
-                warnings.push(format!(
-                    "ignoring {}: not a figures file ({e})",
-                    path.display()
-                ));
-                continue;
-            }
-        };
-        if let Some((first, _)) = by_member.get(&figures.member) {
-            return Err(format!(
-                "{} and {} are both figures of {}: keep the one of this run",
-                first.display(),
-                path.display(),
-                figures.member
-            ));
-        }
-        by_member.insert(figures.member, (path, figures));
-    }
+    let (by_member, mut warnings) = read_all(dir)?;
     if by_member.is_empty() {
         return Err(format!(
             "{shown} holds no figures files (the <role>-<id>.json files that processes started with --figures write)"
         ));
     }
-    let Some((path, coordinator)) = by_member.get(&Member::Coordinator) else {
-        return Err(format!(
-            "{shown} has no coordinator figures ({}): the report needs them (the queue, the crossings, the lost vehicles)",
-            ProcessFigures::file_name_of(Member::Coordinator)
-        ));
-    };
-    let run = coordinator.run.clone().ok_or_else(|| {
-        format!(
-            "{} does not say which run it is of (written by a build before run stamps)",
-            path.display()
-        )
-    })?;
-    // One run: every stamped file must carry the coordinator's stamp.
-    for (path, f) in by_member.values() {
-        if let Some(stamp) = &f.run {
-            if *stamp != run {
-                return Err(format!(
-                    "{} is of another run than the coordinator's ({}: run {}, {} mode, {} clock, {} plant(s); coordinator: run {}, {} mode, {} clock, {} plant(s))",
-                    path.display(),
-                    f.member,
-                    stamp.run_id,
-                    stamp.mode.name(),
-                    stamp.clock.name(),
-                    stamp.plants,
-                    run.run_id,
-                    run.mode.name(),
-                    run.clock.name(),
-                    run.plants
-                ));
-            }
-        }
-    }
-    let hash = scenario.hash();
-    if hash != run.scenario_hash {
-        return Err(format!(
-            "the figures are of another scenario than {} (hash {} against {}): give the scenario file and the --set overrides the processes ran with",
-            scenario.name, run.scenario_hash, hash
-        ));
-    }
-    scenario
-        .check_plants(run.plants)
-        .map_err(|e| format!("{}: {e}", scenario.name))?;
+    let run = one_run(dir, &by_member, scenario)?;
     let missing_plants: Vec<String> = (0..run.plants)
         .filter(|p| !by_member.contains_key(&Member::Plant(*p)))
         .map(|p| ProcessFigures::file_name_of(Member::Plant(p)))
@@ -156,6 +92,89 @@ pub fn from_figures(dir: &Path, scenario: &Scenario) -> Result<Gathered, String>
         data: assemble::from_processes(&info, processes),
         warnings,
     })
+}
+
+/// A run's figures files by member, each with its path.
+type ByMember = BTreeMap<Member, (PathBuf, ProcessFigures)>;
+
+/// Every figures file in `dir`, by member (two of one member are refused); a file that does not
+/// parse is a warning.
+fn read_all(dir: &Path) -> Result<(ByMember, Vec<String>), String> {
+    let shown = dir.display();
+    let paths = figures::files_in(dir).map_err(|e| format!("cannot read {shown}: {e}"))?;
+    let mut warnings = Vec::new();
+    let mut by_member = ByMember::new();
+    for path in paths {
+        let figures = match figures::read_file(&path) {
+            Ok(f) => f,
+            Err(e) => {
+                warnings.push(format!(
+                    "ignoring {}: not a figures file ({e})",
+                    path.display()
+                ));
+                continue;
+            }
+        };
+        if let Some((first, _)) = by_member.get(&figures.member) {
+            return Err(format!(
+                "{} and {} are both figures of {}: keep the one of this run",
+                first.display(),
+                path.display(),
+                figures.member
+            ));
+        }
+        by_member.insert(figures.member, (path, figures));
+    }
+    Ok((by_member, warnings))
+}
+
+/// The run the figures are of: the coordinator's stamp, which every stamped file must carry,
+/// of `scenario` (its hash) and of a plant count it allows.
+fn one_run(dir: &Path, by_member: &ByMember, scenario: &Scenario) -> Result<RunStamp, String> {
+    let shown = dir.display();
+    let Some((path, coordinator)) = by_member.get(&Member::Coordinator) else {
+        return Err(format!(
+            "{shown} has no coordinator figures ({}): the report needs them (the queue, the crossings, the lost vehicles)",
+            ProcessFigures::file_name_of(Member::Coordinator)
+        ));
+    };
+    let run = coordinator.run.clone().ok_or_else(|| {
+        format!(
+            "{} does not say which run it is of (written by a build before run stamps)",
+            path.display()
+        )
+    })?;
+    // One run: every stamped file must carry the coordinator's stamp.
+    for (path, f) in by_member.values() {
+        if let Some(stamp) = &f.run {
+            if *stamp != run {
+                return Err(format!(
+                    "{} is of another run than the coordinator's ({}: run {}, {} mode, {} clock, {} plant(s); coordinator: run {}, {} mode, {} clock, {} plant(s))",
+                    path.display(),
+                    f.member,
+                    stamp.run_id,
+                    stamp.mode.name(),
+                    stamp.clock.name(),
+                    stamp.plants,
+                    run.run_id,
+                    run.mode.name(),
+                    run.clock.name(),
+                    run.plants
+                ));
+            }
+        }
+    }
+    let hash = scenario.hash();
+    if hash != run.scenario_hash {
+        return Err(format!(
+            "the figures are of another scenario than {} (hash {} against {}): give the scenario file and the --set overrides the processes ran with",
+            scenario.name, run.scenario_hash, hash
+        ));
+    }
+    scenario
+        .check_plants(run.plants)
+        .map_err(|e| format!("{}: {e}", scenario.name))?;
+    Ok(run)
 }
 
 /// How long [`over_zenoh`] waits.

@@ -292,6 +292,48 @@ struct Agent {
     history: VecDeque<(String, Vec<ProcessExit>)>,
 }
 
+/// The agent's session: as any process's ([`session_config`]), with no message read whole that
+/// is larger than a request can be, and, as a client, waiting for its launcher as long as it
+/// takes.
+fn agent_config(args: &HostArgs, secure: Option<&Secure>) -> Result<zenoh::Config, String> {
+    let mut config = session_config(&args.net, secure, args.lease_s)?;
+    // Nothing larger than a request is read whole: zenoh's own limit (1 GiB by default) would
+    // let a peer make the agent hold one that large before the size check refuses it.
+    config
+        .insert_json5(
+            "transport/link/rx/max_message_size",
+            &(MAX_REQUEST_BYTES + (1 << 20)).to_string(),
+        )
+        .map_err(|e| format!("zenoh configuration: {e}"))?;
+    if !args.net.connect.is_empty() {
+        // An agent waits for its launcher as long as it takes (it may start first), and comes
+        // back by itself after a cut.
+        config
+            .insert_json5("connect/timeout_ms", "-1")
+            .map_err(|e| format!("zenoh configuration: {e}"))?;
+    }
+    Ok(config)
+}
+
+/// Says whom the agent serves: a secure agent its run, an agent without `--secure` that anyone
+/// who reaches `shown` can make it start processes.
+fn say_how_it_serves(name: &str, secure: Option<&Secure>, shown: &str) {
+    match secure {
+        Some(s) => eprintln!(
+            "host {}: secure: mutual TLS as {}, serving run {} only (certificates in {})",
+            name,
+            s.identity(),
+            s.policy().run_id(),
+            s.dir().display()
+        ),
+        None => eprintln!(
+            "host {}: NOT SECURE: anyone who reaches {shown} can make this agent start mergebed \
+             processes on this machine, as this user; use --secure DIR (README, \"Roles on two machines\")",
+            name
+        ),
+    }
+}
+
 /// `mergebed host`: serves runs until told to stop (Ctrl-C or SIGTERM), then stops what it
 /// started.
 pub async fn agent(args: HostArgs) -> Result<(), String> {
@@ -316,41 +358,13 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
             args.name
         );
     }
-    let mut config = session_config(&args.net, secure.as_ref(), args.lease_s)?;
-    // Nothing larger than a request is read whole: zenoh's own limit (1 GiB by default) would
-    // let a peer make the agent hold one that large before the size check refuses it.
-    config
-        .insert_json5(
-            "transport/link/rx/max_message_size",
-            &(MAX_REQUEST_BYTES + (1 << 20)).to_string(),
-        )
-        .map_err(|e| format!("zenoh configuration: {e}"))?;
-    if !args.net.connect.is_empty() {
-        // An agent waits for its launcher as long as it takes (it may start first), and comes
-        // back by itself after a cut.
-        config
-            .insert_json5("connect/timeout_ms", "-1")
-            .map_err(|e| format!("zenoh configuration: {e}"))?;
-    }
+    let config = agent_config(&args, secure.as_ref())?;
     let shown = if args.net.connect.is_empty() {
         args.net.listen.join(", ")
     } else {
         args.net.connect.join(", ")
     };
-    match &secure {
-        Some(s) => eprintln!(
-            "host {}: secure: mutual TLS as {}, serving run {} only (certificates in {})",
-            args.name,
-            s.identity(),
-            s.policy().run_id(),
-            s.dir().display()
-        ),
-        None => eprintln!(
-            "host {}: NOT SECURE: anyone who reaches {shown} can make this agent start mergebed \
-             processes on this machine, as this user; use --secure DIR (README, \"Roles on two machines\")",
-            args.name
-        ),
-    }
+    say_how_it_serves(&args.name, secure.as_ref(), &shown);
     eprintln!("host {}: joining {shown}", args.name);
     let shutdown = super::shutdown_signal();
     tokio::pin!(shutdown);

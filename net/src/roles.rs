@@ -353,7 +353,12 @@ async fn wait_for_controller(link: &Link, vehicle: VehicleId, timeout: f64) -> R
 /// process is told to stop; then write and publish its figures. With `--record` every call and
 /// its result also go to the process's recording, with `--monitor` what the role observed to
 /// the run's monitor key.
-async fn serve<R>(args: &RoleArgs, mut ctx: Ctx, mut role: R, setup: Setup) -> Result<(), String>
+async fn serve<R>(
+    args: &RoleArgs,
+    mut ctx: Ctx,
+    mut role: R,
+    mut setup: Setup,
+) -> Result<(), String>
 where
     R: Role,
     R::Figures: Into<RoleFigures>,
@@ -375,46 +380,7 @@ where
         args.record_bare,
         args.monitor,
     )?;
-    let tx = ctx.tx.clone();
-    ctx.link.subscribe(&setup.inputs, &tx).await?;
-    if matches!(setup.member, Member::Vehicle(_))
-        && ctx.spec.model.controller == ControllerKind::External
-    {
-        let m = &ctx.spec.model;
-        let wait = if args.clock.is_lockstep() {
-            m.external_timeout_s
-        } else {
-            m.external_deadline_s / args.speed
-        };
-        ctx.link
-            .answer_queries_to(&tx, Duration::from_secs_f64(wait));
-    }
-    if setup.joining.watch_peers || setup.joining.wait_for_everyone {
-        ctx.link.watch_liveliness(&tx).await?;
-    }
-    let own_token = keys_token(&ctx, setup.member);
-    let _token = match setup.lead {
-        Some(lead) => {
-            let mut others = everyone(&ctx);
-            others.remove(&own_token);
-            wait_for(&mut ctx, &others, args.start_timeout).await?;
-            lead().await?;
-            ctx.link.declare_alive(setup.member).await?
-        }
-        None => {
-            if let (Member::Vehicle(v), ControllerKind::External) =
-                (setup.member, ctx.spec.model.controller)
-            {
-                wait_for_controller(&ctx.link, v, args.start_timeout).await?;
-            }
-            let token = ctx.link.declare_alive(setup.member).await?;
-            if setup.joining.wait_for_everyone {
-                let expected = everyone(&ctx);
-                wait_for(&mut ctx, &expected, args.start_timeout).await?;
-            }
-            token
-        }
-    };
+    let _token = join(args, &mut ctx, &mut setup).await?;
     let realtime = args.clock == Clock::Realtime;
     let epoch = Instant::now();
     let now = || realtime.then(|| epoch.elapsed().as_micros() as u64);
@@ -507,6 +473,58 @@ where
         eprintln!("the router refused {refused} message(s) or connection(s) during the run");
     }
     recorded
+}
+
+/// Joins the run: subscribes to the role's inputs (and, for an external controller's vehicle,
+/// answers its controller's replies), watches its peers' liveliness when it needs to, waits as
+/// its `Joining` says (everyone else up, a plant's lead-in, the external controller), and
+/// declares its own token, which it returns (the role is a member while it is held).
+async fn join(
+    args: &RoleArgs,
+    ctx: &mut Ctx,
+    setup: &mut Setup,
+) -> Result<zenoh::liveliness::LivelinessToken, String> {
+    let tx = ctx.tx.clone();
+    ctx.link.subscribe(&setup.inputs, &tx).await?;
+    if matches!(setup.member, Member::Vehicle(_))
+        && ctx.spec.model.controller == ControllerKind::External
+    {
+        let m = &ctx.spec.model;
+        let wait = if args.clock.is_lockstep() {
+            m.external_timeout_s
+        } else {
+            m.external_deadline_s / args.speed
+        };
+        ctx.link
+            .answer_queries_to(&tx, Duration::from_secs_f64(wait));
+    }
+    if setup.joining.watch_peers || setup.joining.wait_for_everyone {
+        ctx.link.watch_liveliness(&tx).await?;
+    }
+    let own_token = keys_token(ctx, setup.member);
+    let token = match setup.lead.take() {
+        Some(lead) => {
+            let mut others = everyone(ctx);
+            others.remove(&own_token);
+            wait_for(ctx, &others, args.start_timeout).await?;
+            lead().await?;
+            ctx.link.declare_alive(setup.member).await?
+        }
+        None => {
+            if let (Member::Vehicle(v), ControllerKind::External) =
+                (setup.member, ctx.spec.model.controller)
+            {
+                wait_for_controller(&ctx.link, v, args.start_timeout).await?;
+            }
+            let token = ctx.link.declare_alive(setup.member).await?;
+            if setup.joining.wait_for_everyone {
+                let expected = everyone(ctx);
+                wait_for(ctx, &expected, args.start_timeout).await?;
+            }
+            token
+        }
+    };
+    Ok(token)
 }
 
 /// Makes one call on the role: an input is counted as received (and, refused by the wire or by
