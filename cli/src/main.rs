@@ -141,7 +141,7 @@ enum Command {
     Robots(mergebed_net::robots::RobotsArgs),
     /// Simulate a robots file's robots on the ROS 2 side (same keys and types as real ones),
     /// for `mergebed robots` to drive: a lab without robots, and CI.
-    FakeRobots(mergebed_net::fake_robots::FakeRobotsArgs),
+    FakeRobots(mergebed_net::robots::fake::FakeRobotsArgs),
     /// Run the coordinator process of a run.
     Coordinator(CoordinatorArgs),
     /// Run one vehicle's process.
@@ -871,7 +871,7 @@ struct HostsArgs {
 fn host_cmd(h: HostArgs) -> Result<(), Fail> {
     let work = match h.work {
         Some(w) => w,
-        None => mergebed_net::workdir::default_work(&h.name).map_err(Fail)?,
+        None => mergebed_net::host::workdir::default_work(&h.name).map_err(Fail)?,
     };
     let args = mergebed_net::host::HostArgs {
         name: h.name,
@@ -1139,7 +1139,7 @@ fn main() -> ExitCode {
             role(false, roles::plant(p.role, p.id, p.vehicles))
         }
         Command::Robots(r) => role(false, mergebed_net::robots::robots(r)),
-        Command::FakeRobots(f) => role(false, mergebed_net::fake_robots::fake_robots(f)),
+        Command::FakeRobots(f) => role(false, mergebed_net::robots::fake::fake_robots(f)),
         Command::Certs(args) => certs_cmd(&args),
         Command::Host(h) => host_cmd(h),
         Command::Collect(c) => collect_cmd(&c),

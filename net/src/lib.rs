@@ -7,18 +7,20 @@
 //!   back. It counts, per channel, what it sends and receives (and rejects), and at the end
 //!   writes its figures (a JSON file for a local launcher, and a publication on `figures/` for a
 //!   remote one);
-//! - [`launcher`]: `mergebed run`, with [`host_client`], its side of the host agents;
-//!   [`host`]: the host agent; [`process_line`]: a role process's command line, the one both
-//!   write; [`threads`]: thread budgets;
+//!   [`threads`]: thread budgets; [`linger`]: the links' socket linger, checked at start;
 //!   [`inbox`], [`collect`]: figures gathered over Zenoh;
-//! - [`robots`], [`ros`], [`fake_robots`]: ROS 2 robots as a plant's bodies;
-//! - [`secure`]: the certificate set, the access rules, mutual TLS; [`linger`]: the links'
-//!   socket linger, checked at start;
-//! - [`live`] and [`subprotocol`]: the live Foxglove view;
+//! - [`launcher`]: `mergebed run` (its plan, start, supervision and finish), with
+//!   [`host_client`], its side of the host agents;
+//! - [`host`]: the host agent, with its private work folder ([`host::workdir`]);
+//! - [`process_line`]: a role process's command line, the one the launcher and the agents both
+//!   write (so neither imports the other);
+//! - [`robots`]: ROS 2 robots as a plant's bodies, its ROS 2 node ([`robots::ros`]) and the fake
+//!   robots ([`robots::fake`]);
+//! - [`secure`]: the certificate set, the access rules, mutual TLS;
+//! - [`live`]: the live Foxglove view (and its WebSocket door, [`live::subprotocol`]);
 //! - [`args`]: command-line values, checked where they are parsed, for every command.
 pub mod args;
 pub mod collect;
-pub mod fake_robots;
 pub mod host;
 pub mod host_client;
 pub mod inbox;
@@ -28,11 +30,8 @@ pub mod live;
 pub mod process_line;
 pub mod robots;
 pub mod roles;
-pub mod ros;
 pub mod secure;
-pub mod subprotocol;
 pub mod threads;
-pub mod workdir;
 
 use crate::secure::Secure;
 use mergebed_protocol::counts::MessageCounts;

@@ -8,6 +8,8 @@
 //! shown once every plant still running has delivered that tick. None of this is counted: the
 //! run's figures are the same with or without a live view.
 
+pub mod subprotocol;
+
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
 use mergebed_common::dynamics::State;
 use mergebed_common::model::Model;
@@ -209,7 +211,7 @@ impl LiveState {
 pub struct Live {
     server: foxglove::WebSocketServerHandle,
     port: u16,
-    /// The door on the user's address, in front of the SDK's server (see [`super::subprotocol`]).
+    /// The door on the user's address, in front of the SDK's server (see [`subprotocol`]).
     door: tokio::task::JoinHandle<()>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
@@ -252,7 +254,7 @@ impl Live {
             .start()
             .await
             .map_err(|e| format!("--foxglove {addr}: cannot start the Foxglove server: {e}"))?;
-        let door = tokio::spawn(super::subprotocol::run(door, server.port()));
+        let door = tokio::spawn(subprotocol::run(door, server.port()));
         let state = Arc::new(Mutex::new(LiveState {
             views: Views::new(model),
             model: model.clone(),

@@ -4,7 +4,7 @@
 //! `ros2 node list` and `ros2 topic list` show this process (docs/ros2.md). It also watches
 //! the tokens that tell whether a topic has a subscriber ([`RosNode::watch_subscribers`]).
 
-use super::{open_session, NetArgs};
+use crate::{open_session, NetArgs};
 use mergebed_robots::config::ZenohSpec;
 use mergebed_robots::ros2::{
     self, Attachment, Entity, GraphEntity, MsgType, Reliability, Transport,

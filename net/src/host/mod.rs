@@ -24,12 +24,13 @@
 //! `--secure`, anyone who reaches the agent's network can start mergebed processes on its
 //! machine, and it says so when it starts.
 
+pub mod workdir;
+
 use super::{session_config, NetArgs};
 use crate::host_client::request_digest;
 use crate::process_line::{child_endpoints, recording_file, ProcessLine, STOP_GRACE};
 use crate::roles::RoleArgs;
 use crate::secure::{certs, Identity, Secure};
-use crate::workdir::{self, WorkDir};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::host::{
     Credential, HostReply, HostRequest, Process, ProcessExit, Recording, SpawnRequest, CONFIRMED,
@@ -47,6 +48,7 @@ use std::process::Stdio;
 use std::time::Duration;
 use tokio::process::Child;
 use tokio::sync::mpsc;
+use workdir::WorkDir;
 use zenoh::sample::SampleKind;
 use zenoh::Session;
 
@@ -957,7 +959,7 @@ mod tests {
     }
 
     fn request() -> SpawnRequest {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = Scenario::from_toml(include_str!("../../../scenarios/lab-5-robots.toml")).unwrap();
         SpawnRequest {
             protocol: HOST_PROTOCOL,
             wire_protocol: PROTOCOL_VERSION,

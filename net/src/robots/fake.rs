@@ -14,7 +14,7 @@
 //! robot (`--summary`).
 
 use super::ros::{unix_now, RosNode, RosPublisher};
-use super::NetArgs;
+use crate::NetArgs;
 use mergebed_common::arrivals::{self, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::scenario::Scenario;
@@ -222,7 +222,7 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
     step.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut next_odometry = started;
     let mut estop_sent = false;
-    let stop = super::shutdown_signal();
+    let stop = crate::shutdown_signal();
     tokio::pin!(stop);
     loop {
         tokio::select! {
@@ -256,7 +256,7 @@ pub async fn fake_robots(args: FakeRobotsArgs) -> Result<(), String> {
         let json = serde_json::to_vec_pretty(&summaries).expect("summaries serialize");
         std::fs::write(path, json).map_err(|e| format!("{}: {e}", path.display()))?;
     }
-    super::close(&fakes.node.session).await;
+    crate::close(&fakes.node.session).await;
     Ok(())
 }
 
@@ -269,7 +269,7 @@ fn read(args: &FakeRobotsArgs) -> Result<(RobotsFile, Track, Vec<Arrival>), Stri
         .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
     let model = Model::from_scenario(&scenario);
     let schedule = arrivals::schedule(&scenario);
-    let (file, track) = super::robots::load(&args.config, &model, &schedule)?;
+    let (file, track) = super::load(&args.config, &model, &schedule)?;
     Ok((file, track, schedule))
 }
 

@@ -5,14 +5,16 @@
 //! figures). Its bodies are not integrated: each tick takes every robot's latest localization
 //! from its bridge ([`RobotBridge`]), and the bridge's motion loop turns the command in force into
 //! a speed set-point and a turn for the robot. On the robots' side it is a ROS 2 node over
-//! Zenoh ([`super::ros`]): poses (and odometry) in, drive commands out, an e-stop topic.
+//! Zenoh ([`ros`]): poses (and odometry) in, drive commands out, an e-stop topic.
 //!
 //! Zero velocity on every way out: the end of the run, an error, Ctrl-C or SIGTERM (the loop
 //! ends and the robots are stopped before the figures are written), a panic (a drop guard).
 //! A SIGKILL leaves the robots to their own drivers' command timeouts.
 
 use super::roles::{self, Lead, PlantArgs};
-use super::ros::{unix_now, RosNode, RosPublisher};
+pub mod fake;
+pub mod ros;
+
 use super::NetArgs;
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::model::Model;
@@ -27,6 +29,7 @@ use mergebed_robots::lowlevel::DriveCommand;
 use mergebed_robots::msgs::{Odometry, PoseStamped};
 use mergebed_robots::ros2;
 use mergebed_robots::track::{RoadName, Track};
+use ros::{unix_now, RosNode, RosPublisher};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
