@@ -8,12 +8,12 @@ use mergebed_common::model::Model;
 use mergebed_common::ocbf::{decide_event, plain_input, Neighbours};
 use mergebed_common::qp::{solve_exact, QpSolver, Solver};
 use mergebed_common::reference::{Reference, Target};
+use mergebed_common::scenario::Minima;
 use mergebed_common::scenario::QpBackend;
-use mergebed_common::scenario::{Minima, Scenario};
 use std::hint::black_box;
 
 fn lab_model(minima: Minima) -> Model {
-    let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+    let s = mergebed_common::testing::lab5();
     let mut m = Model::from_scenario(&s);
     m.minima = minima;
     m

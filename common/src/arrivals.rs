@@ -214,7 +214,7 @@ mod tests {
 
     #[test]
     fn more_than_counts_without_making_the_whole_schedule() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/table1-sparse.toml")).unwrap();
+        let s = crate::testing::table1_sparse();
         let n = schedule(&s).len();
         assert!(more_than(&s, n - 1) && !more_than(&s, n));
         // A million vehicles, found to be more than 10 after 11 arrivals.
@@ -224,13 +224,13 @@ mod tests {
         let t0 = std::time::Instant::now();
         assert!(more_than(&huge, 10));
         assert!(t0.elapsed() < std::time::Duration::from_millis(50));
-        let lab = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let lab = crate::testing::lab5();
         assert!(more_than(&lab, 4) && !more_than(&lab, 5));
     }
 
     #[test]
     fn poisson_schedule_is_seeded_and_respects_headway() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/table1-sparse.toml")).unwrap();
+        let s = crate::testing::table1_sparse();
         let a = schedule(&s);
         let b = schedule(&s);
         assert_eq!(a, b);
@@ -252,7 +252,7 @@ mod tests {
 
     #[test]
     fn explicit_schedule_keeps_the_listed_order() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = crate::testing::lab5();
         let a = schedule(&s);
         assert_eq!(a.len(), 5);
         assert_eq!(a[0].vehicle, 1);

@@ -237,9 +237,9 @@ mod braking_tests {
     /// (phi = 1.8 s, delta = 0, D = 5.886, L = 400 m): the two regimes of phi D against speed.
     fn model(paper_scale: bool) -> Model {
         let toml = if paper_scale {
-            include_str!("../../scenarios/table1-paper.toml")
+            crate::testing::TABLE1_PAPER
         } else {
-            include_str!("../../scenarios/lab-5-robots.toml")
+            crate::testing::LAB5
         };
         Model::from_scenario(&Scenario::from_toml(toml).unwrap())
     }

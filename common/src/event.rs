@@ -427,9 +427,7 @@ mod trigger_tests {
     use proptest::prelude::*;
 
     fn timebase() -> Timebase {
-        let s =
-            crate::scenario::Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml"))
-                .unwrap();
+        let s = crate::testing::lab5();
         Model::from_scenario(&s).timebase
     }
 
@@ -465,11 +463,10 @@ mod trigger_tests {
 mod tests {
     use super::*;
     use crate::cbf::{merge_row, rear_row, speed_max_row, speed_min_row};
-    use crate::scenario::Scenario;
     use proptest::prelude::*;
 
     fn model(minima: Minima) -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = crate::testing::lab5();
         let mut m = Model::from_scenario(&s);
         m.minima = minima;
         m

@@ -387,12 +387,8 @@ pub fn check_reply(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scenario::Scenario;
 
-    fn model() -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
-        Model::from_scenario(&s)
-    }
+    use crate::testing::lab5_model as model;
 
     fn check(text: &str) -> Result<Reply, Refusal> {
         check_reply(text.as_bytes(), 3, 7, &model())

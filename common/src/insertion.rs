@@ -47,10 +47,9 @@ pub fn viable(newcomer: State, leader: Option<State>, merge: Option<State>, m: &
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scenario::Scenario;
 
     fn lab() -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = crate::testing::lab5();
         Model::from_scenario(&s)
     }
 

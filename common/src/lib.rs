@@ -42,3 +42,4 @@ pub mod safety;
 pub mod scenario;
 pub mod sensor;
 pub mod shield;
+pub mod testing;

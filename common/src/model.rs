@@ -224,8 +224,8 @@ mod tests {
 
     fn model(name: &str) -> Model {
         let text = match name {
-            "lab" => include_str!("../../scenarios/lab-5-robots.toml"),
-            _ => include_str!("../../scenarios/table1-sparse.toml"),
+            "lab" => crate::testing::LAB5,
+            _ => crate::testing::TABLE1_SPARSE,
         };
         Model::from_scenario(&Scenario::from_toml(text).unwrap())
     }

@@ -238,7 +238,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn model(minima: Minima) -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = crate::testing::lab5();
         let mut m = Model::from_scenario(&s);
         m.minima = minima;
         m
@@ -311,9 +311,9 @@ mod tests {
 
     fn braking_model(paper_scale: bool) -> Model {
         let toml = if paper_scale {
-            include_str!("../../scenarios/table1-paper.toml")
+            crate::testing::TABLE1_PAPER
         } else {
-            include_str!("../../scenarios/lab-5-robots.toml")
+            crate::testing::LAB5
         };
         let s = Scenario::from_toml(toml)
             .unwrap()
@@ -400,12 +400,10 @@ mod tests {
 
     #[test]
     fn braking_aware_rows_need_no_speed_floor() {
-        let bad = Scenario::from_toml(include_str!("../../scenarios/table1-paper.toml"))
-            .unwrap()
-            .with_overrides(&[
-                "control.rows=braking-aware".to_string(),
-                "limits.v_min=1".to_string(),
-            ]);
+        let bad = crate::testing::table1_paper().with_overrides(&[
+            "control.rows=braking-aware".to_string(),
+            "limits.v_min=1".to_string(),
+        ]);
         let e = bad.unwrap_err().to_string();
         assert!(e.contains("control.rows") && e.contains("v_min"), "{e}");
     }

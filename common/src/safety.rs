@@ -248,12 +248,8 @@ impl SafetyMonitor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scenario::Scenario;
 
-    fn model() -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
-        Model::from_scenario(&s)
-    }
+    use crate::testing::lab5_model as model;
 
     fn body(vehicle: VehicleId, road: Road, x: f64, v: f64) -> TruthSample {
         TruthSample {

@@ -1173,7 +1173,7 @@ fn set_path(doc: &mut toml::Table, key: &str, value: toml::Value) -> Result<(), 
 mod tests {
     use super::*;
 
-    pub(crate) const LAB: &str = include_str!("../../scenarios/lab-5-robots.toml");
+    pub(crate) const LAB: &str = crate::testing::LAB5;
 
     #[test]
     fn lab_scenario_parses() {
@@ -1214,7 +1214,7 @@ mod tests {
 
     #[test]
     fn poisson_rates_must_not_be_negative() {
-        let text = include_str!("../../scenarios/table1-sparse.toml");
+        let text = crate::testing::TABLE1_SPARSE;
         let s = Scenario::from_toml(text).unwrap();
         let e = s
             .with_overrides(&["arrivals.poisson.rate_main=-1".into()])

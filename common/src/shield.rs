@@ -138,11 +138,9 @@ impl Shield {
 mod tests {
     use super::*;
     use crate::cbf::{braking_rear_row, h_rear};
-    use crate::scenario::Scenario;
 
     fn model() -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/table1-paper.toml")).unwrap();
-        Model::from_scenario(&s)
+        Model::from_scenario(&crate::testing::table1_paper())
     }
 
     #[test]

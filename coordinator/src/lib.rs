@@ -843,7 +843,7 @@ mod tests {
     /// The lab model: event boxes s = (0.25 m, 0.05 m/s), 30 Hz, Delta = 0.05 s (one tick is
     /// 1/60 s: sensing every 2 ticks, Delta every 3).
     fn model() -> Model {
-        let text = include_str!("../../scenarios/lab-5-robots.toml");
+        let text = mergebed_common::testing::LAB5;
         // The paper's box, whatever the lab file uses: the tests below are written for it.
         let s = mergebed_common::scenario::Scenario::from_toml(text)
             .unwrap()

@@ -859,7 +859,7 @@ mod tests {
     use mergebed_common::scenario::Scenario;
 
     fn scenario(overrides: &[&str]) -> Scenario {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-2-robots.toml")).unwrap();
+        let s = Scenario::from_toml(mergebed_common::testing::LAB2).unwrap();
         s.with_overrides(&overrides.iter().map(|o| o.to_string()).collect::<Vec<_>>())
             .unwrap()
     }

@@ -695,7 +695,7 @@ mod tests {
 
     #[test]
     fn the_header_keeps_the_plant_owners() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = mergebed_common::testing::lab5();
         let plain = RunHeader::new("r", &s, Mode::Event, Clock::Lockstep, 2, 1.0);
         assert_eq!(RunHeader::from_map(&plain.to_map()), Ok(plain.clone()));
         assert!(!plain.to_map().contains_key("owners"));

@@ -541,7 +541,7 @@ mod tests {
     use crate::config::RobotsFile;
     use crate::fake::{FakeRobot, State};
 
-    const LAB: &str = include_str!("../../scenarios/lab-robots.toml");
+    const LAB: &str = mergebed_common::testing::LAB_ROBOTS;
 
     /// The lab file's robot (vehicle 3, on the ramp) and its fake, closed through the frame
     /// transform, the projection and the bridge, on one simulated clock: physics at the fake's

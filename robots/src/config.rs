@@ -364,7 +364,7 @@ impl RobotsFile {
 mod tests {
     use super::*;
 
-    const LAB: &str = include_str!("../../scenarios/lab-robots.toml");
+    const LAB: &str = mergebed_common::testing::LAB_ROBOTS;
 
     #[test]
     fn the_shipped_lab_file_parses_and_matches_lab_5() {

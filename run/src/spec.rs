@@ -306,7 +306,7 @@ mod tests {
     use std::collections::BTreeSet;
 
     fn lab(plants: u32, clock: Clock) -> RunSpec {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = mergebed_common::testing::lab5();
         RunSpec::new(s, Mode::Event, clock, plants).unwrap()
     }
 
@@ -330,7 +330,7 @@ mod tests {
 
     #[test]
     fn a_run_refuses_no_plant_and_plants_its_scenario_cannot_split() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = mergebed_common::testing::lab5();
         assert!(RunSpec::new(s.clone(), Mode::Event, Clock::Sim, 0).is_err());
         let safe = s
             .with_overrides(&["arrivals.insertion=when-safe".into()])

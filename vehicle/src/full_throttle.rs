@@ -46,13 +46,12 @@ impl Controller for FullThrottle {
 mod tests {
     use super::*;
     use mergebed_common::dynamics::State;
-    use mergebed_common::scenario::Scenario;
     use mergebed_protocol::wire::Measurement;
     use mergebed_protocol::Road;
 
     #[test]
     fn full_throttle_at_entry_and_on_the_grid_reports_only_once_past_the_merge() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = mergebed_common::testing::lab5();
         let m = Model::from_scenario(&s);
         let mut c = FullThrottle::new(Clock::Lockstep, &m);
         let own = |tick, departed| Measurement {

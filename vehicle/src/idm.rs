@@ -87,10 +87,9 @@ impl Controller for Idm {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mergebed_common::scenario::Scenario;
 
     fn params() -> IdmParams {
-        let s = Scenario::from_toml(include_str!("../../scenarios/table1-paper.toml")).unwrap();
+        let s = mergebed_common::testing::table1_paper();
         Model::from_scenario(&s).idm
     }
 
@@ -98,7 +97,7 @@ mod tests {
     fn with_no_reading_it_slows_at_the_comfortable_deceleration() {
         use mergebed_protocol::wire::{Measurement, Sensed};
         use mergebed_protocol::Road;
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = mergebed_common::testing::lab5();
         let m = Model::from_scenario(&s);
         let mut c = Idm::new(Clock::Realtime, &m);
         let mut at = Situation {

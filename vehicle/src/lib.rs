@@ -912,13 +912,10 @@ mod tests {
     //! Feed messages, assert exactly what comes out (smoltcp style).
 
     use super::*;
-    use mergebed_common::scenario::{Cascade, Scenario};
+    use mergebed_common::scenario::Cascade;
     use mergebed_protocol::Road;
 
-    fn model() -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
-        Model::from_scenario(&s)
-    }
+    use mergebed_common::testing::lab5_model as model;
 
     fn vehicle(mode: Mode, clock: Clock) -> Vehicle {
         Vehicle::new(2, mode, clock, model())
@@ -1021,8 +1018,7 @@ mod tests {
 
     #[test]
     fn an_idm_vehicle_decides_in_lockstep_only_with_its_sensor_reading_and_never_reports() {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml"))
-            .unwrap()
+        let s = mergebed_common::testing::lab5()
             .with_overrides(&["control.kind=\"idm\"".to_string()])
             .unwrap();
         let sensed = |tick, gap: f64| {

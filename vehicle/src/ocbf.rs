@@ -286,13 +286,9 @@ impl Controller for Ocbf {
 mod tests {
     use super::*;
     use mergebed_common::queue::Place;
-    use mergebed_common::scenario::Scenario;
     use mergebed_protocol::{Road, VehicleId};
 
-    fn model() -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml")).unwrap();
-        Model::from_scenario(&s)
-    }
+    use mergebed_common::testing::lab5_model as model;
 
     fn measurement(tick: Tick, x: f64, v: f64) -> Measurement {
         Measurement {

@@ -184,13 +184,11 @@ impl Remote {
 mod tests {
     use super::*;
     use mergebed_common::qp::QpStatus;
-    use mergebed_common::scenario::Scenario;
     use mergebed_protocol::wire::Measurement;
     use mergebed_protocol::Road;
 
     fn model(overrides: &[&str]) -> Model {
-        let s = Scenario::from_toml(include_str!("../../scenarios/lab-5-robots.toml"))
-            .unwrap()
+        let s = mergebed_common::testing::lab5()
             .with_overrides(&overrides.iter().map(|s| s.to_string()).collect::<Vec<_>>())
             .unwrap();
         Model::from_scenario(&s)

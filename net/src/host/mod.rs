@@ -959,7 +959,7 @@ mod tests {
     }
 
     fn request() -> SpawnRequest {
-        let s = Scenario::from_toml(include_str!("../../../scenarios/lab-5-robots.toml")).unwrap();
+        let s = mergebed_common::testing::lab5();
         SpawnRequest {
             protocol: HOST_PROTOCOL,
             wire_protocol: PROTOCOL_VERSION,

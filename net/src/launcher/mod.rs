@@ -481,8 +481,7 @@ mod tests {
 
     fn lab() -> Launch {
         Launch {
-            scenario: Scenario::from_toml(include_str!("../../../scenarios/lab-5-robots.toml"))
-                .unwrap(),
+            scenario: mergebed_common::testing::lab5(),
             mode: Mode::Event,
             clock: Clock::Lockstep,
             speed: 1.0,
