@@ -6,26 +6,38 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::process::Command;
 
+/// The workspace's root folder.
+fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// `cargo <sub> --manifest-path <workspace> --offline <args>`, which must succeed: its stdout.
+fn cargo(sub: &str, args: &[&str]) -> Vec<u8> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = Command::new(cargo)
+        .arg(sub)
+        .arg("--manifest-path")
+        .arg(workspace().join("Cargo.toml"))
+        .arg("--offline")
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run cargo {sub}: {e}"));
+    assert!(
+        out.status.success(),
+        "cargo {sub} {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout
+}
+
 /// Each package (name and version) with the feature sets it is built with, as `cargo tree`
 /// resolves `args`.
 fn resolved(args: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let out = Command::new(cargo)
-        .arg("tree")
-        .arg("--manifest-path")
-        .arg(root.join("Cargo.toml"))
-        .args(["--offline", "--prefix", "none", "--format", "{p}|{f}"])
-        .args(args)
-        .output()
-        .expect("run cargo tree");
-    assert!(
-        out.status.success(),
-        "cargo tree {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let mut all = vec!["--prefix", "none", "--format", "{p}|{f}"];
+    all.extend(args);
+    let out = cargo("tree", &all);
     let mut map: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-    for line in String::from_utf8_lossy(&out.stdout).lines() {
+    for line in String::from_utf8_lossy(&out).lines() {
         let Some((package, features)) = line.split_once('|') else {
             continue;
         };
@@ -80,21 +92,9 @@ fn the_readme_commands_build_every_shared_crate_with_the_same_features() {
 /// says it never depends on (a mergebed crate, zenoh, tokio, foxglove) is a dependency.
 #[test]
 fn the_architecture_crate_table_matches_the_manifests() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let out = Command::new(cargo)
-        .arg("metadata")
-        .arg("--manifest-path")
-        .arg(root.join("Cargo.toml"))
-        .args(["--offline", "--no-deps", "--format-version", "1"])
-        .output()
-        .expect("run cargo metadata");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let meta: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let root = workspace();
+    let out = cargo("metadata", &["--no-deps", "--format-version", "1"]);
+    let meta: serde_json::Value = serde_json::from_slice(&out).unwrap();
     // The table's name of a package: `mergebed-run` is `run`, the binary's package is `cli`.
     let short = |package: &str| -> String {
         match package {
