@@ -871,7 +871,7 @@ struct HostsArgs {
 fn host_cmd(h: HostArgs) -> Result<(), Fail> {
     let work = match h.work {
         Some(w) => w,
-        None => mergebed_net::host::workdir::default_work(&h.name).map_err(Fail)?,
+        None => mergebed_net::workdir::default_work(&h.name).map_err(Fail)?,
     };
     let args = mergebed_net::host::HostArgs {
         name: h.name,

@@ -1,6 +1,6 @@
 //! The launcher's side of the host agents (`mergebed run --hosts`): waiting for the agents,
 //! asking one ([`ask`]), and confirming to an agent that a request is the launcher's
-//! ([`SentRequests`]). The agent's side is [`crate::host`]; the two share only the protocol
+//! ([`SentRequests`]). The agent's side is the `host` module; the two share only the protocol
 //! (`mergebed_protocol::host`) and the request's digest ([`request_digest`]).
 
 use mergebed_protocol::host::{HostReply, HostRequest, CONFIRMED, NOT_CONFIRMED};

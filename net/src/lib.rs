@@ -11,7 +11,8 @@
 //!   [`inbox`], [`collect`]: figures gathered over Zenoh;
 //! - [`launcher`]: `mergebed run` (its plan, start, supervision and finish), with
 //!   [`host_client`], its side of the host agents;
-//! - [`host`]: the host agent, with its private work folder ([`host::workdir`]);
+//! - [`host`]: the host agent; [`workdir`]: its private, owner-checked work folder, and files
+//!   written only new and only its own (the certificate sets use them too);
 //! - [`process_line`]: a role process's command line, the one the launcher and the agents both
 //!   write (so neither imports the other);
 //! - [`robots`]: ROS 2 robots as a plant's bodies, its ROS 2 node ([`robots::ros`]) and the fake
@@ -32,6 +33,7 @@ pub mod robots;
 pub mod roles;
 pub mod secure;
 pub mod threads;
+pub mod workdir;
 
 use crate::secure::Secure;
 use mergebed_protocol::counts::MessageCounts;

@@ -24,13 +24,12 @@
 //! `--secure`, anyone who reaches the agent's network can start mergebed processes on its
 //! machine, and it says so when it starts.
 
-pub mod workdir;
-
 use super::{session_config, NetArgs};
 use crate::host_client::request_digest;
 use crate::process_line::{child_endpoints, recording_file, ProcessLine, STOP_GRACE};
 use crate::roles::RoleArgs;
 use crate::secure::{certs, Identity, Secure};
+use crate::workdir::{self, WorkDir};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::host::{
     Credential, HostReply, HostRequest, Process, ProcessExit, Recording, SpawnRequest, CONFIRMED,
@@ -48,7 +47,6 @@ use std::process::Stdio;
 use std::time::Duration;
 use tokio::process::Child;
 use tokio::sync::mpsc;
-use workdir::WorkDir;
 use zenoh::sample::SampleKind;
 use zenoh::Session;
 

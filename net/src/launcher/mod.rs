@@ -9,7 +9,7 @@
 //! process (a monitor, a robot bridge) can join with `--connect` to the same endpoint.
 //!
 //! With `--hosts`, processes also run on other machines, started there by their agents
-//! (`mergebed host`, [`super::host`]): the launcher places them ([`placement`]), asks each host
+//! (`mergebed host`, the `host` module): the launcher places them ([`placement`]), asks each host
 //! to start its share before it starts its own, and takes each remote process's exit report
 //! (with its figures) as it takes a local child's exit, so the run folder is the same.
 

@@ -24,7 +24,7 @@
 //! starts, or a machine that holds only its agent's files, included).
 
 use super::policy::{Identity, Policy};
-use crate::host::workdir::write_new;
+use crate::workdir::write_new;
 use mergebed_protocol::VehicleId;
 use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose as Eku, IsCa, Issuer,
