@@ -754,7 +754,7 @@ fn run_cmd(a: RunArgs) -> Result<ExitCode, Fail> {
     let mut scenario = load_scenario(path, args)?;
     if outside.robots.is_some()
         && scenario.control.shield.is_none()
-        && scenario.control.kind != mergebed_common::scenario::ControllerKind::Idm
+        && !scenario.control.kind.senses()
     {
         // Robots are bodies that can be hurt: the shield guards whatever controller drives them.
         scenario = scenario

@@ -45,6 +45,21 @@ pub struct Situation {
 }
 
 impl Situation {
+    /// What a vehicle knows with nothing but its own measurement `own` (decided on at its
+    /// tick): no place in the queue, no neighbour's report, no report of its own, no reading.
+    pub fn measured(own: Measurement) -> Situation {
+        Situation {
+            tick: own.tick,
+            own,
+            place: None,
+            leader: None,
+            merge: None,
+            last_report: None,
+            departed: own.departed,
+            sensed: None,
+        }
+    }
+
     /// The own measured state.
     pub fn me(&self) -> State {
         State::new(self.own.x, self.own.v)

@@ -195,6 +195,14 @@ impl ControllerKind {
         }
     }
 
+    /// It drives on its own sensor instead of V2I (`idm`): the one rule for what follows from
+    /// that. Its plant sends it a reading with every measurement (so one plant must hold every
+    /// body), its lockstep decision waits for that reading, and it is sent no neighbour reports,
+    /// so the shield (which guards against the reported neighbours) cannot guard it.
+    pub fn senses(self) -> bool {
+        self == ControllerKind::Idm
+    }
+
     fn is_default(&self) -> bool {
         *self == ControllerKind::Ocbf
     }
@@ -747,7 +755,7 @@ impl Scenario {
 
     /// Checks that the scenario can run with `plants` plant processes.
     pub fn check_plants(&self, plants: u32) -> Result<(), ScenarioError> {
-        if plants > 1 && self.control.kind == ControllerKind::Idm {
+        if plants > 1 && self.control.kind.senses() {
             return Err(err(
                 "control.kind",
                 format!(
@@ -927,7 +935,7 @@ impl ScenarioSpec {
                 }
             }
         }
-        if c.kind == ControllerKind::Idm && c.shield == Some(true) {
+        if c.kind.senses() && c.shield == Some(true) {
             return Err(err(
                 "control.shield",
                 "the shield guards the neighbours whose V2I reports the vehicle holds, and an \"idm\" vehicle is sent none (it has a sensor, not V2I): its shield would brake for ever".to_string(),

@@ -33,7 +33,7 @@ use mergebed_common::queue::QueueTable;
 use mergebed_common::report::RobotFigures;
 use mergebed_common::role::{Now, Observation, Role, TruthBody};
 use mergebed_common::safety::TruthSample;
-use mergebed_common::scenario::{ControllerKind, Insertion};
+use mergebed_common::scenario::Insertion;
 use mergebed_common::sensor::{self, Seen};
 use mergebed_protocol::keys::Channel;
 use mergebed_protocol::timebase::Tick;
@@ -541,7 +541,7 @@ impl Plant {
             }
             measured.push(m);
         }
-        if self.model.controller == ControllerKind::Idm {
+        if self.model.controller.senses() {
             self.sense(tick, &measured, out);
         }
         measured

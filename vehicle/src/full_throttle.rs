@@ -65,14 +65,8 @@ mod tests {
             stamp_us: 0,
         };
         let at = |tick, departed, last: Option<u64>| Situation {
-            tick,
-            own: own(tick, departed),
-            place: None,
-            leader: None,
-            merge: None,
             last_report: last.map(|t| (t, State::new(1.0, 0.5))),
-            departed,
-            sensed: None,
+            ..Situation::measured(own(tick, departed))
         };
         let d = c.decide(&at(2, false, None));
         assert_eq!(

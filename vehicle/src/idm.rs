@@ -100,25 +100,16 @@ mod tests {
         let s = mergebed_common::testing::lab5();
         let m = Model::from_scenario(&s);
         let mut c = Idm::new(Clock::Realtime, &m);
-        let mut at = Situation {
+        let mut at = Situation::measured(Measurement {
+            vehicle: 1,
+            road: Road::Main,
             tick: 2,
-            own: Measurement {
-                vehicle: 1,
-                road: Road::Main,
-                tick: 2,
-                t: 0.03,
-                x: 0.1,
-                v: 0.5,
-                departed: false,
-                stamp_us: 0,
-            },
-            place: None,
-            leader: None,
-            merge: None,
-            last_report: None,
+            t: 0.03,
+            x: 0.1,
+            v: 0.5,
             departed: false,
-            sensed: None,
-        };
+            stamp_us: 0,
+        });
         let d = c.decide(&at);
         assert_eq!(
             (d.command, d.report, d.events.entry),

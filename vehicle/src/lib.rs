@@ -625,7 +625,7 @@ impl Vehicle {
         let Some(b) = self.barrier else { return };
         let r = self.received;
         let measured = self.arrived_own.is_some_and(|t| t >= b.measurement)
-            && (self.model.controller != ControllerKind::Idm
+            && (!self.model.controller.senses()
                 || self.sensed.is_some_and(|s| s.tick >= b.measurement));
         let updates = if b.neighbour_updates > 0 || b.index_updates > 0 {
             r.tick == b.tick

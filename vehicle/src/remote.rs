@@ -195,25 +195,16 @@ mod tests {
     }
 
     fn situation(tick: Tick) -> Situation {
-        Situation {
+        Situation::measured(Measurement {
+            vehicle: 2,
+            road: Road::Main,
             tick,
-            own: Measurement {
-                vehicle: 2,
-                road: Road::Main,
-                tick,
-                t: tick as f64 / 60.0,
-                x: 1.0,
-                v: 0.5,
-                departed: false,
-                stamp_us: 0,
-            },
-            place: None,
-            leader: None,
-            merge: None,
-            last_report: None,
+            t: tick as f64 / 60.0,
+            x: 1.0,
+            v: 0.5,
             departed: false,
-            sensed: None,
-        }
+            stamp_us: 0,
+        })
     }
 
     fn reply(decision: u32, outcome: ReplyOutcome) -> ControlReply {
