@@ -5,11 +5,11 @@ mod bench;
 
 use clap::{Args, Parser, Subcommand};
 use mergebed_common::arrivals;
-use mergebed_common::scenario::Scenario;
+use mergebed_common::scenario::{Scenario, ScenarioError};
 use mergebed_net::args::{self, Modes};
 use mergebed_net::launcher::{self, Launch, SecureRun};
 use mergebed_net::roles::{self, RoleArgs};
-use mergebed_net::secure::{certs, Identity, Policy};
+use mergebed_net::secure::{certs, Identity, Policy, SecureError};
 use mergebed_net::{threads, NetArgs};
 use mergebed_protocol::{Clock, Mode};
 use mergebed_record::replay::Rebatch;
@@ -468,20 +468,78 @@ struct RunArgs {
     net: NetArgs,
 }
 
-/// A user-facing error: printed as is, exit code [`exit::FAILED`].
-struct Fail(String);
+/// A user-facing error, exit code [`exit::FAILED`]: printed as `error[CODE]: message` when its
+/// kind has a stable code (docs/errors.md), else as `error: message`.
+struct Fail {
+    code: Option<String>,
+    message: String,
+}
 
-impl<E: std::fmt::Display> From<E> for Fail {
-    fn from(e: E) -> Fail {
-        Fail(e.to_string())
+impl Fail {
+    fn new(message: impl std::fmt::Display) -> Fail {
+        Fail {
+            code: None,
+            message: message.to_string(),
+        }
+    }
+
+    /// A scenario error from `origin` (a file, the embedded default), with its code.
+    fn scenario(origin: impl std::fmt::Display, e: ScenarioError) -> Fail {
+        Fail {
+            code: Some(e.code().into()),
+            message: format!("{origin}: {e}"),
+        }
+    }
+}
+
+impl std::fmt::Display for Fail {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.code {
+            Some(code) => write!(f, "error[{code}]: {}", self.message),
+            None => write!(f, "error: {}", self.message),
+        }
+    }
+}
+
+impl From<String> for Fail {
+    fn from(message: String) -> Fail {
+        Fail::new(message)
+    }
+}
+
+impl From<std::io::Error> for Fail {
+    fn from(e: std::io::Error) -> Fail {
+        Fail::new(e)
+    }
+}
+
+impl From<serde_json::Error> for Fail {
+    fn from(e: serde_json::Error) -> Fail {
+        Fail::new(e)
+    }
+}
+
+impl From<mergebed_net::Error> for Fail {
+    fn from(e: mergebed_net::Error) -> Fail {
+        Fail {
+            code: e.code(),
+            message: e.to_string(),
+        }
+    }
+}
+
+impl From<mergebed_net::secure::SecureError> for Fail {
+    fn from(e: mergebed_net::secure::SecureError) -> Fail {
+        mergebed_net::Error::from(e).into()
     }
 }
 
 fn load_scenario(path: Option<&Path>, args: &ScenarioArgs) -> Result<Scenario, Fail> {
     let (text, origin) = match path {
         Some(p) => (
-            std::fs::read_to_string(p)
-                .map_err(|e| Fail(format!("cannot read scenario file {}: {e}", p.display())))?,
+            std::fs::read_to_string(p).map_err(|e| {
+                Fail::new(format!("cannot read scenario file {}: {e}", p.display()))
+            })?,
             p.display().to_string(),
         ),
         None => (
@@ -504,7 +562,7 @@ fn load_scenario(path: Option<&Path>, args: &ScenarioArgs) -> Result<Scenario, F
     }
     Scenario::from_toml(&text)
         .and_then(|s| s.with_overrides(&overrides))
-        .map_err(|e| Fail(format!("{origin}: {e}")))
+        .map_err(|e| Fail::scenario(&origin, e))
 }
 
 fn default_out(s: &Scenario, what: &str) -> PathBuf {
@@ -517,15 +575,15 @@ fn sim(a: &SimArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
     scenario
         .check_plants(plants)
-        .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
+        .map_err(|e| Fail::scenario(path.display(), e))?;
     for m in mode.list() {
         scenario
             .check_mode(m)
-            .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
+            .map_err(|e| Fail::scenario(path.display(), e))?;
     }
     scenario
         .check_clock(Clock::Sim)
-        .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
+        .map_err(|e| Fail::scenario(path.display(), e))?;
     let base = args
         .out
         .clone()
@@ -541,7 +599,7 @@ fn sim(a: &SimArgs) -> Result<(), Fail> {
         };
         let data = match record.path(&dir, mode, m) {
             Some(file) => {
-                let data = bus::run_recorded(&scenario, &opts, &file).map_err(Fail)?;
+                let data = bus::run_recorded(&scenario, &opts, &file).map_err(Fail::new)?;
                 println!("recording: {}", file.display());
                 data
             }
@@ -567,17 +625,16 @@ fn compare_cmd(a: CompareArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
     scenario
         .check_clock(Clock::Sim)
-        .map_err(|e| Fail(format!("{}: {e}", path.display())))?;
+        .map_err(|e| Fail::scenario(path.display(), e))?;
     if !controllers.is_empty() {
         return compare_controllers(path, &scenario, &controllers, trace, args);
     }
     // Event against time: the controller must run in both.
     for m in [Mode::Event, Mode::Time] {
         scenario.check_mode(m).map_err(|e| {
-            Fail(format!(
-                "{}: {e} (or compare controllers with --controllers)",
-                path.display()
-            ))
+            let mut fail = Fail::scenario(path.display(), e);
+            fail.message += " (or compare controllers with --controllers)";
+            fail
         })?;
     }
     let sweep = sweep.or_else(|| {
@@ -592,7 +649,7 @@ fn compare_cmd(a: CompareArgs) -> Result<(), Fail> {
         } else {
             "--alpha"
         };
-        Fail(format!("{}: {flag}: {e}", path.display()))
+        Fail::scenario(format!("{}: {flag}", path.display()), e)
     })?;
     let key = sweep.as_ref().map_or("run", |s| s.key.as_str());
     let base = args
@@ -674,7 +731,7 @@ fn compare_controllers(
         specs.len()
     );
     let runs = controllers::run(scenario, specs, trace)
-        .map_err(|e| Fail(format!("{}: --controllers: {e}", path.display())))?;
+        .map_err(|e| Fail::scenario(format!("{}: --controllers", path.display()), e))?;
     let wall = started.elapsed().as_secs_f64();
     for (c, data) in specs.iter().zip(&runs) {
         let dir = base.join(c.folder());
@@ -698,7 +755,7 @@ fn runtime() -> Result<tokio::runtime::Runtime, Fail> {
         .worker_threads(2)
         .enable_all()
         .build()
-        .map_err(|e| Fail(format!("cannot start the async runtime: {e}")))
+        .map_err(|e| Fail::new(format!("cannot start the async runtime: {e}")))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -738,7 +795,7 @@ fn run_cmd(a: RunArgs) -> Result<ExitCode, Fail> {
     let (args, record, net) = (&args, &record, &net);
     if let Some(p) = path {
         if p.join(certs::MANIFEST).exists() {
-            return Err(Fail(format!(
+            return Err(Fail::new(format!(
                 "{} is a certificate set, not a scenario: write --secure={}",
                 p.display(),
                 p.display()
@@ -759,7 +816,7 @@ fn run_cmd(a: RunArgs) -> Result<ExitCode, Fail> {
         // Robots are bodies that can be hurt: the shield guards whatever controller drives them.
         scenario = scenario
             .with_overrides(&["control.shield=true".to_string()])
-            .map_err(|e| Fail(e.to_string()))?;
+            .map_err(|e| Fail::scenario("--robots", e))?;
         eprintln!(
             "robots: the shield is on (the default with --robots; --set control.shield=false \
              turns it off)"
@@ -781,11 +838,11 @@ fn run_cmd(a: RunArgs) -> Result<ExitCode, Fail> {
     let origin = path.map_or("embedded default".into(), |p| p.display().to_string());
     scenario
         .check_plants(plants.max(1))
-        .map_err(|e| Fail(format!("{origin}: {e}")))?;
+        .map_err(|e| Fail::scenario(&origin, e))?;
     for m in mode.list() {
         scenario
             .check_mode(m)
-            .map_err(|e| Fail(format!("{origin}: {e}")))?;
+            .map_err(|e| Fail::scenario(&origin, e))?;
     }
     let base = args
         .out
@@ -817,7 +874,7 @@ fn run_cmd(a: RunArgs) -> Result<ExitCode, Fail> {
             hosts_timeout: hosts.timeout,
             outside: outside_plants.clone(),
         };
-        let done = rt.block_on(launcher::launch(&launch)).map_err(Fail)?;
+        let done = rt.block_on(launcher::launch(&launch)).map_err(Fail::from)?;
         println!("{}", output::run_summary(&done.data.report));
         println!("run folder: {}", done.dir.display());
         if let Some(file) = &launch.record {
@@ -843,9 +900,9 @@ impl OutsideArgs {
         let mut out = Vec::new();
         if let Some(path) = &self.robots {
             let text = std::fs::read_to_string(path)
-                .map_err(|e| Fail(format!("--robots: cannot read {}: {e}", path.display())))?;
+                .map_err(|e| Fail::new(format!("--robots: cannot read {}: {e}", path.display())))?;
             let file = mergebed_robots::config::RobotsFile::from_toml(&text)
-                .map_err(|e| Fail(format!("--robots {}: {e}", path.display())))?;
+                .map_err(|e| Fail::new(format!("--robots {}: {e}", path.display())))?;
             out.push(launcher::OutsidePlant {
                 vehicles: file.vehicles(),
                 robots: Some(path.clone()),
@@ -871,7 +928,8 @@ struct HostsArgs {
 fn host_cmd(h: HostArgs) -> Result<(), Fail> {
     let work = match h.work {
         Some(w) => w,
-        None => mergebed_net::workdir::default_work(&h.name).map_err(Fail)?,
+        None => mergebed_net::workdir::default_work(&h.name)
+            .map_err(mergebed_net::Error::UnsafeFolder)?,
     };
     let args = mergebed_net::host::HostArgs {
         name: h.name,
@@ -886,23 +944,25 @@ fn host_cmd(h: HostArgs) -> Result<(), Fail> {
     // An agent stopped while still joining leaves zenoh's open running on its thread: the
     // process does not wait for it.
     rt.shutdown_background();
-    done.map_err(Fail)
+    done.map_err(Fail::from)
 }
 
 fn collect_cmd(c: &CollectArgs) -> Result<(), Fail> {
     let (run_id, args, net) = (c.run_id.as_str(), &c.args, &c.net);
-    mergebed_protocol::names::check_run_id(run_id).map_err(|e| Fail(format!("--run-id: {e}")))?;
+    mergebed_protocol::names::check_run_id(run_id)
+        .map_err(|e| Fail::new(format!("--run-id: {e}")))?;
     let scenario = load_scenario(Some(&c.scenario), args)?;
     let secure = match &c.secure {
         Some(dir) => {
             let s = mergebed_net::secure::Secure::load(dir, Identity::Launcher)
-                .map_err(|e| Fail(format!("--secure {}: {e}", dir.display())))?;
+                .map_err(|e| e.context(format!("--secure {}", dir.display())))?;
             if s.policy().run_id() != run_id {
-                return Err(Fail(format!(
+                return Err(SecureError::WrongRun(format!(
                     "--secure {}: the set is for run {}, not {run_id}",
                     dir.display(),
                     s.policy().run_id()
-                )));
+                ))
+                .into());
             }
             Some(s)
         }
@@ -916,16 +976,14 @@ fn collect_cmd(c: &CollectArgs) -> Result<(), Fail> {
         timeout: std::time::Duration::from_secs_f64(c.timeout),
         grace: std::time::Duration::from_secs_f64(c.grace),
     };
-    let g = runtime()?
-        .block_on(mergebed_net::collect::over_zenoh(
-            net,
-            secure.as_ref(),
-            run_id,
-            &scenario,
-            &figures,
-            &wait,
-        ))
-        .map_err(Fail)?;
+    let g = runtime()?.block_on(mergebed_net::collect::over_zenoh(
+        net,
+        secure.as_ref(),
+        run_id,
+        &scenario,
+        &figures,
+        &wait,
+    ))?;
     write_gathered(
         &out,
         &g,
@@ -935,7 +993,7 @@ fn collect_cmd(c: &CollectArgs) -> Result<(), Fail> {
 
 fn report_cmd(figures: &Path, path: &Path, args: &ScenarioArgs) -> Result<(), Fail> {
     let scenario = load_scenario(Some(path), args)?;
-    let g = mergebed_net::collect::from_figures(figures, &scenario).map_err(Fail)?;
+    let g = mergebed_net::collect::from_figures(figures, &scenario).map_err(Fail::new)?;
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-report-{}", scenario.name, g.run.run_id))
     });
@@ -961,7 +1019,7 @@ fn write_gathered(out: &Path, g: &mergebed_net::collect::Gathered, how: &str) ->
 }
 
 fn rebatch(path: &Path, how: Rebatch) -> Result<(), Fail> {
-    let d = mergebed_record::replay::rebatch(path, how).map_err(Fail)?;
+    let d = mergebed_record::replay::rebatch(path, how).map_err(Fail::new)?;
     println!("commands decided per vehicle, as recorded / re-cut ({how:?}):");
     for x in &d {
         println!("  vehicle {}: {} / {}", x.vehicle, x.recorded, x.rebatched);
@@ -974,7 +1032,7 @@ fn rebatch(path: &Path, how: Rebatch) -> Result<(), Fail> {
 }
 
 fn replay(path: &Path, vehicle: Option<u32>) -> Result<ExitCode, Fail> {
-    let r = mergebed_record::replay::replay(path, vehicle).map_err(Fail)?;
+    let r = mergebed_record::replay::replay(path, vehicle).map_err(Fail::new)?;
     print!("{}", r.text());
     Ok(if r.differs() {
         ExitCode::from(exit::DIFFERS)
@@ -998,13 +1056,13 @@ fn certs_cmd(args: &CertsArgs) -> Result<(), Fail> {
             let s = load_scenario(Some(path), &scenario_args)?;
             arrivals::schedule(&s).iter().map(|a| a.vehicle).collect()
         }
-        (None, None) => return Err(Fail("give --vehicles N or --scenario FILE".into())),
+        (None, None) => return Err(Fail::new("give --vehicles N or --scenario FILE")),
     };
     if ids.is_empty() {
-        return Err(Fail("the run has no vehicle".into()));
+        return Err(Fail::new("the run has no vehicle"));
     }
     let policy = Policy::split(&args.run_id, &ids, args.plants, &args.owner, &args.hosts)?;
-    let router = Identity::parse(&args.router).map_err(|e| Fail(format!("--router: {e}")))?;
+    let router = Identity::parse(&args.router).map_err(|e| Fail::new(format!("--router: {e}")))?;
     let mut names = certs::default_router_names();
     for n in &args.san {
         if !names.contains(n) {
@@ -1034,19 +1092,20 @@ fn certs_cmd(args: &CertsArgs) -> Result<(), Fail> {
 /// else on mergebed's runtime.
 fn role(
     on_zenoh: bool,
-    f: impl std::future::Future<Output = Result<(), String>> + Send + 'static,
+    f: impl std::future::Future<Output = Result<(), mergebed_net::Error>> + Send + 'static,
 ) -> Result<(), Fail> {
     let rt = runtime()?;
     let f = rt.block_on(async move {
         match threads::role_on_zenoh(on_zenoh) {
-            Some(zenoh) => zenoh
-                .spawn(f)
-                .await
-                .unwrap_or_else(|e| Err(format!("the role's task failed: {e}"))),
+            Some(zenoh) => zenoh.spawn(f).await.unwrap_or_else(|e| {
+                Err(mergebed_net::Error::Other(format!(
+                    "the role's task failed: {e}"
+                )))
+            }),
             None => f.await,
         }
     });
-    f.map_err(Fail)
+    f.map_err(Fail::from)
 }
 
 /// How the command's process uses zenoh, if it opens sessions (see [`threads`]).
@@ -1113,7 +1172,9 @@ fn main() -> ExitCode {
                 timeout,
                 python,
             };
-            bench::run_repeated(&b, repeat).map(|_| ()).map_err(Fail)
+            bench::run_repeated(&b, repeat)
+                .map(|_| ())
+                .map_err(Fail::new)
         }
         Command::Report(ReportArgs {
             figures,
@@ -1139,7 +1200,9 @@ fn main() -> ExitCode {
             role(false, roles::plant(p.role, p.id, p.vehicles))
         }
         Command::Robots(r) => role(false, mergebed_net::robots::robots(r)),
-        Command::FakeRobots(f) => role(false, mergebed_net::robots::fake::fake_robots(f)),
+        Command::FakeRobots(f) => role(false, async move {
+            Ok(mergebed_net::robots::fake::fake_robots(f).await?)
+        }),
         Command::Certs(args) => certs_cmd(&args),
         Command::Host(h) => host_cmd(h),
         Command::Collect(c) => collect_cmd(&c),
@@ -1156,8 +1219,8 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(Fail(message)) => {
-            eprintln!("error: {message}");
+        Err(fail) => {
+            eprintln!("{fail}");
             ExitCode::from(exit::FAILED)
         }
     }

@@ -627,12 +627,37 @@ impl NetworkSpec {
     }
 }
 
-/// A scenario error: where it is, what is wrong, and how to fix it.
+/// A scenario error: its kind, where it is, what is wrong, and how to fix it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScenarioError {
+    pub kind: ScenarioErrorKind,
     /// Dotted path of the field, e.g. `limits.u_min` (empty when the file does not parse at all).
     pub field: String,
     pub message: String,
+}
+
+/// What kind of wrong a [`ScenarioError`] is, for a program to branch on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ScenarioErrorKind {
+    /// The text is no scenario: TOML syntax, an unknown field, a wrong type.
+    Unreadable,
+    /// A field's value is out of its range, or fields contradict each other (an override
+    /// included: it is validated with the whole scenario).
+    Invalid,
+    /// A valid scenario that cannot run this way: its controller in this mode or clock, or over
+    /// this many plants.
+    Unsupported,
+}
+
+impl ScenarioError {
+    /// `scenario-unreadable`, `scenario-invalid` or `scenario-unsupported`.
+    pub fn code(&self) -> &'static str {
+        match self.kind {
+            ScenarioErrorKind::Unreadable => "scenario-unreadable",
+            ScenarioErrorKind::Invalid => "scenario-invalid",
+            ScenarioErrorKind::Unsupported => "scenario-unsupported",
+        }
+    }
 }
 
 impl fmt::Display for ScenarioError {
@@ -649,8 +674,17 @@ impl std::error::Error for ScenarioError {}
 
 fn err(field: &str, message: impl Into<String>) -> ScenarioError {
     ScenarioError {
+        kind: ScenarioErrorKind::Invalid,
         field: field.to_string(),
         message: message.into(),
+    }
+}
+
+/// A valid scenario that cannot run this way (see [`ScenarioErrorKind::Unsupported`]).
+fn unsupported(field: &str, message: impl Into<String>) -> ScenarioError {
+    ScenarioError {
+        kind: ScenarioErrorKind::Unsupported,
+        ..err(field, message)
     }
 }
 
@@ -713,7 +747,11 @@ impl Scenario {
         let spec: ScenarioSpec = toml::from_str(text).map_err(|e| {
             let message = e.message().to_string();
             let field = toml_error_field(text, &e);
-            ScenarioError { field, message }
+            ScenarioError {
+                kind: ScenarioErrorKind::Unreadable,
+                field,
+                message,
+            }
         })?;
         spec.validate()
     }
@@ -755,8 +793,11 @@ impl Scenario {
 
     /// Checks that the scenario can run with `plants` plant processes.
     pub fn check_plants(&self, plants: u32) -> Result<(), ScenarioError> {
+        if plants == 0 {
+            return Err(unsupported("", "plants must be at least 1 (a run needs a plant)"));
+        }
         if plants > 1 && self.control.kind.senses() {
-            return Err(err(
+            return Err(unsupported(
                 "control.kind",
                 format!(
                     "\"idm\" senses the bodies around a vehicle through the plant, which needs one plant that holds every body (the run has {plants})"
@@ -764,7 +805,7 @@ impl Scenario {
             ));
         }
         if plants > 1 && self.arrivals.insertion == Insertion::WhenSafe {
-            return Err(err(
+            return Err(unsupported(
                 "arrivals.insertion",
                 format!(
                     "\"when-safe\" needs one plant that sees every body (the run has {plants}): use \"as-scheduled\" or one plant"
@@ -782,7 +823,7 @@ impl Scenario {
         if matches!(kind, ControllerKind::FullThrottle | ControllerKind::Idm)
             && mode == mergebed_protocol::Mode::Event
         {
-            return Err(err(
+            return Err(unsupported(
                 "control.kind",
                 format!(
                     "\"{}\" decides on the Delta grid: run it with --mode time",
@@ -797,7 +838,7 @@ impl Scenario {
     /// Zenoh, which `sim` and `compare` (every role in one process, no session) do not open.
     pub fn check_clock(&self, clock: mergebed_protocol::Clock) -> Result<(), ScenarioError> {
         if self.control.kind == ControllerKind::External && clock == mergebed_protocol::Clock::Sim {
-            return Err(err(
+            return Err(unsupported(
                 "control.kind",
                 "\"external\" answers over Zenoh: run it with `mergebed run` (sim and compare \
                  keep every role in one process, with no Zenoh session)"

@@ -197,7 +197,7 @@ pub async fn over_zenoh(
     scenario: &Scenario,
     dir: &Path,
     wait: &Wait,
-) -> Result<Gathered, String> {
+) -> Result<Gathered, crate::Error> {
     use crate::inbox::{Arrival, FiguresInbox};
     let session = crate::open_session(net, secure, scenario.network.lease_s).await?;
     let mut inbox = FiguresInbox::open(&session, run_id, None).await?;

@@ -104,7 +104,7 @@ pub async fn wait_for_hosts(
     session: &Session,
     names: &[String],
     timeout: Duration,
-) -> Result<(), String> {
+) -> Result<(), crate::Error> {
     let (tx, mut rx) = mpsc::unbounded_channel();
     // Each host's own token (in a secure run, the launcher may watch those only).
     let mut _subs = Vec::new();
@@ -136,12 +136,10 @@ pub async fn wait_for_hosts(
                 up.remove(&name);
             }
             Ok(None) | Err(_) => {
-                let missing: Vec<&str> = wanted.difference(&up).map(String::as_str).collect();
-                return Err(format!(
-                    "--hosts: no agent of {} joined within {} s (start `mergebed host --connect ENDPOINT --name NAME` on each, with ENDPOINT an address of this launcher's --listen)",
-                    missing.join(", "),
-                    timeout.as_secs_f64()
-                ));
+                return Err(crate::Error::AgentsMissing {
+                    hosts: wanted.difference(&up).cloned().collect(),
+                    within_s: timeout.as_secs_f64(),
+                });
             }
         }
     }

@@ -19,9 +19,11 @@
 //!   robots ([`robots::fake`]);
 //! - [`secure`]: the certificate set, the access rules, mutual TLS;
 //! - [`live`]: the live Foxglove view (and its WebSocket door, [`live::subprotocol`]);
-//! - [`args`]: command-line values, checked where they are parsed, for every command.
+//! - [`args`]: command-line values, checked where they are parsed, for every command;
+//! - [`error`]: what goes wrong, by kind, each kind with a stable code.
 pub mod args;
 pub mod collect;
+pub mod error;
 pub mod host;
 pub mod host_client;
 pub mod inbox;
@@ -35,6 +37,7 @@ pub mod secure;
 pub mod threads;
 pub mod workdir;
 
+pub use crate::error::Error;
 use crate::secure::Secure;
 use mergebed_protocol::counts::MessageCounts;
 use mergebed_protocol::keys::{Channel, Keys, Member};
@@ -110,11 +113,11 @@ pub async fn open_session(
     net: &NetArgs,
     secure: Option<&Secure>,
     lease_s: f64,
-) -> Result<Session, String> {
+) -> Result<Session, Error> {
     let config = session_config(net, secure, lease_s)?;
     zenoh::open(config)
         .await
-        .map_err(|e| format!("cannot open a Zenoh session: {e}"))
+        .map_err(|e| Error::Other(format!("cannot open a Zenoh session: {e}")))
 }
 
 /// The configuration [`open_session`] opens (a host agent adds to it before it opens).
@@ -122,7 +125,27 @@ pub fn session_config(
     net: &NetArgs,
     secure: Option<&Secure>,
     lease_s: f64,
-) -> Result<zenoh::Config, String> {
+) -> Result<zenoh::Config, Error> {
+    if let Some(secure) = secure {
+        if let Some(path) = &net.zenoh_config {
+            // A file could listen, or make the session a router, where `configure` cannot see
+            // it: the refusal to listen and the access rules would be bypassed.
+            return Err(crate::secure::SecureError::Link(format!(
+                "--zenoh-config {} cannot be combined with --secure: a secure session's links \
+                 are set by --listen and --connect only",
+                path.display()
+            ))
+            .into());
+        }
+        let mut config = plain_config(net, lease_s)?;
+        secure.configure(&mut config, &net.listen, &net.connect)?;
+        return Ok(config);
+    }
+    Ok(plain_config(net, lease_s)?)
+}
+
+/// [`session_config`] without the keys of a secure run.
+fn plain_config(net: &NetArgs, lease_s: f64) -> Result<zenoh::Config, String> {
     linger::check()?;
     let mut config = match &net.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
@@ -168,18 +191,6 @@ pub fn session_config(
         // A router waits this long after it starts for scouted peers (500 ms by default, on
         // every launcher start): with scouting off there are none to wait for.
         set(&mut config, "scouting/delay", "0")?;
-    }
-    if let Some(secure) = secure {
-        if let Some(path) = &net.zenoh_config {
-            // A file could listen, or make the session a router, where `configure` cannot see
-            // it: the refusal to listen and the access rules would be bypassed.
-            return Err(format!(
-                "--zenoh-config {} cannot be combined with --secure: a secure session's links \
-                 are set by --listen and --connect only",
-                path.display()
-            ));
-        }
-        secure.configure(&mut config, &net.listen, &net.connect)?;
     }
     Ok(config)
 }

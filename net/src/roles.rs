@@ -3,7 +3,8 @@
 
 use super::{open_session, Incoming, Link, NetArgs};
 use crate::args;
-use crate::secure::{Identity, Secure};
+use crate::secure::{Identity, Secure, SecureError};
+use crate::Error;
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::role::{Call, Now, Role};
 use mergebed_common::scenario::{ControllerKind, Scenario};
@@ -167,12 +168,12 @@ struct Ctx {
 /// A future that tells a role to stop, write its figures and leave.
 pub type Stop = std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send>>;
 
-fn load(args: &RoleArgs) -> Result<Scenario, String> {
+fn load(args: &RoleArgs) -> Result<Scenario, Error> {
     let text = std::fs::read_to_string(&args.scenario)
         .map_err(|e| format!("cannot read scenario file {}: {e}", args.scenario.display()))?;
     Scenario::from_toml(&text)
         .and_then(|s| s.with_overrides(&args.set))
-        .map_err(|e| format!("{}: {e}", args.scenario.display()))
+        .map_err(|e| Error::scenario(args.scenario.display(), e))
 }
 
 /// What a process checks before it joins: its scenario, that it is a member of the run, and in
@@ -183,24 +184,24 @@ pub(super) struct Prepared {
     secure: Option<Secure>,
 }
 
-fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
+fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, Error> {
     let scenario = load(args)?;
     let spec = RunSpec::new(scenario, args.mode, args.clock, args.plants)
-        .map_err(|e| format!("{}: {e}", args.scenario.display()))?;
+        .map_err(|e| Error::scenario(args.scenario.display(), e))?;
     let secure = match &args.secure {
         Some(dir) => {
             let s = Secure::load(dir, Identity::of(member))?;
             let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
             s.policy()
                 .check_run(&args.run_id, &vehicles, args.plants)
-                .map_err(|e| format!("--secure {}: {e}", dir.display()))?;
+                .map_err(|e| SecureError::WrongRun(format!("--secure {}: {e}", dir.display())))?;
             Some(s)
         }
         None => None,
     };
     // After the credentials, whose error names the identity (`vehicle-6`) first.
     spec.check_member(member)
-        .map_err(|e| format!("--id {}: {e}", member.number()))?;
+        .map_err(|e| Error::not_in_run(format!("--id {}", member.number()), e))?;
     let owners = secure.as_ref().map(|s| s.policy().plant_owners());
     Ok(Prepared {
         spec: spec.with_owners(owners),
@@ -208,7 +209,7 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, String> {
     })
 }
 
-async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, String> {
+async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, Error> {
     let lease_s = prepared.spec.scenario.network.lease_s;
     let session = open_session(&args.net, prepared.secure.as_ref(), lease_s).await?;
     Ok(attach(args, prepared, session, None))
@@ -541,11 +542,7 @@ fn make<R: Role>(role: &mut R, call: Call, now: Now, link: &Link, tap: &mut Tap)
 }
 
 /// `mergebed plant`.
-pub async fn plant(
-    args: RoleArgs,
-    id: u32,
-    vehicles: Option<Vec<VehicleId>>,
-) -> Result<(), String> {
+pub async fn plant(args: RoleArgs, id: u32, vehicles: Option<Vec<VehicleId>>) -> Result<(), Error> {
     let (prepared, owned) = prepare_plant(&args, id, &vehicles)?;
     let ctx = connect(&args, prepared).await?;
     serve_plant(args, id, owned, ctx).await
@@ -556,25 +553,28 @@ pub(super) fn prepare_plant(
     args: &RoleArgs,
     id: u32,
     vehicles: &Option<Vec<VehicleId>>,
-) -> Result<(Prepared, Vec<Arrival>), String> {
+) -> Result<(Prepared, Vec<Arrival>), Error> {
     let prepared = prepare(args, Member::Plant(id))?;
     let owned = prepared
         .spec
         .plant_vehicles(id, vehicles.as_deref())
         .map_err(|e| match &prepared.secure {
-            Some(secure) => format!(
-                "--vehicles: {e} (the certificate set in {})",
-                secure.dir().display()
+            Some(secure) => Error::not_in_run(
+                format!(
+                    "--vehicles (the certificate set in {})",
+                    secure.dir().display()
+                ),
+                e,
             ),
-            None => format!("--vehicles: {e}"),
+            None => Error::not_in_run("--vehicles", e),
         })?;
     Ok((prepared, owned))
 }
 
-async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> Result<(), String> {
+async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> Result<(), Error> {
     let setup = plant_setup(&ctx, id, &owned, None);
     let plant = ctx.spec.plant(id, owned);
-    serve(&args, ctx, plant, setup).await
+    Ok(serve(&args, ctx, plant, setup).await?)
 }
 
 /// How a plant process (simulated or robots) joins its run.
@@ -592,18 +592,18 @@ pub(super) async fn serve_robot_plant<R>(
     prepared: Prepared,
     role: R,
     lead: Lead,
-) -> Result<(), String>
+) -> Result<(), Error>
 where
     R: Role,
     R::Figures: Into<RoleFigures>,
 {
     let ctx = connect(&args, prepared).await?;
     let setup = plant_setup(&ctx, id, &owned, Some(lead));
-    serve(&args, ctx, role, setup).await
+    Ok(serve(&args, ctx, role, setup).await?)
 }
 
 /// `mergebed coordinator`.
-pub async fn coordinator(args: RoleArgs) -> Result<(), String> {
+pub async fn coordinator(args: RoleArgs) -> Result<(), Error> {
     let prepared = prepare(&args, Member::Coordinator)?;
     let ctx = connect(&args, prepared).await?;
     serve_member(args, ctx, Member::Coordinator).await
@@ -645,7 +645,7 @@ impl InLauncher {
     /// the same checks. That session is the run's router, so every message to or from the role
     /// crosses one socket instead of two (and none between two roles inside the launcher).
     /// `stop` ends it as SIGTERM ends the process.
-    pub async fn run(self, session: zenoh::Session, stop: Stop) -> Result<(), String> {
+    pub async fn run(self, session: zenoh::Session, stop: Stop) -> Result<(), Error> {
         match self {
             InLauncher::Coordinator { role: args } => {
                 let prepared = prepare(&args, Member::Coordinator)?;
@@ -662,25 +662,28 @@ impl InLauncher {
 }
 
 /// Serves a coordinator or a vehicle: the role the run's spec builds for it.
-async fn serve_member(args: RoleArgs, ctx: Ctx, member: Member) -> Result<(), String> {
-    let cast = ctx.spec.cast(member, None)?;
+async fn serve_member(args: RoleArgs, ctx: Ctx, member: Member) -> Result<(), Error> {
+    let cast = ctx
+        .spec
+        .cast(member, None)
+        .map_err(|e| Error::not_in_run(member, e))?;
     let setup = Setup::of(&ctx, member, None, None);
-    serve(&args, ctx, cast.role, setup).await
+    Ok(serve(&args, ctx, cast.role, setup).await?)
 }
 
 /// `mergebed vehicle`.
-pub async fn vehicle(args: RoleArgs, id: VehicleId) -> Result<(), String> {
+pub async fn vehicle(args: RoleArgs, id: VehicleId) -> Result<(), Error> {
     let prepared = prepare_vehicle(&args, id)?;
     serve_vehicle(args, id, prepared).await
 }
 
 /// A vehicle's checks before it joins: its scenario has it, and in a secure run its own
 /// certificate (`vehicle-<id>`) is for this run.
-fn prepare_vehicle(args: &RoleArgs, id: VehicleId) -> Result<Prepared, String> {
+fn prepare_vehicle(args: &RoleArgs, id: VehicleId) -> Result<Prepared, Error> {
     prepare(args, Member::Vehicle(id))
 }
 
-async fn serve_vehicle(args: RoleArgs, id: VehicleId, prepared: Prepared) -> Result<(), String> {
+async fn serve_vehicle(args: RoleArgs, id: VehicleId, prepared: Prepared) -> Result<(), Error> {
     let ctx = connect(&args, prepared).await?;
     serve_member(args, ctx, Member::Vehicle(id)).await
 }
@@ -693,17 +696,17 @@ pub const RECORD_ID: &str = "{id}";
 /// recording and, in a secure run, its own certificate), run as one task of this process's
 /// runtime through the same [`serve`] loop; only the process (and so a crash or a kill -9) is
 /// shared. Every vehicle is checked before any joins; the process ends when all have.
-pub async fn vehicles(args: RoleArgs, ids: Vec<VehicleId>) -> Result<(), String> {
+pub async fn vehicles(args: RoleArgs, ids: Vec<VehicleId>) -> Result<(), Error> {
     if ids.is_empty() {
-        return Err("--ids: no vehicle".into());
+        return Err(Error::Other("--ids: no vehicle".into()));
     }
     if let Some(path) = &args.record {
         if ids.len() > 1 && !path.to_string_lossy().contains(RECORD_ID) {
-            return Err(format!(
+            return Err(Error::Other(format!(
                 "--record {}: with several vehicles the path must contain {RECORD_ID} (each \
                  vehicle records into its own file, e.g. vehicle-{RECORD_ID}.mcap)",
                 path.display()
-            ));
+            )));
         }
     }
     let mut ready = Vec::with_capacity(ids.len());
@@ -732,7 +735,7 @@ pub async fn vehicles(args: RoleArgs, ids: Vec<VehicleId>) -> Result<(), String>
         Ok(())
     } else {
         failed.sort();
-        Err(failed.join("; "))
+        Err(Error::Other(failed.join("; ")))
     }
 }
 

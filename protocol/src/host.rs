@@ -12,9 +12,10 @@ use crate::keys::Member;
 use serde::{Deserialize, Serialize};
 
 /// The version of the host requests and replies; a request of another version is refused.
-/// 3: spawn and stop requests are confirmed with the run's launcher, and a secure run's spawn
-/// request carries each process's certificate (`credentials`). 2 added `wire_protocol`.
-pub const HOST_PROTOCOL: u32 = 3;
+/// 4: a refusal carries its [`Refusal`] code. 3: spawn and stop requests are confirmed with the
+/// run's launcher, and a secure run's spawn request carries each process's certificate
+/// (`credentials`). 2 added `wire_protocol`.
+pub const HOST_PROTOCOL: u32 = 4;
 
 /// What the launcher answers a confirmation query with the digest of a request it sent.
 pub const CONFIRMED: &str = "sent";
@@ -141,8 +142,8 @@ pub enum HostReply {
         run_id: String,
         processes: Vec<String>,
     },
-    /// Nothing was done, and why.
-    Refused { reason: String },
+    /// Nothing was done: the kind (for a program to branch on) and the reason (for a person).
+    Refused { code: Refusal, reason: String },
     /// The run's processes are being stopped.
     Stopping { run_id: String },
     /// The exits of the run so far and the processes still running.
@@ -151,6 +152,90 @@ pub enum HostReply {
         exits: Vec<ProcessExit>,
         running: Vec<String>,
     },
+}
+
+/// Why an agent refused a request: a stable code beside the reason in prose, so that a launcher,
+/// a script or a test can tell a busy agent from a malformed request without reading English.
+/// The launcher prints it as `error[agent-<code>]` (docs/errors.md lists them all).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Refusal {
+    /// Over the agent's request rate; looked at no further.
+    TooManyRequests,
+    /// Larger than the agent reads (the request, or its scenario).
+    TooLarge,
+    /// Not a host request: no payload, not JSON, an unknown request, role or field.
+    Malformed,
+    /// Another version of the host protocol or of the wire protocol.
+    WrongVersion,
+    /// A field the agent does not take: a run id that is no name, the `sim` clock, a speed, no
+    /// process, a process asked for twice.
+    BadRequest,
+    /// The scenario does not parse, is not the one its hash names, has more vehicles than an
+    /// agent serves, or the run cannot be built from it.
+    BadScenario,
+    /// A process is no member of the run (a vehicle the scenario lacks, a plant past the run's).
+    NotAMember,
+    /// More processes at once than the agent's `--max-processes`.
+    TooManyProcesses,
+    /// The agent serves another run until it ends.
+    Busy,
+    /// The agent already serves this run: its processes are started once.
+    AlreadyStarted,
+    /// The agent has no run of that id (to stop or to tell the status of).
+    NoSuchRun,
+    /// No launcher of the run is alive, or none answered the confirmation.
+    NoLauncher,
+    /// The run's launcher did not confirm the request: someone else sent it.
+    NotConfirmed,
+    /// The certificates do not fit: a secure agent asked without them, or for another run, or
+    /// an agent without `--secure` given some.
+    Credentials,
+    /// The request was fine but the agent could not carry it out (a folder, a process that
+    /// did not start).
+    Failed,
+}
+
+impl Refusal {
+    /// Every code, for docs and tests.
+    pub const ALL: [Refusal; 15] = [
+        Refusal::TooManyRequests,
+        Refusal::TooLarge,
+        Refusal::Malformed,
+        Refusal::WrongVersion,
+        Refusal::BadRequest,
+        Refusal::BadScenario,
+        Refusal::NotAMember,
+        Refusal::TooManyProcesses,
+        Refusal::Busy,
+        Refusal::AlreadyStarted,
+        Refusal::NoSuchRun,
+        Refusal::NoLauncher,
+        Refusal::NotConfirmed,
+        Refusal::Credentials,
+        Refusal::Failed,
+    ];
+
+    /// The code as it travels (`busy`, `too-many-requests`, ...).
+    pub fn code(self) -> &'static str {
+        match self {
+            Refusal::TooManyRequests => "too-many-requests",
+            Refusal::TooLarge => "too-large",
+            Refusal::Malformed => "malformed",
+            Refusal::WrongVersion => "wrong-version",
+            Refusal::BadRequest => "bad-request",
+            Refusal::BadScenario => "bad-scenario",
+            Refusal::NotAMember => "not-a-member",
+            Refusal::TooManyProcesses => "too-many-processes",
+            Refusal::Busy => "busy",
+            Refusal::AlreadyStarted => "already-started",
+            Refusal::NoSuchRun => "no-such-run",
+            Refusal::NoLauncher => "no-launcher",
+            Refusal::NotConfirmed => "not-confirmed",
+            Refusal::Credentials => "credentials",
+            Refusal::Failed => "failed",
+        }
+    }
 }
 
 /// One process's end, as its agent saw it (published on `mergebed-host/<name>/exit` and kept
@@ -210,5 +295,28 @@ impl ProcessExit {
             Some(why) => format!("{how}, stopped: {why}"),
             None => how,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_refusal_travels_as_its_code() {
+        for r in Refusal::ALL {
+            let json = serde_json::to_string(&r).unwrap();
+            assert_eq!(json, format!("\"{}\"", r.code()));
+            assert_eq!(serde_json::from_str::<Refusal>(&json).unwrap(), r);
+        }
+        let reply = HostReply::Refused {
+            code: Refusal::Busy,
+            reason: "host b is busy".into(),
+        };
+        let json = serde_json::to_string(&reply).unwrap();
+        assert_eq!(
+            json,
+            r#"{"refused":{"code":"busy","reason":"host b is busy"}}"#
+        );
     }
 }

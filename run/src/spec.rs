@@ -10,7 +10,7 @@ use crate::figures::RoleFigures;
 use mergebed_common::arrivals::{self, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Observation, Role};
-use mergebed_common::scenario::Scenario;
+use mergebed_common::scenario::{Scenario, ScenarioError};
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
@@ -40,6 +40,42 @@ pub struct RunSpec {
     pub go_to_everyone: bool,
 }
 
+/// Why a member is not one of the run's: what every driver that places members checks (the
+/// launcher, a host agent, a role process), with a stable [`code`](NotInRun::code) for a
+/// program to branch on.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum NotInRun {
+    /// A plant past the run's plants.
+    #[error("plant {plant}: the run has {plants} plant(s), numbered from 0")]
+    NoSuchPlant { plant: PlantId, plants: u32 },
+    /// A vehicle the scenario does not have.
+    #[error("vehicle {vehicle}: scenario {scenario} has vehicles 1..={count}")]
+    NoSuchVehicle {
+        vehicle: VehicleId,
+        scenario: String,
+        count: usize,
+    },
+    /// A plant given other vehicles than the run's owners give it (a secure run's set).
+    #[error(
+        "plant {plant} would own vehicles {would:?}, but the run gives plant {plant} vehicles {granted:?}"
+    )]
+    NotItsVehicles {
+        plant: PlantId,
+        would: Vec<VehicleId>,
+        granted: Vec<VehicleId>,
+    },
+}
+
+impl NotInRun {
+    /// `not-a-member` (no such plant or vehicle) or `not-its-vehicles`.
+    pub fn code(&self) -> &'static str {
+        match self {
+            NotInRun::NoSuchPlant { .. } | NotInRun::NoSuchVehicle { .. } => "not-a-member",
+            NotInRun::NotItsVehicles { .. } => "not-its-vehicles",
+        }
+    }
+}
+
 /// How a member joins its run: what a driver needs to know before the first call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Joining {
@@ -60,13 +96,10 @@ impl RunSpec {
         mode: Mode,
         clock: Clock,
         plants: u32,
-    ) -> Result<RunSpec, String> {
-        if plants == 0 {
-            return Err("plants must be at least 1".into());
-        }
-        scenario.check_plants(plants).map_err(|e| e.to_string())?;
-        scenario.check_mode(mode).map_err(|e| e.to_string())?;
-        scenario.check_clock(clock).map_err(|e| e.to_string())?;
+    ) -> Result<RunSpec, ScenarioError> {
+        scenario.check_plants(plants)?;
+        scenario.check_mode(mode)?;
+        scenario.check_clock(clock)?;
         Ok(RunSpec {
             model: Model::from_scenario(&scenario),
             schedule: arrivals::schedule(&scenario),
@@ -94,28 +127,28 @@ impl RunSpec {
         out
     }
 
-    /// Whether `member` belongs to this run; the error says why not (the caller names the
-    /// member its own way: `--id 6`, `--place vehicle-6`, `vehicle 6`).
-    pub fn check_member(&self, member: Member) -> Result<(), String> {
+    /// Whether `member` belongs to this run; the error says why not (and names the member: the
+    /// caller adds how it was given, `--id 6`, `--place vehicle-6`).
+    pub fn check_member(&self, member: Member) -> Result<(), NotInRun> {
         match member {
-            Member::Plant(p) if p >= self.plants => Err(format!(
-                "the run has {} plant(s), numbered from 0",
-                self.plants
-            )),
+            Member::Plant(plant) if plant >= self.plants => Err(NotInRun::NoSuchPlant {
+                plant,
+                plants: self.plants,
+            }),
             Member::Vehicle(v) => self.check_vehicle(v),
             _ => Ok(()),
         }
     }
 
-    fn check_vehicle(&self, v: VehicleId) -> Result<(), String> {
-        if self.schedule.iter().any(|a| a.vehicle == v) {
+    fn check_vehicle(&self, vehicle: VehicleId) -> Result<(), NotInRun> {
+        if self.schedule.iter().any(|a| a.vehicle == vehicle) {
             Ok(())
         } else {
-            Err(format!(
-                "scenario {} has vehicles 1..={}",
-                self.scenario.name,
-                self.schedule.len()
-            ))
+            Err(NotInRun::NoSuchVehicle {
+                vehicle,
+                scenario: self.scenario.name.clone(),
+                count: self.schedule.len(),
+            })
         }
     }
 
@@ -126,13 +159,12 @@ impl RunSpec {
         &self,
         p: PlantId,
         given: Option<&[VehicleId]>,
-    ) -> Result<Vec<Arrival>, String> {
+    ) -> Result<Vec<Arrival>, NotInRun> {
         self.check_member(Member::Plant(p))?;
         let owned: Vec<Arrival> = match (given, &self.owners) {
             (Some(list), _) => {
                 for v in list {
-                    self.check_vehicle(*v)
-                        .map_err(|e| format!("vehicle {v}: {e}"))?;
+                    self.check_vehicle(*v)?;
                 }
                 self.schedule
                     .iter()
@@ -157,9 +189,11 @@ impl RunSpec {
                 .filter(|v| owners.get(v) == Some(&p))
                 .collect();
             if ids != granted {
-                return Err(format!(
-                    "plant {p} would own vehicles {ids:?}, but the run gives plant {p} vehicles {granted:?}"
-                ));
+                return Err(NotInRun::NotItsVehicles {
+                    plant: p,
+                    would: ids,
+                    granted,
+                });
             }
         }
         Ok(owned)
@@ -167,9 +201,8 @@ impl RunSpec {
 
     /// `member` as every driver builds it: its role, and a plant's vehicles (`given`, or the
     /// run's choice: see [`RunSpec::plant_vehicles`]).
-    pub fn cast(&self, member: Member, given: Option<&[VehicleId]>) -> Result<Cast, String> {
-        self.check_member(member)
-            .map_err(|e| format!("{member}: {e}"))?;
+    pub fn cast(&self, member: Member, given: Option<&[VehicleId]>) -> Result<Cast, NotInRun> {
+        self.check_member(member)?;
         let (role, vehicles) = match member {
             Member::Plant(p) => {
                 let owned = self.plant_vehicles(p, given)?;
@@ -199,7 +232,7 @@ impl RunSpec {
     }
 
     /// The role of `member` (see [`RunSpec::cast`]).
-    pub fn role(&self, member: Member, given: Option<&[VehicleId]>) -> Result<AnyRole, String> {
+    pub fn role(&self, member: Member, given: Option<&[VehicleId]>) -> Result<AnyRole, NotInRun> {
         Ok(self.cast(member, given)?.role)
     }
 
@@ -320,12 +353,21 @@ mod tests {
         for m in &members {
             assert!(spec.check_member(*m).is_ok(), "{m}");
         }
-        let e = spec.check_member(Member::Plant(2)).unwrap_err();
-        assert!(e.contains("2 plant(s)"), "{e}");
+        assert_eq!(
+            spec.check_member(Member::Plant(2)),
+            Err(NotInRun::NoSuchPlant {
+                plant: 2,
+                plants: 2
+            })
+        );
         let e = spec.check_member(Member::Vehicle(6)).unwrap_err();
-        assert!(e.contains("lab-5-robots has vehicles 1..=5"), "{e}");
+        assert_eq!(e.code(), "not-a-member");
+        assert_eq!(
+            e.to_string(),
+            "vehicle 6: scenario lab-5-robots has vehicles 1..=5"
+        );
         let e = spec.cast(Member::Vehicle(6), None).err().unwrap();
-        assert!(e.starts_with("vehicle 6: "), "{e}");
+        assert_eq!(e, spec.check_member(Member::Vehicle(6)).unwrap_err());
     }
 
     #[test]
@@ -336,14 +378,17 @@ mod tests {
             .with_overrides(&["arrivals.insertion=when-safe".into()])
             .unwrap();
         let e = RunSpec::new(safe.clone(), Mode::Time, Clock::Sim, 2).unwrap_err();
-        assert!(e.contains("arrivals.insertion"), "{e}");
+        assert_eq!(
+            (e.code(), e.field.as_str()),
+            ("scenario-unsupported", "arrivals.insertion")
+        );
         assert!(RunSpec::new(safe, Mode::Time, Clock::Sim, 1).is_ok());
     }
 
     #[test]
     fn plants_own_round_robin_unless_told_or_the_run_fixes_owners() {
         let spec = lab(2, Clock::Lockstep);
-        let ids = |p, given: Option<&[VehicleId]>| -> Result<Vec<VehicleId>, String> {
+        let ids = |p, given: Option<&[VehicleId]>| -> Result<Vec<VehicleId>, NotInRun> {
             Ok(spec
                 .plant_vehicles(p, given)?
                 .iter()
@@ -361,14 +406,20 @@ mod tests {
         let all: BTreeSet<VehicleId> = (0..2).flat_map(|p| ids(p, None).unwrap()).collect();
         assert_eq!(all.len(), 5);
         assert_eq!(ids(1, Some(&[4, 2])).unwrap(), vec![2, 4]);
-        let e = ids(1, Some(&[2, 9])).unwrap_err();
-        assert!(e.contains("vehicle 9"), "{e}");
+        assert_eq!(
+            ids(1, Some(&[2, 9])),
+            Err(NotInRun::NoSuchVehicle {
+                vehicle: 9,
+                scenario: "lab-5-robots".into(),
+                count: 5
+            })
+        );
 
         let owners: BTreeMap<VehicleId, PlantId> = [(1, 1), (2, 1), (3, 0), (4, 1), (5, 0)]
             .into_iter()
             .collect();
         let fixed = lab(2, Clock::Lockstep).with_owners(Some(owners));
-        let ids = |p, given: Option<&[VehicleId]>| -> Result<Vec<VehicleId>, String> {
+        let ids = |p, given: Option<&[VehicleId]>| -> Result<Vec<VehicleId>, NotInRun> {
             Ok(fixed
                 .plant_vehicles(p, given)?
                 .iter()
@@ -378,8 +429,14 @@ mod tests {
         assert_eq!(ids(0, None).unwrap(), vec![3, 5]);
         assert_eq!(ids(1, None).unwrap(), vec![1, 2, 4]);
         assert_eq!(ids(1, Some(&[4, 1, 2])).unwrap(), vec![1, 2, 4]);
-        let e = ids(0, Some(&[3])).unwrap_err();
-        assert!(e.contains("gives plant 0 vehicles [3, 5]"), "{e}");
+        assert_eq!(
+            ids(0, Some(&[3])),
+            Err(NotInRun::NotItsVehicles {
+                plant: 0,
+                would: vec![3],
+                granted: vec![3, 5]
+            })
+        );
     }
 
     #[test]

@@ -241,7 +241,7 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
     let mut members: Vec<(Member, Option<Vec<mergebed_protocol::VehicleId>>)> = Vec::new();
     let mut subscriptions = Subscriptions::default();
     for member in spec.members() {
-        let cast = spec.cast(member, None)?;
+        let cast = spec.cast(member, None).map_err(|e| e.to_string())?;
         subscriptions.add(nodes.len(), cast.inputs(&keys));
         members.push((member, cast.vehicles));
         nodes.push(cast.role);

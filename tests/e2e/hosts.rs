@@ -4,10 +4,12 @@
 //! real sockets; every wait bounded.
 
 use crate::support::{
-    comparable, endpoint, free_port, leftovers, load, mergebed_bin, report, scenario_path,
-    sim_report, temp_dir, test_router, text, wait,
+    comparable, endpoint, error_code, free_port, leftovers, load, mergebed_bin, report,
+    scenario_path, sim_report, temp_dir, test_router, text, wait,
 };
-use mergebed_protocol::host::{HostReply, HostRequest, Process, SpawnRequest, HOST_PROTOCOL};
+use mergebed_protocol::host::{
+    HostReply, HostRequest, Process, Refusal, SpawnRequest, HOST_PROTOCOL,
+};
 use mergebed_protocol::keys::HostKeys;
 use mergebed_protocol::{Clock, Mode};
 use std::io::{BufRead, BufReader};
@@ -657,11 +659,19 @@ async fn ask(session: &zenoh::Session, name: &str, payload: Vec<u8>) -> HostRepl
     serde_json::from_slice(&reply.result().expect("an ok reply").payload().to_bytes()).unwrap()
 }
 
-fn refused(reply: HostReply) -> String {
+/// A refusal's code, and its reason (to print).
+fn refused(reply: HostReply) -> (Refusal, String) {
     match reply {
-        HostReply::Refused { reason } => reason,
+        HostReply::Refused { code, reason } => (code, reason),
         other => panic!("expected a refusal, got {other:?}"),
     }
+}
+
+/// Asserts that `reply` is a refusal with `code`.
+#[track_caller]
+fn refused_as(reply: HostReply, code: Refusal) {
+    let (got, reason) = refused(reply);
+    assert_eq!(got, code, "{reason}");
 }
 
 fn spawn_request(run_id: &str, processes: Vec<Process>) -> SpawnRequest {
@@ -747,15 +757,15 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
         .await
         .unwrap();
     let traversal = spawn_request("..", vec![Process::Vehicle { id: 1 }]);
-    let reason = refused(
+    refused_as(
         ask(
             &session,
             &name,
             serde_json::to_vec(&HostRequest::Spawn(traversal)).unwrap(),
         )
         .await,
+        Refusal::BadRequest,
     );
-    assert!(reason.contains("run id `..`"), "{reason}");
     for f in &sentinels {
         assert!(f.exists(), "{} was removed", f.display());
     }
@@ -766,61 +776,63 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
         .await
         .unwrap();
     let rogue = spawn_request("rogue-run", vec![Process::Vehicle { id: 1 }]);
-    let reason = refused(
+    refused_as(
         ask(
             &session,
             &name,
             serde_json::to_vec(&HostRequest::Spawn(rogue)).unwrap(),
         )
         .await,
-    );
-    assert!(
-        reason.contains(
-            "no launcher of run rogue-run answered on mergebed/rogue-run/launcher/confirm"
-        ),
-        "{reason}"
+        Refusal::NoLauncher,
     );
 
     // Malformed: not JSON, an unknown role, a field that is no part of a request, a vehicle
     // the scenario lacks, a scenario that does not parse, a run id that is no key chunk.
-    let reason = refused(ask(&session, &name, b"rm -rf /".to_vec()).await);
-    assert!(reason.starts_with("malformed request"), "{reason}");
-    let reason = refused(ask(&session, &name, br#"{"exec": {"run_id": "r"}}"#.to_vec()).await);
-    assert!(reason.contains("unknown variant `exec`"), "{reason}");
+    refused_as(
+        ask(&session, &name, b"rm -rf /".to_vec()).await,
+        Refusal::Malformed,
+    );
+    refused_as(
+        ask(&session, &name, br#"{"exec": {"run_id": "r"}}"#.to_vec()).await,
+        Refusal::Malformed,
+    );
     let mut v = serde_json::to_value(HostRequest::Spawn(spawn_request("r", vec![]))).unwrap();
     v["spawn"]["processes"] = serde_json::json!([{"role": "robot", "id": 1}]);
-    let reason = refused(ask(&session, &name, serde_json::to_vec(&v).unwrap()).await);
-    assert!(reason.contains("unknown variant `robot`"), "{reason}");
+    refused_as(
+        ask(&session, &name, serde_json::to_vec(&v).unwrap()).await,
+        Refusal::Malformed,
+    );
     v["spawn"]["processes"] = serde_json::json!([{"role": "vehicle", "id": 1}]);
     v["spawn"]["command"] = serde_json::json!("sh -c 'touch /tmp/owned'");
-    let reason = refused(ask(&session, &name, serde_json::to_vec(&v).unwrap()).await);
-    assert!(reason.contains("unknown field `command`"), "{reason}");
+    refused_as(
+        ask(&session, &name, serde_json::to_vec(&v).unwrap()).await,
+        Refusal::Malformed,
+    );
     let bad = [
         (
             spawn_request("r", vec![Process::Vehicle { id: 42 }]),
-            "vehicle 42",
+            Refusal::NotAMember,
         ),
         (
             SpawnRequest {
                 scenario: "[road\nlength = ".into(),
                 ..spawn_request("r", vec![Process::Vehicle { id: 1 }])
             },
-            "the scenario",
+            Refusal::BadScenario,
         ),
         (
             spawn_request("a/b", vec![Process::Vehicle { id: 1 }]),
-            "run id",
+            Refusal::BadRequest,
         ),
         // Valid, but no launcher of that run is alive.
         (
             spawn_request("nobody", vec![Process::Vehicle { id: 1 }]),
-            "no launcher",
+            Refusal::NoLauncher,
         ),
     ];
-    for (req, what) in bad {
+    for (req, code) in bad {
         let payload = serde_json::to_vec(&HostRequest::Spawn(req)).unwrap();
-        let reason = refused(ask(&session, &name, payload).await);
-        assert!(reason.contains(what), "{what}: {reason}");
+        refused_as(ask(&session, &name, payload).await, code);
     }
     assert!(
         children_of(agent_pid).is_empty(),
@@ -863,7 +875,7 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
 
     // Another run cannot take it over, nor stop it.
     let intruder = spawn_request("intruder", vec![Process::Vehicle { id: 1 }]);
-    let reason = refused(
+    let (code, reason) = refused(
         ask(
             &session,
             &name,
@@ -871,23 +883,25 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
         )
         .await,
     );
+    // The reason names the run it serves (data, not prose).
     assert!(
-        reason.contains("busy") && reason.contains(&run_id),
+        code == Refusal::Busy && reason.contains(&run_id),
         "{reason}"
     );
     let stop = HostRequest::Stop {
         run_id: "intruder".into(),
     };
-    let reason = refused(ask(&session, &name, serde_json::to_vec(&stop).unwrap()).await);
-    assert!(reason.contains("another run is refused"), "{reason}");
+    refused_as(
+        ask(&session, &name, serde_json::to_vec(&stop).unwrap()).await,
+        Refusal::Busy,
+    );
     // Nor can a session that is not the run's launcher stop it: the launcher does not confirm.
     let stop = HostRequest::Stop {
         run_id: run_id.clone(),
     };
-    let reason = refused(ask(&session, &name, serde_json::to_vec(&stop).unwrap()).await);
-    assert!(
-        reason.contains(&format!("the launcher of run {run_id} did not confirm")),
-        "{reason}"
+    refused_as(
+        ask(&session, &name, serde_json::to_vec(&stop).unwrap()).await,
+        Refusal::NotConfirmed,
     );
     // Nor can a second real launcher: it fails, naming the host and why, and starts nothing.
     let second = Command::new(mergebed_bin())
@@ -908,8 +922,9 @@ async fn an_agent_refuses_bad_requests_and_a_second_launcher() {
         .unwrap();
     assert_eq!(second.status.code(), Some(2));
     let err = text(&second.stderr);
+    assert_eq!(error_code(&err).as_deref(), Some("agent-busy"), "{err}");
     assert!(
-        err.contains(&format!("host {name} refused the run")) && err.contains("busy"),
+        err.contains(&format!("host {name} refused the run")),
         "{err}"
     );
     // The first run is untouched: Ctrl-C on its launcher stops it, here and on the host.
@@ -1128,8 +1143,9 @@ fn collect_assembles_a_hand_started_run(secure: bool) {
             .output()
             .unwrap();
         assert_eq!(o.status.code(), Some(2));
-        assert!(
-            text(&o.stderr).contains(&format!("the set is for run {run_id}, not other-run")),
+        assert_eq!(
+            error_code(&text(&o.stderr)).as_deref(),
+            Some("secure-wrong-run"),
             "{}",
             text(&o.stderr)
         );
@@ -1170,13 +1186,15 @@ fn run_hosts_names_the_agents_that_never_came() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = text(&out.stderr);
+    assert_eq!(error_code(&err).as_deref(), Some("agents-missing"), "{err}");
     assert!(err.contains("no agent of b, c joined within 1 s"), "{err}");
     // Bad hosts and placements are refused before anything starts.
+    // (`local` is refused by the command line's parser, which prints no code.)
     for (hosts, place, what) in [
-        ("b,c", "vehicle-9=b", "vehicle-9"),
-        ("b,c", "plant=z", "host `z`"),
-        ("b,c", "plant=b,plant-0=b", "placed twice"),
-        ("b,b", "plant=b", "listed twice"),
+        ("b,c", "vehicle-9=b", "error[not-a-member]"),
+        ("b,c", "plant=z", "error[bad-placement]"),
+        ("b,c", "plant=b,plant-0=b", "error[bad-placement]"),
+        ("b,b", "plant=b", "error[bad-placement]"),
         ("b,local", "plant=b", "`local` is taken"),
     ] {
         let out = Command::new(mergebed_bin())
@@ -1768,27 +1786,24 @@ async fn an_agent_refuses_what_is_over_its_bounds() {
     };
 
     let three = (1..=3).map(|id| Process::Vehicle { id }).collect();
-    let r = reason(&spawn_of("r", &lab, three)).await;
-    assert!(
-        r.contains("asks for 3 processes") && r.contains("at most 2 at once (--max-processes)"),
-        "{r}"
-    );
+    let (code, r) = reason(&spawn_of("r", &lab, three)).await;
+    assert_eq!(code, Refusal::TooManyProcesses, "{r}");
     // A scenario of a million vehicles is refused without making a million arrivals.
     let million = load("table1-paper.toml")
         .with_overrides(&["arrivals.poisson.count=1000000".into()])
         .unwrap();
     let t0 = Instant::now();
-    let r = reason(&spawn_of("r", &million, vec![Process::Vehicle { id: 1 }])).await;
-    assert!(r.contains("more than 5000 vehicles"), "{r}");
+    let (code, r) = reason(&spawn_of("r", &million, vec![Process::Vehicle { id: 1 }])).await;
+    assert_eq!(code, Refusal::TooLarge, "{r}");
     assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
     // 1.5 MiB of scenario (a comment), then a request of over 8 MiB.
     let mut big = spawn_request("r", vec![Process::Vehicle { id: 1 }]);
     big.scenario = format!("{}\n#{}\n", lab.to_toml(), "x".repeat(3 << 19));
-    let r = reason(&HostRequest::Spawn(big)).await;
-    assert!(r.contains("an agent takes at most 1048576"), "{r}");
+    let (code, r) = reason(&HostRequest::Spawn(big)).await;
+    assert!(code == Refusal::TooLarge && r.contains("scenario"), "{r}");
     // Just over the agent's bound (zenoh itself drops anything past 9 MiB on the agent's links).
-    let r = refused(ask(&session, &name, vec![b' '; (8 << 20) + 1000]).await);
-    assert!(r.contains("reads at most 8388608"), "{r}");
+    let (code, r) = refused(ask(&session, &name, vec![b' '; (8 << 20) + 1000]).await);
+    assert!(code == Refusal::TooLarge && r.contains("8388608"), "{r}");
     // A run id that would read as an option on the children's command lines.
     let r = reason(&spawn_of(
         "--secure",
@@ -1796,7 +1811,7 @@ async fn an_agent_refuses_what_is_over_its_bounds() {
         vec![Process::Vehicle { id: 1 }],
     ))
     .await;
-    assert!(r.contains("starts with `-`"), "{r}");
+    assert_eq!(r.0, Refusal::BadRequest, "{}", r.1);
     assert!(
         children_of(agent_pid).is_empty(),
         "a refused request started something"
@@ -1818,8 +1833,8 @@ async fn an_agent_refuses_what_is_over_its_bounds() {
     let status = serde_json::to_vec(&HostRequest::Status { run_id: "r".into() }).unwrap();
     let mut too_many = 0;
     for _ in 0..60 {
-        if let HostReply::Refused { reason } = ask(&session, &name, status.clone()).await {
-            too_many += reason.contains("too many requests") as u32;
+        if let HostReply::Refused { code, .. } = ask(&session, &name, status.clone()).await {
+            too_many += (code == Refusal::TooManyRequests) as u32;
         }
     }
     assert!(
@@ -1827,8 +1842,7 @@ async fn an_agent_refuses_what_is_over_its_bounds() {
         "60 requests in a burst, none refused for the rate"
     );
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let r = refused(ask(&session, &name, status).await);
-    assert!(r.contains("has no run r"), "{r}");
+    refused_as(ask(&session, &name, status).await, Refusal::NoSuchRun);
     assert!(terminate(agent, Duration::from_secs(15)).success());
     session.close().await.unwrap();
 }
@@ -1911,11 +1925,10 @@ async fn an_agent_never_writes_through_another_users_folder() {
         .output()
         .unwrap();
     assert!(!o.status.success());
-    assert!(
-        text(&o.stderr).contains(&format!("belongs to uid {a}, not to this user (uid {b})")),
-        "{}",
-        text(&o.stderr)
-    );
+    let err = text(&o.stderr);
+    assert_eq!(error_code(&err).as_deref(), Some("unsafe-folder"), "{err}");
+    // It names the owner (data, not prose).
+    assert!(err.contains(&format!("uid {a}")), "{err}");
 
     // B's agent with the defaults (TMPDIR the shared folder A planted): its own folder.
     let mut agent = as_user(b, &bin)

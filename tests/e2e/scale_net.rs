@@ -3,8 +3,8 @@
 //! multi-vehicle process loses exactly its vehicles.
 
 use crate::support::{
-    comparable, endpoint, free_port, leftovers, mergebed_bin, report, scenario_path, start_run,
-    temp_dir, test_router, wait,
+    comparable, endpoint, error_code, free_port, leftovers, mergebed_bin, report, scenario_path,
+    start_run, temp_dir, test_router, wait,
 };
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
@@ -165,6 +165,11 @@ fn each_hosted_vehicle_of_a_secure_run_uses_its_own_certificate() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        error_code(&err).as_deref(),
+        Some("secure-missing-identity"),
+        "{err}"
+    );
     assert!(err.contains("vehicle-2.key"), "{err}");
 }
 
@@ -187,6 +192,7 @@ fn a_multi_vehicle_process_refuses_bad_ids_and_a_shared_recording() {
     };
     let (code, err) = common("1-9", &[]);
     assert_eq!(code, Some(2), "{err}");
+    assert_eq!(error_code(&err).as_deref(), Some("not-a-member"), "{err}");
     assert!(err.contains("--id 6"), "{err}");
     let (code, err) = common("3-1", &[]);
     assert_eq!(code, Some(2), "{err}");

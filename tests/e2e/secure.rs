@@ -5,7 +5,7 @@
 //! test's own session, opened with the library's `open_session` and `Secure` (the code path of
 //! the launcher's router), and the run joins it with `--connect`.
 
-use crate::support::{free_port, mergebed_bin, scenario_path, temp_dir};
+use crate::support::{error_code, free_port, mergebed_bin, scenario_path, temp_dir};
 use mergebed_common::scenario::Scenario;
 use mergebed_net::secure::{denials, Identity, Secure};
 use mergebed_net::{open_session, NetArgs};
@@ -808,14 +808,18 @@ fn secure_mode_cannot_be_half_configured() {
     let dir = temp_dir("secure-cli");
     let set = certs(&dir, "certs", &["--run-id", "cli", "--vehicles", "5"]);
     let lab = scenario_path("lab-5-robots.toml");
+    // `expect`: the error's code, or for the two errors nobody branches on, its text.
     let fails = |args: &[&str], expect: &str| {
         let o = Process::new(mergebed_bin()).args(args).output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr).to_string();
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
-        assert!(
-            err.contains(expect),
-            "{args:?}: expected `{expect}` in: {err}"
-        );
+        match error_code(&err) {
+            Some(code) => assert_eq!(code, expect, "{args:?}: {err}"),
+            None => assert!(
+                err.contains(expect),
+                "{args:?}: expected `{expect}` in: {err}"
+            ),
+        }
     };
     let s = set.display().to_string();
     let l = lab.display().to_string();
@@ -845,24 +849,24 @@ fn secure_mode_cannot_be_half_configured() {
     };
     run(
         with("vehicle", &["--run-id", "cli", "--id", "6"]),
-        "vehicle-6",
+        "secure-missing-identity",
     );
     run(
         with("vehicle", &["--run-id", "other", "--id", "1"]),
-        "--run-id cli",
+        "secure-wrong-run",
     );
     run(
         with("coordinator", &["--run-id", "cli", "--plants", "2"]),
-        "--plants",
+        "secure-wrong-run",
     );
     run(
         with("plant", &["--run-id", "cli", "--vehicles", "1,2"]),
-        "gives plant 0 vehicles [1, 2, 3, 4, 5]",
+        "not-its-vehicles",
     );
     std::fs::rename(set.join("vehicle-2.key"), dir.join("moved.key")).unwrap();
     run(
         with("vehicle", &["--run-id", "cli", "--id", "2"]),
-        "vehicle-2.key",
+        "secure-missing-identity",
     );
     fails(
         &[
@@ -878,7 +882,7 @@ fn secure_mode_cannot_be_half_configured() {
             "--connect",
             "tcp/127.0.0.1:1",
         ],
-        "not a TLS endpoint",
+        "secure-link",
     );
     fails(
         &[
@@ -894,7 +898,7 @@ fn secure_mode_cannot_be_half_configured() {
             "--listen",
             "tls/127.0.0.1:1",
         ],
-        "cannot listen",
+        "secure-link",
     );
     fails(
         &[
@@ -910,7 +914,7 @@ fn secure_mode_cannot_be_half_configured() {
             "--connect",
             "tls/10.1.2.3:1",
         ],
-        "--san 10.1.2.3",
+        "secure-link",
     );
     let out = dir.join("out").display().to_string();
     fails(
@@ -923,10 +927,10 @@ fn secure_mode_cannot_be_half_configured() {
             "--connect",
             "tls/127.0.0.1:1",
         ],
-        "must be the router",
+        "secure-link",
     );
     let none = format!("--secure={}", dir.join("none").display());
-    fails(&["run", &l, "--out", &out, &none], "none");
+    fails(&["run", &l, "--out", &out, &none], "secure-bad-set");
     fails(&["run", "--out", &out, "--secure", &s], "write --secure=");
     assert!(
         !dir.join("out").exists(),

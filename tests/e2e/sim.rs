@@ -1,7 +1,7 @@
 //! The in-process simulator end to end: determinism, the paper's trends, safety, message
 //! accounting, and bad scenario files.
 
-use crate::support::{load, mergebed_bin, quick, scenario_path, temp_dir};
+use crate::support::{error_code, load, mergebed_bin, quick, scenario_path, temp_dir};
 use mergebed_common::safety::ViolationClass;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::Mode;
@@ -263,6 +263,12 @@ fn bad_scenario_files_are_refused_naming_the_field() {
         ("phi = 0.18", "phi = 0.18\nphy = 2", "safety.phy"),
     ];
     for (from, to, field) in cases {
+        // An unknown key is no scenario at all; a value out of range, an invalid one.
+        let code = if field == "safety.phy" {
+            "scenario-unreadable"
+        } else {
+            "scenario-invalid"
+        };
         assert!(
             good.contains(from),
             "lab-5-robots.toml no longer has `{from}`"
@@ -276,8 +282,10 @@ fn bad_scenario_files_are_refused_naming_the_field() {
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{to}: {err}");
+        assert_eq!(error_code(&err).as_deref(), Some(code), "{to}: {err}");
+        // The field, as the scenario names it.
         assert!(
-            err.contains(field),
+            err.contains(&format!("field `{field}`")),
             "{to}: stderr does not name {field}: {err}"
         );
         assert!(
@@ -285,13 +293,21 @@ fn bad_scenario_files_are_refused_naming_the_field() {
             "nothing may start for a bad scenario"
         );
     }
-    // A wrong override is refused the same way.
-    let out = Command::new(mergebed_bin())
-        .args(["sim", scenario_path("lab-5-robots.toml").to_str().unwrap()])
-        .args(["--set", "arrivals.poisson.rate_main=-1"])
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
+    // A wrong override is refused the same way: a value out of range, and (lab-5 has fixed
+    // arrivals) half a table of Poisson arrivals, which is no scenario.
+    for (set, code) in [
+        ("control.alpha=1.5", "scenario-invalid"),
+        ("arrivals.poisson.rate_main=-1", "scenario-unreadable"),
+    ] {
+        let out = Command::new(mergebed_bin())
+            .args(["sim", scenario_path("lab-5-robots.toml").to_str().unwrap()])
+            .args(["--set", set])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{set}: {err}");
+        assert_eq!(error_code(&err).as_deref(), Some(code), "{set}: {err}");
+    }
     let out = Command::new(mergebed_bin())
         .args(["sim", "/nonexistent/scenario.toml"])
         .output()
@@ -641,11 +657,12 @@ fn a_non_ocbf_controller_decides_by_its_own_rule_and_needs_its_grid() {
     let s = load("lab-5-robots.toml")
         .with_overrides(&["control.kind=full-throttle".into()])
         .unwrap();
-    let e = s.check_mode(Mode::Event).unwrap_err().to_string();
-    assert!(
-        e.contains("control.kind") && e.contains("--mode time"),
-        "{e}"
+    let e = s.check_mode(Mode::Event).unwrap_err();
+    assert_eq!(
+        (e.code(), e.field.as_str()),
+        ("scenario-unsupported", "control.kind")
     );
+    assert!(e.message.contains("--mode time"), "{e}");
     let out = Command::new(mergebed_bin())
         .args(["sim", scenario_path("lab-5-robots.toml").to_str().unwrap()])
         .args([
@@ -658,8 +675,9 @@ fn a_non_ocbf_controller_decides_by_its_own_rule_and_needs_its_grid() {
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(
-        String::from_utf8_lossy(&out.stderr).contains("decides on the Delta grid"),
+    assert_eq!(
+        error_code(&String::from_utf8_lossy(&out.stderr)).as_deref(),
+        Some("scenario-unsupported"),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
@@ -699,10 +717,19 @@ fn the_idm_baseline_drives_on_its_sensor_alone() {
             "control.kind=\"idm\"".to_string(),
             "control.shield=true".to_string(),
         ])
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("control.shield") && e.contains("idm"), "{e}");
-    let e = s.check_mode(Mode::Event).unwrap_err().to_string();
-    assert!(e.contains("--mode time"), "{e}");
-    assert!(s.check_plants(2).is_err());
+        .unwrap_err();
+    assert_eq!(
+        (e.code(), e.field.as_str()),
+        ("scenario-invalid", "control.shield")
+    );
+    let e = s.check_mode(Mode::Event).unwrap_err();
+    assert_eq!(
+        (e.code(), e.field.as_str()),
+        ("scenario-unsupported", "control.kind")
+    );
+    let e = s.check_plants(2).unwrap_err();
+    assert_eq!(
+        (e.code(), e.field.as_str()),
+        ("scenario-unsupported", "control.kind")
+    );
 }

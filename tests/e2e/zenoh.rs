@@ -2,8 +2,8 @@
 //! loopback, each test on its own ports.
 
 use crate::support::{
-    comparable, endpoint, free_port, leftovers, mergebed_bin, report, run_command, scenario_path,
-    sim_report, start_run, temp_dir, test_router, wait,
+    comparable, endpoint, error_code, free_port, leftovers, mergebed_bin, report, run_command,
+    scenario_path, sim_report, start_run, temp_dir, test_router, wait,
 };
 use mergebed_protocol::Mode;
 use std::collections::BTreeMap;
@@ -595,7 +595,13 @@ fn a_wrong_scenario_is_refused_before_any_process_starts() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("limits.u_min"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        error_code(&err).as_deref(),
+        Some("scenario-invalid"),
+        "{err}"
+    );
+    assert!(err.contains("field `limits.u_min`"), "{err}");
     assert!(!dir.join("out").exists());
 }
 

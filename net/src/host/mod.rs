@@ -32,8 +32,8 @@ use crate::secure::{certs, Identity, Secure};
 use crate::workdir::{self, WorkDir};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::host::{
-    Credential, HostReply, HostRequest, Process, ProcessExit, Recording, SpawnRequest, CONFIRMED,
-    HOST_PROTOCOL,
+    Credential, HostReply, HostRequest, Process, ProcessExit, Recording, Refusal, SpawnRequest,
+    CONFIRMED, HOST_PROTOCOL,
 };
 use mergebed_protocol::keys::{HostKeys, Keys, Member};
 use mergebed_protocol::names;
@@ -168,63 +168,114 @@ impl RunFiles {
     }
 }
 
+/// A refusal as the agent builds it: its code and its reason, which go out as
+/// [`HostReply::Refused`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Refused {
+    pub code: Refusal,
+    pub reason: String,
+}
+
+impl Refused {
+    fn new(code: Refusal, reason: impl Into<String>) -> Refused {
+        Refused {
+            code,
+            reason: reason.into(),
+        }
+    }
+
+    /// A `map_err` that gives an error (a string, an I/O error) its code.
+    fn as_(code: Refusal) -> impl Fn(String) -> Refused {
+        move |reason| Refused::new(code, reason)
+    }
+
+    fn into_reply(self) -> HostReply {
+        HostReply::Refused {
+            code: self.code,
+            reason: self.reason,
+        }
+    }
+}
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({})", self.reason, self.code.code())
+    }
+}
+
 /// Every check an agent makes before it starts anything; the run's validated scenario.
-pub fn validate(request: &SpawnRequest) -> Result<Scenario, String> {
+pub fn validate(request: &SpawnRequest) -> Result<Scenario, Refused> {
+    use Refusal::*;
+    let refuse = |code, reason: String| Err(Refused::new(code, reason));
     if request.protocol != HOST_PROTOCOL {
-        return Err(format!(
+        return refuse(WrongVersion, format!(
             "host protocol {} is not spoken here (this agent speaks {HOST_PROTOCOL}): use launcher and agent of one mergebed version",
             request.protocol
         ));
     }
     if request.wire_protocol != PROTOCOL_VERSION {
-        return Err(format!(
+        return refuse(WrongVersion, format!(
             "the run speaks wire protocol {}, this agent's processes speak {PROTOCOL_VERSION}: use launcher and agent of one mergebed version",
             request.wire_protocol
         ));
     }
-    names::check_run_id(&request.run_id)?;
+    names::check_run_id(&request.run_id).map_err(Refused::as_(BadRequest))?;
     if request.clock == Clock::Sim {
-        return Err("clock `sim` is the in-process clock: use lockstep or realtime".into());
+        return refuse(
+            BadRequest,
+            "clock `sim` is the in-process clock: use lockstep or realtime".into(),
+        );
     }
     if !(request.speed > 0.0 && request.speed.is_finite()) {
-        return Err(format!("speed {} must be a positive number", request.speed));
+        return refuse(
+            BadRequest,
+            format!("speed {} must be a positive number", request.speed),
+        );
     }
     if request.scenario.len() > MAX_SCENARIO_BYTES {
-        return Err(format!(
-            "the scenario is {} bytes; an agent takes at most {MAX_SCENARIO_BYTES}",
-            request.scenario.len()
-        ));
+        return refuse(
+            TooLarge,
+            format!(
+                "the scenario is {} bytes; an agent takes at most {MAX_SCENARIO_BYTES}",
+                request.scenario.len()
+            ),
+        );
     }
-    let scenario =
-        Scenario::from_toml(&request.scenario).map_err(|e| format!("the scenario: {e}"))?;
+    let scenario = Scenario::from_toml(&request.scenario)
+        .map_err(|e| Refused::new(BadScenario, format!("the scenario: {e}")))?;
     if mergebed_common::arrivals::more_than(&scenario, MAX_VEHICLES) {
-        return Err(format!(
-            "the scenario has more than {MAX_VEHICLES} vehicles, the most an agent serves"
-        ));
+        return refuse(
+            TooLarge,
+            format!("the scenario has more than {MAX_VEHICLES} vehicles, the most an agent serves"),
+        );
     }
     let hash = scenario.hash();
     if hash != request.scenario_hash {
-        return Err(format!(
+        return refuse(
+            BadScenario,
+            format!(
             "the scenario's hash is {hash}, the request says {}: the text was changed on the way",
             request.scenario_hash
-        ));
+        ),
+        );
     }
     if request.processes.is_empty() {
-        return Err("no process to start".into());
+        return refuse(BadRequest, "no process to start".into());
     }
     let spec = RunSpec::new(scenario, request.mode, request.clock, request.plants)
-        .map_err(|e| format!("the run: {e}"))?;
+        .map_err(|e| Refused::new(BadScenario, format!("the run: {e}")))?;
     let mut seen = BTreeSet::new();
     for p in &request.processes {
         if let Process::Vehicles { ids } = p {
             if ids.is_empty() {
-                return Err("a `vehicles` process with no vehicle".into());
+                return refuse(BadRequest, "a `vehicles` process with no vehicle".into());
             }
         }
         for m in p.members() {
-            spec.check_member(m).map_err(|e| format!("{m}: {e}"))?;
+            spec.check_member(m)
+                .map_err(|e| Refused::new(NotAMember, format!("{m}: {e}")))?;
             if !seen.insert(m) {
-                return Err(format!("{m} is asked for twice"));
+                return refuse(BadRequest, format!("{m} is asked for twice"));
             }
         }
     }
@@ -295,7 +346,7 @@ struct Agent {
 /// The agent's session: as any process's ([`session_config`]), with no message read whole that
 /// is larger than a request can be, and, as a client, waiting for its launcher as long as it
 /// takes.
-fn agent_config(args: &HostArgs, secure: Option<&Secure>) -> Result<zenoh::Config, String> {
+fn agent_config(args: &HostArgs, secure: Option<&Secure>) -> Result<zenoh::Config, crate::Error> {
     let mut config = session_config(&args.net, secure, args.lease_s)?;
     // Nothing larger than a request is read whole: zenoh's own limit (1 GiB by default) would
     // let a peer make the agent hold one that large before the size check refuses it.
@@ -336,7 +387,7 @@ fn say_how_it_serves(name: &str, secure: Option<&Secure>, shown: &str) {
 
 /// `mergebed host`: serves runs until told to stop (Ctrl-C or SIGTERM), then stops what it
 /// started.
-pub async fn agent(args: HostArgs) -> Result<(), String> {
+pub async fn agent(args: HostArgs) -> Result<(), crate::Error> {
     crate::args::host_name(&args.name).map_err(|e| format!("--name: {e}"))?;
     if args.net.connect.is_empty() && args.net.listen.is_empty() {
         return Err("give --connect ENDPOINT (the launcher's --listen address)".into());
@@ -344,14 +395,14 @@ pub async fn agent(args: HostArgs) -> Result<(), String> {
     let secure = match &args.secure {
         Some(dir) => {
             let s = Secure::load(dir, Identity::Host(args.name.clone()))
-                .map_err(|e| format!("--secure {}: {e}", dir.display()))?;
+                .map_err(|e| e.context(format!("--secure {}", dir.display())))?;
             Some(s)
         }
         None => None,
     };
     let exe =
         std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
-    let (work, removed) = WorkDir::open(&args.work)?;
+    let (work, removed) = WorkDir::open(&args.work).map_err(crate::Error::UnsafeFolder)?;
     for run in removed {
         eprintln!(
             "host {}: removed the files of run {run} (an earlier agent's, its keys included)",
@@ -472,6 +523,7 @@ impl Agent {
                 );
             }
             let reply = HostReply::Refused {
+                code: Refusal::TooManyRequests,
                 reason: format!(
                     "too many requests: host {} answers at most {REQUEST_BURST} at once and \
                      {REQUEST_RATE_PER_S} a second after that",
@@ -484,9 +536,11 @@ impl Agent {
         }
         let reply = match query.payload().map(|p| p.to_bytes()) {
             None => HostReply::Refused {
+                code: Refusal::Malformed,
                 reason: "malformed request: no payload (a JSON host request is expected)".into(),
             },
             Some(bytes) if bytes.len() > MAX_REQUEST_BYTES => HostReply::Refused {
+                code: Refusal::TooLarge,
                 reason: format!(
                     "the request is {} bytes; host {} reads at most {MAX_REQUEST_BYTES}",
                     bytes.len(),
@@ -495,13 +549,18 @@ impl Agent {
             },
             Some(bytes) => match serde_json::from_slice::<HostRequest>(&bytes) {
                 Err(e) => HostReply::Refused {
+                    code: Refusal::Malformed,
                     reason: format!("malformed request: {e}"),
                 },
                 Ok(request) => self.handle(request, &request_digest(&bytes)).await,
             },
         };
-        if let HostReply::Refused { reason } = &reply {
-            eprintln!("host {}: refused a request: {reason}", self.name);
+        if let HostReply::Refused { code, reason } = &reply {
+            eprintln!(
+                "host {}: refused a request ({}): {reason}",
+                self.name,
+                code.code()
+            );
         }
         let json = serde_json::to_vec(&reply).expect("replies serialize");
         let _ = query.reply(query.key_expr().clone(), json).await;
@@ -511,17 +570,18 @@ impl Agent {
         match request {
             HostRequest::Spawn(req) => match self.spawn(req, digest).await {
                 Ok(reply) => reply,
-                Err(reason) => HostReply::Refused { reason },
+                Err(refused) => refused.into_reply(),
             },
             HostRequest::Stop { run_id } => match &self.serving {
                 Some(s) if s.run_id == run_id => {
-                    if let Err(reason) = self.confirmed(&run_id, digest).await {
-                        return HostReply::Refused { reason };
+                    if let Err(refused) = self.confirmed(&run_id, digest).await {
+                        return refused.into_reply();
                     }
                     self.stop(&run_id, "its launcher asked");
                     HostReply::Stopping { run_id }
                 }
                 Some(s) => HostReply::Refused {
+                    code: Refusal::Busy,
                     reason: format!(
                         "host {} serves run {}, not {run_id}: a stop of another run is refused",
                         self.name, s.run_id
@@ -531,6 +591,7 @@ impl Agent {
                     HostReply::Stopping { run_id }
                 }
                 None => HostReply::Refused {
+                    code: Refusal::NoSuchRun,
                     reason: format!("host {} has no run {run_id}", self.name),
                 },
             },
@@ -551,6 +612,7 @@ impl Agent {
                         running: vec![],
                     },
                     None => HostReply::Refused {
+                        code: Refusal::NoSuchRun,
                         reason: format!("host {} has no run {run_id}", self.name),
                     },
                 }
@@ -560,7 +622,7 @@ impl Agent {
 
     /// Whether the run's launcher sent the request of this digest: every session answering on
     /// its confirmation key must say so, and at least one must answer.
-    async fn confirmed(&self, run_id: &str, digest: &str) -> Result<(), String> {
+    async fn confirmed(&self, run_id: &str, digest: &str) -> Result<(), Refused> {
         let key = Keys::new(run_id).launcher_confirm();
         let replies = self
             .session
@@ -570,7 +632,12 @@ impl Agent {
             .target(zenoh::query::QueryTarget::All)
             .timeout(CONFIRM_WAIT)
             .await
-            .map_err(|e| format!("cannot ask the launcher to confirm the request: {e}"))?;
+            .map_err(|e| {
+                Refused::new(
+                    Refusal::Failed,
+                    format!("cannot ask the launcher to confirm the request: {e}"),
+                )
+            })?;
         let (mut yes, mut no) = (0, 0);
         while let Ok(reply) = replies.recv_async().await {
             match reply.result() {
@@ -581,43 +648,54 @@ impl Agent {
             }
         }
         match (yes, no) {
-            (0, 0) => Err(format!(
-                "no launcher of run {run_id} answered on {key} to confirm the request"
+            (0, 0) => Err(Refused::new(
+                Refusal::NoLauncher,
+                format!("no launcher of run {run_id} answered on {key} to confirm the request"),
             )),
             (_, 0) => Ok(()),
-            _ => Err(format!(
-                "the launcher of run {run_id} did not confirm this request ({no} answer(s) on \
+            _ => Err(Refused::new(
+                Refusal::NotConfirmed,
+                format!(
+                    "the launcher of run {run_id} did not confirm this request ({no} answer(s) on \
                  {key} said it was not sent): only the session that holds the run's launcher \
                  token and sent the request may start or stop its processes"
+                ),
             )),
         }
     }
 
-    async fn spawn(&mut self, req: SpawnRequest, digest: &str) -> Result<HostReply, String> {
+    async fn spawn(&mut self, req: SpawnRequest, digest: &str) -> Result<HostReply, Refused> {
         if let Some(s) = &self.serving {
             return Err(if s.run_id == req.run_id {
-                format!(
-                    "host {} already serves run {}: a run's processes are started once",
-                    self.name, s.run_id
+                Refused::new(
+                    Refusal::AlreadyStarted,
+                    format!(
+                        "host {} already serves run {}: a run's processes are started once",
+                        self.name, s.run_id
+                    ),
                 )
             } else {
-                format!(
+                Refused::new(Refusal::Busy, format!(
                     "host {} is busy: it serves run {} until that run ends; another launcher cannot take it over",
                     self.name, s.run_id
-                )
+                ))
             });
         }
         let scenario = validate(&req)?;
         if req.processes.len() > self.max_processes {
-            return Err(format!(
-                "the request asks for {} processes; host {} starts at most {} at once \
+            return Err(Refused::new(
+                Refusal::TooManyProcesses,
+                format!(
+                    "the request asks for {} processes; host {} starts at most {} at once \
                  (--max-processes)",
-                req.processes.len(),
-                self.name,
-                self.max_processes
+                    req.processes.len(),
+                    self.name,
+                    self.max_processes
+                ),
             ));
         }
-        let files = RunFiles::new(self.work.path(), &req.run_id)?;
+        let files = RunFiles::new(self.work.path(), &req.run_id)
+            .map_err(Refused::as_(Refusal::BadRequest))?;
         self.check_credentials(&req)?;
         // Only for a launcher that is there: its token is what stops the run if it goes.
         let run_keys = Keys::new(&req.run_id);
@@ -628,15 +706,19 @@ impl Agent {
             .get(&launcher)
             .timeout(Duration::from_secs(3))
             .await
-            .map_err(|e| format!("cannot look for the launcher: {e}"))?;
+            .map_err(|e| format!("cannot look for the launcher: {e}"))
+            .map_err(Refused::as_(Refusal::Failed))?;
         let mut found = false;
         while let Ok(reply) = alive.recv_async().await {
             found |= reply.result().is_ok();
         }
         if !found {
-            return Err(format!(
-                "no launcher of run {} is alive (no token on {launcher})",
-                req.run_id
+            return Err(Refused::new(
+                Refusal::NoLauncher,
+                format!(
+                    "no launcher of run {} is alive (no token on {launcher})",
+                    req.run_id
+                ),
             ));
         }
         self.confirmed(&req.run_id, digest).await?;
@@ -652,12 +734,13 @@ impl Agent {
                 }
             })
             .await
-            .map_err(|e| format!("cannot watch the launcher: {e}"))?;
+            .map_err(|e| format!("cannot watch the launcher: {e}"))
+            .map_err(Refused::as_(Refusal::Failed))?;
 
         // Everything is checked: only now is anything written, into a fresh private folder.
         if let Err(e) = self.lay_out(&files, &req) {
             self.clean_up(&files);
-            return Err(e);
+            return Err(Refused::new(Refusal::Failed, e));
         }
         let common = RoleArgs::of_run(
             &req.run_id,
@@ -683,7 +766,10 @@ impl Agent {
                         let _ = r.child.kill().await;
                     }
                     self.clean_up(&files);
-                    return Err(format!("cannot start the {} process: {e}", p.name()));
+                    return Err(Refused::new(
+                        Refusal::Failed,
+                        format!("cannot start the {} process: {e}", p.name()),
+                    ));
                 }
             }
         }
@@ -718,7 +804,12 @@ impl Agent {
 
     /// A secure agent serves its set's run only, and needs exactly one certificate for each
     /// identity its processes are; an agent without `--secure` takes no certificate.
-    fn check_credentials(&self, req: &SpawnRequest) -> Result<(), String> {
+    fn check_credentials(&self, req: &SpawnRequest) -> Result<(), Refused> {
+        self.credentials_fit(req)
+            .map_err(Refused::as_(Refusal::Credentials))
+    }
+
+    fn credentials_fit(&self, req: &SpawnRequest) -> Result<(), String> {
         let Some(secure) = &self.secure else {
             if !req.credentials.is_empty() {
                 return Err(format!(
@@ -982,20 +1073,42 @@ mod tests {
     fn a_valid_request_passes_and_every_bad_one_is_named() {
         assert!(validate(&request()).is_ok());
         type Change = Box<dyn Fn(&mut SpawnRequest)>;
-        let bad: Vec<(Change, &str)> = vec![
-            (Box::new(|r| r.protocol = 9), "protocol 9"),
-            (Box::new(|r| r.wire_protocol = 2), "wire protocol 2"),
-            (Box::new(|r| r.run_id = "a/b".into()), "run id"),
-            (Box::new(|r| r.run_id = "..".into()), "run id `..`"),
-            (Box::new(|r| r.run_id = ".".into()), "run id `.`"),
-            (Box::new(|r| r.clock = Clock::Sim), "clock"),
-            (Box::new(|r| r.speed = -1.0), "speed"),
-            (Box::new(|r| r.scenario = "nope = [".into()), "the scenario"),
-            (Box::new(|r| r.scenario_hash = "x".into()), "hash"),
-            (Box::new(|r| r.plants = 0), "plants"),
-            (Box::new(|r| r.processes.clear()), "no process"),
+        use Refusal::*;
+        let bad: Vec<(Change, Refusal, &str)> = vec![
+            (Box::new(|r| r.protocol = 9), WrongVersion, "protocol 9"),
+            (
+                Box::new(|r| r.wire_protocol = 2),
+                WrongVersion,
+                "wire protocol 2",
+            ),
+            (Box::new(|r| r.run_id = "a/b".into()), BadRequest, "run id"),
+            (
+                Box::new(|r| r.run_id = "..".into()),
+                BadRequest,
+                "run id `..`",
+            ),
+            (
+                Box::new(|r| r.run_id = ".".into()),
+                BadRequest,
+                "run id `.`",
+            ),
+            (Box::new(|r| r.clock = Clock::Sim), BadRequest, "clock"),
+            (Box::new(|r| r.speed = -1.0), BadRequest, "speed"),
+            (
+                Box::new(|r| r.scenario = "nope = [".into()),
+                BadScenario,
+                "the scenario",
+            ),
+            (
+                Box::new(|r| r.scenario_hash = "x".into()),
+                BadScenario,
+                "hash",
+            ),
+            (Box::new(|r| r.plants = 0), BadScenario, "plants"),
+            (Box::new(|r| r.processes.clear()), BadRequest, "no process"),
             (
                 Box::new(|r| r.processes.push(Process::Vehicle { id: 99 })),
+                NotAMember,
                 "vehicle 99",
             ),
             (
@@ -1005,22 +1118,26 @@ mod tests {
                         vehicles: None,
                     })
                 }),
+                NotAMember,
                 "plant 1",
             ),
             (
                 Box::new(|r| r.processes.push(Process::Vehicle { id: 2 })),
+                BadRequest,
                 "twice",
             ),
             (
                 Box::new(|r| r.processes.push(Process::Vehicles { ids: vec![] })),
+                BadRequest,
                 "no vehicle",
             ),
         ];
-        for (change, what) in bad {
+        for (change, code, what) in bad {
             let mut r = request();
             change(&mut r);
             let e = validate(&r).unwrap_err();
-            assert!(e.contains(what), "{what}: {e}");
+            assert_eq!(e.code, code, "{what}: {e}");
+            assert!(e.reason.contains(what), "{what}: {e}");
         }
     }
 
@@ -1059,7 +1176,8 @@ mod tests {
         let mut r = request();
         r.run_id = "..".into();
         let e = validate(&r).unwrap_err();
-        assert!(e.contains("run id `..`"), "{e}");
+        assert_eq!(e.code, Refusal::BadRequest, "{e}");
+        assert!(e.reason.contains("run id `..`"), "{e}");
         let e = RunFiles::new(work, "..").unwrap_err();
         assert!(e.contains("run id `..`"), "{e}");
         assert_eq!(

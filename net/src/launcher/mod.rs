@@ -31,7 +31,8 @@ use crate::host_client;
 use crate::live::Live;
 use crate::process_line::{self, child_endpoints, ProcessLine};
 use crate::roles::RoleArgs;
-use crate::secure::{certs, denials, Identity, Policy, Secure};
+use crate::secure::{certs, denials, Identity, Policy, Secure, SecureError};
+use crate::Error;
 use mergebed_common::arrivals;
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::host::{HostReply, HostRequest, Process, ProcessExit, SpawnRequest};
@@ -107,7 +108,7 @@ impl Launch {
 
     /// Each plant's vehicles, when outside plants fix some (`None`: the plants' own round
     /// robin).
-    fn owners(&self, spec: &RunSpec) -> Result<Option<Vec<Vec<VehicleId>>>, String> {
+    fn owners(&self, spec: &RunSpec) -> Result<Option<Vec<Vec<VehicleId>>>, Error> {
         let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
         if self.outside.is_empty() {
             return Ok(None);
@@ -119,24 +120,28 @@ impl Launch {
         let mut seen = std::collections::BTreeSet::new();
         for (p, list) in &explicit {
             if list.is_empty() {
-                return Err(format!("plant {p} (outside the launcher) has no vehicle"));
+                return Err(Error::Placement(format!(
+                    "plant {p} (outside the launcher) has no vehicle"
+                )));
             }
             for v in list {
                 spec.check_member(Member::Vehicle(*v)).map_err(|e| {
-                    format!("plant {p} (outside the launcher): vehicle {v} is not in the run: {e}")
+                    Error::not_in_run(format!("plant {p} (outside the launcher)"), e)
                 })?;
                 if !seen.insert(*v) {
-                    return Err(format!("vehicle {v} is given to two outside plants"));
+                    return Err(Error::Placement(format!(
+                        "vehicle {v} is given to two outside plants"
+                    )));
                 }
             }
         }
         let lists = arrivals::split_owners(&vehicles, self.total_plants(), &explicit)?;
         if let Some(p) = (0..self.plants).find(|p| lists[*p as usize].is_empty()) {
-            return Err(format!(
+            return Err(Error::Placement(format!(
                 "simulated plant {p} would own no vehicle: the outside plants take {} of {} vehicles; use fewer --plants",
                 seen.len(),
                 vehicles.len()
-            ));
+            )));
         }
         Ok(Some(lists))
     }
@@ -160,7 +165,7 @@ fn secure_setup(
     how: &SecureRun,
     fresh_id: String,
     vehicles: &[mergebed_protocol::VehicleId],
-) -> Result<(String, Secure), String> {
+) -> Result<(String, Secure), Error> {
     let dir = match how {
         SecureRun::Set(dir) => dir.clone(),
         SecureRun::Fresh => {
@@ -188,7 +193,7 @@ fn secure_setup(
     secure
         .policy()
         .check_run(&id, vehicles, l.total_plants())
-        .map_err(|e| format!("--secure={}: {e}", dir.display()))?;
+        .map_err(|e| SecureError::WrongRun(format!("--secure={}: {e}", dir.display())))?;
     Ok((id, secure))
 }
 
@@ -231,7 +236,7 @@ fn run_id(s: &Scenario, mode: Mode) -> String {
 /// (the launcher's session and what listens on it), [`start::on_hosts`] (asked first, so that a
 /// refusal stops the run before anything starts here), [`start::here`], then the supervision
 /// ([`Supervisor`]) until every process is over, and [`finish`].
-pub async fn launch(l: &Launch) -> Result<Launched, String> {
+pub async fn launch(l: &Launch) -> Result<Launched, Error> {
     let started = Instant::now();
     let run = Prepared::new(l)?;
     let net = Network::open(l, &run).await?;
@@ -280,14 +285,14 @@ pub async fn launch(l: &Launch) -> Result<Launched, String> {
     }
 
     let owners = run.secure.as_ref().map(|s| s.policy().plant_owners());
-    finish(
+    Ok(finish(
         l,
         &run.plan.spec,
         &run.id,
         owners,
         started.elapsed().as_secs_f64(),
         interrupted,
-    )
+    )?)
 }
 
 /// A launch's plan, run id and run folder, made before any socket opens: a plan or a
@@ -305,12 +310,13 @@ struct Prepared {
 }
 
 impl Prepared {
-    fn new(l: &Launch) -> Result<Prepared, String> {
+    fn new(l: &Launch) -> Result<Prepared, Error> {
         // Refuse a set that cannot be read before anything is written.
         let set_hosts = match &l.secure {
             Some(SecureRun::Set(dir)) => Some(
                 certs::Manifest::read(
-                    &certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?,
+                    &certs::absolute(dir)
+                        .map_err(|e| SecureError::BadSet(format!("--secure: {e}")))?,
                 )?
                 .hosts,
             ),
@@ -367,7 +373,7 @@ struct Network {
 }
 
 impl Network {
-    async fn open(l: &Launch, run: &Prepared) -> Result<Network, String> {
+    async fn open(l: &Launch, run: &Prepared) -> Result<Network, Error> {
         let mut net = l.net.clone();
         let children_connect = if !net.connect.is_empty() {
             net.connect.clone()
@@ -508,10 +514,15 @@ mod tests {
         l
     }
 
-    fn refused(l: &Launch, set_hosts: Option<&[String]>, what: &str) {
+    /// `plan` refuses `l` with an error of `code` (`None`: no code) that names `what`.
+    #[track_caller]
+    fn refused(l: &Launch, set_hosts: Option<&[String]>, code: Option<&str>, what: &str) {
         match plan(l, set_hosts) {
             Ok(_) => panic!("planned, but should refuse with {what:?}"),
-            Err(e) => assert!(e.contains(what), "{what:?} not in: {e}"),
+            Err(e) => {
+                assert_eq!(e.code().as_deref(), code, "{e}");
+                assert!(e.to_string().contains(what), "{what:?} not in: {e}");
+            }
         }
     }
 
@@ -714,45 +725,70 @@ mod tests {
             }
         );
         l.outside[0].vehicles = vec![1, 2, 3, 4, 5];
-        refused(&l, None, "simulated plant 0 would own no vehicle");
+        refused(
+            &l,
+            None,
+            Some("bad-placement"),
+            "simulated plant 0 would own no vehicle",
+        );
         l.outside[0].vehicles = vec![9];
-        refused(&l, None, "vehicle 9 is not in the run");
+        refused(
+            &l,
+            None,
+            Some("not-a-member"),
+            "plant 1 (outside the launcher): vehicle 9",
+        );
         l.outside[0].vehicles = vec![];
-        refused(&l, None, "has no vehicle");
+        refused(&l, None, Some("bad-placement"), "has no vehicle");
     }
 
     #[test]
     fn a_launch_that_cannot_work_is_refused_before_anything_starts() {
         let mut l = with_hosts(&["b"]);
         l.net.listen.clear();
-        refused(&l, None, "--hosts: give --listen");
-        refused(&with_hosts(&["b", "b"]), None, "listed twice");
+        refused(&l, None, Some("bad-placement"), "--hosts: give --listen");
+        refused(
+            &with_hosts(&["b", "b"]),
+            None,
+            Some("bad-placement"),
+            "listed twice",
+        );
         let mut l = lab();
         l.place = vec![(Placed::Vehicle(2), "b".into())];
-        refused(&l, None, "needs --hosts");
+        refused(&l, None, Some("bad-placement"), "needs --hosts");
         let mut l = with_hosts(&["b"]);
         l.place = vec![(Placed::Vehicle(9), "b".into())];
-        refused(&l, None, "--place: vehicle-9");
+        refused(&l, None, Some("not-a-member"), "--place vehicle-9");
         l.place = vec![(Placed::Vehicle(2), "z".into())];
-        refused(&l, None, "is not one of --hosts");
+        refused(&l, None, Some("bad-placement"), "is not one of --hosts");
         l.place = vec![(Placed::Plant(Some(1)), "b".into())];
-        refused(&l, None, "plant-1");
+        refused(&l, None, Some("bad-placement"), "plant-1");
         l.place = vec![
             (Placed::Plant(None), "b".into()),
             (Placed::Plant(Some(0)), "b".into()),
         ];
-        refused(&l, None, "placed twice");
+        refused(&l, None, Some("bad-placement"), "placed twice");
 
         let mut l = lab();
         l.secure = Some(SecureRun::Fresh);
         l.net.connect = vec!["tcp/127.0.0.1:7447".into()];
-        refused(&l, None, "drop --connect");
+        refused(&l, None, Some("secure-link"), "drop --connect");
         let mut l = with_hosts(&["b"]);
         l.secure = Some(SecureRun::Fresh);
-        refused(&l, None, "make the set first");
+        refused(
+            &l,
+            None,
+            Some("secure-missing-identity"),
+            "make the set first",
+        );
         let mut l = with_hosts(&["b", "c"]);
         l.secure = Some(SecureRun::Set("certs".into()));
-        refused(&l, Some(&["b".to_string()]), "no identity for host `c`");
+        refused(
+            &l,
+            Some(&["b".to_string()]),
+            Some("secure-missing-identity"),
+            "no identity for host `c`",
+        );
         assert!(plan(&l, Some(&["b".to_string(), "c".to_string()])).is_ok());
 
         let mut l = lab();
@@ -760,10 +796,10 @@ mod tests {
             vehicles: vec![5],
             robots: Some("robots.toml".into()),
         }];
-        refused(&l, None, "--clock realtime");
+        refused(&l, None, None, "--clock realtime");
         l.clock = Clock::Realtime;
         l.speed = 2.0;
-        refused(&l, None, "--speed 2 must be 1");
+        refused(&l, None, None, "--speed 2 must be 1");
         l.speed = 1.0;
         assert!(plan(&l, None).is_ok());
 
@@ -773,6 +809,6 @@ mod tests {
             .with_overrides(&["arrivals.insertion=when-safe".into()])
             .unwrap();
         l.plants = 2;
-        refused(&l, None, "arrivals.insertion");
+        refused(&l, None, Some("scenario-unsupported"), "arrivals.insertion");
     }
 }

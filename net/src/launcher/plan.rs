@@ -15,26 +15,26 @@ pub(super) enum Site {
 /// The processes of a run and where each runs: the coordinator and the plants here unless
 /// placed, every vehicle placed or else round robin over the hosts (here without hosts),
 /// `per_process` vehicles of one site to a process.
-pub(super) fn placement(l: &Launch, spec: &RunSpec) -> Result<Vec<(Process, Site)>, String> {
+pub(super) fn placement(l: &Launch, spec: &RunSpec) -> Result<Vec<(Process, Site)>, Error> {
     let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
     let mut seen = std::collections::BTreeSet::new();
     for (what, h) in &l.place {
         if h != LOCAL && h != LAUNCHER && !l.hosts.contains(h) {
-            return Err(format!(
+            return Err(Error::Placement(format!(
                 "--place: host `{h}` is not one of --hosts ({}), nor `{LOCAL}`",
                 l.hosts.join(",")
-            ));
+            )));
         }
         match what {
             Placed::Plant(Some(p)) if *p >= l.plants => {
-                return Err(format!(
+                return Err(Error::Placement(format!(
                     "--place: plant-{p}, but the run simulates {} plant(s) (plant-0..); outside plants are not placed",
                     l.plants
-                ))
+                )))
             }
             Placed::Vehicle(v) => spec
                 .check_member(Member::Vehicle(*v))
-                .map_err(|e| format!("--place: vehicle-{v}, but the {e}"))?,
+                .map_err(|e| Error::not_in_run(format!("--place vehicle-{v}"), e))?,
             _ => {}
         }
         let overlaps = match what {
@@ -43,7 +43,9 @@ pub(super) fn placement(l: &Launch, spec: &RunSpec) -> Result<Vec<(Process, Site
             _ => seen.contains(what),
         };
         if overlaps {
-            return Err(format!("--place: {what:?} is placed twice"));
+            return Err(Error::Placement(format!(
+                "--place: {what:?} is placed twice"
+            )));
         }
         seen.insert(*what);
     }
@@ -122,29 +124,31 @@ pub(super) struct Plan {
 
 /// Every check of a launch that needs no process, socket or file, and where each process runs.
 /// `set_hosts`: the hosts a secure run's certificate set has identities for.
-pub(super) fn plan(l: &Launch, set_hosts: Option<&[String]>) -> Result<Plan, String> {
+pub(super) fn plan(l: &Launch, set_hosts: Option<&[String]>) -> Result<Plan, Error> {
     match &l.secure {
         Some(SecureRun::Fresh) if !l.net.connect.is_empty() => {
-            return Err(
+            return Err(SecureError::Link(
                 "--secure without a folder makes a fresh set that only this launcher \
                  knows, so it must be the router: drop --connect, or make a set with \
                  `mergebed certs` and give it to the router and to --secure=DIR"
                     .into(),
-            );
+            )
+            .into());
         }
         Some(SecureRun::Fresh) if !l.hosts.is_empty() => {
-            return Err(
+            return Err(SecureError::MissingIdentity(
                 "--hosts with a fresh --secure: each agent needs its certificate before the \
                  run, so make the set first with `mergebed certs --hosts NAMES --san ADDRESS`, \
                  give each machine its files, and pass --secure=DIR (README, \"Roles on two machines\")"
                     .into(),
-            );
+            )
+            .into());
         }
         // A set that lacks a host.
         Some(SecureRun::Set(dir)) => {
             let set_hosts = set_hosts.unwrap_or(&[]);
             if let Some(h) = l.hosts.iter().find(|h| !set_hosts.contains(h)) {
-                return Err(format!(
+                return Err(SecureError::MissingIdentity(format!(
                     "--secure={}: the set has no identity for host `{h}` (it has {}): make it \
                      with `mergebed certs --hosts {}`",
                     dir.display(),
@@ -154,17 +158,18 @@ pub(super) fn plan(l: &Launch, set_hosts: Option<&[String]>) -> Result<Plan, Str
                         set_hosts.join(", ")
                     },
                     l.hosts.join(",")
-                ));
+                ))
+                .into());
             }
         }
         _ => {}
     }
     if !l.hosts.is_empty() && l.net.listen.is_empty() && l.net.connect.is_empty() {
-        return Err(
+        return Err(Error::Placement(
             "--hosts: give --listen ENDPOINT on an address the hosts reach (e.g. \
                     --listen tcp/0.0.0.0:7447), or --connect a router they connect to too"
                 .into(),
-        );
+        ));
     }
     if let Some(h) = l
         .hosts
@@ -173,31 +178,33 @@ pub(super) fn plan(l: &Launch, set_hosts: Option<&[String]>) -> Result<Plan, Str
         .find(|(i, h)| l.hosts[..*i].contains(h))
         .map(|(_, h)| h)
     {
-        return Err(format!("--hosts: host `{h}` is listed twice"));
+        return Err(Error::Placement(format!(
+            "--hosts: host `{h}` is listed twice"
+        )));
     }
     if l.hosts.is_empty() {
         if let Some((what, h)) = l.place.iter().find(|(_, h)| h != LAUNCHER && h != LOCAL) {
-            return Err(format!(
+            return Err(Error::Placement(format!(
                 "--place {} needs --hosts: the machines to place processes on",
                 crate::args::place_text(what, h)
-            ));
+            )));
         }
     }
     // Which members the run has, and how many plants its scenario allows.
     let spec = RunSpec::new(l.scenario.clone(), l.mode, l.clock, l.total_plants())
-        .map_err(|e| format!("{}: {e}", l.scenario.name))?;
+        .map_err(|e| Error::scenario(format!("scenario {}", l.scenario.name), e))?;
     let placed = placement(l, &spec)?;
     if l.outside.iter().any(|o| o.robots.is_some()) {
         if l.clock.is_lockstep() {
-            return Err(
+            return Err(Error::Other(
                 "--robots: robots move on the wall clock; the run must be --clock realtime".into(),
-            );
+            ));
         }
         if l.speed != 1.0 {
-            return Err(format!(
+            return Err(Error::Other(format!(
                 "--robots: robots move in real time; --speed {} must be 1",
                 l.speed
-            ));
+            )));
         }
     }
     let mut hosts_used: Vec<String> = placed

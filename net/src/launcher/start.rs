@@ -12,7 +12,7 @@ pub(super) async fn on_hosts(
     run: &Prepared,
     net: &Network,
     remote_tx: tokio::sync::mpsc::UnboundedSender<RemoteEvent>,
-) -> Result<(Vec<Remote>, Vec<zenoh::pubsub::Subscriber<()>>), String> {
+) -> Result<(Vec<Remote>, Vec<zenoh::pubsub::Subscriber<()>>), Error> {
     let mut remotes: Vec<Remote> = Vec::new();
     if l.hosts.is_empty() {
         return Ok((remotes, Vec::new()));
@@ -33,13 +33,15 @@ pub(super) async fn on_hosts(
         let request = spawn_request(l, run, net, mine.clone())?;
         let refusal = match host_client::ask(session, h, &request, &net.sent, ASK_TIMEOUT).await {
             Ok(HostReply::Accepted { .. }) => None,
-            Ok(HostReply::Refused { reason }) => {
-                Some(format!("host {h} refused the run: {reason}"))
-            }
-            Ok(other) => Some(format!(
+            Ok(HostReply::Refused { code, reason }) => Some(Error::Refused {
+                host: h.clone(),
+                code,
+                reason,
+            }),
+            Ok(other) => Some(Error::Other(format!(
                 "host {h} answered the spawn request with {other:?}"
-            )),
-            Err(e) => Some(e),
+            ))),
+            Err(e) => Some(Error::Other(e)),
         };
         if let Some(why) = refusal {
             for done in &accepted {
@@ -65,7 +67,7 @@ fn spawn_request(
     run: &Prepared,
     net: &Network,
     processes: Vec<Process>,
-) -> Result<HostRequest, String> {
+) -> Result<HostRequest, Error> {
     let credentials = match &run.secure {
         None => Vec::new(),
         Some(secure) => processes
@@ -80,7 +82,7 @@ fn spawn_request(
                     key_pem,
                 })
             })
-            .collect::<Result<_, String>>()?,
+            .collect::<Result<_, SecureError>>()?,
     };
     Ok(HostRequest::Spawn(SpawnRequest {
         credentials,

@@ -17,7 +17,7 @@ pub(super) type Children = Vec<(String, Child)>;
 pub(super) struct Hosted {
     pub(super) name: String,
     pub(super) is_coordinator: bool,
-    pub(super) task: tokio::task::JoinHandle<Result<(), String>>,
+    pub(super) task: tokio::task::JoinHandle<Result<(), crate::Error>>,
     /// Dropping it stops the role too, so it is kept until then.
     pub(super) stop: Option<tokio::sync::oneshot::Sender<()>>,
     pub(super) done: bool,

@@ -358,7 +358,7 @@ fn no_subscriber(r: &Robot) -> String {
 /// robots' ROS 2 node with every topic wired ([`open_node`]), a motion loop per robot
 /// ([`motion_loops`]), the lead-in that holds the run's start until every robot is routed and in
 /// place ([`lead_in`]), then the plant's loop; zero velocity on every way out.
-pub async fn robots(args: RobotsArgs) -> Result<(), String> {
+pub async fn robots(args: RobotsArgs) -> Result<(), crate::Error> {
     let p = &args.plant;
     if p.role.clock.is_lockstep() {
         return Err(
@@ -370,7 +370,8 @@ pub async fn robots(args: RobotsArgs) -> Result<(), String> {
         return Err(format!(
             "--speed {}: robots move in real time; a robot plant runs at --speed 1",
             p.role.speed
-        ));
+        )
+        .into());
     }
     let (prepared, owned) = roles::prepare_plant(&p.role, p.id, &p.vehicles)?;
     let model = prepared.spec.model.clone();

@@ -24,6 +24,7 @@
 //! starts, or a machine that holds only its agent's files, included).
 
 use super::policy::{Identity, Policy};
+use crate::error::SecureError;
 use crate::workdir::write_new;
 use mergebed_protocol::VehicleId;
 use rcgen::{
@@ -104,7 +105,11 @@ pub struct Manifest {
 
 impl Manifest {
     /// Reads `dir/manifest.json`; every error names the file.
-    pub fn read(dir: &Path) -> Result<Manifest, String> {
+    pub fn read(dir: &Path) -> Result<Manifest, SecureError> {
+        Manifest::read_text(dir).map_err(SecureError::BadSet)
+    }
+
+    fn read_text(dir: &Path) -> Result<Manifest, String> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(|e| {
             format!(
@@ -398,7 +403,8 @@ mod tests {
         )
         .unwrap();
         let e = Manifest::read(&dir).unwrap_err();
-        assert!(e.contains("the router is host-c"), "{e}");
+        assert_eq!(e.code(), "secure-bad-set");
+        assert!(e.to_string().contains("the router is host-c"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
 
         for (bad, why) in [
@@ -417,13 +423,17 @@ mod tests {
     fn a_bad_manifest_is_refused_naming_the_file() {
         let dir = temp("bad");
         std::fs::create_dir_all(&dir).unwrap();
-        let e = Manifest::read(&dir).unwrap_err();
+        let e = Manifest::read(&dir).unwrap_err().to_string();
         assert!(
             e.contains("manifest.json") && e.contains("mergebed certs"),
             "{e}"
         );
         std::fs::write(dir.join(MANIFEST), "{\"format\": 1}").unwrap();
-        assert!(Manifest::read(&dir).unwrap_err().contains("manifest.json"));
+        let e = Manifest::read(&dir).unwrap_err();
+        assert!(
+            matches!(&e, SecureError::BadSet(m) if m.contains("manifest.json")),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -446,6 +456,8 @@ mod tests {
                 let planted = good.replace(from, &format!("{name}: \"{bad}\""));
                 std::fs::write(&path, planted).unwrap();
                 let e = Manifest::read(&dir).unwrap_err();
+                assert_eq!(e.code(), "secure-bad-set");
+                let e = e.to_string();
                 assert!(
                     e.contains("manifest.json")
                         && e.contains(field)

@@ -17,6 +17,7 @@ pub mod certs;
 pub mod denials;
 pub mod policy;
 
+pub use crate::error::SecureError;
 use certs::Manifest;
 pub use policy::{Identity, Policy};
 use std::path::{Path, PathBuf};
@@ -37,12 +38,16 @@ pub struct Secure {
     policy: Policy,
 }
 
-fn check_pem(path: &Path, marker: &str, what: &str) -> Result<(), String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+fn check_pem(path: &Path, marker: &str, what: &str) -> Result<(), SecureError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| SecureError::MissingIdentity(format!("{}: {e}", path.display())))?;
     if text.contains(marker) {
         Ok(())
     } else {
-        Err(format!("{}: not a PEM {what}", path.display()))
+        Err(SecureError::MissingIdentity(format!(
+            "{}: not a PEM {what}",
+            path.display()
+        )))
     }
 }
 
@@ -75,21 +80,22 @@ fn json(path: &Path) -> String {
 impl Secure {
     /// Loads `identity`'s credentials from the certificate set in `dir`. Every error names the
     /// file or the identity that is missing.
-    pub fn load(dir: &Path, identity: Identity) -> Result<Secure, String> {
-        let dir = certs::absolute(dir).map_err(|e| format!("--secure: {e}"))?;
+    pub fn load(dir: &Path, identity: Identity) -> Result<Secure, SecureError> {
+        let dir =
+            certs::absolute(dir).map_err(|e| SecureError::BadSet(format!("--secure: {e}")))?;
         let manifest = Manifest::read(&dir)?;
-        let policy = manifest.policy()?;
+        let policy = manifest.policy().map_err(SecureError::BadSet)?;
         let files = manifest.files(&identity).ok_or_else(|| {
             let names: Vec<&str> = manifest
                 .identities
                 .iter()
                 .map(|f| f.name.as_str())
                 .collect();
-            format!(
+            SecureError::MissingIdentity(format!(
                 "{}: no certificate for {identity} in this set (it has {})",
                 dir.join(certs::MANIFEST).display(),
                 names.join(", ")
-            )
+            ))
         })?;
         let ca = dir.join(&manifest.ca);
         let cert = dir.join(&files.cert);
@@ -130,16 +136,18 @@ impl Secure {
 
     /// Another identity's certificate and key, as PEM text from this set's folder: what a
     /// launcher hands a host agent for a process it starts.
-    pub fn credential_of(&self, identity: &Identity) -> Result<(String, String), String> {
+    pub fn credential_of(&self, identity: &Identity) -> Result<(String, String), SecureError> {
         let files = self.manifest.files(identity).ok_or_else(|| {
-            format!(
+            SecureError::MissingIdentity(format!(
                 "{}: no certificate for {identity} in this set",
                 self.dir.join(certs::MANIFEST).display()
-            )
+            ))
         })?;
         let read = |name: &str| {
-            let path = mergebed_protocol::names::join(&self.dir, name)?;
-            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))
+            let path =
+                mergebed_protocol::names::join(&self.dir, name).map_err(SecureError::BadSet)?;
+            std::fs::read_to_string(&path)
+                .map_err(|e| SecureError::MissingIdentity(format!("{}: {e}", path.display())))
         };
         Ok((read(&files.cert)?, read(&files.key)?))
     }
@@ -153,7 +161,14 @@ impl Secure {
         config: &mut zenoh::Config,
         listen: &[String],
         connect: &[String],
-    ) -> Result<(), String> {
+    ) -> Result<(), crate::Error> {
+        self.check_links(listen, connect)
+            .map_err(SecureError::Link)?;
+        Ok(self.set_keys(config, !listen.is_empty())?)
+    }
+
+    /// Every link of the session is one a secure run can have.
+    fn check_links(&self, listen: &[String], connect: &[String]) -> Result<(), String> {
         for e in listen.iter().chain(connect) {
             let Some(host) = endpoint_host(e) else {
                 return Err(format!(
@@ -191,6 +206,11 @@ impl Secure {
                 self.identity
             ));
         }
+        Ok(())
+    }
+
+    /// The zenoh keys of a secure session (`listens`: a router's too).
+    fn set_keys(&self, config: &mut zenoh::Config, listens: bool) -> Result<(), String> {
         let set = |c: &mut zenoh::Config, k: &str, v: &str| {
             c.insert_json5(k, v)
                 .map_err(|e| format!("zenoh configuration {k}: {e}"))
@@ -215,7 +235,7 @@ impl Secure {
             &format!("{tls}/connect_private_key"),
             &json(&self.key),
         )?;
-        if !listen.is_empty() {
+        if listens {
             set(
                 config,
                 &format!("{tls}/listen_certificate"),
@@ -277,7 +297,8 @@ mod tests {
         let e = v1
             .configure(&mut c, &["tls/127.0.0.1:7447".into()], &[])
             .unwrap_err();
-        assert!(e.contains("cannot listen"), "{e}");
+        assert_eq!(e.code().as_deref(), Some("secure-link"));
+        assert!(e.to_string().contains("cannot listen"), "{e}");
         for bad in ["tcp/127.0.0.1:7447", "tls/[::1]:7447", "tls/10.0.0.9:7447"] {
             assert!(v1.configure(&mut c, &[], &[bad.into()]).is_err(), "{bad}");
         }
@@ -296,23 +317,38 @@ mod tests {
                 &["tls/0.0.0.0:7447".into()],
                 &[],
             )
-            .unwrap_err();
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("the router of the set") && e.contains("is launcher"),
             "{e}"
         );
 
-        let e = Secure::load(&dir, Identity::Vehicle(9)).unwrap_err();
-        assert!(e.contains("no certificate for vehicle-9"), "{e}");
+        let missing = |e: SecureError, file: &str| {
+            assert!(
+                matches!(&e, SecureError::MissingIdentity(m) if m.contains(file)),
+                "{file}: {e}"
+            )
+        };
+        missing(
+            Secure::load(&dir, Identity::Vehicle(9)).unwrap_err(),
+            "no certificate for vehicle-9",
+        );
         std::fs::remove_file(dir.join("vehicle-2.key")).unwrap();
-        let e = Secure::load(&dir, Identity::Vehicle(2)).unwrap_err();
-        assert!(e.contains("vehicle-2.key"), "{e}");
+        missing(
+            Secure::load(&dir, Identity::Vehicle(2)).unwrap_err(),
+            "vehicle-2.key",
+        );
         std::fs::remove_file(dir.join("ca.pem")).unwrap();
-        assert!(Secure::load(&dir, Identity::Vehicle(1))
-            .unwrap_err()
-            .contains("ca.pem"));
+        missing(
+            Secure::load(&dir, Identity::Vehicle(1)).unwrap_err(),
+            "ca.pem",
+        );
         let e = Secure::load(&dir.join("nope"), Identity::Vehicle(1)).unwrap_err();
-        assert!(e.contains("nope"), "{e}");
+        assert!(
+            matches!(&e, SecureError::BadSet(m) if m.contains("nope")),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -219,6 +219,16 @@ pub fn report(dir: &Path) -> Value {
 }
 
 /// A process's output as text.
+/// The stable code of the last error a mergebed process printed (`error[CODE]: ...`; see
+/// docs/errors.md), if it printed one with a code.
+pub fn error_code(stderr: &str) -> Option<String> {
+    stderr
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix("error[")?.split_once("]: "))
+        .map(|(code, _)| code.to_string())
+}
+
 pub fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
