@@ -794,7 +794,10 @@ impl Scenario {
     /// Checks that the scenario can run with `plants` plant processes.
     pub fn check_plants(&self, plants: u32) -> Result<(), ScenarioError> {
         if plants == 0 {
-            return Err(unsupported("", "plants must be at least 1 (a run needs a plant)"));
+            return Err(unsupported(
+                "",
+                "plants must be at least 1 (a run needs a plant)",
+            ));
         }
         if plants > 1 && self.control.kind.senses() {
             return Err(unsupported(

@@ -8,13 +8,14 @@ use crate::Error;
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::role::{Call, Now, Role};
 use mergebed_common::scenario::{ControllerKind, Scenario};
+use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
 use mergebed_protocol::wire::Message;
 use mergebed_protocol::{Clock, Mode, Rejection, VehicleId};
 use mergebed_record::file::RunHeader;
 use mergebed_record::tap::Tap;
 use mergebed_run::figures::{ProcessFigures, RoleFigures, RunStamp};
-use mergebed_run::spec::{self, Joining, RunSpec};
+use mergebed_run::spec::{Cast, Joining, RunSpec};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -186,14 +187,15 @@ pub(super) struct Prepared {
 
 fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, Error> {
     let scenario = load(args)?;
-    let spec = RunSpec::new(scenario, args.mode, args.clock, args.plants)
+    let spec = RunSpec::builder(scenario, args.mode, args.clock)
+        .plants(args.plants)
+        .build()
         .map_err(|e| Error::scenario(args.scenario.display(), e))?;
     let secure = match &args.secure {
         Some(dir) => {
             let s = Secure::load(dir, Identity::of(member))?;
-            let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
             s.policy()
-                .check_run(&args.run_id, &vehicles, args.plants)
+                .check_run(&args.run_id, &spec.vehicles(), args.plants)
                 .map_err(|e| SecureError::WrongRun(format!("--secure {}: {e}", dir.display())))?;
             Some(s)
         }
@@ -202,15 +204,21 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, Error> {
     // After the credentials, whose error names the identity (`vehicle-6`) first.
     spec.check_member(member)
         .map_err(|e| Error::not_in_run(format!("--id {}", member.number()), e))?;
-    let owners = secure.as_ref().map(|s| s.policy().plant_owners());
-    Ok(Prepared {
-        spec: spec.with_owners(owners),
-        secure,
-    })
+    let spec = match &secure {
+        Some(s) => spec
+            .to_builder()
+            .owners(Some(s.policy().plant_owners()))
+            .build()
+            .map_err(|e| {
+                SecureError::WrongRun(format!("the certificate set in {}: {e}", s.dir().display()))
+            })?,
+        None => spec,
+    };
+    Ok(Prepared { spec, secure })
 }
 
 async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, Error> {
-    let lease_s = prepared.spec.scenario.network.lease_s;
+    let lease_s = prepared.spec.scenario().network.lease_s;
     let session = open_session(&args.net, prepared.secure.as_ref(), lease_s).await?;
     Ok(attach(args, prepared, session, None))
 }
@@ -228,8 +236,8 @@ fn attach(args: &RoleArgs, prepared: Prepared, session: zenoh::Session, stop: Op
     }
 }
 
-/// How a role process joins its run: the member, its inputs and how it joins, as the run's
-/// [`RunSpec`] says.
+/// How a role process joins its run: the member, its inputs and how it joins, as its [`Cast`]
+/// says.
 struct Setup {
     member: Member,
     /// The keys it subscribes to.
@@ -250,18 +258,13 @@ pub type Lead = Box<
 >;
 
 impl Setup {
-    /// `member` of the run (a plant owning `vehicles`), as the run's spec says it joins.
-    fn of(
-        ctx: &Ctx,
-        member: Member,
-        vehicles: Option<Vec<VehicleId>>,
-        lead: Option<Lead>,
-    ) -> Setup {
+    /// How `cast`'s member joins, with a plant's `lead`-in.
+    fn of<R>(keys: &Keys, cast: &Cast<R>, lead: Option<Lead>) -> Setup {
         Setup {
-            member,
-            inputs: spec::inputs(&ctx.link.keys, member, vehicles.as_deref().unwrap_or(&[])),
-            joining: ctx.spec.joining(member),
-            vehicles,
+            member: cast.member,
+            inputs: cast.inputs(keys),
+            joining: cast.joining,
+            vehicles: cast.vehicles.clone(),
             lead,
         }
     }
@@ -357,26 +360,20 @@ async fn wait_for_controller(link: &Link, vehicle: VehicleId, timeout: f64) -> R
 async fn serve<R>(
     args: &RoleArgs,
     mut ctx: Ctx,
-    mut role: R,
-    mut setup: Setup,
+    cast: Cast<R>,
+    lead: Option<Lead>,
 ) -> Result<(), String>
 where
     R: Role,
     R::Figures: Into<RoleFigures>,
 {
-    let header = RunHeader::new(
-        &args.run_id,
-        &ctx.spec.scenario,
-        args.mode,
-        args.clock,
-        args.plants,
-        args.speed,
-    )
-    .with_owners(ctx.spec.owners.clone());
+    let mut setup = Setup::of(&ctx.link.keys, &cast, lead);
+    let mut role = cast.role;
+    let header = RunHeader::of(&args.run_id, &ctx.spec, args.speed);
     let mut tap = Tap::new(
         setup.member,
         setup.vehicles.as_deref(),
-        &ctx.spec.model,
+        ctx.spec.model(),
         args.record.as_deref().map(|p| (p, &header)),
         args.record_bare,
         args.monitor,
@@ -395,7 +392,7 @@ where
         link.publish_monitor(member, p).await;
     }
     let ticking = setup.joining.ticks;
-    let tick_wall = Duration::from_secs_f64(ctx.spec.model.timebase.dt / args.speed);
+    let tick_wall = Duration::from_secs_f64(ctx.spec.model().timebase.dt / args.speed);
     let mut next_tick = tokio::time::Instant::now() + tick_wall;
     let mut lateness_ms = Vec::new();
     let own_session = ctx.stop.is_none();
@@ -458,7 +455,7 @@ where
         role: role.figures().into(),
         run: Some(RunStamp {
             run_id: args.run_id.clone(),
-            scenario_hash: ctx.spec.scenario.hash(),
+            scenario_hash: ctx.spec.scenario().hash(),
             mode: args.mode,
             clock: args.clock,
             plants: args.plants,
@@ -488,9 +485,9 @@ async fn join(
     let tx = ctx.tx.clone();
     ctx.link.subscribe(&setup.inputs, &tx).await?;
     if matches!(setup.member, Member::Vehicle(_))
-        && ctx.spec.model.controller == ControllerKind::External
+        && ctx.spec.model().controller == ControllerKind::External
     {
-        let m = &ctx.spec.model;
+        let m = ctx.spec.model();
         let wait = if args.clock.is_lockstep() {
             m.external_timeout_s
         } else {
@@ -513,7 +510,7 @@ async fn join(
         }
         None => {
             if let (Member::Vehicle(v), ControllerKind::External) =
-                (setup.member, ctx.spec.model.controller)
+                (setup.member, ctx.spec.model().controller)
             {
                 wait_for_controller(&ctx.link, v, args.start_timeout).await?;
             }
@@ -543,54 +540,47 @@ fn make<R: Role>(role: &mut R, call: Call, now: Now, link: &Link, tap: &mut Tap)
 
 /// `mergebed plant`.
 pub async fn plant(args: RoleArgs, id: u32, vehicles: Option<Vec<VehicleId>>) -> Result<(), Error> {
-    let (prepared, owned) = prepare_plant(&args, id, &vehicles)?;
+    let (prepared, cast, _) = prepare_plant(&args, id, &vehicles)?;
     let ctx = connect(&args, prepared).await?;
-    serve_plant(args, id, owned, ctx).await
+    Ok(serve(&args, ctx, cast, None).await?)
 }
 
-/// A plant's checks before it joins, and the vehicles it owns.
+/// A plant's checks before it joins: the plant as the run casts it, and the vehicles it owns.
 pub(super) fn prepare_plant(
     args: &RoleArgs,
     id: u32,
     vehicles: &Option<Vec<VehicleId>>,
-) -> Result<(Prepared, Vec<Arrival>), Error> {
+) -> Result<(Prepared, Cast<Plant>, Vec<Arrival>), Error> {
     let prepared = prepare(args, Member::Plant(id))?;
+    let not_its = |e| match &prepared.secure {
+        Some(secure) => Error::not_in_run(
+            format!(
+                "--vehicles (the certificate set in {})",
+                secure.dir().display()
+            ),
+            e,
+        ),
+        None => Error::not_in_run("--vehicles", e),
+    };
     let owned = prepared
         .spec
         .plant_vehicles(id, vehicles.as_deref())
-        .map_err(|e| match &prepared.secure {
-            Some(secure) => Error::not_in_run(
-                format!(
-                    "--vehicles (the certificate set in {})",
-                    secure.dir().display()
-                ),
-                e,
-            ),
-            None => Error::not_in_run("--vehicles", e),
-        })?;
-    Ok((prepared, owned))
+        .map_err(not_its)?;
+    let cast = prepared
+        .spec
+        .cast(Member::Plant(id), vehicles.as_deref())
+        .map_err(not_its)?
+        .into_plant()
+        .expect("a plant's cast is a plant");
+    Ok((prepared, cast, owned))
 }
 
-async fn serve_plant(args: RoleArgs, id: u32, owned: Vec<Arrival>, ctx: Ctx) -> Result<(), Error> {
-    let setup = plant_setup(&ctx, id, &owned, None);
-    let plant = ctx.spec.plant(id, owned);
-    Ok(serve(&args, ctx, plant, setup).await?)
-}
-
-/// How a plant process (simulated or robots) joins its run.
-fn plant_setup(ctx: &Ctx, id: u32, owned: &[Arrival], lead: Option<Lead>) -> Setup {
-    let ids: Vec<VehicleId> = owned.iter().map(|a| a.vehicle).collect();
-    Setup::of(ctx, Member::Plant(id), Some(ids), lead)
-}
-
-/// `mergebed robots`: `role` is the plant with robots for bodies; `lead` runs once everyone
+/// `mergebed robots`: `cast` is the plant with robots for bodies; `lead` runs once everyone
 /// else is up, before this plant announces itself.
 pub(super) async fn serve_robot_plant<R>(
     args: RoleArgs,
-    id: u32,
-    owned: Vec<Arrival>,
     prepared: Prepared,
-    role: R,
+    cast: Cast<R>,
     lead: Lead,
 ) -> Result<(), Error>
 where
@@ -598,8 +588,7 @@ where
     R::Figures: Into<RoleFigures>,
 {
     let ctx = connect(&args, prepared).await?;
-    let setup = plant_setup(&ctx, id, &owned, Some(lead));
-    Ok(serve(&args, ctx, role, setup).await?)
+    Ok(serve(&args, ctx, cast, Some(lead)).await?)
 }
 
 /// `mergebed coordinator`.
@@ -653,9 +642,9 @@ impl InLauncher {
                 serve_member(args, ctx, Member::Coordinator).await
             }
             InLauncher::Plant(p) => {
-                let (prepared, owned) = prepare_plant(&p.role, p.id, &p.vehicles)?;
+                let (prepared, cast, _) = prepare_plant(&p.role, p.id, &p.vehicles)?;
                 let ctx = attach(&p.role, prepared, session, Some(stop));
-                serve_plant(p.role, p.id, owned, ctx).await
+                Ok(serve(&p.role, ctx, cast, None).await?)
             }
         }
     }
@@ -667,8 +656,7 @@ async fn serve_member(args: RoleArgs, ctx: Ctx, member: Member) -> Result<(), Er
         .spec
         .cast(member, None)
         .map_err(|e| Error::not_in_run(member, e))?;
-    let setup = Setup::of(&ctx, member, None, None);
-    Ok(serve(&args, ctx, cast.role, setup).await?)
+    Ok(serve(&args, ctx, cast, None).await?)
 }
 
 /// `mergebed vehicle`.

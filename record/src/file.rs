@@ -24,6 +24,7 @@ use mergebed_protocol::members::KeyName;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{self, Message, Sync};
 use mergebed_protocol::{Clock, Mode, PlantId, VehicleId};
+use mergebed_run::spec::RunSpec;
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -62,31 +63,30 @@ pub struct RunHeader {
 }
 
 impl RunHeader {
-    pub fn new(
-        run_id: &str,
-        scenario: &Scenario,
-        mode: Mode,
-        clock: Clock,
-        plants: u32,
-        speed: f64,
-    ) -> RunHeader {
+    /// The header of run `run_id` of `spec`, paced at `speed` (1 but in realtime): the one way
+    /// a driver writes one, so that [`RunHeader::spec`] gives the same run back.
+    pub fn of(run_id: &str, spec: &RunSpec, speed: f64) -> RunHeader {
         RunHeader {
             run_id: run_id.to_string(),
-            scenario_toml: scenario.to_toml(),
-            scenario_hash: scenario.hash(),
-            mode,
-            clock,
-            plants,
+            scenario_toml: spec.scenario().to_toml(),
+            scenario_hash: spec.scenario().hash(),
+            mode: spec.mode(),
+            clock: spec.clock(),
+            plants: spec.plants(),
             speed,
             version: env!("CARGO_PKG_VERSION").to_string(),
-            owners: None,
+            owners: spec.owners().cloned(),
         }
     }
 
-    /// The same, recording the plant owners the run enforces.
-    pub fn with_owners(mut self, owners: Option<BTreeMap<VehicleId, PlantId>>) -> RunHeader {
-        self.owners = owners;
-        self
+    /// The run the recording is of, as its roles saw it, checked as any run is: the one way
+    /// back from a recording to a [`RunSpec`] (replay and rebatch both build from it).
+    pub fn spec(&self) -> Result<RunSpec, String> {
+        RunSpec::builder(self.scenario()?, self.mode, self.clock)
+            .plants(self.plants)
+            .owners(self.owners.clone())
+            .build()
+            .map_err(|e| format!("the recorded run cannot be: {e}"))
     }
 
     fn to_map(&self) -> BTreeMap<String, String> {
@@ -695,14 +695,34 @@ mod tests {
 
     #[test]
     fn the_header_keeps_the_plant_owners() {
-        let s = mergebed_common::testing::lab5();
-        let plain = RunHeader::new("r", &s, Mode::Event, Clock::Lockstep, 2, 1.0);
+        let spec = RunSpec::builder(
+            mergebed_common::testing::lab5(),
+            Mode::Event,
+            Clock::Lockstep,
+        )
+        .plants(2)
+        .build()
+        .unwrap();
+        let plain = RunHeader::of("r", &spec, 1.0);
         assert_eq!(RunHeader::from_map(&plain.to_map()), Ok(plain.clone()));
         assert!(!plain.to_map().contains_key("owners"));
-        let owners: BTreeMap<VehicleId, PlantId> = [(1, 0), (2, 1), (3, 0)].into();
-        let secure = plain.clone().with_owners(Some(owners));
-        assert_eq!(secure.to_map()["owners"], "1=0,2=1,3=0");
+        let owners: BTreeMap<VehicleId, PlantId> = [(1, 0), (2, 1), (3, 0), (4, 1), (5, 1)].into();
+        let fixed = spec
+            .to_builder()
+            .owners(Some(owners.clone()))
+            .build()
+            .unwrap();
+        let secure = RunHeader::of("r", &fixed, 1.0);
+        assert_eq!(secure.to_map()["owners"], "1=0,2=1,3=0,4=1,5=1");
         assert_eq!(RunHeader::from_map(&secure.to_map()), Ok(secure.clone()));
+        // And back: the same run.
+        let back = secure.spec().unwrap();
+        assert_eq!(back.owners(), Some(&owners));
+        assert_eq!(
+            (back.mode(), back.clock(), back.plants()),
+            (Mode::Event, Clock::Lockstep, 2)
+        );
+        assert_eq!(back.scenario(), spec.scenario());
         let mut bad = secure.to_map();
         bad.insert("owners".into(), "1=0,2".into());
         let err = RunHeader::from_map(&bad).unwrap_err();

@@ -262,26 +262,18 @@ fn replay_one(
     rec: &MemberRecord,
 ) -> Result<MemberReplay, String> {
     let role = spec
-        .role(member, rec.vehicles.as_deref())
-        .map_err(|e| format!("the recording has a feed for {member}, but {e}"))?;
+        .cast(member, rec.vehicles.as_deref())
+        .map_err(|e| format!("the recording has a feed for {member}, but {e}"))?
+        .role;
     Ok(replay_member(role, member, rec, &Keys::new(run_id)))
 }
 
 /// Replays every member of the recording at `path` (or only `vehicle`).
 pub fn replay(path: &Path, vehicle: Option<VehicleId>) -> Result<Replay, String> {
     let Recording { header, members } = file::read(path)?;
-    let scenario = header
-        .scenario()
+    let spec = header
+        .spec()
         .map_err(|e| format!("{}: {e}", path.display()))?;
-    if header.plants == 0 {
-        return Err(format!(
-            "{}: the recording says the run had 0 plants",
-            path.display()
-        ));
-    }
-    let spec = RunSpec::new(scenario, header.mode, header.clock, header.plants)
-        .map_err(|e| format!("{}: {e}", path.display()))?
-        .with_owners(header.owners.clone());
     let selected: Vec<(&Member, &MemberRecord)> = match vehicle {
         Some(v) => {
             let m = Member::Vehicle(v);
@@ -363,10 +355,8 @@ pub struct Decisions {
 /// calls (start, lost peers) stay as recorded.
 pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
     let Recording { header, members } = file::read(path)?;
-    let scenario = header
-        .scenario()
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    let spec = RunSpec::new(scenario, header.mode, header.clock, header.plants.max(1))
+    let spec = header
+        .spec()
         .map_err(|e| format!("{}: {e}", path.display()))?;
     let mut out = Vec::new();
     for (member, rec) in &members {
@@ -378,7 +368,7 @@ pub fn rebatch(path: &Path, how: Rebatch) -> Result<Vec<Decisions>, String> {
             .iter()
             .filter(|o| matches!(wire::decode(&o.bytes), Ok(Message::Command(_))))
             .count();
-        let mut vehicle = spec.role(*member, None).map_err(|e| {
+        let mut vehicle = spec.cast(*member, None).map(|c| c.role).map_err(|e| {
             format!(
                 "{}: the recording has a feed for {member}, but {e}",
                 path.display()

@@ -10,7 +10,7 @@ use crate::figures::RoleFigures;
 use mergebed_common::arrivals::{self, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Observation, Role};
-use mergebed_common::scenario::{Scenario, ScenarioError};
+use mergebed_common::scenario::{Scenario, ScenarioError, ScenarioErrorKind};
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
@@ -20,24 +20,125 @@ use mergebed_vehicle::Vehicle;
 use std::collections::BTreeMap;
 
 /// A run as its roles see it: the scenario, the mode and clock, how many plants, and which plant
-/// owns which vehicle.
+/// owns which vehicle. Only [`RunSpecBuilder::build`] makes one, and only of a run that can be:
+/// its fields are read, never set, so what a driver builds from it is what the checks passed
+/// (a recording's way back is `RunHeader::spec`, in mergebed-record).
 #[derive(Debug, Clone)]
 pub struct RunSpec {
-    pub scenario: Scenario,
-    pub model: Model,
-    /// Every vehicle of the run, in arrival order.
-    pub schedule: Vec<Arrival>,
-    pub mode: Mode,
-    pub clock: Clock,
-    pub plants: u32,
-    /// Which plant owns which vehicle, where the run fixes it (a secure run's certificate set);
-    /// `None`: round robin by id ([`arrivals::owned_by`]). The coordinator enforces it.
-    pub owners: Option<BTreeMap<VehicleId, PlantId>>,
+    scenario: Scenario,
+    model: Model,
+    schedule: Vec<Arrival>,
+    mode: Mode,
+    clock: Clock,
+    plants: u32,
+    owners: Option<BTreeMap<VehicleId, PlantId>>,
+    keep_qp_trace: bool,
+    go_to_everyone: bool,
+}
+
+/// How a [`RunSpec`] is made: the scenario, mode and clock, then what differs from the
+/// defaults (one plant, round-robin owners, QP traces kept, `Go` by the rule), then
+/// [`build`](RunSpecBuilder::build), which checks it all.
+#[derive(Debug, Clone)]
+pub struct RunSpecBuilder {
+    scenario: Scenario,
+    mode: Mode,
+    clock: Clock,
+    plants: u32,
+    owners: Option<BTreeMap<VehicleId, PlantId>>,
+    keep_qp_trace: bool,
+    go_to_everyone: bool,
+}
+
+impl RunSpecBuilder {
+    /// Over `plants` plants (1 by default); the scenario must have a vehicle for every plant.
+    pub fn plants(mut self, plants: u32) -> RunSpecBuilder {
+        self.plants = plants;
+        self
+    }
+
+    /// Which plant owns which vehicle, where the run fixes it (a secure run's certificate set,
+    /// a recording); `None` (the default): round robin by id ([`arrivals::owned_by`]). The
+    /// coordinator enforces it.
+    pub fn owners(mut self, owners: Option<BTreeMap<VehicleId, PlantId>>) -> RunSpecBuilder {
+        self.owners = owners;
+        self
+    }
+
     /// Vehicles keep every QP's input and solution (`qp_trace.jsonl`); on by default.
-    pub keep_qp_trace: bool,
+    pub fn keep_qp_trace(mut self, keep: bool) -> RunSpecBuilder {
+        self.keep_qp_trace = keep;
+        self
+    }
+
     /// The coordinator sends `Go` to every vehicle at every instant (see
     /// `Coordinator::go_to_everyone`); off by default.
-    pub go_to_everyone: bool,
+    pub fn go_to_everyone(mut self, on: bool) -> RunSpecBuilder {
+        self.go_to_everyone = on;
+        self
+    }
+
+    /// The run, checked: the scenario can run in this mode and clock over this many plants, and
+    /// the owners (if fixed) give every vehicle of the schedule, and only those, to a plant of
+    /// the run.
+    pub fn build(self) -> Result<RunSpec, ScenarioError> {
+        let RunSpecBuilder {
+            scenario,
+            mode,
+            clock,
+            plants,
+            owners,
+            keep_qp_trace,
+            go_to_everyone,
+        } = self;
+        scenario.check_plants(plants)?;
+        scenario.check_mode(mode)?;
+        scenario.check_clock(clock)?;
+        let schedule = arrivals::schedule(&scenario);
+        if let Some(owners) = &owners {
+            check_owners(owners, &schedule, plants)?;
+        }
+        Ok(RunSpec {
+            model: Model::from_scenario(&scenario),
+            schedule,
+            scenario,
+            mode,
+            clock,
+            plants,
+            owners,
+            keep_qp_trace,
+            go_to_everyone,
+        })
+    }
+}
+
+/// Fixed owners give each vehicle of `schedule` to one of the `plants`, and name no other.
+fn check_owners(
+    owners: &BTreeMap<VehicleId, PlantId>,
+    schedule: &[Arrival],
+    plants: u32,
+) -> Result<(), ScenarioError> {
+    let scheduled: Vec<VehicleId> = schedule.iter().map(|a| a.vehicle).collect();
+    let named: Vec<VehicleId> = owners.keys().copied().collect();
+    let mut sorted = scheduled.clone();
+    sorted.sort_unstable();
+    let wrong = if sorted != named {
+        Some(format!(
+            "the run's plant owners name vehicles {named:?}, the scenario has {sorted:?}"
+        ))
+    } else {
+        owners.iter().find(|(_, p)| **p >= plants).map(|(v, p)| {
+            format!("vehicle {v} is given to plant {p}, but the run has {plants} plant(s)")
+        })
+    };
+    match wrong {
+        Some(message) => Err(ScenarioError {
+            kind: ScenarioErrorKind::Unsupported,
+            field: String::new(),
+            message,
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Why a member is not one of the run's: what every driver that places members checks (the
@@ -89,34 +190,67 @@ pub struct Joining {
 }
 
 impl RunSpec {
-    /// The run of `scenario` in `mode` and `clock` over `plants` plants; the scenario must have
-    /// a vehicle for every plant.
-    pub fn new(
-        scenario: Scenario,
-        mode: Mode,
-        clock: Clock,
-        plants: u32,
-    ) -> Result<RunSpec, ScenarioError> {
-        scenario.check_plants(plants)?;
-        scenario.check_mode(mode)?;
-        scenario.check_clock(clock)?;
-        Ok(RunSpec {
-            model: Model::from_scenario(&scenario),
-            schedule: arrivals::schedule(&scenario),
+    /// The run of `scenario` in `mode` and `clock`: see [`RunSpecBuilder`].
+    pub fn builder(scenario: Scenario, mode: Mode, clock: Clock) -> RunSpecBuilder {
+        RunSpecBuilder {
             scenario,
             mode,
             clock,
-            plants,
+            plants: 1,
             owners: None,
             keep_qp_trace: true,
             go_to_everyone: false,
-        })
+        }
     }
 
-    /// The same run with the plant owners fixed (see [`RunSpec::owners`]).
-    pub fn with_owners(mut self, owners: Option<BTreeMap<VehicleId, PlantId>>) -> RunSpec {
-        self.owners = owners;
-        self
+    /// The same run, to build again with something changed (the owners a certificate set
+    /// fixes, say).
+    pub fn to_builder(&self) -> RunSpecBuilder {
+        RunSpecBuilder {
+            scenario: self.scenario.clone(),
+            mode: self.mode,
+            clock: self.clock,
+            plants: self.plants,
+            owners: self.owners.clone(),
+            keep_qp_trace: self.keep_qp_trace,
+            go_to_everyone: self.go_to_everyone,
+        }
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    /// Every vehicle of the run, in arrival order.
+    pub fn schedule(&self) -> &[Arrival] {
+        &self.schedule
+    }
+
+    /// The ids of [`RunSpec::schedule`], in arrival order.
+    pub fn vehicles(&self) -> Vec<VehicleId> {
+        self.schedule.iter().map(|a| a.vehicle).collect()
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn clock(&self) -> Clock {
+        self.clock
+    }
+
+    pub fn plants(&self) -> u32 {
+        self.plants
+    }
+
+    /// Which plant owns which vehicle, where the run fixes it (see
+    /// [`RunSpecBuilder::owners`]).
+    pub fn owners(&self) -> Option<&BTreeMap<VehicleId, PlantId>> {
+        self.owners.as_ref()
     }
 
     /// Every member of the run: the plants, the coordinator, then the vehicles in arrival order.
@@ -231,13 +365,8 @@ impl RunSpec {
         })
     }
 
-    /// The role of `member` (see [`RunSpec::cast`]).
-    pub fn role(&self, member: Member, given: Option<&[VehicleId]>) -> Result<AnyRole, NotInRun> {
-        Ok(self.cast(member, given)?.role)
-    }
-
     /// A simulated plant over `owned` (from [`RunSpec::plant_vehicles`]).
-    pub fn plant(&self, p: PlantId, owned: Vec<Arrival>) -> Plant {
+    fn plant(&self, p: PlantId, owned: Vec<Arrival>) -> Plant {
         Plant::new(
             p,
             self.model.clone(),
@@ -259,19 +388,47 @@ impl RunSpec {
     }
 }
 
-/// One member of a run, built: what a driver needs to run it.
-pub struct Cast {
+/// One member of a run, built: what a driver needs to run it, and all it takes (every driver
+/// runs a member from its `Cast`, from [`RunSpec::cast`]). `R` is the role: [`AnyRole`], or
+/// what a driver made of it ([`Cast::map`]: the robot plant wraps the plant).
+pub struct Cast<R = AnyRole> {
     pub member: Member,
-    pub role: AnyRole,
+    pub role: R,
     /// A plant's vehicles (its recording names them, for replay); `None` for other members.
     pub vehicles: Option<Vec<VehicleId>>,
     pub joining: Joining,
 }
 
-impl Cast {
+impl<R> Cast<R> {
     /// The keys the member subscribes to.
     pub fn inputs(&self, keys: &Keys) -> Vec<String> {
         inputs(keys, self.member, self.vehicles.as_deref().unwrap_or(&[]))
+    }
+
+    /// The same member, its role made into another by `f`.
+    pub fn map<S>(self, f: impl FnOnce(R) -> S) -> Cast<S> {
+        Cast {
+            member: self.member,
+            role: f(self.role),
+            vehicles: self.vehicles,
+            joining: self.joining,
+        }
+    }
+}
+
+impl Cast {
+    /// A plant's cast, with its role as the [`Plant`] it is (for a driver that wraps it);
+    /// `None` for any other member.
+    pub fn into_plant(self) -> Option<Cast<Plant>> {
+        match self.role {
+            AnyRole::Plant(plant) => Some(Cast {
+                member: self.member,
+                role: plant,
+                vehicles: self.vehicles,
+                joining: self.joining,
+            }),
+            _ => None,
+        }
     }
 }
 
@@ -340,7 +497,10 @@ mod tests {
 
     fn lab(plants: u32, clock: Clock) -> RunSpec {
         let s = mergebed_common::testing::lab5();
-        RunSpec::new(s, Mode::Event, clock, plants).unwrap()
+        RunSpec::builder(s, Mode::Event, clock)
+            .plants(plants)
+            .build()
+            .unwrap()
     }
 
     #[test]
@@ -373,16 +533,21 @@ mod tests {
     #[test]
     fn a_run_refuses_no_plant_and_plants_its_scenario_cannot_split() {
         let s = mergebed_common::testing::lab5();
-        assert!(RunSpec::new(s.clone(), Mode::Event, Clock::Sim, 0).is_err());
+        let over = |s: &Scenario, mode, plants| {
+            RunSpec::builder(s.clone(), mode, Clock::Sim)
+                .plants(plants)
+                .build()
+        };
+        assert!(over(&s, Mode::Event, 0).is_err());
         let safe = s
             .with_overrides(&["arrivals.insertion=when-safe".into()])
             .unwrap();
-        let e = RunSpec::new(safe.clone(), Mode::Time, Clock::Sim, 2).unwrap_err();
+        let e = over(&safe, Mode::Time, 2).unwrap_err();
         assert_eq!(
             (e.code(), e.field.as_str()),
             ("scenario-unsupported", "arrivals.insertion")
         );
-        assert!(RunSpec::new(safe, Mode::Time, Clock::Sim, 1).is_ok());
+        assert!(over(&safe, Mode::Time, 1).is_ok());
     }
 
     #[test]
@@ -418,7 +583,11 @@ mod tests {
         let owners: BTreeMap<VehicleId, PlantId> = [(1, 1), (2, 1), (3, 0), (4, 1), (5, 0)]
             .into_iter()
             .collect();
-        let fixed = lab(2, Clock::Lockstep).with_owners(Some(owners));
+        let fixed = lab(2, Clock::Lockstep)
+            .to_builder()
+            .owners(Some(owners.clone()))
+            .build()
+            .unwrap();
         let ids = |p, given: Option<&[VehicleId]>| -> Result<Vec<VehicleId>, NotInRun> {
             Ok(fixed
                 .plant_vehicles(p, given)?
@@ -437,6 +606,25 @@ mod tests {
                 granted: vec![3, 5]
             })
         );
+    }
+
+    #[test]
+    fn fixed_owners_must_give_every_vehicle_to_a_plant_of_the_run() {
+        let spec = lab(2, Clock::Lockstep);
+        let with = |owners: &[(VehicleId, PlantId)]| {
+            spec.to_builder()
+                .owners(Some(owners.iter().copied().collect()))
+                .build()
+        };
+        assert!(with(&[(1, 0), (2, 1), (3, 0), (4, 1), (5, 0)]).is_ok());
+        for bad in [
+            vec![(1, 0), (2, 1), (3, 0), (4, 1)],
+            vec![(1, 0), (2, 1), (3, 0), (4, 1), (5, 0), (6, 1)],
+            vec![(1, 0), (2, 1), (3, 0), (4, 1), (5, 2)],
+        ] {
+            let e = with(&bad).unwrap_err();
+            assert_eq!(e.code(), "scenario-unsupported", "{bad:?}: {e}");
+        }
     }
 
     #[test]

@@ -228,14 +228,15 @@ pub fn run_recorded(
 
 fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Result<RunData, String> {
     let wall = Instant::now();
-    let mut spec = RunSpec::new(scenario.clone(), opts.mode, Clock::Sim, opts.plants.max(1))
+    let spec = RunSpec::builder(scenario.clone(), opts.mode, Clock::Sim)
+        .plants(opts.plants.max(1))
+        .keep_qp_trace(opts.keep_qp_trace)
+        .go_to_everyone(opts.go_to_everyone)
+        .build()
         .map_err(|e| format!("scenario {}: {e}", scenario.name))?;
-    spec.keep_qp_trace = opts.keep_qp_trace;
-    spec.go_to_everyone = opts.go_to_everyone;
     let keys = Keys::new("sim");
-    let plants = spec.plants;
-    let clock = spec.clock;
-    let model = spec.model.clone();
+    let (plants, clock) = (spec.plants(), spec.clock());
+    let model = spec.model().clone();
 
     let mut nodes: Vec<AnyRole> = Vec::new();
     let mut members: Vec<(Member, Option<Vec<mergebed_protocol::VehicleId>>)> = Vec::new();
@@ -248,7 +249,7 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
     }
     let mut recorder = match record {
         Some(path) => {
-            let header = RunHeader::new("sim", scenario, opts.mode, clock, plants, 1.0);
+            let header = RunHeader::of("sim", &spec, 1.0);
             let mut writer = Writer::create(path, &header, model.timebase.dt)?;
             for (m, vehicles) in &members {
                 writer.member(*m, vehicles.as_deref())?;
@@ -269,7 +270,7 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
         queue: Queue::new(opts.shuffle),
         counts: MessageCounts::default(),
     };
-    let mut progress = CrossingProgress::new(opts.progress, spec.schedule.len());
+    let mut progress = CrossingProgress::new(opts.progress, spec.schedule().len());
     for (n, role) in nodes.iter_mut().enumerate() {
         let first = Call::Start.apply(role, None).result;
         if let Some(r) = recorder.as_mut() {
@@ -325,7 +326,7 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
         scenario: scenario.clone(),
         mode: opts.mode,
         clock,
-        schedule: spec.schedule.clone(),
+        schedule: spec.schedule().to_vec(),
         wall_s: wall.elapsed().as_secs_f64(),
         interrupted: false,
         keep_traces: opts.keep_traces,

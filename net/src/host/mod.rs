@@ -262,7 +262,9 @@ pub fn validate(request: &SpawnRequest) -> Result<Scenario, Refused> {
     if request.processes.is_empty() {
         return refuse(BadRequest, "no process to start".into());
     }
-    let spec = RunSpec::new(scenario, request.mode, request.clock, request.plants)
+    let spec = RunSpec::builder(scenario, request.mode, request.clock)
+        .plants(request.plants)
+        .build()
         .map_err(|e| Refused::new(BadScenario, format!("the run: {e}")))?;
     let mut seen = BTreeSet::new();
     for p in &request.processes {
@@ -279,7 +281,7 @@ pub fn validate(request: &SpawnRequest) -> Result<Scenario, Refused> {
             }
         }
     }
-    Ok(spec.scenario)
+    Ok(spec.scenario().clone())
 }
 
 /// `mergebed host`'s options.

@@ -49,7 +49,6 @@ pub(super) fn finish(
     l: &Launch,
     spec: &RunSpec,
     id: &str,
-    owners: Option<std::collections::BTreeMap<VehicleId, mergebed_protocol::PlantId>>,
     wall_s: f64,
     interrupted: bool,
 ) -> Result<Launched, String> {
@@ -59,7 +58,7 @@ pub(super) fn finish(
         scenario: l.scenario.clone(),
         mode: l.mode,
         clock: l.clock,
-        schedule: spec.schedule.clone(),
+        schedule: spec.schedule().to_vec(),
         wall_s,
         interrupted,
         keep_traces: true,
@@ -67,8 +66,7 @@ pub(super) fn finish(
     let data = assemble::from_processes(&info, read_figures(&figures_dir));
     output::write_run(&l.out, &data).map_err(|e| format!("{}: {e}", l.out.display()))?;
     if let Some(path) = &l.record {
-        let header = RunHeader::new(id, &l.scenario, l.mode, l.clock, l.total_plants(), l.speed)
-            .with_owners(owners);
+        let header = RunHeader::of(id, spec, l.speed);
         // The coordinator's first, then the plants', then the vehicles'.
         let mut members = vec![Member::Coordinator];
         members.extend(
@@ -81,7 +79,7 @@ pub(super) fn finish(
             .map(|m| process_line::recording_file(&recordings_dir, m))
             .collect();
         inputs.retain(|p| p.exists());
-        let warnings = merge::merge(path, &inputs, &header, &spec.model, &data)?;
+        let warnings = merge::merge(path, &inputs, &header, spec.model(), &data)?;
         for w in &warnings {
             eprintln!("{w}");
         }

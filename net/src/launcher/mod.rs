@@ -109,7 +109,7 @@ impl Launch {
     /// Each plant's vehicles, when outside plants fix some (`None`: the plants' own round
     /// robin).
     fn owners(&self, spec: &RunSpec) -> Result<Option<Vec<Vec<VehicleId>>>, Error> {
-        let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
+        let vehicles = spec.vehicles();
         if self.outside.is_empty() {
             return Ok(None);
         }
@@ -284,12 +284,10 @@ pub async fn launch(l: &Launch) -> Result<Launched, Error> {
         eprintln!("the router refused {refused} message(s) or connection(s) during the run");
     }
 
-    let owners = run.secure.as_ref().map(|s| s.policy().plant_owners());
     Ok(finish(
         l,
         &run.plan.spec,
         &run.id,
-        owners,
         started.elapsed().as_secs_f64(),
         interrupted,
     )?)
@@ -331,7 +329,7 @@ impl Prepared {
         let _ = std::fs::remove_dir_all(&figures_dir);
         let recordings_dir = l.out.join("recordings");
         let _ = std::fs::remove_dir_all(&recordings_dir);
-        let vehicles: Vec<VehicleId> = plan.spec.schedule.iter().map(|a| a.vehicle).collect();
+        let vehicles = plan.spec.vehicles();
         let (id, secure) = match &l.secure {
             Some(how) => {
                 let (id, s) = secure_setup(l, how, run_id(&l.scenario, l.mode), &vehicles)?;
@@ -339,6 +337,21 @@ impl Prepared {
             }
             None => (run_id(&l.scenario, l.mode), None),
         };
+        let mut plan = plan;
+        if let Some(s) = &secure {
+            // The set fixes which plant owns which vehicle: the recording says so too.
+            plan.spec = plan
+                .spec
+                .to_builder()
+                .owners(Some(s.policy().plant_owners()))
+                .build()
+                .map_err(|e| {
+                    SecureError::WrongRun(format!(
+                        "the certificate set in {}: {e}",
+                        s.dir().display()
+                    ))
+                })?;
+        }
         Ok(Prepared {
             plan,
             scenario_file,
@@ -412,7 +425,7 @@ impl Network {
         };
         let progress = Arc::new(Mutex::new(CrossingProgress::new(
             !l.quiet,
-            run.plan.spec.schedule.len(),
+            run.plan.spec.schedule().len(),
         )));
         let _progress_sub = if l.quiet {
             None
@@ -434,7 +447,7 @@ impl Network {
                     addr,
                     &session,
                     &keys,
-                    &run.plan.spec.model,
+                    run.plan.spec.model(),
                     &run.vehicles,
                     l.total_plants(),
                 )
@@ -716,7 +729,7 @@ mod tests {
             robots: None,
         }];
         let p = plan(&l, None).unwrap();
-        assert_eq!(p.spec.plants, 2);
+        assert_eq!(p.spec.plants(), 2);
         assert_eq!(
             p.placed[1].0,
             Process::Plant {

@@ -16,7 +16,7 @@ pub(super) enum Site {
 /// placed, every vehicle placed or else round robin over the hosts (here without hosts),
 /// `per_process` vehicles of one site to a process.
 pub(super) fn placement(l: &Launch, spec: &RunSpec) -> Result<Vec<(Process, Site)>, Error> {
-    let vehicles: Vec<VehicleId> = spec.schedule.iter().map(|a| a.vehicle).collect();
+    let vehicles = spec.vehicles();
     let mut seen = std::collections::BTreeSet::new();
     for (what, h) in &l.place {
         if h != LOCAL && h != LAUNCHER && !l.hosts.contains(h) {
@@ -191,7 +191,9 @@ pub(super) fn plan(l: &Launch, set_hosts: Option<&[String]>) -> Result<Plan, Err
         }
     }
     // Which members the run has, and how many plants its scenario allows.
-    let spec = RunSpec::new(l.scenario.clone(), l.mode, l.clock, l.total_plants())
+    let spec = RunSpec::builder(l.scenario.clone(), l.mode, l.clock)
+        .plants(l.total_plants())
+        .build()
         .map_err(|e| Error::scenario(format!("scenario {}", l.scenario.name), e))?;
     let placed = placement(l, &spec)?;
     if l.outside.iter().any(|o| o.robots.is_some()) {

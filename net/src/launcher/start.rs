@@ -189,7 +189,7 @@ pub(super) fn announce(l: &Launch, run: &Prepared, net: &Network, remotes: &[Rem
         "run {}: {} processes ({} vehicles, {} per process), {} clock, {} mode",
         run.id,
         run.plan.placed.len(),
-        run.plan.spec.schedule.len(),
+        run.plan.spec.schedule().len(),
         l.per_process.max(1),
         l.clock,
         l.mode

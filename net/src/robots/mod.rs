@@ -373,11 +373,10 @@ pub async fn robots(args: RobotsArgs) -> Result<(), crate::Error> {
         )
         .into());
     }
-    let (prepared, owned) = roles::prepare_plant(&p.role, p.id, &p.vehicles)?;
-    let model = prepared.spec.model.clone();
-    let (file, track) = load(&args.config, &model, &prepared.spec.schedule)?;
-    let mut plant = prepared.spec.plant(p.id, owned.clone());
-    let bridges = bridges_of(&args, &file, track, &owned, &model, &mut plant)?;
+    let (prepared, mut cast, owned) = roles::prepare_plant(&p.role, p.id, &p.vehicles)?;
+    let model = prepared.spec.model().clone();
+    let (file, track) = load(&args.config, &model, prepared.spec.schedule())?;
+    let bridges = bridges_of(&args, &file, track, &owned, &model, &mut cast.role)?;
     let (node, outlets) = open_node(&args, &file, &bridges).await?;
     let _guard = StopOnDrop(
         outlets.iter().map(|o| o.publisher.clone()).collect(),
@@ -387,12 +386,12 @@ pub async fn robots(args: RobotsArgs) -> Result<(), crate::Error> {
     let running = Arc::new(std::sync::atomic::AtomicBool::new(true));
     let loops = motion_loops(&outlets, &bridges, &running);
     let lead = lead_in(&file, &owned, &bridges, p.role.start_timeout);
-    let role = RobotPlant {
+    let cast = cast.map(|plant| RobotPlant {
         plant,
         bridges: bridges.clone(),
         shown: BTreeMap::new(),
-    };
-    let result = roles::serve_robot_plant(p.role.clone(), p.id, owned, prepared, role, lead).await;
+    });
+    let result = roles::serve_robot_plant(p.role.clone(), prepared, cast, lead).await;
 
     // Zero velocity, whatever happened.
     running.store(false, std::sync::atomic::Ordering::Relaxed);
