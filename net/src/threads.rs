@@ -17,7 +17,7 @@
 //! (5 s). So a router keeps zenoh's transmit runtime on a thread of its own.
 //!
 //! In a client the same holds for our own publications: they are never made from a zenoh
-//! callback (see [`super::Link::subscribe`]), and they are made from zenoh's thread only by the
+//! callback (see [`crate::Link::subscribe`]), and they are made from zenoh's thread only by the
 //! roles whose publications cannot fill the queue (below); the others publish from mergebed's
 //! runtime, where a full queue blocks the role's task and not the thread that drains it.
 //!
@@ -34,7 +34,7 @@
 //! zenoh gives up on the link (5 s). The queue holds two 64 KB batches. A vehicle publishes a
 //! few hundred bytes per decision, and in lockstep every instant waits for the previous one to
 //! be delivered; what does not fit goes elsewhere: a process's figures (up to megabytes) are
-//! published from a blocking-pool thread ([`super::Link::finish`]), and a realtime
+//! published from a blocking-pool thread ([`crate::Link::finish`]), and a realtime
 //! coordinator, which forwards every report to its followers as it comes, and the plants keep
 //! their tasks on mergebed's runtime, where a full queue only holds the role until the router
 //! reads again. A realtime plant publishes every measurement of its vehicles 30 times a second

@@ -24,12 +24,12 @@
 //! `--secure`, anyone who reaches the agent's network can start mergebed processes on its
 //! machine, and it says so when it starts.
 
-use super::{session_config, NetArgs};
 use crate::host_client::request_digest;
 use crate::process_line::{child_endpoints, recording_file, ProcessLine, STOP_GRACE};
 use crate::roles::RoleArgs;
 use crate::secure::{certs, Identity, Secure};
 use crate::workdir::{self, WorkDir};
+use crate::{session_config, NetArgs};
 use mergebed_common::scenario::Scenario;
 use mergebed_protocol::host::{
     Credential, HostReply, HostRequest, Process, ProcessExit, Recording, Refusal, SpawnRequest,
@@ -419,7 +419,7 @@ pub async fn agent(args: HostArgs) -> Result<(), crate::Error> {
     };
     say_how_it_serves(&args.name, secure.as_ref(), &shown);
     eprintln!("host {}: joining {shown}", args.name);
-    let shutdown = super::shutdown_signal();
+    let shutdown = crate::shutdown_signal();
     tokio::pin!(shutdown);
     // zenoh opens a session synchronously, inside `.await`, and an agent waits for its launcher
     // as long as it takes: opened on a thread of its own, so that SIGTERM or Ctrl-C still stops
@@ -501,7 +501,7 @@ pub async fn agent(args: HostArgs) -> Result<(), crate::Error> {
         }
     }
     drop(queryable);
-    super::close(&session).await;
+    crate::close(&session).await;
     eprintln!("host {}: stopped", args.name);
     Ok(())
 }
@@ -699,45 +699,7 @@ impl Agent {
         let files = RunFiles::new(self.work.path(), &req.run_id)
             .map_err(Refused::as_(Refusal::BadRequest))?;
         self.check_credentials(&req)?;
-        // Only for a launcher that is there: its token is what stops the run if it goes.
-        let run_keys = Keys::new(&req.run_id);
-        let launcher = run_keys.launcher();
-        let alive = self
-            .session
-            .liveliness()
-            .get(&launcher)
-            .timeout(Duration::from_secs(3))
-            .await
-            .map_err(|e| format!("cannot look for the launcher: {e}"))
-            .map_err(Refused::as_(Refusal::Failed))?;
-        let mut found = false;
-        while let Ok(reply) = alive.recv_async().await {
-            found |= reply.result().is_ok();
-        }
-        if !found {
-            return Err(Refused::new(
-                Refusal::NoLauncher,
-                format!(
-                    "no launcher of run {} is alive (no token on {launcher})",
-                    req.run_id
-                ),
-            ));
-        }
-        self.confirmed(&req.run_id, digest).await?;
-        let events = self.events.clone();
-        let run = req.run_id.clone();
-        let watch = self
-            .session
-            .liveliness()
-            .declare_subscriber(&launcher)
-            .callback(move |sample| {
-                if sample.kind() == SampleKind::Delete {
-                    let _ = events.send(Event::LauncherGone(run.clone()));
-                }
-            })
-            .await
-            .map_err(|e| format!("cannot watch the launcher: {e}"))
-            .map_err(Refused::as_(Refusal::Failed))?;
+        let watch = self.launcher_of(&req.run_id, digest).await?;
 
         // Everything is checked: only now is anything written, into a fresh private folder.
         if let Err(e) = self.lay_out(&files, &req) {
@@ -802,6 +764,55 @@ impl Agent {
             run_id: req.run_id,
             processes: names,
         })
+    }
+
+    /// The run's launcher, alive and confirming the request of `digest`: the watch on its token,
+    /// kept while the run goes (only a launcher that is there: its token going away is what
+    /// stops the run).
+    async fn launcher_of(
+        &self,
+        run_id: &str,
+        digest: &str,
+    ) -> Result<zenoh::pubsub::Subscriber<()>, Refused> {
+        let run_keys = Keys::new(run_id);
+        let launcher = run_keys.launcher();
+        let alive = self
+            .session
+            .liveliness()
+            .get(&launcher)
+            .timeout(Duration::from_secs(3))
+            .await
+            .map_err(|e| format!("cannot look for the launcher: {e}"))
+            .map_err(Refused::as_(Refusal::Failed))?;
+        let mut found = false;
+        while let Ok(reply) = alive.recv_async().await {
+            found |= reply.result().is_ok();
+        }
+        if !found {
+            return Err(Refused::new(
+                Refusal::NoLauncher,
+                format!(
+                    "no launcher of run {} is alive (no token on {launcher})",
+                    run_id
+                ),
+            ));
+        }
+        self.confirmed(run_id, digest).await?;
+        let events = self.events.clone();
+        let run = run_id.to_string();
+        let watch = self
+            .session
+            .liveliness()
+            .declare_subscriber(&launcher)
+            .callback(move |sample| {
+                if sample.kind() == SampleKind::Delete {
+                    let _ = events.send(Event::LauncherGone(run.clone()));
+                }
+            })
+            .await
+            .map_err(|e| format!("cannot watch the launcher: {e}"))
+            .map_err(Refused::as_(Refusal::Failed))?;
+        Ok(watch)
     }
 
     /// A secure agent serves its set's run only, and needs exactly one certificate for each

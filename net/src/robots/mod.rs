@@ -1,7 +1,7 @@
 //! `mergebed robots`: a plant whose bodies are ROS 2 robots.
 //!
 //! On the run's side it is a plant process like any other (the same [`Plant`] role and the
-//! same [`super::roles`] loop: measurements, localization frames, liveliness, lost vehicles,
+//! same [`crate::roles`] loop: measurements, localization frames, liveliness, lost vehicles,
 //! figures). Its bodies are not integrated: each tick takes every robot's latest localization
 //! from its bridge ([`RobotBridge`]), and the bridge's motion loop turns the command in force into
 //! a speed set-point and a turn for the robot. On the robots' side it is a ROS 2 node over
@@ -11,11 +11,11 @@
 //! ends and the robots are stopped before the figures are written), a panic (a drop guard).
 //! A SIGKILL leaves the robots to their own drivers' command timeouts.
 
-use super::roles::{self, Lead, PlantArgs};
+use crate::roles::{self, Lead, PlantArgs};
 pub mod fake;
 pub mod ros;
 
-use super::NetArgs;
+use crate::NetArgs;
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Observation, Role};
@@ -404,7 +404,7 @@ pub async fn robots(args: RobotsArgs) -> Result<(), crate::Error> {
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    super::close(&node.session).await;
+    crate::close(&node.session).await;
     result
 }
 

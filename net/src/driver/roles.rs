@@ -1,10 +1,10 @@
 //! The role processes: `mergebed plant|coordinator|vehicle`. Each builds its state machine and
 //! hands it to [`serve`], the one loop every role process runs.
 
-use super::{open_session, Incoming, Link, NetArgs};
 use crate::args;
 use crate::secure::{Identity, Secure, SecureError};
 use crate::Error;
+use crate::{open_session, Incoming, Link, NetArgs};
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::role::{Call, Now, Role};
 use mergebed_common::scenario::{ControllerKind, Scenario};
@@ -180,8 +180,8 @@ fn load(args: &RoleArgs) -> Result<Scenario, Error> {
 /// What a process checks before it joins: its scenario, that it is a member of the run, and in
 /// a secure run its credentials, which must be for this run, these vehicles and this many
 /// plants (the certificate set also says which plant owns which vehicle).
-pub(super) struct Prepared {
-    pub(super) spec: RunSpec,
+pub(crate) struct Prepared {
+    pub(crate) spec: RunSpec,
     secure: Option<Secure>,
 }
 
@@ -399,7 +399,7 @@ where
     let mut interrupt = ctx
         .stop
         .take()
-        .unwrap_or_else(|| Box::pin(super::shutdown_signal()));
+        .unwrap_or_else(|| Box::pin(crate::shutdown_signal()));
     while !role.is_done() {
         tokio::select! {
             incoming = ctx.rx.recv() => {
@@ -463,7 +463,7 @@ where
     };
     link.finish(&figures, args.figures.as_deref()).await?;
     if own_session {
-        super::close(&link.session).await;
+        crate::close(&link.session).await;
     }
     // A secure process that listened was the run's router: say what it refused.
     let refused = crate::secure::denials::count();
@@ -546,7 +546,7 @@ pub async fn plant(args: RoleArgs, id: u32, vehicles: Option<Vec<VehicleId>>) ->
 }
 
 /// A plant's checks before it joins: the plant as the run casts it, and the vehicles it owns.
-pub(super) fn prepare_plant(
+pub(crate) fn prepare_plant(
     args: &RoleArgs,
     id: u32,
     vehicles: &Option<Vec<VehicleId>>,
@@ -577,7 +577,7 @@ pub(super) fn prepare_plant(
 
 /// `mergebed robots`: `cast` is the plant with robots for bodies; `lead` runs once everyone
 /// else is up, before this plant announces itself.
-pub(super) async fn serve_robot_plant<R>(
+pub(crate) async fn serve_robot_plant<R>(
     args: RoleArgs,
     prepared: Prepared,
     cast: Cast<R>,

@@ -1,6 +1,6 @@
 //! Figures published over Zenoh: a process publishes its figures at its end on
 //! `mergebed/<run>/figures/<role>/<n>` and asks on `delivered/<role>/<n>` whether they arrived
-//! ([`super::deliver_figures`]). An inbox takes them, checks them, and answers: `mergebed
+//! ([`super::delivery::deliver_figures`]). An inbox takes them, checks them, and answers: `mergebed
 //! collect` takes every process's, the launcher those of plants it did not start.
 
 use mergebed_protocol::keys::{Keys, Member};
@@ -83,9 +83,9 @@ impl FiguresInbox {
                     let have =
                         figures.is_some_and(|k| taken.lock().expect("inbox lock").contains(&k));
                     let answer = if have {
-                        super::DELIVERED
+                        super::delivery::DELIVERED
                     } else {
-                        super::NOT_DELIVERED
+                        super::delivery::NOT_DELIVERED
                     };
                     let _ = query.reply(query.key_expr().clone(), answer).wait();
                 })
