@@ -443,7 +443,7 @@ pub fn run(b: &Bench) -> Result<Value, String> {
                 a.report.sim_time,
                 a.wall_s
             ),
-            ">= 50x",
+            ">= 100x",
         );
         table.row(
             &format!(
@@ -456,7 +456,7 @@ pub fn run(b: &Bench) -> Result<Value, String> {
                 t.report.sim_time,
                 t.wall_s
             ),
-            ">= 30x",
+            ">= 60x",
         );
         out.insert(
             "lockstep".into(),

@@ -24,6 +24,13 @@ pub struct NetArgs {
     /// Enable multicast scouting (off by default, so that runs never join by accident).
     #[arg(long)]
     pub scouting: bool,
+    /// Direct links (set by the launcher for its own processes of a lockstep run on this
+    /// machine, never in a secure run): the process is a Zenoh peer that listens on loopback,
+    /// the router tells the run's processes of each other, and the plants and the coordinator
+    /// connect to every one, so their messages to the vehicles and each other skip the router's
+    /// two extra hops. Hidden: a user never needs to give it.
+    #[arg(long, hide = true)]
+    pub direct: bool,
 }
 
 impl NetArgs {
@@ -41,6 +48,9 @@ impl NetArgs {
         }
         if self.scouting {
             args.push("--scouting".into());
+        }
+        if self.direct {
+            args.push("--direct".into());
         }
         args
     }
@@ -75,6 +85,46 @@ pub async fn open_session(
         .map_err(|e| Error::Other(format!("cannot open a Zenoh session: {e}")))
 }
 
+/// A role process's session ([`open_session`]), with direct links when `net.direct` says so:
+/// a peer on loopback that `initiates` links to the peers it hears of (the plants and the
+/// coordinator) or only accepts them (the vehicles, which never talk to each other, so a run of
+/// 100 vehicles has 2 x 100 direct links and not 100 x 100).
+pub async fn open_role_session(
+    net: &NetArgs,
+    secure: Option<&Secure>,
+    lease_s: f64,
+    initiates: bool,
+) -> Result<Session, Error> {
+    let mut config = session_config(net, secure, lease_s)?;
+    if net.direct && net.listen.is_empty() {
+        direct_links(&mut config, initiates)?;
+    }
+    zenoh::open(config)
+        .await
+        .map_err(|e| Error::Other(format!("cannot open a Zenoh session: {e}")))
+}
+
+/// The keys of a direct peer (see [`NetArgs::direct`]).
+fn direct_links(config: &mut zenoh::Config, initiates: bool) -> Result<(), String> {
+    let to = if initiates { r#"["peer"]"# } else { "[]" };
+    for (k, v) in [
+        ("mode", r#""peer""#.to_string()),
+        ("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#.to_string()),
+        ("scouting/gossip/enabled", "true".to_string()),
+        ("scouting/gossip/multihop", "false".to_string()),
+        ("scouting/gossip/autoconnect", format!("{{peer: {to}}}")),
+        (
+            "scouting/gossip/autoconnect_strategy",
+            r#"{peer: {to_router: "always", to_peer: "always"}}"#.to_string(),
+        ),
+    ] {
+        config
+            .insert_json5(k, &v)
+            .map_err(|e| format!("zenoh configuration {k} = {v}: {e}"))?;
+    }
+    Ok(())
+}
+
 /// The configuration [`open_session`] opens (a host agent adds to it before it opens).
 pub fn session_config(
     net: &NetArgs,
@@ -82,6 +132,15 @@ pub fn session_config(
     lease_s: f64,
 ) -> Result<zenoh::Config, Error> {
     if let Some(secure) = secure {
+        if net.direct {
+            // Direct links would bypass the router, which enforces a secure run's rules.
+            return Err(crate::secure::SecureError::Link(
+                "--direct cannot be combined with --secure: every link of a secure run goes \
+                 through its router, which enforces the run's access rules"
+                    .into(),
+            )
+            .into());
+        }
         if let Some(path) = &net.zenoh_config {
             // A file could listen, or make the session a router, where `configure` cannot see
             // it: the refusal to listen and the access rules would be bypassed.
@@ -146,6 +205,10 @@ fn plain_config(net: &NetArgs, lease_s: f64) -> Result<zenoh::Config, String> {
         // A router waits this long after it starts for scouted peers (500 ms by default, on
         // every launcher start): with scouting off there are none to wait for.
         set(&mut config, "scouting/delay", "0")?;
+    }
+    if net.direct && !net.listen.is_empty() {
+        // The run's router tells its direct peers of each other (gossip, one hop).
+        set(&mut config, "scouting/gossip/enabled", "true")?;
     }
     Ok(config)
 }

@@ -3,8 +3,9 @@
 
 use crate::args;
 use crate::secure::{Identity, Secure, SecureError};
+use crate::session::open_role_session;
 use crate::Error;
-use crate::{open_session, Incoming, Link, NetArgs};
+use crate::{Incoming, Link, NetArgs};
 use mergebed_common::arrivals::Arrival;
 use mergebed_common::role::{Call, Now, Role};
 use mergebed_common::scenario::{ControllerKind, Scenario};
@@ -217,9 +218,12 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, Error> {
     Ok(Prepared { spec, secure })
 }
 
-async fn connect(args: &RoleArgs, prepared: Prepared) -> Result<Ctx, Error> {
+async fn connect(args: &RoleArgs, prepared: Prepared, member: Member) -> Result<Ctx, Error> {
     let lease_s = prepared.spec.scenario().network.lease_s;
-    let session = open_session(&args.net, prepared.secure.as_ref(), lease_s).await?;
+    // With direct links, the plants and the coordinator reach out to the vehicles.
+    let initiates = !matches!(member, Member::Vehicle(_));
+    let session =
+        open_role_session(&args.net, prepared.secure.as_ref(), lease_s, initiates).await?;
     Ok(attach(args, prepared, session, None))
 }
 
@@ -541,7 +545,7 @@ fn make<R: Role>(role: &mut R, call: Call, now: Now, link: &Link, tap: &mut Tap)
 /// `mergebed plant`.
 pub async fn plant(args: RoleArgs, id: u32, vehicles: Option<Vec<VehicleId>>) -> Result<(), Error> {
     let (prepared, cast, _) = prepare_plant(&args, id, &vehicles)?;
-    let ctx = connect(&args, prepared).await?;
+    let ctx = connect(&args, prepared, Member::Plant(id)).await?;
     Ok(serve(&args, ctx, cast, None).await?)
 }
 
@@ -587,14 +591,14 @@ where
     R: Role,
     R::Figures: Into<RoleFigures>,
 {
-    let ctx = connect(&args, prepared).await?;
+    let ctx = connect(&args, prepared, cast.member).await?;
     Ok(serve(&args, ctx, cast, Some(lead)).await?)
 }
 
 /// `mergebed coordinator`.
 pub async fn coordinator(args: RoleArgs) -> Result<(), Error> {
     let prepared = prepare(&args, Member::Coordinator)?;
-    let ctx = connect(&args, prepared).await?;
+    let ctx = connect(&args, prepared, Member::Coordinator).await?;
     serve_member(args, ctx, Member::Coordinator).await
 }
 
@@ -672,7 +676,7 @@ fn prepare_vehicle(args: &RoleArgs, id: VehicleId) -> Result<Prepared, Error> {
 }
 
 async fn serve_vehicle(args: RoleArgs, id: VehicleId, prepared: Prepared) -> Result<(), Error> {
-    let ctx = connect(&args, prepared).await?;
+    let ctx = connect(&args, prepared, Member::Vehicle(id)).await?;
     serve_member(args, ctx, Member::Vehicle(id)).await
 }
 
@@ -760,6 +764,7 @@ mod tests {
                 connect: vec!["tcp/127.0.0.1:7447".into(), "tls/localhost:7448".into()],
                 zenoh_config: Some("/tmp/z.json5".into()),
                 scouting: true,
+                direct: true,
             },
         };
         let read = Line::try_parse_from(given.to_args()).unwrap().role;

@@ -242,7 +242,7 @@ pub async fn launch(l: &Launch) -> Result<Launched, Error> {
     let net = Network::open(l, &run).await?;
     let exe =
         std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
-    let common = RoleArgs::of_run(
+    let mut role_args = RoleArgs::of_run(
         &run.id,
         &run.scenario_file,
         (l.mode, l.clock, l.speed, l.total_plants()),
@@ -250,8 +250,9 @@ pub async fn launch(l: &Launch) -> Result<Launched, Error> {
         &net.children_connect,
         run.secure.as_ref().map(|s| s.dir()),
         net.live.is_some(),
-    )
-    .to_args();
+    );
+    role_args.net.direct = run.direct;
+    let common = role_args.to_args();
     let (remote_tx, mut remote_rx) = tokio::sync::mpsc::unbounded_channel::<RemoteEvent>();
     let (remotes, _remote_watch) = start::on_hosts(l, &run, &net, remote_tx.clone()).await?;
     let (hosted, children) = start::here(l, &run, &net.session, &exe, &common)?;
@@ -305,6 +306,22 @@ struct Prepared {
     secure: Option<Secure>,
     /// What the router had refused before the run (a run reports only its own refusals).
     refused_before: u64,
+    /// The processes it starts here link directly ([`direct_links`]).
+    direct: bool,
+}
+
+/// Whether a launch's own processes link directly to each other (`NetArgs::direct`): a lockstep
+/// run, not secure (its router must see every message to enforce the rules), that this launcher
+/// routes alone, with every process on this machine and none from outside (no hosts, outside
+/// plants, robots or external controllers, which join through the router as clients).
+fn direct_links(l: &Launch, secure: bool) -> bool {
+    l.clock.is_lockstep()
+        && !secure
+        && l.hosts.is_empty()
+        && l.net.connect.is_empty()
+        && l.net.zenoh_config.is_none()
+        && l.outside.is_empty()
+        && l.scenario.control.kind != mergebed_common::scenario::ControllerKind::External
 }
 
 impl Prepared {
@@ -359,6 +376,7 @@ impl Prepared {
             recordings_dir,
             vehicles,
             id,
+            direct: direct_links(l, secure.is_some()),
             secure,
             refused_before: denials::count(),
         })
@@ -388,6 +406,7 @@ struct Network {
 impl Network {
     async fn open(l: &Launch, run: &Prepared) -> Result<Network, Error> {
         let mut net = l.net.clone();
+        net.direct = run.direct;
         let children_connect = if !net.connect.is_empty() {
             net.connect.clone()
         } else {
@@ -518,6 +537,29 @@ mod tests {
             hosts_timeout: 1.0,
             outside: Vec::new(),
         }
+    }
+
+    #[test]
+    fn only_a_plain_lockstep_run_of_this_machine_links_directly() {
+        assert!(direct_links(&lab(), false));
+        assert!(!direct_links(&lab(), true), "secure");
+        let realtime = Launch {
+            clock: Clock::Realtime,
+            ..lab()
+        };
+        assert!(!direct_links(&realtime, false));
+        assert!(!direct_links(&with_hosts(&["b"]), false));
+        let mut outside_router = lab();
+        outside_router.net.connect = vec!["tcp/10.0.0.1:7447".into()];
+        assert!(!direct_links(&outside_router, false));
+        let external = Launch {
+            scenario: lab()
+                .scenario
+                .with_overrides(&["control.kind=external".into()])
+                .unwrap(),
+            ..lab()
+        };
+        assert!(!direct_links(&external, false));
     }
 
     fn with_hosts(hosts: &[&str]) -> Launch {

@@ -302,6 +302,14 @@ mod tests {
         for bad in ["tcp/127.0.0.1:7447", "tls/[::1]:7447", "tls/10.0.0.9:7447"] {
             assert!(v1.configure(&mut c, &[], &[bad.into()]).is_err(), "{bad}");
         }
+        // Direct links would skip the router that enforces the rules.
+        let direct = crate::NetArgs {
+            connect: vec!["tls/127.0.0.1:7447".into()],
+            direct: true,
+            ..crate::NetArgs::default()
+        };
+        let e = crate::session_config(&direct, Some(&v1), 1.0).unwrap_err();
+        assert_eq!(e.code().as_deref(), Some("secure-link"), "{e}");
         let l = Secure::load(&dir, Identity::Launcher).unwrap();
         l.configure(
             &mut zenoh::Config::default(),
