@@ -356,12 +356,18 @@ impl Bench {
             .map_err(|e| format!("cannot start mergebed run: {e}"))?;
         let ticks = clock_ticks();
         let mut seen = BTreeMap::new();
+        // The end is looked for every 5 ms (a lockstep run is over in about a second, and a
+        // 100 ms poll made its wall up to 7% long); memory is sampled every 100 ms.
+        let mut sampled: Option<Instant> = None;
         let status = loop {
             if let Some(status) = child.try_wait().map_err(|e| e.to_string())? {
                 break status;
             }
-            sample(child.id(), ticks, &mut seen);
-            std::thread::sleep(Duration::from_millis(100));
+            if sampled.is_none_or(|t| t.elapsed() >= Duration::from_millis(100)) {
+                sample(child.id(), ticks, &mut seen);
+                sampled = Some(Instant::now());
+            }
+            std::thread::sleep(Duration::from_millis(5));
         };
         let wall_s = started.elapsed().as_secs_f64();
         let cpu1 = children_cpu_s();

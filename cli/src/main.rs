@@ -1193,11 +1193,11 @@ fn main() -> ExitCode {
             Err(e) => Err(e),
         },
         Command::Plant(p) => {
-            // A plant keeps a thread of its own (threads::role_on_zenoh): in realtime it
-            // publishes every measurement of its vehicles at 30 Hz, and in either clock its
-            // figures (about 1 MB) were lost at its exit in some runs when its task shared
-            // zenoh's thread.
-            role(false, roles::plant(p.role, p.id, p.vehicles))
+            // A realtime plant keeps a thread of its own (threads::role_on_zenoh): it publishes
+            // every measurement of its vehicles at 30 Hz. A lockstep plant publishes one
+            // `Instant` per instant, each waiting for the last, so it shares zenoh's thread.
+            let on_zenoh = client && p.role.clock.is_lockstep();
+            role(on_zenoh, roles::plant(p.role, p.id, p.vehicles))
         }
         Command::Robots(r) => role(false, mergebed_net::robots::robots(r)),
         Command::FakeRobots(f) => role(false, async move {

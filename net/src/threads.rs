@@ -35,15 +35,18 @@
 //! few hundred bytes per decision, and in lockstep every instant waits for the previous one to
 //! be delivered; what does not fit goes elsewhere: a process's figures (up to megabytes) are
 //! published from a blocking-pool thread ([`crate::Link::finish`]), and a realtime
-//! coordinator, which forwards every report to its followers as it comes, and the plants keep
-//! their tasks on mergebed's runtime, where a full queue only holds the role until the router
-//! reads again. A realtime plant publishes every measurement of its vehicles 30 times a second
-//! and its frame (about 17 KB per tick for 130 vehicles, so half a second of a stalled router
-//! would fill the queue). A lockstep plant on zenoh's thread made lockstep faster, but `mergebed collect`
-//! then missed the plant's figures (about 1 MB, published just before the session closes) in
-//! 2 or 3 of 12 runs of tests/e2e/hosts.rs's collect test, against none of 12 on mergebed's
-//! runtime: what zenoh had not yet written when the session closed (SO_LINGER 0,
-//! .cargo/config.toml) was lost.
+//! coordinator, which forwards every report to its followers as it comes, and a realtime plant
+//! keep their tasks on mergebed's runtime, where a full queue only holds the role until the
+//! router reads again. A realtime plant publishes every measurement of its vehicles 30 times a
+//! second and its frame (about 17 KB per tick for 130 vehicles, so half a second of a stalled
+//! router would fill the queue). A lockstep plant publishes one `Instant` per instant, each
+//! after the last was answered, so it shares zenoh's thread (lab-5 `road.length=60`: 11 context
+//! switches per instant instead of 14, docs/benchmarks.md). It once kept its own thread, because
+//! `mergebed collect` then missed its figures in 2 or 3 of 12 runs of tests/e2e/hosts.rs's
+//! collect test: what zenoh had not yet written when the session closed (SO_LINGER 0) was lost.
+//! Figures are now delivered and confirmed before the session closes
+//! ([`crate::deliver_figures`]), and that test passed 24 of 24 runs (both of its variants, 12
+//! times each) with the plant on zenoh's thread.
 
 use std::ffi::OsString;
 use std::sync::OnceLock;
