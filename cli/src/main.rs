@@ -485,10 +485,7 @@ impl Fail {
 
     /// A scenario error from `origin` (a file, the embedded default), with its code.
     fn scenario(origin: impl std::fmt::Display, e: ScenarioError) -> Fail {
-        Fail {
-            code: Some(e.code().into()),
-            message: format!("{origin}: {e}"),
-        }
+        mergebed_net::Error::scenario(origin, e).into()
     }
 }
 

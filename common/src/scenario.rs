@@ -650,6 +650,14 @@ pub enum ScenarioErrorKind {
 }
 
 impl ScenarioError {
+    /// A valid scenario that cannot run this way (see [`ScenarioErrorKind::Unsupported`]).
+    pub fn unsupported(field: &str, message: impl Into<String>) -> ScenarioError {
+        ScenarioError {
+            kind: ScenarioErrorKind::Unsupported,
+            ..err(field, message)
+        }
+    }
+
     /// `scenario-unreadable`, `scenario-invalid` or `scenario-unsupported`.
     pub fn code(&self) -> &'static str {
         match self.kind {
@@ -677,14 +685,6 @@ fn err(field: &str, message: impl Into<String>) -> ScenarioError {
         kind: ScenarioErrorKind::Invalid,
         field: field.to_string(),
         message: message.into(),
-    }
-}
-
-/// A valid scenario that cannot run this way (see [`ScenarioErrorKind::Unsupported`]).
-fn unsupported(field: &str, message: impl Into<String>) -> ScenarioError {
-    ScenarioError {
-        kind: ScenarioErrorKind::Unsupported,
-        ..err(field, message)
     }
 }
 
@@ -794,13 +794,13 @@ impl Scenario {
     /// Checks that the scenario can run with `plants` plant processes.
     pub fn check_plants(&self, plants: u32) -> Result<(), ScenarioError> {
         if plants == 0 {
-            return Err(unsupported(
+            return Err(ScenarioError::unsupported(
                 "",
                 "plants must be at least 1 (a run needs a plant)",
             ));
         }
         if plants > 1 && self.control.kind.senses() {
-            return Err(unsupported(
+            return Err(ScenarioError::unsupported(
                 "control.kind",
                 format!(
                     "\"idm\" senses the bodies around a vehicle through the plant, which needs one plant that holds every body (the run has {plants})"
@@ -808,7 +808,7 @@ impl Scenario {
             ));
         }
         if plants > 1 && self.arrivals.insertion == Insertion::WhenSafe {
-            return Err(unsupported(
+            return Err(ScenarioError::unsupported(
                 "arrivals.insertion",
                 format!(
                     "\"when-safe\" needs one plant that sees every body (the run has {plants}): use \"as-scheduled\" or one plant"
@@ -826,7 +826,7 @@ impl Scenario {
         if matches!(kind, ControllerKind::FullThrottle | ControllerKind::Idm)
             && mode == mergebed_protocol::Mode::Event
         {
-            return Err(unsupported(
+            return Err(ScenarioError::unsupported(
                 "control.kind",
                 format!(
                     "\"{}\" decides on the Delta grid: run it with --mode time",
@@ -841,7 +841,7 @@ impl Scenario {
     /// Zenoh, which `sim` and `compare` (every role in one process, no session) do not open.
     pub fn check_clock(&self, clock: mergebed_protocol::Clock) -> Result<(), ScenarioError> {
         if self.control.kind == ControllerKind::External && clock == mergebed_protocol::Clock::Sim {
-            return Err(unsupported(
+            return Err(ScenarioError::unsupported(
                 "control.kind",
                 "\"external\" answers over Zenoh: run it with `mergebed run` (sim and compare \
                  keep every role in one process, with no Zenoh session)"

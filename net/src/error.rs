@@ -79,26 +79,6 @@ impl Error {
             source,
         }
     }
-
-    /// The same error with `context` (a file, a flag) in front of what it says; the kind and
-    /// its code stay.
-    pub fn context(self, context: impl std::fmt::Display) -> Error {
-        match self {
-            Error::Scenario { origin, source } => Error::Scenario {
-                origin: format!("{context}: {origin}"),
-                source,
-            },
-            Error::NotInRun { given, source } => Error::NotInRun {
-                given: format!("{context}: {given}"),
-                source,
-            },
-            Error::Secure(e) => Error::Secure(e.context(context)),
-            Error::Refused { .. } | Error::AgentsMissing { .. } => self,
-            Error::Placement(m) => Error::Placement(format!("{context}: {m}")),
-            Error::UnsafeFolder(m) => Error::UnsafeFolder(format!("{context}: {m}")),
-            Error::Other(m) => Error::Other(format!("{context}: {m}")),
-        }
-    }
 }
 
 impl From<String> for Error {
@@ -155,23 +135,6 @@ impl SecureError {
         }
     }
 }
-
-/// Every code an [`Error`] can have but the agent's (those are `agent-` and a
-/// [`Refusal::code`]), for docs/errors.md and its test.
-pub const CODES: &[&str] = &[
-    "scenario-unreadable",
-    "scenario-invalid",
-    "scenario-unsupported",
-    "not-a-member",
-    "not-its-vehicles",
-    "secure-bad-set",
-    "secure-missing-identity",
-    "secure-wrong-run",
-    "secure-link",
-    "agents-missing",
-    "bad-placement",
-    "unsafe-folder",
-];
 
 #[cfg(test)]
 mod tests {
@@ -247,51 +210,26 @@ mod tests {
     }
 
     #[test]
-    fn every_code_is_listed_and_documented_and_every_documented_code_is_one() {
+    fn every_code_is_documented_and_every_documented_code_is_one() {
         let mut codes: Vec<String> = one_of_each().iter().filter_map(Error::code).collect();
-        codes.dedup();
-        let agent: Vec<String> = Refusal::ALL.iter().map(|r| r.code().to_string()).collect();
-        for c in &codes {
-            assert!(
-                CODES.contains(&c.as_str()) || c.starts_with("agent-"),
-                "{c} is not in CODES"
-            );
-        }
-        for c in CODES {
-            assert!(
-                codes.iter().any(|k| k == c),
-                "{c} in CODES, but no error has it"
-            );
-        }
-        // The tables' first column: every code once, nothing else.
+        codes.extend(Refusal::ALL.iter().map(|r| r.code().to_string()));
+        // The tables' first column: every code, nothing else.
         let documented: Vec<&str> = DOC
             .lines()
             .filter_map(|l| l.strip_prefix("| `")?.split_once("` |"))
             .map(|(code, _)| code)
             .collect();
-        for c in CODES
-            .iter()
-            .copied()
-            .chain(agent.iter().map(String::as_str))
-        {
-            assert!(documented.contains(&c), "{c} is not in docs/errors.md");
+        for c in codes.iter().filter(|c| !c.starts_with("agent-")) {
+            assert!(
+                documented.contains(&c.as_str()),
+                "{c} is not in docs/errors.md"
+            );
         }
         for d in &documented {
-            let known =
-                CODES.contains(d) || agent.iter().any(|a| a == d) || *d == "agent-<refusal>";
-            assert!(known, "docs/errors.md lists {d}, which no error has");
-        }
-    }
-
-    #[test]
-    fn context_keeps_the_kind_and_its_code() {
-        for e in one_of_each() {
-            let code = e.code();
-            let with = e.clone().context("--secure /x");
-            assert_eq!(with.code(), code, "{e}");
-            if !matches!(e, Error::Refused { .. } | Error::AgentsMissing { .. }) {
-                assert!(with.to_string().starts_with("--secure /x: "), "{with}");
-            }
+            assert!(
+                codes.iter().any(|c| c == d) || *d == "agent-<refusal>",
+                "docs/errors.md lists {d}, which no error has"
+            );
         }
     }
 }

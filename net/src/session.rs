@@ -79,10 +79,20 @@ pub async fn open_session(
     secure: Option<&Secure>,
     lease_s: f64,
 ) -> Result<Session, Error> {
-    let config = session_config(net, secure, lease_s)?;
+    open(session_config(net, secure, lease_s)?).await
+}
+
+async fn open(config: zenoh::Config) -> Result<Session, Error> {
     zenoh::open(config)
         .await
         .map_err(|e| Error::Other(format!("cannot open a Zenoh session: {e}")))
+}
+
+/// Sets one key of a zenoh configuration; the error names the key and the value.
+pub(crate) fn set_key(config: &mut zenoh::Config, key: &str, value: &str) -> Result<(), String> {
+    config
+        .insert_json5(key, value)
+        .map_err(|e| format!("zenoh configuration {key} = {value}: {e}"))
 }
 
 /// A role process's session ([`open_session`]), with direct links when `net.direct` says so:
@@ -97,15 +107,13 @@ pub async fn open_role_session(
 ) -> Result<Session, Error> {
     let mut config = session_config(net, secure, lease_s)?;
     if net.direct && net.listen.is_empty() {
-        direct_links(&mut config, initiates)?;
+        peer_keys(&mut config, initiates)?;
     }
-    zenoh::open(config)
-        .await
-        .map_err(|e| Error::Other(format!("cannot open a Zenoh session: {e}")))
+    open(config).await
 }
 
 /// The keys of a direct peer (see [`NetArgs::direct`]).
-fn direct_links(config: &mut zenoh::Config, initiates: bool) -> Result<(), String> {
+fn peer_keys(config: &mut zenoh::Config, initiates: bool) -> Result<(), String> {
     let to = if initiates { r#"["peer"]"# } else { "[]" };
     for (k, v) in [
         ("mode", r#""peer""#.to_string()),
@@ -118,9 +126,7 @@ fn direct_links(config: &mut zenoh::Config, initiates: bool) -> Result<(), Strin
             r#"{peer: {to_router: "always", to_peer: "always"}}"#.to_string(),
         ),
     ] {
-        config
-            .insert_json5(k, &v)
-            .map_err(|e| format!("zenoh configuration {k} = {v}: {e}"))?;
+        set_key(config, k, &v)?;
     }
     Ok(())
 }
@@ -166,10 +172,7 @@ fn plain_config(net: &NetArgs, lease_s: f64) -> Result<zenoh::Config, String> {
             .map_err(|e| format!("--zenoh-config {}: {e}", path.display()))?,
         None => zenoh::Config::default(),
     };
-    let set = |c: &mut zenoh::Config, k: &str, v: &str| {
-        c.insert_json5(k, v)
-            .map_err(|e| format!("zenoh configuration {k} = {v}: {e}"))
-    };
+    let set = set_key;
     if net.listen.is_empty() && net.connect.is_empty() && net.zenoh_config.is_none() {
         return Err("give --listen ENDPOINT or --connect ENDPOINT (or --zenoh-config FILE)".into());
     }

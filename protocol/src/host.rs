@@ -158,7 +158,7 @@ pub enum HostReply {
 /// a script or a test can tell a busy agent from a malformed request without reading English.
 /// The launcher prints it as `error[agent-<code>]` (docs/errors.md lists them all).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[serde(into = "&'static str", try_from = "String")]
 pub enum Refusal {
     /// Over the agent's request rate; looked at no further.
     TooManyRequests,
@@ -216,7 +216,8 @@ impl Refusal {
         Refusal::Failed,
     ];
 
-    /// The code as it travels (`busy`, `too-many-requests`, ...).
+    /// The code as it travels (`busy`, `too-many-requests`, ...): the one place it is written
+    /// (serde reads and writes a refusal through it).
     pub fn code(self) -> &'static str {
         match self {
             Refusal::TooManyRequests => "too-many-requests",
@@ -235,6 +236,22 @@ impl Refusal {
             Refusal::Credentials => "credentials",
             Refusal::Failed => "failed",
         }
+    }
+}
+
+impl From<Refusal> for &'static str {
+    fn from(r: Refusal) -> &'static str {
+        r.code()
+    }
+}
+
+impl TryFrom<String> for Refusal {
+    type Error = String;
+    fn try_from(code: String) -> Result<Refusal, String> {
+        Refusal::ALL
+            .into_iter()
+            .find(|r| r.code() == code)
+            .ok_or_else(|| format!("unknown refusal code `{code}`"))
     }
 }
 

@@ -10,7 +10,7 @@ use crate::figures::RoleFigures;
 use mergebed_common::arrivals::{self, Arrival};
 use mergebed_common::model::Model;
 use mergebed_common::role::{Now, Observation, Role};
-use mergebed_common::scenario::{Scenario, ScenarioError, ScenarioErrorKind};
+use mergebed_common::scenario::{Scenario, ScenarioError};
 use mergebed_coordinator::Coordinator;
 use mergebed_plant::Plant;
 use mergebed_protocol::keys::{Keys, Member};
@@ -132,11 +132,7 @@ fn check_owners(
         })
     };
     match wrong {
-        Some(message) => Err(ScenarioError {
-            kind: ScenarioErrorKind::Unsupported,
-            field: String::new(),
-            message,
-        }),
+        Some(message) => Err(ScenarioError::unsupported("", message)),
         None => Ok(()),
     }
 }

@@ -2,7 +2,7 @@
 //! hands it to [`serve`], the one loop every role process runs.
 
 use crate::args;
-use crate::secure::{Identity, Secure, SecureError};
+use crate::secure::{Identity, Secure};
 use crate::session::open_role_session;
 use crate::Error;
 use crate::{Incoming, Link, NetArgs};
@@ -192,29 +192,16 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, Error> {
         .plants(args.plants)
         .build()
         .map_err(|e| Error::scenario(args.scenario.display(), e))?;
-    let secure = match &args.secure {
+    let (spec, secure) = match &args.secure {
         Some(dir) => {
             let s = Secure::load(dir, Identity::of(member))?;
-            s.policy()
-                .check_run(&args.run_id, &spec.vehicles(), args.plants)
-                .map_err(|e| SecureError::WrongRun(format!("--secure {}: {e}", dir.display())))?;
-            Some(s)
+            (s.fit(&args.run_id, &spec)?, Some(s))
         }
-        None => None,
+        None => (spec, None),
     };
     // After the credentials, whose error names the identity (`vehicle-6`) first.
     spec.check_member(member)
         .map_err(|e| Error::not_in_run(format!("--id {}", member.number()), e))?;
-    let spec = match &secure {
-        Some(s) => spec
-            .to_builder()
-            .owners(Some(s.policy().plant_owners()))
-            .build()
-            .map_err(|e| {
-                SecureError::WrongRun(format!("the certificate set in {}: {e}", s.dir().display()))
-            })?,
-        None => spec,
-    };
     Ok(Prepared { spec, secure })
 }
 

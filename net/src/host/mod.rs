@@ -28,6 +28,7 @@ use crate::host_client::request_digest;
 use crate::process_line::{child_endpoints, recording_file, ProcessLine, STOP_GRACE};
 use crate::roles::RoleArgs;
 use crate::secure::{certs, Identity, Secure};
+use crate::session::set_key;
 use crate::workdir::{self, WorkDir};
 use crate::{session_config, NetArgs};
 use mergebed_common::scenario::Scenario;
@@ -352,18 +353,15 @@ fn agent_config(args: &HostArgs, secure: Option<&Secure>) -> Result<zenoh::Confi
     let mut config = session_config(&args.net, secure, args.lease_s)?;
     // Nothing larger than a request is read whole: zenoh's own limit (1 GiB by default) would
     // let a peer make the agent hold one that large before the size check refuses it.
-    config
-        .insert_json5(
-            "transport/link/rx/max_message_size",
-            &(MAX_REQUEST_BYTES + (1 << 20)).to_string(),
-        )
-        .map_err(|e| format!("zenoh configuration: {e}"))?;
+    set_key(
+        &mut config,
+        "transport/link/rx/max_message_size",
+        &(MAX_REQUEST_BYTES + (1 << 20)).to_string(),
+    )?;
     if !args.net.connect.is_empty() {
         // An agent waits for its launcher as long as it takes (it may start first), and comes
         // back by itself after a cut.
-        config
-            .insert_json5("connect/timeout_ms", "-1")
-            .map_err(|e| format!("zenoh configuration: {e}"))?;
+        set_key(&mut config, "connect/timeout_ms", "-1")?;
     }
     Ok(config)
 }
@@ -592,10 +590,7 @@ impl Agent {
                 None if self.history.iter().any(|(r, _)| *r == run_id) => {
                     HostReply::Stopping { run_id }
                 }
-                None => HostReply::Refused {
-                    code: Refusal::NoSuchRun,
-                    reason: format!("host {} has no run {run_id}", self.name),
-                },
+                None => self.no_run(&run_id),
             },
             // Read-only: what a status reply says, the run's figures keys carry to anyone who
             // may subscribe to them (in a secure run, only `launcher` may ask at all).
@@ -613,13 +608,19 @@ impl Agent {
                         exits: exits.clone(),
                         running: vec![],
                     },
-                    None => HostReply::Refused {
-                        code: Refusal::NoSuchRun,
-                        reason: format!("host {} has no run {run_id}", self.name),
-                    },
+                    None => self.no_run(&run_id),
                 }
             }
         }
+    }
+
+    /// The refusal of a request about a run this agent does not have.
+    fn no_run(&self, run_id: &str) -> HostReply {
+        Refused::new(
+            Refusal::NoSuchRun,
+            format!("host {} has no run {run_id}", self.name),
+        )
+        .into_reply()
     }
 
     /// Whether the run's launcher sent the request of this digest: every session answering on

@@ -190,10 +190,6 @@ fn secure_setup(
     };
     let secure = Secure::load(&dir, Identity::Launcher)?;
     let id = secure.policy().run_id().to_string();
-    secure
-        .policy()
-        .check_run(&id, vehicles, l.total_plants())
-        .map_err(|e| SecureError::WrongRun(format!("--secure={}: {e}", dir.display())))?;
     Ok((id, secure))
 }
 
@@ -356,18 +352,7 @@ impl Prepared {
         };
         let mut plan = plan;
         if let Some(s) = &secure {
-            // The set fixes which plant owns which vehicle: the recording says so too.
-            plan.spec = plan
-                .spec
-                .to_builder()
-                .owners(Some(s.policy().plant_owners()))
-                .build()
-                .map_err(|e| {
-                    SecureError::WrongRun(format!(
-                        "the certificate set in {}: {e}",
-                        s.dir().display()
-                    ))
-                })?;
+            plan.spec = s.fit(&id, &plan.spec)?;
         }
         Ok(Prepared {
             plan,

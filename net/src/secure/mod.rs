@@ -19,6 +19,7 @@ pub mod policy;
 
 pub use crate::error::SecureError;
 use certs::Manifest;
+use mergebed_run::spec::RunSpec;
 pub use policy::{Identity, Policy};
 use std::path::{Path, PathBuf};
 
@@ -119,6 +120,21 @@ impl Secure {
         &self.identity
     }
 
+    /// `spec` as this set's run `run_id`: the set must be for that run, its vehicles and its
+    /// plants, and it fixes which plant owns which vehicle (the coordinator enforces it, and a
+    /// recording says so). What a launcher and every role process of a secure run check.
+    pub fn fit(&self, run_id: &str, spec: &RunSpec) -> Result<RunSpec, SecureError> {
+        let wrong =
+            |e: String| SecureError::WrongRun(format!("--secure {}: {e}", self.dir.display()));
+        self.policy
+            .check_run(run_id, &spec.vehicles(), spec.plants())
+            .map_err(wrong)?;
+        spec.to_builder()
+            .owners(Some(self.policy.plant_owners()))
+            .build()
+            .map_err(|e| wrong(e.to_string()))
+    }
+
     /// The run's policy, from the set's manifest.
     pub fn policy(&self) -> &Policy {
         &self.policy
@@ -211,10 +227,7 @@ impl Secure {
 
     /// The zenoh keys of a secure session (`listens`: a router's too).
     fn set_keys(&self, config: &mut zenoh::Config, listens: bool) -> Result<(), String> {
-        let set = |c: &mut zenoh::Config, k: &str, v: &str| {
-            c.insert_json5(k, v)
-                .map_err(|e| format!("zenoh configuration {k}: {e}"))
-        };
+        let set = crate::session::set_key;
         let tls = "transport/link/tls";
         set(config, "transport/link/protocols", r#"["tls"]"#)?;
         set(
