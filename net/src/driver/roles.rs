@@ -207,8 +207,7 @@ fn prepare(args: &RoleArgs, member: Member) -> Result<Prepared, Error> {
 
 async fn connect(args: &RoleArgs, prepared: Prepared, member: Member) -> Result<Ctx, Error> {
     let lease_s = prepared.spec.scenario().network.lease_s;
-    // With direct links, the plants and the coordinator reach out to the vehicles.
-    let initiates = !matches!(member, Member::Vehicle(_));
+    let initiates = initiates_direct_links(member);
     let session =
         open_role_session(&args.net, prepared.secure.as_ref(), lease_s, initiates).await?;
     Ok(attach(args, prepared, session, None))
@@ -273,6 +272,42 @@ fn everyone(ctx: &Ctx) -> BTreeSet<String> {
 
 fn keys_token(ctx: &Ctx, member: Member) -> String {
     ctx.link.keys.liveliness(member)
+}
+
+/// With direct links, the plants and the coordinator reach out to every other member (the
+/// vehicles only accept).
+fn initiates_direct_links(member: Member) -> bool {
+    !matches!(member, Member::Vehicle(_))
+}
+
+/// With direct links, a plant or the coordinator announces itself only once it is linked
+/// directly to every other member of the run. A vehicle's liveliness token reaches it through the
+/// router, but the vehicle's subscriptions do not (the router does not pass one peer's
+/// declarations on to another): until the direct link is up, what it publishes to that vehicle
+/// goes nowhere. The run's first instant starts when the plants have seen every token, so with
+/// this wait it cannot start before every link it uses is up. (On a loaded machine the links came
+/// up after the first `Go`, which was lost, and the run waited for it forever.) Once a link is
+/// up, zenoh sends on it even before the peer's declarations have arrived over it (the link's
+/// initial interest is not yet final), so nothing is lost after that.
+async fn wait_for_direct_links(
+    session: &zenoh::Session,
+    others: usize,
+    timeout: f64,
+) -> Result<(), String> {
+    let deadline = Instant::now() + Duration::from_secs_f64(timeout);
+    loop {
+        let linked = session.info().peers_zid().await.count();
+        if linked >= others {
+            return Ok(());
+        }
+        if Instant::now() >= deadline {
+            return Err(format!(
+                "direct links: linked to {linked} of the run's {others} other processes \
+                 within {timeout} s"
+            ));
+        }
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
 }
 
 /// Waits until every listed liveliness token is up.
@@ -489,6 +524,12 @@ async fn join(
     }
     if setup.joining.watch_peers || setup.joining.wait_for_everyone {
         ctx.link.watch_liveliness(&tx).await?;
+    }
+    // (A role inside the launcher borrows the router's session: it needs no direct links.)
+    let own_session = ctx.stop.is_none();
+    if own_session && args.net.direct && initiates_direct_links(setup.member) {
+        let others = ctx.spec.members().len() - 1;
+        wait_for_direct_links(&ctx.link.session, others, args.start_timeout).await?;
     }
     let own_token = keys_token(ctx, setup.member);
     let token = match setup.lead.take() {

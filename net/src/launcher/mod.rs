@@ -309,11 +309,14 @@ struct Prepared {
 /// Whether a launch's own processes link directly to each other (`NetArgs::direct`): a lockstep
 /// run, not secure (its router must see every message to enforce the rules), that this launcher
 /// routes alone, with every process on this machine and none from outside (no hosts, outside
-/// plants, robots or external controllers, which join through the router as clients).
+/// plants, robots or external controllers, which join through the router as clients), and no
+/// role inside the launcher (it is on the router's session, which a direct peer does not count
+/// among the peers it waits to be linked to before it joins: `wait_for_direct_links`).
 fn direct_links(l: &Launch, secure: bool) -> bool {
     l.clock.is_lockstep()
         && !secure
         && l.hosts.is_empty()
+        && !l.place.iter().any(|(_, site)| site == LAUNCHER)
         && l.net.connect.is_empty()
         && l.net.zenoh_config.is_none()
         && l.outside.is_empty()
@@ -545,6 +548,14 @@ mod tests {
             ..lab()
         };
         assert!(!direct_links(&external, false));
+        let mut in_launcher = lab();
+        in_launcher.place = vec![(Placed::Coordinator, LAUNCHER.into())];
+        assert!(!direct_links(&in_launcher, false), "a role in the launcher");
+        in_launcher.place = vec![(Placed::Plant(None), LOCAL.into())];
+        assert!(
+            direct_links(&in_launcher, false),
+            "placed here, as processes"
+        );
     }
 
     fn with_hosts(hosts: &[&str]) -> Launch {
