@@ -279,7 +279,12 @@ pub fn encode(message: &Message) -> Vec<u8> {
         version: PROTOCOL_VERSION,
         message: std::borrow::Cow::Borrowed(message),
     };
-    bincode::serde::encode_to_vec(&env, config()).expect("messages always encode")
+    // Most messages fit in 256 bytes: growing the buffer from empty was a third of the time a
+    // run spent encoding (docs/benchmarks.md, "Sweeps: time and bytes").
+    let mut out = Vec::with_capacity(256);
+    bincode::serde::encode_into_std_write(&env, &mut out, config())
+        .expect("messages always encode");
+    out
 }
 
 /// A payload as a driver decodes what arrived on `channel`: a message of this protocol version

@@ -31,7 +31,7 @@ use mergebed_run::output::{CrossingProgress, RunData};
 use mergebed_run::spec::{AnyRole, RunSpec};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::Path;
 use std::rc::Rc;
 use std::time::Instant;
@@ -106,15 +106,18 @@ impl SimOptions {
 }
 
 /// Who receives what: the key expressions each node subscribed to. The roles use two forms,
-/// exact keys and `prefix/**`, and that is all this matcher understands.
+/// exact keys and `prefix/**`, and that is all this matcher understands. A run publishes on a
+/// few hundred keys about a hundred thousand times, so each key's subscribers are worked out once.
 #[derive(Default)]
 struct Subscriptions {
     exact: HashMap<String, Vec<usize>>,
     prefixes: Vec<(String, usize)>,
+    known: HashMap<String, Rc<[usize]>>,
 }
 
 impl Subscriptions {
     fn add(&mut self, node: usize, keys: Vec<String>) {
+        self.known.clear();
         for key in keys {
             match key.strip_suffix("/**") {
                 Some(prefix) => self.prefixes.push((format!("{prefix}/"), node)),
@@ -124,8 +127,11 @@ impl Subscriptions {
     }
 
     /// The subscribers of `key`, in node order, each once.
-    fn of(&self, key: &str) -> Vec<usize> {
-        let mut out: Vec<usize> = self.exact.get(key).cloned().unwrap_or_default();
+    fn of(&mut self, key: String) -> Rc<[usize]> {
+        if let Some(nodes) = self.known.get(&key) {
+            return nodes.clone();
+        }
+        let mut out: Vec<usize> = self.exact.get(&key).cloned().unwrap_or_default();
         out.extend(
             self.prefixes
                 .iter()
@@ -134,42 +140,53 @@ impl Subscriptions {
         );
         out.sort_unstable();
         out.dedup();
-        out
+        let nodes: Rc<[usize]> = out.into();
+        self.known.insert(key, nodes.clone());
+        nodes
     }
 }
 
-/// One message on its way: its channel and its bytes, shared by every subscriber.
-type Delivery = (Channel, Rc<[u8]>);
+/// One message on its way: its channel and its bytes, shared by every subscriber (the last one
+/// to take them takes them without a copy).
+type Delivery = (Channel, Rc<Vec<u8>>);
 
-/// Deliveries waiting, one FIFO per link (sender, receiver), as on Zenoh.
-struct Queue {
-    links: HashMap<(usize, usize), VecDeque<Delivery>>,
-    /// Links in the order their messages were published (FIFO delivery).
-    order: VecDeque<(usize, usize)>,
-    shuffle: Option<ChaCha8Rng>,
+/// Deliveries waiting.
+enum Queue {
+    /// In the order they were published, over all links (the default).
+    Fifo(VecDeque<(usize, Delivery)>),
+    /// One FIFO per link (sender, receiver), as on Zenoh, and a seeded random link at every step
+    /// ([`SimOptions::shuffle`]).
+    Shuffled {
+        links: BTreeMap<(usize, usize), VecDeque<Delivery>>,
+        rng: Box<ChaCha8Rng>,
+    },
 }
 
 impl Queue {
     fn new(shuffle: Option<u64>) -> Queue {
-        Queue {
-            links: HashMap::new(),
-            order: VecDeque::new(),
-            shuffle: shuffle.map(ChaCha8Rng::seed_from_u64),
+        match shuffle {
+            None => Queue::Fifo(VecDeque::new()),
+            Some(seed) => Queue::Shuffled {
+                links: BTreeMap::new(),
+                rng: Box::new(ChaCha8Rng::seed_from_u64(seed)),
+            },
         }
     }
 
     fn push(&mut self, link: (usize, usize), delivery: Delivery) {
-        self.links.entry(link).or_default().push_back(delivery);
-        self.order.push_back(link);
+        match self {
+            Queue::Fifo(order) => order.push_back((link.1, delivery)),
+            Queue::Shuffled { links, .. } => links.entry(link).or_default().push_back(delivery),
+        }
     }
 
     /// The next delivery: (receiver, delivery).
     fn pop(&mut self) -> Option<(usize, Delivery)> {
-        let link = match &mut self.shuffle {
-            None => self.order.pop_front()?,
-            Some(rng) => {
-                let mut waiting: Vec<(usize, usize)> = self
-                    .links
+        match self {
+            Queue::Fifo(order) => order.pop_front(),
+            Queue::Shuffled { links, rng } => {
+                // In link order, so that the seed alone decides.
+                let waiting: Vec<(usize, usize)> = links
                     .iter()
                     .filter(|(_, q)| !q.is_empty())
                     .map(|(l, _)| *l)
@@ -177,13 +194,11 @@ impl Queue {
                 if waiting.is_empty() {
                     return None;
                 }
-                // HashMap order is not seeded: sort, so that the seed alone decides.
-                waiting.sort_unstable();
-                waiting[rng.random_range(0..waiting.len())]
+                let link = waiting[rng.random_range(0..waiting.len())];
+                let delivery = links.get_mut(&link)?.pop_front()?;
+                Some((link.1, delivery))
             }
-        };
-        let delivery = self.links.get_mut(&link)?.pop_front()?;
-        Some((link.1, delivery))
+        }
     }
 }
 
@@ -199,10 +214,10 @@ struct Network {
 impl Network {
     fn publish(&mut self, sender: usize, messages: Vec<Message>) {
         for message in messages {
-            let bytes: Rc<[u8]> = wire::encode(&message).into();
+            let bytes = Rc::new(wire::encode(&message));
             let channel = Channel::of(&message);
             self.counts.get_mut(channel).count_sent(bytes.len());
-            for receiver in self.subscriptions.of(&self.keys.of(&message)) {
+            for &receiver in self.subscriptions.of(self.keys.of(&message)).iter() {
                 self.queue
                     .push((sender, receiver), (channel, bytes.clone()));
             }
@@ -287,7 +302,7 @@ fn drive(scenario: &Scenario, opts: &SimOptions, record: Option<&Path>) -> Resul
         net.counts.get_mut(channel).received += 1;
         let call = Call::Input {
             channel,
-            payload: bytes.to_vec(),
+            payload: Rc::try_unwrap(bytes).unwrap_or_else(|shared| shared.to_vec()),
         };
         let applied = call.apply(role, None);
         if let Some(m) = &applied.input {
