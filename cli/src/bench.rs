@@ -96,6 +96,12 @@ pub struct Bench {
     pub timeout: f64,
     /// The Python of the `external` part (with python/requirements.txt installed).
     pub python: PathBuf,
+    /// The mergebed every case starts (this binary, or the baseline's: [`run_repeated`]).
+    pub exe: PathBuf,
+    /// Another mergebed binary (a build before a change, say) to run every part with too, in
+    /// turns with this one, so that each figure comes with its baseline measured in the same
+    /// minutes: the machine's speed drifts 1.5x within an hour.
+    pub baseline: Option<PathBuf>,
 }
 
 /// What the CPU and memory of one process of a run came to (its last sample).
@@ -325,8 +331,7 @@ impl Bench {
         let (dir, file) = case_input(&self.out, name, s)?;
         let log = dir.join("stderr.log");
         let stderr = std::fs::File::create(&log).map_err(|e| format!("{}: {e}", log.display()))?;
-        let exe =
-            std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
+        let exe = &self.exe;
         eprintln!("bench: {name} ({} vehicles, {mode}, {clock})", {
             mergebed_common::arrivals::schedule(s).len()
         });
@@ -601,7 +606,7 @@ pub fn run(b: &Bench) -> Result<Value, String> {
                 "<= 15 s",
             ),
         ] {
-            let c = compare_case(&b.out, name, &paper, &alphas.join(","))?;
+            let c = compare_case(&b.exe, &b.out, name, &paper, &alphas.join(","))?;
             table.row(
                 &format!(
                     "compare table1-paper, {} alphas x 2 modes: wall, written",
@@ -699,33 +704,103 @@ pub fn run(b: &Bench) -> Result<Value, String> {
 /// `bench.json` (every number in it, by its path) with its median and spread over the runs, and
 /// writes them to `out/repeated.json` and `out/repeated.md`: the machine's speed drifts within
 /// an hour, so one run's figure says little on its own.
+///
+/// With a baseline ([`Bench::baseline`]), each part is run with both binaries in turns (this one
+/// first in odd rounds, the baseline first in even ones), the baseline's into
+/// `out/baseline-<i>/<part>`, and each figure also gets the baseline's median and the ratio of
+/// the two medians (this / baseline).
 pub fn run_repeated(b: &Bench, repeat: u32) -> Result<Value, String> {
-    if repeat <= 1 {
+    if repeat <= 1 && b.baseline.is_none() {
         return run(b);
     }
-    let mut runs = Vec::new();
-    for i in 1..=repeat {
-        eprintln!("bench: run {i} of {repeat}");
-        let mut one = b.clone();
-        one.out = b.out.join(format!("run-{i}"));
-        runs.push(run(&one)?);
+    let mut this: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut base: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    match &b.baseline {
+        None => {
+            for i in 1..=repeat {
+                eprintln!("bench: run {i} of {repeat}");
+                let mut one = b.clone();
+                one.out = b.out.join(format!("run-{i}"));
+                numbers("", &run(&one)?, &mut this);
+            }
+        }
+        Some(baseline) => {
+            if !baseline.is_file() {
+                return Err(format!(
+                    "--baseline {}: no such file (give the path of another mergebed binary)",
+                    baseline.display()
+                ));
+            }
+            for part in &b.parts {
+                for i in 1..=repeat {
+                    let mut order = [
+                        (b.exe.clone(), "run", &mut this),
+                        (baseline.clone(), "baseline", &mut base),
+                    ];
+                    if i % 2 == 0 {
+                        order.reverse();
+                    }
+                    for (exe, folder, into) in order {
+                        eprintln!("bench: {part:?}, round {i} of {repeat}, {}", exe.display());
+                        let one = Bench {
+                            parts: vec![*part],
+                            out: b
+                                .out
+                                .join(format!("{folder}-{i}"))
+                                .join(format!("{part:?}").to_lowercase()),
+                            exe,
+                            baseline: None,
+                            ..b.clone()
+                        };
+                        let v = run(&one).map_err(|e| match folder {
+                            "baseline" => format!("the baseline ({}): {e}", baseline.display()),
+                            _ => e,
+                        })?;
+                        numbers("", &v, into);
+                    }
+                }
+            }
+        }
     }
-    let mut figures: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-    for v in &runs {
-        numbers("", v, &mut figures);
-    }
-    let mut text = format!("| figure ({repeat} runs) | median | min | max |\n|---|---|---|---|\n");
-    let mut out = serde_json::Map::new();
-    for (path, values) in &figures {
-        let mut sorted = values.clone();
+    let spread = |values: &[f64]| {
+        let mut sorted = values.to_vec();
         sorted.sort_by(f64::total_cmp);
         let median = percentile(&sorted, 50.0).unwrap_or(f64::NAN);
-        let (min, max) = (sorted[0], sorted[sorted.len() - 1]);
-        let _ = writeln!(text, "| {path} | {median:.4} | {min:.4} | {max:.4} |");
-        out.insert(
-            path.clone(),
-            json!({"median": median, "min": min, "max": max, "values": values}),
-        );
+        (median, sorted[0], sorted[sorted.len() - 1])
+    };
+    let mut text = match b.baseline {
+        None => format!("| figure ({repeat} runs) | median | min | max |\n|---|---|---|---|\n"),
+        Some(_) => format!(
+            "| figure ({repeat} runs each) | median | min | max | baseline median | this / baseline |\n|---|---|---|---|---|---|\n"
+        ),
+    };
+    let mut out = serde_json::Map::new();
+    for (path, values) in &this {
+        let (median, min, max) = spread(values);
+        let mut entry = json!({"median": median, "min": min, "max": max, "values": values});
+        match base.get(path) {
+            Some(bv) => {
+                let (bmedian, bmin, bmax) = spread(bv);
+                let ratio = median / bmedian;
+                let _ = writeln!(
+                    text,
+                    "| {path} | {median:.4} | {min:.4} | {max:.4} | {bmedian:.4} | {ratio:.3} |"
+                );
+                entry["baseline"] =
+                    json!({"median": bmedian, "min": bmin, "max": bmax, "values": bv});
+                entry["ratio"] = json!(ratio);
+            }
+            None if b.baseline.is_some() => {
+                let _ = writeln!(
+                    text,
+                    "| {path} | {median:.4} | {min:.4} | {max:.4} | - | - |"
+                );
+            }
+            None => {
+                let _ = writeln!(text, "| {path} | {median:.4} | {min:.4} | {max:.4} |");
+            }
+        }
+        out.insert(path.clone(), entry);
     }
     let value = Value::Object(out);
     std::fs::create_dir_all(&b.out).map_err(|e| format!("{}: {e}", b.out.display()))?;
@@ -781,10 +856,14 @@ struct Compared {
 }
 
 /// `mergebed compare` of `s` over `alphas` (comma-separated) in a child process.
-fn compare_case(out: &Path, name: &str, s: &Scenario, alphas: &str) -> Result<Compared, String> {
+fn compare_case(
+    exe: &Path,
+    out: &Path,
+    name: &str,
+    s: &Scenario,
+    alphas: &str,
+) -> Result<Compared, String> {
     let (dir, file) = case_input(out, name, s)?;
-    let exe =
-        std::env::current_exe().map_err(|e| format!("cannot find the mergebed binary: {e}"))?;
     eprintln!("bench: {name} (compare, alphas {alphas})");
     let started = Instant::now();
     let status = Command::new(exe)

@@ -322,6 +322,11 @@ struct BenchArgs {
     /// repeated.json beside each run's folder run-<i>).
     #[arg(long, default_value = "1", value_parser = clap::value_parser!(u32).range(1..=20))]
     repeat: u32,
+    /// Another mergebed binary (e.g. a build from before a change) to run every part with as
+    /// well, in turns with this one: each figure is printed with the baseline's median and the
+    /// ratio of the two (repeated.md, repeated.json; the baseline's runs in baseline-<i>/).
+    #[arg(long, value_name = "MERGEBED")]
+    baseline: Option<PathBuf>,
 }
 
 /// `mergebed coordinator`'s options.
@@ -1150,28 +1155,36 @@ fn main() -> ExitCode {
             timeout,
             python,
             repeat,
+            baseline,
         }) => {
             let parts = if only.is_empty() {
                 bench::Part::ALL.to_vec()
             } else {
                 only
             };
-            let b = bench::Bench {
-                parts,
-                per_process,
-                crowd_hosted,
-                place: place
-                    .iter()
-                    .map(|(what, host)| args::place_text(what, host))
-                    .collect(),
-                quick,
-                out: out.unwrap_or_else(bench::default_out),
-                timeout,
-                python,
-            };
-            bench::run_repeated(&b, repeat)
-                .map(|_| ())
-                .map_err(Fail::new)
+            let place: Vec<String> = place
+                .iter()
+                .map(|(what, host)| args::place_text(what, host))
+                .collect();
+            std::env::current_exe()
+                .map_err(|e| Fail::new(format!("cannot find the mergebed binary: {e}")))
+                .and_then(|exe| {
+                    let b = bench::Bench {
+                        parts,
+                        per_process,
+                        crowd_hosted,
+                        place,
+                        quick,
+                        out: out.unwrap_or_else(bench::default_out),
+                        timeout,
+                        python,
+                        exe,
+                        baseline,
+                    };
+                    bench::run_repeated(&b, repeat)
+                        .map(|_| ())
+                        .map_err(Fail::new)
+                })
         }
         Command::Report(ReportArgs {
             figures,

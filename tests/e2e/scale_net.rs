@@ -299,6 +299,90 @@ fn the_bench_repeats_and_gives_each_figures_median_and_spread() {
     assert!(dir.join("repeated.md").exists());
 }
 
+/// `bench --baseline BIN` runs every part with BIN too, in turns, and gives each figure with the
+/// baseline's median and the ratio of the two. The baseline here is a script that notes each
+/// call and hands it to mergebed: its runs must be the baseline's, and only those.
+#[test]
+fn the_bench_runs_a_baseline_binary_in_turns_and_gives_each_figures_ratio() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = temp_dir("bench-baseline");
+    let calls = dir.join("baseline-calls.txt");
+    let script = dir.join("baseline-mergebed");
+    std::fs::write(
+        &script,
+        format!(
+            "#!/bin/sh\necho \"$1\" >> '{}'\nexec '{}' \"$@\"\n",
+            calls.display(),
+            mergebed_bin().display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let out = Command::new(mergebed_bin())
+        .args(["bench", "--only", "lockstep", "--quick", "--repeat", "2"])
+        .arg("--baseline")
+        .arg(&script)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("| baseline median | this / baseline |"),
+        "{stdout}"
+    );
+    // Two rounds of the lockstep part (lab-5 and table1-sparse) with the baseline: 4 runs.
+    let called = std::fs::read_to_string(&calls).unwrap();
+    assert_eq!(
+        called.lines().collect::<Vec<_>>(),
+        vec!["run"; 4],
+        "{called}"
+    );
+    let v: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("out/repeated.json")).unwrap())
+            .unwrap();
+    let f = &v["lockstep.lab5.sim_per_wall"];
+    let (this, base) = (
+        f["median"].as_f64().unwrap(),
+        f["baseline"]["median"].as_f64().unwrap(),
+    );
+    assert_eq!(f["values"].as_array().unwrap().len(), 2, "{f}");
+    assert_eq!(f["baseline"]["values"].as_array().unwrap().len(), 2, "{f}");
+    assert!(
+        (f["ratio"].as_f64().unwrap() - this / base).abs() < 1e-12,
+        "{f}"
+    );
+    for folder in ["run-1", "run-2", "baseline-1", "baseline-2"] {
+        assert!(
+            dir.join("out")
+                .join(folder)
+                .join("lockstep/bench.json")
+                .exists(),
+            "{folder}"
+        );
+    }
+    // A baseline that is not there is refused before anything runs.
+    let bad = Command::new(mergebed_bin())
+        .args(["bench", "--only", "lockstep", "--quick", "--baseline"])
+        .arg(dir.join("no-such-mergebed"))
+        .arg("--out")
+        .arg(dir.join("bad"))
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("no-such-mergebed: no such file"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+}
+
 /// The bench's sweep part times `mergebed compare` over 4 and 20 points as a user runs it, and
 /// counts what it wrote (reports, not traces).
 #[test]
