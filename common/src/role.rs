@@ -130,6 +130,13 @@ pub trait Role {
     fn observations(&mut self) -> Vec<Observation> {
         Vec::new()
     }
+
+    /// Lockstep: what the role waits for before the run can go on, in words, if it waits for
+    /// anything in particular. A driver says it when nothing has come for a long while, so that
+    /// a barrier that lost a message names the message. None by default.
+    fn waiting_for(&self) -> Option<String> {
+        None
+    }
 }
 
 /// One call a driver makes on a role, as a value: the in-memory bus, the Zenoh driver and a

@@ -216,6 +216,58 @@ impl Coordinator {
         }
     }
 
+    /// What the lockstep barrier waits for, in words ([`Role::waiting_for`]): the plants whose
+    /// `Instant` is not in, or the vehicles of the instant in progress that have not decided
+    /// (a `Go` sent and no `Decided` back, a `Decided` whose state reports are not all in, or
+    /// still held back by their leaders). None in realtime and once the run ended.
+    ///
+    /// [`Role::waiting_for`]: mergebed_common::role::Role::waiting_for
+    pub(crate) fn barrier_waits_for(&self) -> Option<String> {
+        if self.ended || !self.lockstep {
+            return None;
+        }
+        let plants_missing = |st: Option<&InstantState>| -> Vec<PlantId> {
+            (0..self.plants)
+                .filter(|p| !st.is_some_and(|st| st.plants.contains(p)))
+                .filter(|p| !self.finished_plants.contains(p))
+                .collect()
+        };
+        let Some(st) = self.instant.as_ref().filter(|st| st.started) else {
+            let tick = self.instant.as_ref().map(|st| st.tick);
+            let at = tick.map_or("the next instant".to_string(), |t| format!("instant {t}"));
+            return Some(format!(
+                "{at}: the Instant of plant(s) {:?}",
+                plants_missing(self.instant.as_ref())
+            ));
+        };
+        let undecided = st
+            .participants
+            .iter()
+            .filter(|v| !st.decided.contains(v) && !self.lost.contains(v));
+        let (mut go_sent, mut reports, mut held) = (Vec::new(), Vec::new(), Vec::new());
+        for &v in undecided {
+            match st.waiting.get(&v) {
+                Some((wanted, _)) => reports.push(format!(
+                    "vehicle {v}'s {wanted} state report(s) ({} in)",
+                    st.reports.get(&v).copied().unwrap_or(0)
+                )),
+                None if st.released.contains(&v) => go_sent.push(v),
+                None => held.push(v),
+            }
+        }
+        let mut parts = Vec::new();
+        if !go_sent.is_empty() {
+            parts.push(format!(
+                "the Decided of vehicle(s) {go_sent:?} (their Go was sent)"
+            ));
+        }
+        parts.extend(reports);
+        if !held.is_empty() {
+            parts.push(format!("vehicle(s) {held:?}, after their leaders"));
+        }
+        Some(format!("instant {}: {}", st.tick, parts.join("; ")))
+    }
+
     /// Sends `Go` to every participant whose leader and merge neighbour have decided, if it has
     /// something to decide ([`Coordinator::has_work`]); one that has not counts as decided at
     /// once, which may release its followers in turn.
@@ -335,6 +387,50 @@ mod tests {
             feed(&mut c, &[report(2, 0), decided(2, 0, 1, 1)]),
             ["Done[(1, 1), (2, 1)]"]
         );
+    }
+
+    /// What the barrier says it waits for, at each step of the instant above.
+    #[test]
+    fn the_barrier_names_what_it_waits_for_at_each_step() {
+        use mergebed_common::role::Role;
+        use Road::Main;
+        let roads = [(1, Main), (2, Main)].into_iter().collect();
+        let mut c = Coordinator::new(roads, 2, Clock::Lockstep, Mode::Event, &model());
+        let waits = |c: &Coordinator| c.waiting_for().unwrap_or_default();
+        assert_eq!(
+            waits(&c),
+            "the next instant: the Instant of plant(s) [0, 1]"
+        );
+        feed(
+            &mut c,
+            &[instant_of(1, 0, &[meas(2, Main, 0, false)], false)],
+        );
+        assert_eq!(waits(&c), "instant 0: the Instant of plant(s) [0]");
+        feed(&mut c, &[instant(0, &[meas(1, Main, 0, false)], false)]);
+        assert_eq!(
+            waits(&c),
+            "instant 0: the Decided of vehicle(s) [1] (their Go was sent); vehicle(s) [2], after their leaders"
+        );
+        // 1's Decided announces a report that is not in yet.
+        feed(&mut c, &[decided(1, 0, 1, 1)]);
+        assert_eq!(
+            waits(&c),
+            "instant 0: vehicle 1's 1 state report(s) (0 in); vehicle(s) [2], after their leaders"
+        );
+        feed(&mut c, &[report(1, 0)]);
+        assert_eq!(
+            waits(&c),
+            "instant 0: the Decided of vehicle(s) [2] (their Go was sent)"
+        );
+        feed(&mut c, &[report(2, 0), decided(2, 0, 1, 1)]);
+        assert_eq!(
+            waits(&c),
+            "the next instant: the Instant of plant(s) [0, 1]"
+        );
+        // Realtime has no barrier.
+        let roads = [(1, Main)].into_iter().collect();
+        let realtime = Coordinator::new(roads, 1, Clock::Realtime, Mode::Event, &model());
+        assert_eq!(realtime.waiting_for(), None);
     }
 
     #[test]

@@ -205,6 +205,10 @@ impl Role for Coordinator {
         self.ended
     }
 
+    fn waiting_for(&self) -> Option<String> {
+        self.barrier_waits_for()
+    }
+
     fn figures(&mut self) -> CoordinatorFigures {
         CoordinatorFigures {
             counters: self.counters.clone(),

@@ -7,6 +7,7 @@ use crate::Plant;
 use mergebed_protocol::timebase::Tick;
 use mergebed_protocol::wire::{Command, Message};
 use mergebed_protocol::{Mode, Rejection, VehicleId};
+use std::collections::BTreeMap;
 
 impl Plant {
     fn is_instant(&self, tick: Tick) -> bool {
@@ -48,6 +49,40 @@ impl Plant {
         out.push(self.instant(measured, self.finished));
     }
 
+    /// The vehicles of `expected` (vehicle -> commands announced) whose commands of instant
+    /// `tick` are not all in, lost vehicles aside.
+    fn commands_missing(&self, tick: Tick, expected: &BTreeMap<VehicleId, u32>) -> Vec<VehicleId> {
+        expected
+            .iter()
+            .filter(|(v, n)| {
+                !self.bodies.get(v).is_some_and(|b| b.orphaned)
+                    && self
+                        .held
+                        .get(v)
+                        .map_or(0, |cs| cs.iter().filter(|c| c.0 == tick).count())
+                        < **n as usize
+            })
+            .map(|(v, _)| *v)
+            .collect()
+    }
+
+    /// What the plant's side of the barrier waits for, in words ([`Role::waiting_for`]): the
+    /// coordinator's `Done` for the instant it announced, or the commands that `Done` announced.
+    ///
+    /// [`Role::waiting_for`]: mergebed_common::role::Role::waiting_for
+    pub(crate) fn barrier_waits_for(&self) -> Option<String> {
+        if !self.lockstep || self.finished {
+            return None;
+        }
+        let Some((tick, expected)) = &self.done else {
+            return Some(format!("instant {}: the coordinator's Done", self.tick));
+        };
+        let missing = self.commands_missing(*tick, expected);
+        Some(format!(
+            "instant {tick}: the command(s) of vehicle(s) {missing:?} (the Done announced them)"
+        ))
+    }
+
     /// Lockstep: once `Done` and its commands are in, apply them and run to the next instant.
     /// A lost vehicle's announced commands are not waited for: they are refused if they still
     /// come (or dropped if they came first), so waiting for them would hold the run for ever.
@@ -55,15 +90,7 @@ impl Plant {
         let Some((tick, expected)) = &self.done else {
             return;
         };
-        let complete = expected.iter().all(|(v, n)| {
-            self.bodies.get(v).is_some_and(|b| b.orphaned)
-                || self
-                    .held
-                    .get(v)
-                    .map_or(0, |cs| cs.iter().filter(|c| c.0 == *tick).count())
-                    >= *n as usize
-        });
-        if !complete {
+        if !self.commands_missing(*tick, expected).is_empty() {
             return;
         }
         let tick = *tick;
@@ -134,6 +161,24 @@ mod tests {
         let dt = 1.0 / 60.0;
         let v = p.bodies[&1].state.v;
         assert!((v - (0.6 + 0.5 * 2.0 * dt)).abs() < 1e-12, "{v}");
+    }
+
+    #[test]
+    fn the_plant_names_what_its_barrier_waits_for() {
+        let s = scenario(&[]);
+        let mut p = lockstep_plant(&s, Mode::Event);
+        p.start(None);
+        let waits = |p: &crate::Plant| p.waiting_for().unwrap_or_default();
+        assert_eq!(waits(&p), "instant 0: the coordinator's Done");
+        p.handle(&done(0, &[(1, 1)]), None).unwrap();
+        assert_eq!(
+            waits(&p),
+            "instant 0: the command(s) of vehicle(s) [1] (the Done announced them)"
+        );
+        p.handle(&command(1, 0, 0.5), None).unwrap();
+        assert_eq!(waits(&p), "instant 2: the coordinator's Done");
+        // Realtime has no barrier.
+        assert_eq!(realtime_plant(&s).waiting_for(), None);
     }
 
     #[test]

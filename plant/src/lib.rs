@@ -238,6 +238,10 @@ impl Role for Plant {
         self.truth_observations()
     }
 
+    fn waiting_for(&self) -> Option<String> {
+        self.barrier_waits_for()
+    }
+
     fn figures(&mut self) -> PlantFigures {
         PlantFigures {
             id: self.id,

@@ -484,6 +484,9 @@ impl Role for AnyRole {
     fn observations(&mut self) -> Vec<Observation> {
         each!(self, r => r.observations())
     }
+    fn waiting_for(&self) -> Option<String> {
+        each!(self, r => r.waiting_for())
+    }
 }
 
 #[cfg(test)]

@@ -468,6 +468,92 @@ async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() 
     session.close().await.unwrap();
 }
 
+/// A lockstep barrier held up for a long while says what it waits for, and goes on when it can:
+/// vehicle 2 is frozen (SIGSTOP) with a lease long enough that it is not lost, and after 15 s
+/// of silence the coordinator names it; thawed, it decides and the run completes as usual.
+#[test]
+fn a_held_up_lockstep_barrier_names_what_it_waits_for_and_goes_on() {
+    use std::io::BufRead;
+    let dir = temp_dir("held-up");
+    let needle = dir.display().to_string();
+    let mut child = run_command(
+        &scenario_path("lab-5-robots.toml"),
+        &dir,
+        &[
+            "--set",
+            "network.lease_s=60",
+            "--set",
+            "road.length=600",
+            "--no-record",
+            "--listen",
+            &endpoint(free_port()),
+        ],
+    )
+    .stderr(std::process::Stdio::piped())
+    .spawn()
+    .unwrap();
+    let lines: Arc<Mutex<Vec<String>>> = Arc::default();
+    let sink = lines.clone();
+    let stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            sink.lock().unwrap().push(line);
+        }
+    });
+    let t0 = Instant::now();
+    let pid = loop {
+        let pids = pids_of(&needle, "vehicle", 2);
+        if let [pid] = pids.as_slice() {
+            break pid.clone();
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "vehicle 2 never started"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let signal = |sig: &str| {
+        assert!(Command::new("kill")
+            .args([sig, &pid])
+            .status()
+            .unwrap()
+            .success());
+    };
+    signal("-STOP");
+    let said = |lines: &Arc<Mutex<Vec<String>>>| {
+        lines
+            .lock()
+            .unwrap()
+            .iter()
+            .find(|l| l.starts_with("coordinator: nothing has come for 15 s; waiting for instant"))
+            .cloned()
+    };
+    let t0 = Instant::now();
+    let notice = loop {
+        if let Some(line) = said(&lines) {
+            break line;
+        }
+        if t0.elapsed() > Duration::from_secs(45) {
+            signal("-CONT");
+            panic!("no notice in 45 s: {:?}", lines.lock().unwrap());
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    signal("-CONT");
+    assert!(
+        notice.contains("the Decided of vehicle(s) [2] (their Go was sent)"),
+        "{notice}"
+    );
+    assert!(wait(child, Duration::from_secs(120)).success());
+    reader.join().unwrap();
+    let r = report(&dir);
+    assert_eq!(r["completed"], 5, "{r}");
+    assert!(r["lost_vehicles"].as_array().unwrap().is_empty(), "{r}");
+}
+
 /// The lab scenario in realtime, joined to a router of the test's own, interrupted (SIGINT)
 /// once a vehicle has decided something, so that there is something to keep. It must exit
 /// non-zero and say it was interrupted; its partial report is returned.

@@ -274,6 +274,11 @@ fn keys_token(ctx: &Ctx, member: Member) -> String {
     ctx.link.keys.liveliness(member)
 }
 
+/// How long a lockstep role hears nothing before it says what it waits for (and again after
+/// each as long): far beyond any instant's wall time (milliseconds) and an external
+/// controller's default timeout.
+const STALL_NOTICE: Duration = Duration::from_secs(15);
+
 /// With direct links, the plants and the coordinator reach out to every other member (the
 /// vehicles only accept).
 fn initiates_direct_links(member: Member) -> bool {
@@ -426,9 +431,12 @@ where
         .stop
         .take()
         .unwrap_or_else(|| Box::pin(crate::shutdown_signal()));
+    let lockstep = args.clock.is_lockstep();
+    let mut silent = Duration::ZERO;
     while !role.is_done() {
         tokio::select! {
             incoming = ctx.rx.recv() => {
+                silent = Duration::ZERO;
                 let Some(first) = incoming else { break };
                 // Take everything already queued, then let the role act once on it.
                 let mut batch = vec![first];
@@ -465,6 +473,17 @@ where
                 let out = make(&mut role, Call::Tick, now(), link, &mut tap);
                 link.publish_all(&out).await?;
                 next_tick += tick_wall;
+            }
+            // A lockstep barrier that lost a message would wait for ever, with nothing to show
+            // why: say what it waits for (the run goes on: a slow machine is not an error).
+            _ = tokio::time::sleep(STALL_NOTICE), if lockstep => {
+                silent += STALL_NOTICE;
+                if let Some(what) = role.waiting_for() {
+                    eprintln!(
+                        "{member}: nothing has come for {} s; waiting for {what}",
+                        silent.as_secs()
+                    );
+                }
             }
             _ = &mut interrupt => break,
         }
