@@ -204,6 +204,13 @@ fn a_multi_vehicle_process_refuses_bad_ids_and_a_shared_recording() {
 
 /// Runs `mergebed bench ARGS --out DIR`, which must succeed: what it printed and its bench.json.
 fn bench(args: &[&str], dir: &std::path::Path) -> (String, Value) {
+    let stdout = bench_ok(args, dir);
+    let json = std::fs::read_to_string(dir.join("bench.json")).unwrap();
+    (stdout, serde_json::from_str(&json).unwrap())
+}
+
+/// Runs `mergebed bench ARGS --out DIR`, which must succeed: what it printed.
+fn bench_ok(args: &[&str], dir: &std::path::Path) -> String {
     let out = Command::new(mergebed_bin())
         .arg("bench")
         .args(args)
@@ -218,8 +225,7 @@ fn bench(args: &[&str], dir: &std::path::Path) -> (String, Value) {
         "{stdout}{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let json = std::fs::read_to_string(dir.join("bench.json")).unwrap();
-    (stdout, serde_json::from_str(&json).unwrap())
+    stdout
 }
 
 /// `mergebed bench` is a measuring tool: here only that it runs on a tiny setting and says what
@@ -318,20 +324,18 @@ fn the_bench_runs_a_baseline_binary_in_turns_and_gives_each_figures_ratio() {
     )
     .unwrap();
     std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).unwrap();
-    let out = Command::new(mergebed_bin())
-        .args(["bench", "--only", "lockstep", "--quick", "--repeat", "2"])
-        .arg("--baseline")
-        .arg(&script)
-        .arg("--out")
-        .arg(dir.join("out"))
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "{stdout}{}",
-        String::from_utf8_lossy(&out.stderr)
+    let script_arg = script.display().to_string();
+    let stdout = bench_ok(
+        &[
+            "--only",
+            "lockstep",
+            "--quick",
+            "--repeat",
+            "2",
+            "--baseline",
+            &script_arg,
+        ],
+        &dir.join("out"),
     );
     assert!(
         stdout.contains("| baseline median | this / baseline |"),
