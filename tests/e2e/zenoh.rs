@@ -469,8 +469,8 @@ async fn a_frozen_vehicle_is_lost_after_the_lease_and_stays_out_when_it_wakes() 
 }
 
 /// A lockstep barrier held up for a long while says what it waits for, and goes on when it can:
-/// vehicle 2 is frozen (SIGSTOP) with a lease long enough that it is not lost, and after 15 s
-/// of silence the coordinator names it; thawed, it decides and the run completes as usual.
+/// vehicle 2 is frozen (SIGSTOP) with a lease long enough that it is not lost, and after 15 to
+/// 30 s of silence the coordinator names it; thawed, it decides and the run completes as usual.
 #[test]
 fn a_held_up_lockstep_barrier_names_what_it_waits_for_and_goes_on() {
     use std::io::BufRead;
@@ -528,7 +528,10 @@ fn a_held_up_lockstep_barrier_names_what_it_waits_for_and_goes_on() {
             .lock()
             .unwrap()
             .iter()
-            .find(|l| l.starts_with("coordinator: nothing has come for 15 s; waiting for instant"))
+            .find(|l| {
+                l.starts_with("coordinator: nothing has come for ")
+                    && l.contains(" s; waiting for instant")
+            })
             .cloned()
     };
     let t0 = Instant::now();

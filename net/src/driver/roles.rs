@@ -274,9 +274,9 @@ fn keys_token(ctx: &Ctx, member: Member) -> String {
     ctx.link.keys.liveliness(member)
 }
 
-/// How long a lockstep role hears nothing before it says what it waits for (and again after
-/// each as long): far beyond any instant's wall time (milliseconds) and an external
-/// controller's default timeout.
+/// How long a lockstep role hears nothing before it says what it waits for (it looks this
+/// often, so it says so after 15 to 30 s of silence, and again every 15 s): far beyond any
+/// instant's wall time (milliseconds) and an external controller's default timeout (10 s).
 const STALL_NOTICE: Duration = Duration::from_secs(15);
 
 /// With direct links, the plants and the coordinator reach out to every other member (the
@@ -287,13 +287,14 @@ fn initiates_direct_links(member: Member) -> bool {
 
 /// With direct links, a plant or the coordinator announces itself only once it is linked
 /// directly to every other member of the run. A vehicle's liveliness token reaches it through the
-/// router, but the vehicle's subscriptions do not (the router does not pass one peer's
-/// declarations on to another): until the direct link is up, what it publishes to that vehicle
-/// goes nowhere. The run's first instant starts when the plants have seen every token, so with
-/// this wait it cannot start before every link it uses is up. (On a loaded machine the links came
-/// up after the first `Go`, which was lost, and the run waited for it forever.) Once a link is
-/// up, zenoh sends on it even before the peer's declarations have arrived over it (the link's
-/// initial interest is not yet final), so nothing is lost after that.
+/// router, but until the direct link is up what it publishes to that vehicle goes nowhere: on a
+/// loaded machine the links came up after the first `Go`, which was lost, and the run waited for
+/// it for ever. (As we read zenoh 1.10's peer routing, the router does not pass one peer's
+/// subscriptions on to another.) The run's first instant starts when the plants have seen every
+/// token, so with this wait it cannot start before every link it uses is up. Once a link is up,
+/// zenoh sends on it even before the peer's declarations have come over it (while the link's
+/// initial interest is not final), so nothing should be lost after that; stress runs agree
+/// (docs/architecture.md, Processes).
 async fn wait_for_direct_links(
     session: &zenoh::Session,
     others: usize,
@@ -432,11 +433,14 @@ where
         .take()
         .unwrap_or_else(|| Box::pin(crate::shutdown_signal()));
     let lockstep = args.clock.is_lockstep();
-    let mut silent = Duration::ZERO;
+    // Looked at every STALL_NOTICE, so that an input costs a clock read and no timer.
+    let mut stall_watch =
+        tokio::time::interval_at(tokio::time::Instant::now() + STALL_NOTICE, STALL_NOTICE);
+    let mut last_input = Instant::now();
     while !role.is_done() {
         tokio::select! {
             incoming = ctx.rx.recv() => {
-                silent = Duration::ZERO;
+                last_input = Instant::now();
                 let Some(first) = incoming else { break };
                 // Take everything already queued, then let the role act once on it.
                 let mut batch = vec![first];
@@ -476,13 +480,15 @@ where
             }
             // A lockstep barrier that lost a message would wait for ever, with nothing to show
             // why: say what it waits for (the run goes on: a slow machine is not an error).
-            _ = tokio::time::sleep(STALL_NOTICE), if lockstep => {
-                silent += STALL_NOTICE;
-                if let Some(what) = role.waiting_for() {
-                    eprintln!(
-                        "{member}: nothing has come for {} s; waiting for {what}",
-                        silent.as_secs()
-                    );
+            _ = stall_watch.tick(), if lockstep => {
+                let silent = last_input.elapsed();
+                if silent >= STALL_NOTICE {
+                    if let Some(what) = role.waiting_for() {
+                        eprintln!(
+                            "{member}: nothing has come for {} s; waiting for {what}",
+                            silent.as_secs()
+                        );
+                    }
                 }
             }
             _ = &mut interrupt => break,
