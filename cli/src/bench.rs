@@ -973,7 +973,13 @@ fn crowd_case(
             f(r.timing.latency_ms_p50, 2),
             f(r.timing.latency_ms_p99, 2)
         ),
-        "p99 <= 10",
+        // One process per vehicle wakes 130 processes a tick on the same cores as the router
+        // (docs/benchmarks.md, "Where the realtime latency goes"): its target is looser.
+        if per_process > 1 {
+            "p99 <= 10"
+        } else {
+            "p99 <= 15"
+        },
     );
     table.row(
         &title("QP solve p50 / p99 (us)"),
