@@ -61,18 +61,26 @@ pub enum Part {
 
 impl Part {
     pub const ALL: [Part; 4] = [Part::Lockstep, Part::Realtime, Part::Dense, Part::Sweep];
+
+    /// Its name on the command line (`--only`) and as a folder (`--baseline`'s runs).
+    pub fn name(self) -> &'static str {
+        match self {
+            Part::Lockstep => "lockstep",
+            Part::Realtime => "realtime",
+            Part::Dense => "dense",
+            Part::Sweep => "sweep",
+            Part::External => "external",
+        }
+    }
 }
 
 impl FromStr for Part {
     type Err = String;
     fn from_str(s: &str) -> Result<Part, String> {
-        match s {
-            "lockstep" => Ok(Part::Lockstep),
-            "realtime" => Ok(Part::Realtime),
-            "dense" => Ok(Part::Dense),
-            "sweep" => Ok(Part::Sweep),
-            "external" => Ok(Part::External),
-            _ => Err(format!(
+        let mut every = Part::ALL.into_iter().chain([Part::External]);
+        match every.find(|p| p.name() == s) {
+            Some(p) => Ok(p),
+            None => Err(format!(
                 "unknown bench part `{s}`: use lockstep, realtime, dense, sweep or external"
             )),
         }
@@ -741,13 +749,14 @@ pub fn run_repeated(b: &Bench, repeat: u32) -> Result<Value, String> {
                         order.reverse();
                     }
                     for (exe, folder, into) in order {
-                        eprintln!("bench: {part:?}, round {i} of {repeat}, {}", exe.display());
+                        eprintln!(
+                            "bench: {}, round {i} of {repeat}, {}",
+                            part.name(),
+                            exe.display()
+                        );
                         let one = Bench {
                             parts: vec![*part],
-                            out: b
-                                .out
-                                .join(format!("{folder}-{i}"))
-                                .join(format!("{part:?}").to_lowercase()),
+                            out: b.out.join(format!("{folder}-{i}")).join(part.name()),
                             exe,
                             baseline: None,
                             ..b.clone()
